@@ -1,0 +1,1 @@
+"""Diagram builders and the Simulator-run procedures (swing-up, demonstrations, CEM, evaluation)."""

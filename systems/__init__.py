@@ -1,0 +1,1 @@
+"""Drake LeafSystems and numeric cores: plant, DDP, MPC, Bayesian policy, switch."""
