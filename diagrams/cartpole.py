@@ -123,14 +123,21 @@ class CartPoleDiagram:
         return simulator
 
     def logs(self, context) -> dict[str, np.ndarray]:
-        """The logged ``time``, ``state`` ``(T, 4)`` and ``control`` ``(T,)`` of a run."""
+        """The logged run, aligned so that ``control[k]`` acted on ``[time[k], time[k+1])``.
+
+        Drake publishes the loggers at ``t_k`` before the discrete updates at ``t_k`` run, so
+        the raw control log at ``t_k`` holds the control of the previous period; this shifts it
+        by one sample. Returns ``time`` ``(T,)``, ``state`` ``(T, 4)`` and ``control``
+        ``(T - 1,)``.
+        """
         state_log = self.state_logger.FindLog(context)
         control_log = self.control_logger.FindLog(context)
+        times = state_log.sample_times().copy()
+        controls = control_log.data()[0][1:].copy()
         return {
-            "time": state_log.sample_times().copy(),
+            "time": times,
             "state": state_log.data().T.copy(),
-            "control_time": control_log.sample_times().copy(),
-            "control": control_log.data()[0].copy(),
+            "control": controls[: max(times.size - 1, 0)],
         }
 
 

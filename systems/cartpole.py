@@ -155,7 +155,7 @@ def CartPolePlant_(T):  # noqa: N802 (Drake's template naming)
 
         def get_parameters(self, context) -> np.ndarray:
             """Returns ``[cart_mass, pole_mass, pole_half_length, gravity]`` from ``context``."""
-            return context.get_numeric_parameter(self._parameter_index).value().copy()
+            return context.get_numeric_parameter(self._parameter_index).CopyToVector()
 
         def set_parameters(self, context, **values: float) -> None:
             """Sets named physical parameters in ``context`` (e.g. ``cart_mass=0.1``).
@@ -180,7 +180,7 @@ def CartPolePlant_(T):  # noqa: N802 (Drake's template naming)
         def DoCalcTimeDerivatives(self, context, derivatives) -> None:  # noqa: N802
             state = context.get_continuous_state_vector().CopyToVector()
             force = _saturate(self._control_port.Eval(context)[0], self.params.force_limit)
-            parameters = context.get_numeric_parameter(self._parameter_index).value()
+            parameters = context.get_numeric_parameter(self._parameter_index).CopyToVector()
             derivatives.get_mutable_vector().SetFromVector(
                 cartpole_dynamics(state, force, parameters)
             )

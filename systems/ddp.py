@@ -451,13 +451,15 @@ class DdpSolver:
         step = self.dynamics.step
         shifted = controls + alpha * feedforward
         x = x0
-        for t in range(horizon):
-            u = shifted[t] + gains[t] @ (x - states[t])
-            u = np.minimum(np.maximum(u, lower), upper)
-            new_controls[t] = u
-            x = step(x, u)
-            new_states[t + 1] = x
-        cost = float(self.cost.total(new_states, new_controls, self.dynamics.time_step))
+        # A too-long step can diverge to inf/nan; the line search rejects it by its cost.
+        with np.errstate(invalid="ignore", over="ignore"):
+            for t in range(horizon):
+                u = shifted[t] + gains[t] @ (x - states[t])
+                u = np.minimum(np.maximum(u, lower), upper)
+                new_controls[t] = u
+                x = step(x, u)
+                new_states[t + 1] = x
+            cost = float(self.cost.total(new_states, new_controls, self.dynamics.time_step))
         return new_states, new_controls, cost
 
     # -- backward pass ----------------------------------------------------------------------

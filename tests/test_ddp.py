@@ -1,0 +1,175 @@
+"""DDP: autodiff Jacobians, offline swing-up optimality against IPOPT, bounds, box QP."""
+
+import numpy as np
+import pytest
+
+from systems.cartpole import CartPoleParams, CartPolePlant, cartpole_dynamics
+from systems.ddp import (
+    AngleAwareQuadraticCost,
+    DdpOptions,
+    DdpSolver,
+    EulerDiscretization,
+    SystemEulerDiscretization,
+    _box_qp,
+)
+from systems.mpc import MpcConfig
+from systems.trajopt import solve_direct_transcription
+
+DT = 0.02
+
+
+def cartpole_model():
+    parameters = CartPoleParams().as_vector()
+    return EulerDiscretization(lambda x, u: cartpole_dynamics(x, u[0], parameters), 4, 1, DT)
+
+
+def central_differences(step, x, u, eps=1e-6):
+    n, m = x.size, u.size
+    a, b = np.zeros((n, n)), np.zeros((n, m))
+    for i in range(n):
+        e = np.zeros(n)
+        e[i] = eps
+        a[:, i] = (step(x + e, u) - step(x - e, u)) / (2 * eps)
+    for j in range(m):
+        e = np.zeros(m)
+        e[j] = eps
+        b[:, j] = (step(x, u + e) - step(x, u - e)) / (2 * eps)
+    return a, b
+
+
+@pytest.mark.parametrize("model_kind", ["vectorised", "system"])
+def test_autodiff_jacobians_equal_central_differences(model_kind):
+    rng = np.random.default_rng(1)
+    states = rng.uniform([-2, -3, -np.pi, -6], [2, 3, np.pi, 6], size=(50, 4))
+    controls = rng.uniform(-10, 10, size=(50, 1))
+    if model_kind == "vectorised":
+        model = cartpole_model()
+    else:
+        plant = CartPolePlant()
+        model = SystemEulerDiscretization(plant, plant.CreateDefaultContext(), DT)
+    a, b = model.jacobians(states, controls)
+    assert a.shape == (50, 4, 4) and b.shape == (50, 4, 1)
+    for k in range(50):
+        a_fd, b_fd = central_differences(model.step, states[k], controls[k])
+        scale_a = np.maximum(np.abs(a_fd), 1.0)
+        scale_b = np.maximum(np.abs(b_fd), 1.0)
+        assert np.max(np.abs(a[k] - a_fd) / scale_a) < 1e-6
+        assert np.max(np.abs(b[k] - b_fd) / scale_b) < 1e-6
+
+
+def test_jacobians_follow_the_model_parameters():
+    heavy = CartPoleParams().as_vector()
+    light = heavy.copy()
+    light[0] = 0.1
+    state, control = np.array([[0.0, 0.0, 0.2, 0.0]]), np.array([[1.0]])
+    _, b_heavy = EulerDiscretization(
+        lambda x, u: cartpole_dynamics(x, u[0], heavy), 4, 1, DT
+    ).jacobians(state, control)
+    _, b_light = EulerDiscretization(
+        lambda x, u: cartpole_dynamics(x, u[0], light), 4, 1, DT
+    ).jacobians(state, control)
+    assert b_light[0, 1, 0] > 5 * b_heavy[0, 1, 0]
+
+
+def make_solver(horizon=100):
+    config = MpcConfig(horizon=horizon)
+    return config, DdpSolver(cartpole_model(), config.make_cost(), [-10.0], [10.0])
+
+
+def test_offline_swing_up_reaches_upright_within_2_percent_of_ipopt():
+    config, solver = make_solver()
+    x0 = np.array([0.0, 0.0, np.pi, 0.0])
+    guess = config.initial_guess()
+    result = solver.solve(x0, guess, max_iterations=300)
+    wrapped = (result.states[-1, 2] + np.pi) % (2 * np.pi) - np.pi
+    assert result.converged
+    assert abs(wrapped) < 0.1
+    assert np.all(np.abs(result.controls) <= 10.0 + 1e-12)
+    assert np.all(np.diff(result.cost_history) <= 1e-12)  # accepted steps never raise the cost
+    plant = CartPolePlant()
+    reference = solve_direct_transcription(
+        plant,
+        plant.CreateDefaultContext(),
+        config.make_cost(),
+        x0,
+        guess,
+        DT,
+        10.0,
+        initial_states=solver.rollout(x0, guess),
+        max_iterations=300,
+    )
+    # Score IPOPT's controls by rolling them out in the Euler model (no constraint slack).
+    reference_cost = solver.cost.total(
+        solver.rollout(x0, reference.controls), reference.controls, DT
+    )
+    assert result.cost <= 1.02 * reference_cost
+
+
+def test_solution_is_stationary_for_the_free_controls():
+    config, solver = make_solver(horizon=100)
+    x0 = np.array([0.0, 0.0, np.pi, 0.0])
+    result = solver.solve(x0, config.initial_guess(), max_iterations=300)
+
+    def total(controls):
+        return solver.cost.total(solver.rollout(x0, controls), controls, DT)
+
+    free = np.flatnonzero(np.abs(result.controls[:, 0]) < 9.99)
+    gradient = []
+    for t in free[:20]:
+        e = np.zeros_like(result.controls)
+        e[t] = 1e-6
+        gradient.append((total(result.controls + e) - total(result.controls - e)) / 2e-6)
+    assert len(gradient) >= 5
+    assert np.max(np.abs(gradient)) < 1e-2
+
+
+def test_box_qp_satisfies_kkt_conditions():
+    rng = np.random.default_rng(3)
+    for _ in range(20):
+        m = 3
+        root = rng.normal(size=(m, m))
+        hessian = root @ root.T + 0.1 * np.eye(m)
+        gradient = rng.normal(size=m) * 5
+        lower, upper = -np.ones(m), np.ones(m)
+        k, free = _box_qp(hessian, gradient, lower, upper, np.zeros(m), 100)
+        grad = hessian @ k + gradient
+        assert np.all(k >= lower - 1e-12) and np.all(k <= upper + 1e-12)
+        np.testing.assert_allclose(grad[free], 0.0, atol=1e-8)
+        at_lower = np.isclose(k, lower) & ~free
+        at_upper = np.isclose(k, upper) & ~free
+        assert np.all(grad[at_lower] >= -1e-8) and np.all(grad[at_upper] <= 1e-8)
+
+
+def test_two_input_bounded_problem_respects_bounds():
+    # A planar double integrator with two forces, bounded at 1: box-QP path (m > 1).
+    def dynamics(x, u):
+        return np.array([x[2], x[3], u[0], u[1]])
+
+    model = EulerDiscretization(dynamics, 4, 2, 0.05)
+    cost = AngleAwareQuadraticCost([1, 1, 0.1, 0.1], [0.01, 0.01], [100, 100, 10, 10])
+    solver = DdpSolver(model, cost, [-1.0, -1.0], [1.0, 1.0])
+    result = solver.solve([3.0, -2.0, 0.0, 0.0], np.zeros((40, 2)), max_iterations=100)
+    assert np.all(np.abs(result.controls) <= 1.0 + 1e-12)
+    assert np.any(np.isclose(np.abs(result.controls), 1.0))  # the bound is active somewhere
+    assert result.cost < 0.5 * result.cost_history[0]
+
+
+@pytest.mark.parametrize(
+    "kwargs, field",
+    [
+        ({"max_iterations": 0}, "max_iterations"),
+        ({"tolerance": 0.0}, "tolerance"),
+        ({"line_search_steps": ()}, "line_search_steps"),
+    ],
+)
+def test_bad_options_raise_naming_the_field(kwargs, field):
+    with pytest.raises(ValueError, match=field):
+        DdpSolver(cartpole_model(), MpcConfig().make_cost(), [-10], [10], DdpOptions(**kwargs))
+
+
+def test_bad_solve_inputs_raise():
+    _, solver = make_solver(horizon=10)
+    with pytest.raises(ValueError, match="x0"):
+        solver.solve([0.0, np.nan, 0.0, 0.0], np.zeros((10, 1)))
+    with pytest.raises(ValueError, match="initial_controls"):
+        solver.solve([0.0, 0.0, 0.0, 0.0], np.zeros((10, 3)))
