@@ -6,13 +6,11 @@ policy, a switch...), adds loggers for the state and the applied control, and op
 SceneGraph geometry and a Meshcat visualiser. The result keeps handles to every named box.
 """
 
-from __future__ import annotations
-
 import dataclasses
 import math
 
 import numpy as np
-from pydrake.geometry import Meshcat, MeshcatVisualizer, SceneGraph
+from pydrake.geometry import Meshcat, MeshcatVisualizer, MeshcatVisualizerParams, SceneGraph
 from pydrake.systems.analysis import ResetIntegratorFromFlags, Simulator
 from pydrake.systems.framework import Diagram, DiagramBuilder, System
 from pydrake.systems.primitives import LogVectorOutput, VectorLogSink
@@ -188,7 +186,11 @@ def MakeCartPoleDiagram(  # noqa: N802 (Drake naming)
             builder, plant.get_state_output_port(), scene_graph, plant_params
         )
         if meshcat is not None:
-            visualizer = MeshcatVisualizer.AddToBuilder(builder, scene_graph, meshcat)
+            # Publish on the log period: a publish event forces an integrator step boundary, and
+            # off-period boundaries would break the Gym-exact Euler steps of the default config.
+            visualizer = MeshcatVisualizer.AddToBuilder(
+                builder, scene_graph, meshcat, MeshcatVisualizerParams(publish_period=log_period)
+            )
     builder.ExportOutput(plant.get_state_output_port(), "plant.state")
     builder.ExportOutput(controller.GetOutputPort("control"), "controller.control")
     diagram = builder.Build()

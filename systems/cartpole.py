@@ -14,8 +14,6 @@ The physical parameters (masses, half-length, gravity) are numeric parameters of
 an experiment can change the cart mass mid-episode (the paper's disturbance) without rebuilding.
 """
 
-from __future__ import annotations
-
 import dataclasses
 import math
 from typing import Any
@@ -284,7 +282,7 @@ class CartPoleGeometry(LeafSystem):
         cartpole_state_port,
         scene_graph: SceneGraph,
         params: CartPoleParams | None = None,
-    ) -> CartPoleGeometry:
+    ) -> "CartPoleGeometry":
         """Adds the geometry system and connects it to the plant state and the SceneGraph."""
         geometry = builder.AddNamedSystem(
             "cartpole_geometry", CartPoleGeometry(scene_graph, params)

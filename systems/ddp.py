@@ -35,8 +35,6 @@ Array conventions: a horizon of ``N`` has ``N`` controls ``u[0..N-1]`` (shape ``
 ``sum_t dt * l(x[t], u[t]) + phi(x[N])``.
 """
 
-from __future__ import annotations
-
 import dataclasses
 import math
 from collections.abc import Callable, Sequence
@@ -308,7 +306,9 @@ class DdpOptions:
     regularization_min: float = 1e-8  # below this mu is numerically irrelevant
     regularization_max: float = 1e10  # beyond this the step is vanishingly small
     regularization_factor: float = 1.6  # Tassa 2012's delta_0
-    line_search_steps: tuple[float, ...] = (1.0, 0.5, 0.25, 0.1, 0.03, 0.01)
+    line_search_steps: list[float] = dataclasses.field(
+        default_factory=lambda: [1.0, 0.5, 0.25, 0.1, 0.03, 0.01]
+    )  # halving first, then coarse: few rollouts before giving up
     armijo: float = 1e-4  # classic sufficient-decrease constant
     boxqp_iterations: int = 50  # projected Newton converges in a handful for small m
 

@@ -21,8 +21,6 @@ Wall-clock solve statistics are diagnostics, not state: they accumulate on the s
 (``solve_statistics()``).
 """
 
-from __future__ import annotations
-
 import dataclasses
 import logging
 import math
@@ -58,14 +56,21 @@ class MpcConfig:
     """
 
     period: float = 0.02  # 50 Hz: the paper's 40-60 Hz band, and Gym's tau
-    horizon: int = 100  # 2 s look-ahead: long enough to plan the whole swing-up
+    # 1 s look-ahead: plans the swing-up within a few ticks and, unlike 2 s, never prefers
+    # "one more turn" local minima when the plant differs from the Euler model (20/20 hanging
+    # starts under both Euler and RK3 integration; N = 100 needs the Gym-exact Euler plant).
+    horizon: int = 50
     iterations_per_tick: int = 1  # real-time iteration, as the paper's MPC
     cold_start_iterations: int = 30  # the first plan starts from a blind guess
     initial_guess_amplitude: float = 1.0  # breaks the hanging-state symmetry
     initial_guess_cycles: float = 2.0  # a slow pump at the pendulum's natural frequency
-    state_weights: tuple[float, float, float, float] = (0.1, 0.1, 1.0, 0.1)  # keep cart near 0
+    state_weights: list[float] = dataclasses.field(
+        default_factory=lambda: [0.1, 0.1, 1.0, 0.1]
+    )  # [x, xdot, theta, thetadot]: mostly the angle, a little cart position
     control_weight: float = 0.01  # force is cheap: the box bounds it, not the cost
-    terminal_weights: tuple[float, float, float, float] = (10.0, 1.0, 100.0, 1.0)  # end upright
+    terminal_weights: list[float] = dataclasses.field(
+        default_factory=lambda: [10.0, 1.0, 100.0, 1.0]
+    )  # end upright and centred
     force_limit: float = 10.0  # Gym force_mag
     ddp: DdpOptions = dataclasses.field(default_factory=DdpOptions)
 
@@ -110,6 +115,7 @@ class SolveStatistics:
     """Wall-clock record of the controller's solves (diagnostics, not simulation state)."""
 
     solve_ms: list[float] = dataclasses.field(default_factory=list)
+    update_ms: list[float] = dataclasses.field(default_factory=list)
     iterations: list[int] = dataclasses.field(default_factory=list)
     costs: list[float] = dataclasses.field(default_factory=list)
     nonfinite_state_ticks: int = 0
@@ -218,6 +224,12 @@ class DdpMpcController(LeafSystem):
     # -- the update -------------------------------------------------------------------------
 
     def _update(self, context, discrete_state) -> EventStatus:
+        start = time.perf_counter()
+        status = self._solve_tick(context, discrete_state)
+        self.statistics.update_ms.append((time.perf_counter() - start) * 1e3)
+        return status
+
+    def _solve_tick(self, context, discrete_state) -> EventStatus:
         state = self._state_port.Eval(context)
         if not np.all(np.isfinite(state)):
             # Hold the last finite control (the discrete state is left as it is) and report.

@@ -71,7 +71,7 @@ def test_jacobians_follow_the_model_parameters():
     assert b_light[0, 1, 0] > 5 * b_heavy[0, 1, 0]
 
 
-def make_solver(horizon=100):
+def make_solver(horizon=100):  # offline checks use a 2 s horizon
     config = MpcConfig(horizon=horizon)
     return config, DdpSolver(cartpole_model(), config.make_cost(), [-10.0], [10.0])
 

@@ -1,0 +1,143 @@
+"""Speed benchmarks, written to ``benchmark.json`` (medians, and ratios to in-process baselines).
+
+Each section adds its keys to the file (existing keys from other sections are kept):
+
+* ``mpc_update_ms``: median wall time of one ``DdpMpcController`` periodic update (the whole
+  event: read the state, shift the plan, DDP iterations, write the state) along closed-loop
+  swing-ups, keyed ``"N{horizon}_K{iterations}"``; cold-start ticks are excluded.
+* ``mpc_update_p90_ms``: the same, 90th percentile.
+* ``mpc_profile_N100_K1_ms``: where one N = 100, K = 1 iteration spends its time.
+* ``ddp_jacobian_batched_speedup``: per-knot ``ToAutoDiffXd()`` system Jacobians
+  (``SystemEulerDiscretization``) over one batched ``InitializeAutoDiff`` evaluation of the
+  whole horizon (``EulerDiscretization``), same trajectory, same process.
+
+Everything runs on one core (the process is pinned to CPU 0, one torch thread).
+Run ``python scripts/benchmark.py [--output benchmark.json] [--sections mpc]``.
+"""
+
+import argparse
+import json
+import os
+import platform
+import time
+from pathlib import Path
+
+import numpy as np
+
+from diagrams.cartpole import MakeCartPoleDiagram
+from diagrams.outputs import write_json
+from systems.cartpole import CartPoleParams, CartPolePlant, cartpole_dynamics
+from systems.ddp import DdpSolver, EulerDiscretization, SystemEulerDiscretization
+from systems.mpc import DdpMpcController, MpcConfig
+
+MPC_SETTINGS = ((50, 1), (100, 1), (100, 2))
+"""(horizon, iterations per tick) pairs the issue asks for."""
+
+
+def pin_to_one_core() -> None:
+    """Pins this process to one CPU and one thread for numpy/torch."""
+    if hasattr(os, "sched_setaffinity"):
+        os.sched_setaffinity(0, {sorted(os.sched_getaffinity(0))[0]})
+    try:
+        import torch
+
+        torch.set_num_threads(1)
+    except ImportError:
+        pass
+
+
+def _median_time_ms(function, repeats: int) -> float:
+    times = []
+    for _ in range(repeats):
+        start = time.perf_counter()
+        function()
+        times.append((time.perf_counter() - start) * 1e3)
+    return float(np.median(times))
+
+
+def benchmark_mpc(episodes: int = 3, duration: float = 4.0) -> dict:
+    """Closed-loop MPC update times, a profile of one iteration and the autodiff speedup."""
+    results: dict = {"mpc_update_ms": {}, "mpc_update_p90_ms": {}}
+    for horizon, iterations in MPC_SETTINGS:
+        times: list[float] = []
+        for episode in range(episodes):
+            rng = np.random.default_rng(episode)
+            x0 = np.array([rng.uniform(-0.2, 0.2), 0.0, np.pi + rng.uniform(-0.1, 0.1), 0.0])
+            mpc = DdpMpcController(MpcConfig(horizon=horizon, iterations_per_tick=iterations))
+            loop = MakeCartPoleDiagram(mpc)
+            simulator = loop.create_simulator(x0)
+            simulator.AdvanceTo(duration)
+            times.extend(mpc.statistics.update_ms[1:])  # the first tick is the cold start
+        key = f"N{horizon}_K{iterations}"
+        results["mpc_update_ms"][key] = float(np.median(times))
+        results["mpc_update_p90_ms"][key] = float(np.percentile(times, 90))
+
+    # Profile one warm-started N = 100 iteration along a converged swing-up plan.
+    config = MpcConfig(horizon=100)
+    parameters = CartPoleParams().as_vector()
+    model = EulerDiscretization(
+        lambda x, u: cartpole_dynamics(x, u[0], parameters), 4, 1, config.period
+    )
+    solver = DdpSolver(model, config.make_cost(), [-10.0], [10.0], config.ddp)
+    x0 = np.array([0.0, 0.0, np.pi, 0.0])
+    plan = solver.solve(x0, config.initial_guess(), max_iterations=200)
+    states, controls = plan.states, plan.controls
+    backward = solver._backward(states, controls, 1e-6)
+    repeats = 200
+    jacobians = _median_time_ms(lambda: model.jacobians(states[:-1], controls), repeats)
+    cost_derivatives = _median_time_ms(
+        lambda: solver.cost.running_derivatives(states[:-1], controls), repeats
+    )
+    backward_total = _median_time_ms(lambda: solver._backward(states, controls, 1e-6), repeats)
+    forward = _median_time_ms(
+        lambda: solver._forward(x0, states, controls, backward[0], backward[1], 1.0), repeats
+    )
+    rollout = _median_time_ms(lambda: solver.rollout(x0, controls), repeats)
+    results["mpc_profile_N100_K1_ms"] = {
+        "initial_rollout": rollout,
+        "autodiff_jacobians": jacobians,
+        "cost_derivatives": cost_derivatives,
+        "backward_recursion": backward_total - jacobians - cost_derivatives,
+        "forward_pass_one_step_size": forward,
+    }
+
+    plant = CartPolePlant()
+    per_knot = SystemEulerDiscretization(plant, plant.CreateDefaultContext(), config.period)
+    per_knot_ms = _median_time_ms(lambda: per_knot.jacobians(states[:-1], controls), 20)
+    results["ddp_jacobian_per_knot_system_ms"] = per_knot_ms
+    results["ddp_jacobian_batched_ms"] = jacobians
+    results["ddp_jacobian_batched_speedup"] = per_knot_ms / jacobians
+    return results
+
+
+SECTIONS = {"mpc": benchmark_mpc}
+
+
+def run_benchmarks(output: Path, sections: list[str]) -> dict:
+    """Runs the named sections and merges their keys into ``output``."""
+    pin_to_one_core()
+    existing = json.loads(output.read_text()) if output.exists() else {}
+    for name in sections:
+        existing.update(SECTIONS[name]())
+    existing["machine"] = {
+        "processor": platform.processor() or platform.machine(),
+        "python": platform.python_version(),
+        "cores_used": 1,
+    }
+    write_json(output, existing)
+    return existing
+
+
+def main(argv: list[str] | None = None) -> None:
+    """Command-line entry point."""
+    parser = argparse.ArgumentParser(description="Runs the speed benchmarks.")
+    parser.add_argument("--output", default="benchmark.json", type=Path)
+    parser.add_argument("--sections", nargs="+", default=list(SECTIONS), choices=list(SECTIONS))
+    args = parser.parse_args(argv)
+    results = run_benchmarks(args.output, args.sections)
+    print(json.dumps(results, indent=2, sort_keys=True))
+    print(f"benchmark written to {args.output.resolve()}")
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,32 @@
+"""Smoke runs of the command-line entry points on tiny configs (real Simulator, real DDP)."""
+
+import json
+
+from diagrams import benchmark, swingup
+
+
+def test_swingup_cli_writes_metrics_plot_and_report(tmp_path):
+    config = tmp_path / "tiny.yaml"
+    config.write_text("duration: 3.0\nmeshcat_html: false\nmpc: {horizon: 50}\n")
+    swingup.main(["--config", str(config), "--output", str(tmp_path / "out")])
+    metrics = json.loads((tmp_path / "out" / "metrics.json").read_text())
+    assert metrics["success"] is True
+    assert metrics["mpc"]["solves"] == 150
+    assert metrics["max_abs_force"] <= 10.0
+    assert (tmp_path / "out" / "swingup.png").stat().st_size > 10_000
+    assert "MPC-DDP swing-up" in (tmp_path / "out" / "report.md").read_text()
+    assert not [p for p in (tmp_path / "out").iterdir() if p.name.startswith(".")]
+
+
+def test_benchmark_section_writes_the_mpc_keys(tmp_path, monkeypatch):
+    monkeypatch.setattr(benchmark, "pin_to_one_core", lambda: None)
+    output = tmp_path / "benchmark.json"
+    output.write_text(json.dumps({"other_key": 1}))
+    monkeypatch.setattr(
+        benchmark, "SECTIONS", {"mpc": lambda: benchmark.benchmark_mpc(episodes=1, duration=0.2)}
+    )
+    benchmark.run_benchmarks(output, ["mpc"])
+    data = json.loads(output.read_text())
+    assert set(data["mpc_update_ms"]) == {"N50_K1", "N100_K1", "N100_K2"}
+    assert all(v > 0 for v in data["mpc_update_ms"].values())
+    assert data["other_key"] == 1  # other sections' keys are kept
