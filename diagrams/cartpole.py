@@ -95,6 +95,7 @@ class CartPoleDiagram:
         initial_state: np.ndarray,
         cart_mass: float | None = None,
         simulation: SimulationConfig | None = None,
+        initialize: bool = True,
     ) -> Simulator:
         """A Simulator with the plant at ``initial_state`` (and optional cart mass), initialised.
 
@@ -102,6 +103,8 @@ class CartPoleDiagram:
             initial_state: ``[x, xdot, theta, thetadot]``.
             cart_mass: Overrides the plant's cart mass in this context.
             simulation: Integrator settings (default: Gym's explicit Euler at 0.02 s).
+            initialize: Call ``simulator.Initialize()``; pass False to set more of the
+                context first (then call it yourself, once: it publishes the loggers).
         """
         simulation = SimulationConfig() if simulation is None else simulation
         simulation.validate()
@@ -117,7 +120,8 @@ class CartPoleDiagram:
         plant_context.SetContinuousState(initial_state)
         if cart_mass is not None:
             self.plant.set_cart_mass(plant_context, cart_mass)
-        simulator.Initialize()
+        if initialize:
+            simulator.Initialize()
         return simulator
 
     def logs(self, context) -> dict[str, np.ndarray]:
@@ -139,12 +143,34 @@ class CartPoleDiagram:
         }
 
 
+def check_ports(system: System, role: str, inputs: dict[str, int], outputs: dict[str, int]) -> None:
+    """Raises ValueError unless ``system`` has the named vector ports with the given sizes.
+
+    Args:
+        system: The box to check.
+        role: Its role in the diagram, for the message (e.g. ``"controller"``).
+        inputs: Input port name -> size.
+        outputs: Output port name -> size.
+    """
+    for kind, ports in (("input", inputs), ("output", outputs)):
+        for name, size in ports.items():
+            has = system.HasInputPort(name) if kind == "input" else system.HasOutputPort(name)
+            if not has:
+                raise ValueError(f"{role} {system.get_name()!r} has no {kind} port {name!r}")
+            port = system.GetInputPort(name) if kind == "input" else system.GetOutputPort(name)
+            if size is not None and port.size() != size:
+                raise ValueError(
+                    f"{role} {kind} port {name!r} has size {port.size()}, expected {size}"
+                )
+
+
 def MakeCartPoleDiagram(  # noqa: N802 (Drake naming)
     controller: System,
     plant_params: CartPoleParams | None = None,
     log_period: float = 0.02,
     with_geometry: bool = False,
     meshcat: Meshcat | None = None,
+    actuator: System | None = None,
 ) -> CartPoleDiagram:
     """Closes the loop ``plant.state -> controller.state``, ``controller.control -> plant``.
 
@@ -155,26 +181,27 @@ def MakeCartPoleDiagram(  # noqa: N802 (Drake naming)
         log_period: Period of the state and control loggers (s).
         with_geometry: Registers the cart-pole geometry with a SceneGraph (needed by renderers).
         meshcat: If given, adds a MeshcatVisualizer (implies geometry).
+        actuator: Optional box between the controller and the plant (input and output port
+            ``control``), e.g. ``DartNoise``; the control logger still logs the controller's
+            own command.
 
     Raises:
         ValueError: the controller lacks the ports or their sizes are wrong.
     """
     if not (math.isfinite(log_period) and log_period > 0):
         raise ValueError(f"log_period must be finite and > 0, got {log_period}")
-    for kind, name, size in (("input", "state", 4), ("output", "control", 1)):
-        has = controller.HasInputPort(name) if kind == "input" else controller.HasOutputPort(name)
-        if not has:
-            raise ValueError(f"controller {controller.get_name()!r} has no {kind} port {name!r}")
-        port = controller.GetInputPort(name) if kind == "input" else controller.GetOutputPort(name)
-        if port.size() != size:
-            raise ValueError(
-                f"controller {kind} port {name!r} has size {port.size()}, expected {size}"
-            )
+    check_ports(controller, "controller", inputs={"state": 4}, outputs={"control": 1})
     builder = DiagramBuilder()
     plant = builder.AddNamedSystem("plant", CartPolePlant(plant_params))
     builder.AddNamedSystem("controller", controller)
     builder.Connect(plant.get_state_output_port(), controller.GetInputPort("state"))
-    builder.Connect(controller.GetOutputPort("control"), plant.get_control_input_port())
+    if actuator is None:
+        builder.Connect(controller.GetOutputPort("control"), plant.get_control_input_port())
+    else:
+        check_ports(actuator, "actuator", inputs={"control": 1}, outputs={"control": 1})
+        builder.AddNamedSystem("actuator", actuator)
+        builder.Connect(controller.GetOutputPort("control"), actuator.GetInputPort("control"))
+        builder.Connect(actuator.GetOutputPort("control"), plant.get_control_input_port())
     state_logger = LogVectorOutput(plant.get_state_output_port(), builder, log_period)
     state_logger.set_name("state_logger")
     control_logger = LogVectorOutput(controller.GetOutputPort("control"), builder, log_period)
@@ -204,4 +231,135 @@ def MakeCartPoleDiagram(  # noqa: N802 (Drake naming)
         scene_graph=scene_graph,
         meshcat=meshcat,
         visualizer=visualizer,
+    )
+
+
+@dataclasses.dataclass
+class HybridCartPoleDiagram(CartPoleDiagram):
+    """The full loop: plant, observation, learned policy, expert and switch.
+
+    Attributes (beyond ``CartPoleDiagram``; ``controller`` is the switch):
+        observation: The box turning the plant state into the policy's observation.
+        policy: The learner (``observation`` -> ``control``, ``uncertainty``).
+        expert: The expert (``state`` -> ``control``; ``enable`` if it has one).
+        switch: The switch (learner/expert control, uncertainty -> ``control``, ``mode``).
+        mode_logger: Logs the switch's ``mode``.
+        uncertainty_logger: Logs the policy's ``uncertainty``.
+    """
+
+    observation: System | None = None
+    policy: System | None = None
+    expert: System | None = None
+    switch: System | None = None
+    mode_logger: VectorLogSink | None = None
+    uncertainty_logger: VectorLogSink | None = None
+
+    def logs(self, context) -> dict[str, np.ndarray]:
+        """``CartPoleDiagram.logs`` plus ``mode`` and ``uncertainty`` aligned with ``control``.
+
+        ``mode[k]`` tells who produced ``control[k]``; ``uncertainty[k]`` is the policy's output
+        in force over ``[time[k], time[k+1])`` (computed from the observation at ``time[k]``).
+        """
+        logs = super().logs(context)
+        count = logs["control"].size
+        logs["mode"] = self.mode_logger.FindLog(context).data()[0][1:][:count].copy()
+        logs["uncertainty"] = self.uncertainty_logger.FindLog(context).data().T[1:][:count].copy()
+        return logs
+
+
+def MakeCartPoleHybridDiagram(  # noqa: N802 (Drake naming)
+    policy: System,
+    expert: System,
+    switch: System,
+    observation: System,
+    plant_params: CartPoleParams | None = None,
+    log_period: float = 0.02,
+    with_geometry: bool = False,
+) -> HybridCartPoleDiagram:
+    """Wires plant -> observation -> policy, plant -> expert, both -> switch -> plant.
+
+    Every box can be replaced by any system with the same ports:
+
+    * ``observation``: input ``state`` (4), output ``observation``;
+    * ``policy``: input ``observation``, outputs ``control`` (1) and ``uncertainty`` (3);
+    * ``expert``: input ``state`` (4), output ``control`` (1), optional input ``enable`` (1);
+    * ``switch``: inputs ``learner_control``, ``expert_control``, ``uncertainty``; outputs
+      ``control``, ``mode`` and optionally ``handover_request`` (wired to ``expert.enable`` so
+      the expert idles while the learner drives).
+
+    Args:
+        policy: The learner.
+        expert: The expert.
+        switch: The switch.
+        observation: The observation box (e.g. ``CartPoleStateObservation``, or a camera stack).
+        plant_params: The true plant's parameters.
+        log_period: Logger period (s).
+        with_geometry: Adds SceneGraph geometry (renderers need it).
+    """
+    check_ports(observation, "observation", inputs={"state": 4}, outputs={"observation": None})
+    observation_size = observation.GetOutputPort("observation").size()
+    check_ports(
+        policy,
+        "policy",
+        inputs={"observation": observation_size},
+        outputs={"control": 1, "uncertainty": 3},
+    )
+    check_ports(expert, "expert", inputs={"state": 4}, outputs={"control": 1})
+    check_ports(
+        switch,
+        "switch",
+        inputs={"learner_control": 1, "expert_control": 1, "uncertainty": 3},
+        outputs={"control": 1, "mode": 1},
+    )
+    builder = DiagramBuilder()
+    plant = builder.AddNamedSystem("plant", CartPolePlant(plant_params))
+    for name, system in (
+        ("observation", observation),
+        ("policy", policy),
+        ("expert", expert),
+        ("switch", switch),
+    ):
+        builder.AddNamedSystem(name, system)
+    state = plant.get_state_output_port()
+    builder.Connect(state, observation.GetInputPort("state"))
+    builder.Connect(observation.GetOutputPort("observation"), policy.GetInputPort("observation"))
+    builder.Connect(state, expert.GetInputPort("state"))
+    builder.Connect(policy.GetOutputPort("control"), switch.GetInputPort("learner_control"))
+    builder.Connect(policy.GetOutputPort("uncertainty"), switch.GetInputPort("uncertainty"))
+    builder.Connect(expert.GetOutputPort("control"), switch.GetInputPort("expert_control"))
+    builder.Connect(switch.GetOutputPort("control"), plant.get_control_input_port())
+    if expert.HasInputPort("enable") and switch.HasOutputPort("handover_request"):
+        builder.Connect(switch.GetOutputPort("handover_request"), expert.GetInputPort("enable"))
+    loggers = {}
+    for name, port in (
+        ("state", state),
+        ("control", switch.GetOutputPort("control")),
+        ("mode", switch.GetOutputPort("mode")),
+        ("uncertainty", policy.GetOutputPort("uncertainty")),
+    ):
+        loggers[name] = LogVectorOutput(port, builder, log_period)
+        loggers[name].set_name(f"{name}_logger")
+    scene_graph = None
+    if with_geometry:
+        scene_graph = builder.AddNamedSystem("scene_graph", SceneGraph())
+        CartPoleGeometry.AddToBuilder(builder, state, scene_graph, plant_params)
+    builder.ExportOutput(state, "plant.state")
+    builder.ExportOutput(switch.GetOutputPort("control"), "switch.control")
+    builder.ExportOutput(switch.GetOutputPort("mode"), "switch.mode")
+    builder.ExportOutput(policy.GetOutputPort("uncertainty"), "policy.uncertainty")
+    diagram = builder.Build()
+    diagram.set_name("cartpole_hybrid_loop")
+    return HybridCartPoleDiagram(
+        diagram=diagram,
+        plant=plant,
+        controller=switch,
+        state_logger=loggers["state"],
+        control_logger=loggers["control"],
+        scene_graph=scene_graph,
+        observation=observation,
+        policy=policy,
+        expert=expert,
+        switch=switch,
+        mode_logger=loggers["mode"],
+        uncertainty_logger=loggers["uncertainty"],
     )

@@ -15,6 +15,10 @@ The internal model is a ``CartPolePlant``'s dynamics; its physical parameters ar
 parameter of this system's context, so a script can set them to the true plant's (or leave them
 nominal when the plant is disturbed, as in the paper's experiments).
 
+An optional ``enable`` input lets the uncertainty switch keep the expert idle while the learner
+drives (the paper's point: the expert's compute is saved); at hand-over it solves from the
+current state.
+
 Discrete state (all in the context, so cloned contexts and parallel rollouts are independent):
 ``control`` (m), ``plan`` (N m controls of the last plan), ``solver`` (``[mu, has_plan]``).
 Wall-clock solve statistics are diagnostics, not state: they accumulate on the system
@@ -120,6 +124,7 @@ class SolveStatistics:
     costs: list[float] = dataclasses.field(default_factory=list)
     nonfinite_state_ticks: int = 0
     failed_solves: int = 0
+    idle_ticks: int = 0
 
     def summary(self) -> dict[str, float]:
         """Counts, total, median, p90 and max of the solve times (ms)."""
@@ -133,6 +138,7 @@ class SolveStatistics:
                 "max_ms": float("nan"),
                 "nonfinite_state_ticks": self.nonfinite_state_ticks,
                 "failed_solves": self.failed_solves,
+                "idle_ticks": self.idle_ticks,
             }
         return {
             "solves": int(times.size),
@@ -142,6 +148,7 @@ class SolveStatistics:
             "max_ms": float(times.max()),
             "nonfinite_state_ticks": self.nonfinite_state_ticks,
             "failed_solves": self.failed_solves,
+            "idle_ticks": self.idle_ticks,
         }
 
 
@@ -176,6 +183,7 @@ class DdpMpcController(LeafSystem):
         self.statistics = SolveStatistics()
 
         self._state_port = self.DeclareVectorInputPort("state", 4)
+        self._enable_port = self.DeclareVectorInputPort("enable", 1)
         self._parameter_index = self.DeclareNumericParameter(BasicVector(model_params.as_vector()))
         self._control_index = self.DeclareDiscreteState(1)
         self._plan_index = self.DeclareDiscreteState(cfg.horizon)
@@ -190,6 +198,14 @@ class DdpMpcController(LeafSystem):
     def get_state_input_port(self):
         """The full-state input port ``[x, xdot, theta, thetadot]``."""
         return self._state_port
+
+    def get_enable_input_port(self):
+        """Optional: while connected and < 0.5 the expert idles (no solve, output held).
+
+        The first tick after it turns on solves from the current state with
+        ``cold_start_iterations`` (the stale plan is dropped). Unconnected means always on.
+        """
+        return self._enable_port
 
     def get_control_output_port(self):
         """The force output port (held between ticks)."""
@@ -230,6 +246,11 @@ class DdpMpcController(LeafSystem):
         return status
 
     def _solve_tick(self, context, discrete_state) -> EventStatus:
+        if self._enable_port.HasValue(context) and self._enable_port.Eval(context)[0] < 0.5:
+            self.statistics.idle_ticks += 1
+            solver_state = discrete_state.get_mutable_vector(self._solver_index)
+            solver_state.SetAtIndex(1, 0.0)  # the plan goes stale while idle
+            return EventStatus.Succeeded()
         state = self._state_port.Eval(context)
         if not np.all(np.isfinite(state)):
             # Hold the last finite control (the discrete state is left as it is) and report.

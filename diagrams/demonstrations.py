@@ -1,0 +1,204 @@
+"""Expert demonstrations: the MPC-DDP expert run under a Simulator from randomised starts.
+
+Each episode starts either hanging (``theta = pi`` plus noise, the task's start) or anywhere
+(uniform angle and velocities: the recoveries a learner may need). During an episode the
+executed force is perturbed by DART noise (``systems.disturbances.DartNoise``) while the label
+is the expert's own command, so the data shows how the expert recovers from the states a
+slightly wrong learner visits.
+
+A sample pairs the observation at ``t_k`` (``[x, xdot, sin theta, cos theta, thetadot]``) with
+the expert's command computed from ``x(t_k)``. Saved as ``.npz`` with the config (YAML) and seed.
+"""
+
+import dataclasses
+import io
+import math
+from pathlib import Path
+
+import numpy as np
+from pydrake.common.yaml import yaml_dump_typed, yaml_load_typed
+from tqdm import tqdm
+
+from diagrams.cartpole import MakeCartPoleDiagram, SimulationConfig
+from diagrams.outputs import atomic_path
+from systems.bayesian_policy import state_to_observation
+from systems.cartpole import CartPoleParams
+from systems.disturbances import DartNoise
+from systems.mpc import DdpMpcController, MpcConfig
+
+
+@dataclasses.dataclass
+class DemonstrationConfig:
+    """How the demonstrations are collected.
+
+    Attributes:
+        episodes: Number of expert episodes.
+        duration: Seconds per episode.
+        hanging_fraction: Share of episodes starting near the hanging state.
+        hanging_x_range: ``|x0|`` bound (m) of hanging starts.
+        hanging_theta_range: ``|theta0 - pi|`` bound (rad) of hanging starts.
+        random_x_range: ``|x0|`` bound of the other starts.
+        random_xdot_range: ``|xdot0|`` bound of the other starts.
+        random_thetadot_range: ``|thetadot0|`` bound of the other starts (any angle).
+        noise_std_max: DART noise std (N) per episode is uniform in ``[0, noise_std_max]``.
+        seed: Seed of every draw.
+        mpc: The expert.
+        plant: The plant.
+        simulation: Integrator settings.
+    """
+
+    episodes: int = 60  # ~24k samples at 8 s and 50 Hz: enough for a 2x128 MLP
+    duration: float = 8.0  # the task's episode length: swing-up plus holding
+    hanging_fraction: float = 0.6  # most data on the task's own start distribution
+    hanging_x_range: float = 0.2  # the task's start spread
+    hanging_theta_range: float = 0.1  # the task's start spread
+    random_x_range: float = 1.0  # recoveries away from the centre
+    random_xdot_range: float = 1.0
+    random_thetadot_range: float = 3.0
+    noise_std_max: float = 3.0  # up to 30% of the force limit: visible recoveries
+    seed: int = 0
+    mpc: MpcConfig = dataclasses.field(default_factory=MpcConfig)
+    plant: CartPoleParams = dataclasses.field(default_factory=CartPoleParams)
+    simulation: SimulationConfig = dataclasses.field(default_factory=SimulationConfig)
+
+    def validate(self) -> None:
+        """Raises ValueError naming the bad field."""
+        if self.episodes < 1:
+            raise ValueError(f"DemonstrationConfig.episodes must be >= 1, got {self.episodes}")
+        if not (math.isfinite(self.duration) and self.duration > 0):
+            raise ValueError("DemonstrationConfig.duration must be > 0")
+        if not 0 <= self.hanging_fraction <= 1:
+            raise ValueError("DemonstrationConfig.hanging_fraction must lie in [0, 1]")
+        if not (math.isfinite(self.noise_std_max) and self.noise_std_max >= 0):
+            raise ValueError("DemonstrationConfig.noise_std_max must be >= 0")
+
+
+@dataclasses.dataclass
+class Demonstrations:
+    """Observation / expert-label pairs.
+
+    Attributes:
+        observations: ``(S, 5)``.
+        controls: Expert commands ``(S, 1)`` (the labels).
+        states: Full states ``(S, 4)``.
+        times: Time of each sample within its episode ``(S,)``.
+        episodes: Episode index of each sample ``(S,)``.
+        config_yaml: The ``DemonstrationConfig`` that made them.
+    """
+
+    observations: np.ndarray
+    controls: np.ndarray
+    states: np.ndarray
+    times: np.ndarray
+    episodes: np.ndarray
+    config_yaml: str
+
+    def __len__(self) -> int:
+        return int(self.observations.shape[0])
+
+    def select(self, episode_mask: np.ndarray) -> "Demonstrations":
+        """The samples of the episodes where ``episode_mask[episode]`` is true."""
+        keep = np.asarray(episode_mask)[self.episodes]
+        return Demonstrations(
+            self.observations[keep],
+            self.controls[keep],
+            self.states[keep],
+            self.times[keep],
+            self.episodes[keep],
+            self.config_yaml,
+        )
+
+
+def draw_start(config: DemonstrationConfig, rng: np.random.Generator) -> np.ndarray:
+    """One initial state from the config's start distribution."""
+    if rng.uniform() < config.hanging_fraction:
+        return np.array(
+            [
+                rng.uniform(-config.hanging_x_range, config.hanging_x_range),
+                0.0,
+                math.pi + rng.uniform(-config.hanging_theta_range, config.hanging_theta_range),
+                0.0,
+            ]
+        )
+    return np.array(
+        [
+            rng.uniform(-config.random_x_range, config.random_x_range),
+            rng.uniform(-config.random_xdot_range, config.random_xdot_range),
+            rng.uniform(-math.pi, math.pi),
+            rng.uniform(-config.random_thetadot_range, config.random_thetadot_range),
+        ]
+    )
+
+
+def collect_demonstrations(config: DemonstrationConfig, progress: bool = True) -> Demonstrations:
+    """Runs the expert episodes and returns their samples."""
+    config.validate()
+    rng = np.random.default_rng(config.seed)
+    expert = DdpMpcController(config.mpc, config.plant)
+    noise = DartNoise(config.mpc.period, 0.0, config.mpc.force_limit)
+    loop = MakeCartPoleDiagram(expert, config.plant, config.mpc.period, actuator=noise)
+    parts = {key: [] for key in ("observations", "controls", "states", "times", "episodes")}
+    for episode in tqdm(range(config.episodes), desc="demonstrations", disable=not progress):
+        start = draw_start(config, rng)
+        noise_std = rng.uniform(0.0, config.noise_std_max)
+        noise_seed = int(rng.integers(2**31))
+        simulator = loop.create_simulator(start, None, config.simulation, initialize=False)
+        context = simulator.get_mutable_context()
+        noise.set_noise(noise.GetMyMutableContextFromRoot(context), noise_std, noise_seed)
+        simulator.Initialize()
+        simulator.AdvanceTo(config.duration)
+        logs = loop.logs(simulator.get_context())
+        count = logs["control"].size
+        states = logs["state"][:count]
+        parts["observations"].append(state_to_observation(states))
+        parts["controls"].append(logs["control"][:, None])
+        parts["states"].append(states)
+        parts["times"].append(logs["time"][:count])
+        parts["episodes"].append(np.full(count, episode))
+    arrays = {key: np.concatenate(value) for key, value in parts.items()}
+    return Demonstrations(config_yaml=yaml_dump_typed(config), **arrays)
+
+
+def save_demonstrations(path: str | Path, demonstrations: Demonstrations) -> Path:
+    """Writes ``.npz`` (arrays + config YAML) atomically."""
+    buffer = io.BytesIO()
+    np.savez_compressed(
+        buffer,
+        observations=demonstrations.observations,
+        controls=demonstrations.controls,
+        states=demonstrations.states,
+        times=demonstrations.times,
+        episodes=demonstrations.episodes,
+        config_yaml=np.array(demonstrations.config_yaml),
+    )
+    with atomic_path(path) as temporary:
+        temporary.write_bytes(buffer.getvalue())
+    return Path(path)
+
+
+def load_demonstrations(path: str | Path) -> Demonstrations:
+    """Reads what ``save_demonstrations`` wrote; raises ValueError naming a missing array."""
+    with np.load(path, allow_pickle=False) as data:
+        missing = {
+            "observations",
+            "controls",
+            "states",
+            "times",
+            "episodes",
+            "config_yaml",
+        } - set(data.files)
+        if missing:
+            raise ValueError(f"{path}: not a demonstrations file, missing {sorted(missing)}")
+        return Demonstrations(
+            observations=data["observations"],
+            controls=data["controls"],
+            states=data["states"],
+            times=data["times"],
+            episodes=data["episodes"],
+            config_yaml=str(data["config_yaml"]),
+        )
+
+
+def demonstration_config_from_yaml(text: str) -> DemonstrationConfig:
+    """Parses the YAML stored with demonstrations."""
+    return yaml_load_typed(schema=DemonstrationConfig, data=text)
