@@ -1,0 +1,178 @@
+"""The learned Bayesian policy as a Drake LeafSystem.
+
+``BayesianPolicy`` wraps a torch model that maps an observation batch to ``(mean, log_var)``
+(e.g. ``networks.NormalizedPolicy`` around a ``BayesianMLP``). At the control rate a periodic
+discrete update draws ``K`` Monte-Carlo dropout samples in one batched forward pass
+(``networks.mc_predict``, dropout sampling on, ``torch.inference_mode``) and stores
+
+* ``control``: the predictive mean, clipped to the force limit;
+* ``uncertainty``: ``[total, epistemic, aleatoric]`` predictive variance of the force.
+
+A non-finite observation (or a non-finite network output) stores ``control = nan`` and
+``uncertainty = +inf``: the ``UncertaintySwitch`` then hands control to the expert, so the
+non-finite value never reaches the plant.
+
+Randomness: the dropout masks come from torch's generator, re-seeded from the ``seed``
+numeric parameter by an initialization event, so a rollout is reproducible from its seed.
+
+``CartPoleStateObservation`` (fully observable case) turns the plant state into the policy's
+observation ``[x, xdot, sin theta, cos theta, thetadot]``.
+"""
+
+import dataclasses
+import math
+import time
+
+import numpy as np
+import torch
+from pydrake.systems.framework import BasicVector, EventStatus, LeafSystem
+
+from systems.networks import mc_predict
+
+
+def state_to_observation(states: np.ndarray) -> np.ndarray:
+    """``[x, xdot, theta, thetadot]`` rows to ``[x, xdot, sin theta, cos theta, thetadot]``.
+
+    Args:
+        states: ``(..., 4)``.
+    """
+    states = np.asarray(states, dtype=float)
+    return np.stack(
+        [
+            states[..., 0],
+            states[..., 1],
+            np.sin(states[..., 2]),
+            np.cos(states[..., 2]),
+            states[..., 3],
+        ],
+        axis=-1,
+    )
+
+
+class CartPoleStateObservation(LeafSystem):
+    """Input ``state`` (4) -> output ``observation`` (5): the angle as sin and cos."""
+
+    def __init__(self) -> None:
+        super().__init__()
+        self.DeclareVectorInputPort("state", 4)
+        self.DeclareVectorOutputPort(
+            "observation",
+            5,
+            lambda context, output: output.SetFromVector(
+                state_to_observation(self.get_input_port(0).Eval(context))
+            ),
+        )
+
+
+@dataclasses.dataclass
+class PolicyConfig:
+    """Settings of the Bayesian policy system.
+
+    Attributes:
+        period: Decision period (s).
+        num_samples: Monte-Carlo dropout samples ``K`` per decision.
+        force_limit: The mean is clipped to ``+-force_limit`` (N).
+        seed: Default seed of the dropout masks (a context parameter).
+    """
+
+    period: float = 0.02  # 50 Hz, the expert's rate
+    num_samples: int = 50  # K: the epistemic variance's relative error is ~sqrt(2/K) = 20%
+    force_limit: float = 10.0  # Gym force_mag
+    seed: int = 0  # one seed per rollout makes the masks reproducible
+
+    def validate(self) -> None:
+        """Raises ValueError naming the bad field."""
+        if not (math.isfinite(self.period) and self.period > 0):
+            raise ValueError(f"PolicyConfig.period must be finite and > 0, got {self.period}")
+        if int(self.num_samples) != self.num_samples or self.num_samples < 1:
+            raise ValueError(
+                f"PolicyConfig.num_samples must be an integer >= 1, got {self.num_samples}"
+            )
+        if not (math.isfinite(self.force_limit) and self.force_limit > 0):
+            raise ValueError("PolicyConfig.force_limit must be finite and > 0")
+
+
+class BayesianPolicy(LeafSystem):
+    """MC-dropout policy: input ``observation``; outputs ``control`` (1) and ``uncertainty`` (3).
+
+    Args:
+        model: A torch module mapping ``(batch, *observation_shape)`` to ``(mean, log_var)`` of
+            shape ``(batch, 1)`` in newtons and log newtons squared.
+        observation_size: Length of the (flattened) observation vector.
+        config: Rate, sample count, force limit, default seed.
+        observation_shape: Shape the flat observation is reshaped to before the network
+            (default ``(observation_size,)``; an image stack passes e.g. ``(frames, H, W)``).
+    """
+
+    def __init__(
+        self,
+        model: torch.nn.Module,
+        observation_size: int,
+        config: PolicyConfig | None = None,
+        observation_shape: tuple[int, ...] | None = None,
+    ) -> None:
+        super().__init__()
+        self.config = PolicyConfig() if config is None else config
+        self.config.validate()
+        self.model = model
+        self.model.eval()
+        self.observation_shape = (
+            (observation_size,) if observation_shape is None else tuple(observation_shape)
+        )
+        if int(np.prod(self.observation_shape)) != observation_size:
+            raise ValueError(
+                f"observation_shape {self.observation_shape} does not hold "
+                f"{observation_size} values"
+            )
+        self.decision_ms: list[float] = []
+        self._observation_port = self.DeclareVectorInputPort("observation", observation_size)
+        self._seed_index = self.DeclareNumericParameter(BasicVector([float(self.config.seed)]))
+        self._control_index = self.DeclareDiscreteState(1)
+        self._uncertainty_index = self.DeclareDiscreteState(3)
+        self.DeclareStateOutputPort("control", self._control_index)
+        self.DeclareStateOutputPort("uncertainty", self._uncertainty_index)
+        self.DeclarePeriodicDiscreteUpdateEvent(self.config.period, 0.0, self._update)
+        self.DeclareInitializationDiscreteUpdateEvent(self._seed_masks)
+
+    def get_observation_input_port(self):
+        """The observation input port."""
+        return self._observation_port
+
+    def set_seed(self, context, seed: int) -> None:
+        """Sets the dropout-mask seed used when the Simulator initialises ``context``."""
+        context.get_mutable_numeric_parameter(self._seed_index).SetAtIndex(0, float(seed))
+
+    def predict(self, observation: np.ndarray) -> tuple[float, np.ndarray]:
+        """One decision outside a simulation: (clipped mean force, [total, epi, alea]).
+
+        Returns ``(nan, [inf, inf, inf])`` for a non-finite observation or network output.
+        """
+        observation = np.asarray(observation, dtype=np.float32).reshape(-1)
+        if not np.all(np.isfinite(observation)):
+            return math.nan, np.full(3, math.inf)
+        batch = torch.from_numpy(observation).reshape((1,) + self.observation_shape)
+        prediction = mc_predict(self.model, batch, int(self.config.num_samples))
+        mean = float(prediction.mean[0, 0])
+        uncertainty = np.array(
+            [
+                float(prediction.total[0, 0]),
+                float(prediction.epistemic[0, 0]),
+                float(prediction.aleatoric[0, 0]),
+            ]
+        )
+        if not (math.isfinite(mean) and np.all(np.isfinite(uncertainty))):
+            return math.nan, np.full(3, math.inf)
+        limit = self.config.force_limit
+        return min(max(mean, -limit), limit), uncertainty
+
+    def _seed_masks(self, context, discrete_state) -> EventStatus:
+        torch.manual_seed(int(context.get_numeric_parameter(self._seed_index).GetAtIndex(0)))
+        return EventStatus.Succeeded()
+
+    def _update(self, context, discrete_state) -> EventStatus:
+        start = time.perf_counter()
+        control, uncertainty = self.predict(self._observation_port.Eval(context))
+        discrete_state.get_mutable_vector(self._control_index).SetAtIndex(0, control)
+        discrete_state.get_mutable_vector(self._uncertainty_index).SetFromVector(uncertainty)
+        self.decision_ms.append((time.perf_counter() - start) * 1e3)
+        return EventStatus.Succeeded()
