@@ -29,8 +29,6 @@ spatial dropout accepts any ``(batch, channels, *spatial)`` input, and further
 model types can be made checkpointable with :func:`register_model_type`.
 """
 
-from __future__ import annotations
-
 import copy
 import math
 import numbers
@@ -445,7 +443,7 @@ class BayesianMLPConfig:
         return data
 
     @classmethod
-    def from_dict(cls, data: Mapping[str, Any]) -> BayesianMLPConfig:
+    def from_dict(cls, data: Mapping[str, Any]) -> "BayesianMLPConfig":
         """Build a config from :meth:`to_dict` output.
 
         Args:
@@ -968,7 +966,7 @@ def mc_predict_sequential(
 # --------------------------------------------------------------------------
 
 
-@dataclass(frozen=True)
+@dataclass
 class TrainingConfig:
     """Hyper-parameters of :func:`train_bayesian_policy`.
 
@@ -993,6 +991,11 @@ class TrainingConfig:
     eval_batch_size: int = 4096  # validation in few chunks; bounds memory for large data sets
 
     def __post_init__(self) -> None:
+        self.validate()
+
+    def validate(self) -> None:
+        """Raises ValueError naming the first bad field (also run by the trainer, since
+        ``yaml_load_typed`` sets fields after construction)."""
         if not (0.0 < self.validation_fraction < 1.0):
             raise ValueError(
                 f"validation_fraction must be in (0, 1), got {self.validation_fraction!r}"
@@ -1162,6 +1165,7 @@ def train_bayesian_policy(
     if not (np.isfinite(obs_np).all() and np.isfinite(tgt_np).all()):
         raise ValueError("observations and targets must be finite")
     n_total = obs_np.shape[0]
+    config.validate()
     n_val = int(round(config.validation_fraction * n_total))
     n_train = n_total - n_val
     if n_val < 1 or n_train < 2:

@@ -1,0 +1,50 @@
+"""Small, exact statistics used by the experiments: AUROC, interval coverage, start draws."""
+
+import math
+
+import numpy as np
+
+
+def auroc(negatives: np.ndarray, positives: np.ndarray) -> float:
+    """Area under the ROC curve of a score that should be larger on ``positives``.
+
+    The Mann-Whitney U statistic divided by ``len(negatives) * len(positives)``, with ties
+    counted one half (average ranks): 1 is perfect separation, 0.5 chance.
+
+    Raises:
+        ValueError: either set is empty or holds a nan.
+    """
+    negatives = np.asarray(negatives, dtype=float).ravel()
+    positives = np.asarray(positives, dtype=float).ravel()
+    if negatives.size == 0 or positives.size == 0:
+        raise ValueError("auroc needs at least one negative and one positive score")
+    if np.isnan(negatives).any() or np.isnan(positives).any():
+        raise ValueError("auroc scores must not be nan")
+    scores = np.concatenate([negatives, positives])
+    order = np.argsort(scores, kind="mergesort")
+    ranks = np.empty(scores.size)
+    sorted_scores = scores[order]
+    # Average ranks over ties.
+    boundaries = np.flatnonzero(np.diff(sorted_scores)) + 1
+    starts = np.concatenate([[0], boundaries])
+    ends = np.concatenate([boundaries, [scores.size]])
+    for start, end in zip(starts, ends, strict=True):
+        ranks[order[start:end]] = 0.5 * (start + end - 1) + 1.0
+    positive_rank_sum = ranks[negatives.size :].sum()
+    u = positive_rank_sum - positives.size * (positives.size + 1) / 2.0
+    return float(u / (negatives.size * positives.size))
+
+
+def interval_coverage(mean: np.ndarray, variance: np.ndarray, target: np.ndarray) -> float:
+    """Share of ``target`` inside the central 95% Gaussian interval ``mean +- 1.96 sigma``."""
+    mean, variance, target = (np.asarray(a, dtype=float).ravel() for a in (mean, variance, target))
+    return float(np.mean(np.abs(target - mean) <= 1.959963984540054 * np.sqrt(variance)))
+
+
+def draw_hanging_start(
+    rng: np.random.Generator, x_range: float = 0.2, theta_range: float = 0.1
+) -> np.ndarray:
+    """The task's start: at rest, ``x`` in ``+-x_range``, ``theta`` in ``pi +- theta_range``."""
+    return np.array(
+        [rng.uniform(-x_range, x_range), 0.0, math.pi + rng.uniform(-theta_range, theta_range), 0.0]
+    )
