@@ -145,7 +145,8 @@ class BayesianPolicy(LeafSystem):
     def predict(self, observation: np.ndarray) -> tuple[float, np.ndarray]:
         """One decision outside a simulation: (clipped mean force, [total, epi, alea]).
 
-        Returns ``(nan, [inf, inf, inf])`` for a non-finite observation or network output.
+        Returns ``(nan, [inf, inf, inf])`` for a non-finite observation or mean; a variance
+        that overflows is reported as ``inf``.
         """
         observation = np.asarray(observation, dtype=np.float32).reshape(-1)
         if not np.all(np.isfinite(observation)):
@@ -160,8 +161,9 @@ class BayesianPolicy(LeafSystem):
                 float(prediction.aleatoric[0, 0]),
             ]
         )
-        if not (math.isfinite(mean) and np.all(np.isfinite(uncertainty))):
+        if not math.isfinite(mean):
             return math.nan, np.full(3, math.inf)
+        uncertainty[~np.isfinite(uncertainty)] = math.inf  # an overflowing variance is huge
         limit = self.config.force_limit
         return min(max(mean, -limit), limit), uncertainty
 
