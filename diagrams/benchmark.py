@@ -11,6 +11,16 @@ Each section adds its keys to the file (existing keys from other sections are ke
   (``SystemEulerDiscretization``) over one batched ``InitializeAutoDiff`` evaluation of the
   whole horizon (``EulerDiscretization``), same trajectory, same process.
 
+* ``policy_decision_ms``: median of one ``BayesianPolicy`` decision (K = 50 MC samples in one
+  batched pass, the default 2 x 256 BayesianMLP), observation to (control, uncertainty).
+* ``mc_batched_speedup``: K = 50 sequential forward passes over one batched pass, same model,
+  same process (``mc_predict_sequential`` / ``mc_predict``).
+* ``learner_episode_realtime_factor``: simulated over wall seconds of an 8 s learner-only episode
+  of the full hybrid diagram (the expert idles).
+
+The policy sections time an untrained network of the experiment's architecture (the cost does
+not depend on the weights), or ``--checkpoint`` if given.
+
 Everything runs on one core (the process is pinned to CPU 0, one torch thread).
 Run ``python scripts/benchmark.py [--output benchmark.json] [--sections mpc]``.
 """
@@ -110,7 +120,56 @@ def benchmark_mpc(episodes: int = 3, duration: float = 4.0) -> dict:
     return results
 
 
-SECTIONS = {"mpc": benchmark_mpc}
+def _policy_model(checkpoint: str | None):
+    import torch
+
+    from diagrams.imitation import NetworkConfig
+    from systems.networks import BayesianMLP, load_checkpoint
+
+    if checkpoint:
+        return load_checkpoint(checkpoint)[0]
+    torch.manual_seed(0)
+    network = BayesianMLP(5, 1, hidden_sizes=tuple(NetworkConfig().hidden_sizes))
+    return network.eval()
+
+
+def benchmark_policy(checkpoint: str | None = None, repeats: int = 300) -> dict:
+    """Policy decision latency, batched-vs-sequential MC speedup, learner episode speed."""
+    import torch
+
+    from diagrams.rollouts import HybridRollout
+    from systems.bayesian_policy import BayesianPolicy, PolicyConfig
+    from systems.networks import mc_predict, mc_predict_sequential
+
+    model = _policy_model(checkpoint)
+    policy = BayesianPolicy(model, 5, PolicyConfig(num_samples=50))
+    rng = np.random.default_rng(0)
+    observations = rng.normal(size=(repeats, 5))
+    for observation in observations[:20]:  # warm-up
+        policy.predict(observation)
+    decision = []
+    for observation in observations:
+        start = time.perf_counter()
+        policy.predict(observation)
+        decision.append((time.perf_counter() - start) * 1e3)
+    batch = torch.as_tensor(observations[:1], dtype=torch.float32)
+    batched = _median_time_ms(lambda: mc_predict(model, batch, 50), repeats)
+    sequential = _median_time_ms(lambda: mc_predict_sequential(model, batch, 50), repeats // 5)
+    rollout = HybridRollout(model)
+    walls = [
+        rollout.run(np.array([0.0, 0.0, np.pi, 0.0]), 8.0, policy_seed=i).wall_s for i in range(3)
+    ]
+    return {
+        "policy_decision_ms": float(np.median(decision)),
+        "policy_decision_p90_ms": float(np.percentile(decision, 90)),
+        "mc_batched_ms": batched,
+        "mc_sequential_ms": sequential,
+        "mc_batched_speedup": sequential / batched,
+        "learner_episode_realtime_factor": float(8.0 / np.median(walls)),
+    }
+
+
+SECTIONS = {"mpc": benchmark_mpc, "policy": benchmark_policy}
 
 
 def run_benchmarks(output: Path, sections: list[str]) -> dict:

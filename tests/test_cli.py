@@ -30,3 +30,10 @@ def test_benchmark_section_writes_the_mpc_keys(tmp_path, monkeypatch):
     assert set(data["mpc_update_ms"]) == {"N50_K1", "N100_K1", "N100_K2"}
     assert all(v > 0 for v in data["mpc_update_ms"].values())
     assert data["other_key"] == 1  # other sections' keys are kept
+
+
+def test_policy_benchmark_reports_its_keys():
+    results = benchmark.benchmark_policy(repeats=30)
+    assert results["policy_decision_ms"] > 0
+    assert results["mc_batched_speedup"] > 1.0  # one batched pass beats 50 sequential ones
+    assert results["learner_episode_realtime_factor"] > 0
