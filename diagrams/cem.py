@@ -1,0 +1,384 @@
+"""Algorithm 2: the Cross-Entropy Method learns the uncertainty threshold from Simulator rollouts.
+
+Per CEM episode ``i``: draw ``n_ro`` thresholds from ``N(mu, sigma^2)``, run one rollout of the
+hybrid diagram per threshold (the learner drives from the start; the cart mass changes at ``t'``
+drawn per rollout; the switch is armed from ``t'``), score each with the paper's reward (+1 per
+control step on the learner after ``t'``, plus ``T`` — the number of steps — if the task
+succeeded at the end, whoever drove), refit ``mu, sigma^2`` to the ``b_max`` best, and redo the
+episode (fresh draws) if fewer than ``b_min`` rollouts succeeded.
+
+Positivity: a threshold is a variance, so negative draws are meaningless; they are redrawn
+(rejection sampling, i.e. ``N(mu, sigma^2)`` truncated to ``(0, inf)``).
+
+Determinism: every random number of a rollout (its start, ``t'``, the policy's dropout masks)
+comes from ``SeedSequence([seed, episode, attempt, rollout])``, and every threshold draw from
+``SeedSequence([seed, episode, attempt])``, so the result is identical for any number of worker
+processes and after a resume from the per-episode checkpoint.
+
+Parallelism: rollouts run in a ``multiprocessing`` pool whose workers each build their own
+diagram (``RolloutWorker``); ``workers=1`` runs in-process. A cluster engine would replace the
+pool's ``map`` only (see the README).
+"""
+
+import dataclasses
+import json
+import math
+import multiprocessing
+import os
+from collections.abc import Callable, Sequence
+from pathlib import Path
+
+import numpy as np
+from tqdm import tqdm
+
+from diagrams.evaluation import draw_hanging_start
+from diagrams.outputs import write_json
+
+# -- rollout specification and workers ------------------------------------------------------
+
+
+@dataclasses.dataclass(frozen=True)
+class RolloutSpec:
+    """Everything that defines one rollout; picklable, so it can cross to a worker."""
+
+    threshold: float
+    seed_words: tuple[int, ...]  # SeedSequence entropy of this rollout
+    cart_mass: float
+    disturbance_time_range: tuple[float, float]
+    duration: float
+
+
+@dataclasses.dataclass(frozen=True)
+class RolloutOutcome:
+    """What CEM and the evaluation keep of a rollout."""
+
+    threshold: float
+    reward: float
+    success: bool
+    learner_share: float
+    disturbance_time: float
+    handover_delay: float  # handover time - t' (nan if no hand-over)
+    expert_solve_ms: float
+
+    def to_dict(self) -> dict:
+        """Plain-dict form for JSON."""
+        return dataclasses.asdict(self)
+
+
+def rollout_draws(spec: RolloutSpec) -> tuple[np.ndarray, float, int]:
+    """The start, the disturbance time and the policy seed of a rollout, from its seed."""
+    rng = np.random.default_rng(np.random.SeedSequence(list(spec.seed_words)))
+    start = draw_hanging_start(rng)
+    low, high = spec.disturbance_time_range
+    disturbance_time = float(rng.uniform(low, high))
+    policy_seed = int(rng.integers(2**31 - 1))
+    return start, disturbance_time, policy_seed
+
+
+class RolloutWorker:
+    """Runs ``RolloutSpec``s on a ``HybridRollout`` built by ``factory`` (once per process)."""
+
+    def __init__(self, factory: Callable[[], object]) -> None:
+        self.rollout = factory()
+
+    def __call__(self, spec: RolloutSpec) -> RolloutOutcome:
+        from diagrams.rollouts import Disturbance
+
+        start, disturbance_time, policy_seed = rollout_draws(spec)
+        result = self.rollout.run(
+            start,
+            spec.duration,
+            threshold=spec.threshold,
+            disturbance=Disturbance(disturbance_time, spec.cart_mass),
+            policy_seed=policy_seed,
+        )
+        return RolloutOutcome(
+            threshold=spec.threshold,
+            reward=result.reward,
+            success=bool(result.success),
+            learner_share=result.learner_share,
+            disturbance_time=disturbance_time,
+            handover_delay=result.handover_time - disturbance_time,
+            expert_solve_ms=result.expert_solve_ms,
+        )
+
+
+_WORKER: RolloutWorker | None = None
+
+
+def _initialize_worker(factory) -> None:
+    global _WORKER
+    import torch
+
+    torch.set_num_threads(1)
+    _WORKER = RolloutWorker(factory)
+
+
+def _run_in_worker(spec: RolloutSpec) -> RolloutOutcome:
+    assert _WORKER is not None
+    return _WORKER(spec)
+
+
+class RolloutPool:
+    """Maps rollout specs to outcomes, in order, over ``workers`` processes (1: in-process).
+
+    Args:
+        factory: A picklable callable building the ``HybridRollout`` (e.g. a
+            ``functools.partial``); each worker calls it once.
+        workers: Number of processes.
+    """
+
+    def __init__(self, factory: Callable[[], object], workers: int = 1) -> None:
+        if workers < 1:
+            raise ValueError(f"workers must be >= 1, got {workers}")
+        self.workers = workers
+        self._factory = factory
+        self._local: RolloutWorker | None = None
+        self._pool = None
+        if workers > 1:
+            context = multiprocessing.get_context("forkserver" if os.name != "nt" else "spawn")
+            self._pool = context.Pool(workers, _initialize_worker, (factory,))
+
+    def map(self, specs: Sequence[RolloutSpec]) -> list[RolloutOutcome]:
+        """Outcomes of ``specs``, in their order."""
+        if self._pool is not None:
+            return self._pool.map(_run_in_worker, specs, chunksize=1)
+        if self._local is None:
+            self._local = RolloutWorker(self._factory)
+        return [self._local(spec) for spec in specs]
+
+    def close(self) -> None:
+        """Stops the worker processes."""
+        if self._pool is not None:
+            self._pool.close()
+            self._pool.join()
+            self._pool = None
+
+    def __enter__(self) -> "RolloutPool":
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
+
+
+# -- CEM ------------------------------------------------------------------------------------
+
+
+@dataclasses.dataclass
+class CemConfig:
+    """Settings of Algorithm 2.
+
+    Attributes:
+        episodes: ``n_RL``, CEM episodes.
+        rollouts_per_episode: ``n_ro``, thresholds drawn per episode.
+        elite_count: ``b_max``, the best rollouts the distribution is refitted to.
+        min_successes: ``b_min``; an episode with fewer successful rollouts is redrawn.
+        max_attempts: Redraws per episode before the episode is accepted anyway (recorded).
+        sigma_floor_fraction: ``sigma`` never drops below this share of the initial sigma
+            (keeps the search alive; 0 disables).
+        initial_quantiles: The initial ``mu +- sigma`` spans these quantiles of the learner's
+            uncertainty on held-out demonstrations (the data-driven start).
+        duration: Episode length ``T`` (s).
+        disturbance_time_range: ``t'`` is uniform in this window (s).
+        seed: Seed of every draw.
+    """
+
+    episodes: int = 8  # converged (sigma / 5) within 4-6 episodes in our runs
+    rollouts_per_episode: int = 16  # n_ro: 8 per worker on 2 cores
+    elite_count: int = 4  # b_max: the top quarter, the usual CEM elite ratio
+    min_successes: int = 4  # b_min: at least an elite set's worth must succeed
+    max_attempts: int = 3  # bounded redraws: a hopeless scenario still terminates
+    sigma_floor_fraction: float = 0.0  # plain CEM: sigma may shrink freely
+    initial_quantiles: list[float] = dataclasses.field(
+        default_factory=lambda: [0.5, 0.999]
+    )  # from the typical to the rarest nominal uncertainty
+    duration: float = 5.0  # enough to recover and balance after a disturbance in [0.2, 1] s
+    disturbance_time_range: list[float] = dataclasses.field(
+        default_factory=lambda: [0.2, 1.0]
+    )  # during the swing-up, when the disturbance is dangerous
+    seed: int = 0
+
+    def validate(self) -> None:
+        """Raises ValueError naming the bad field."""
+        if self.episodes < 1:
+            raise ValueError(f"CemConfig.episodes must be >= 1, got {self.episodes}")
+        if self.rollouts_per_episode < 2:
+            raise ValueError("CemConfig.rollouts_per_episode must be >= 2")
+        if not 2 <= self.elite_count <= self.rollouts_per_episode:
+            raise ValueError("CemConfig.elite_count must lie in [2, rollouts_per_episode]")
+        if not 0 <= self.min_successes <= self.rollouts_per_episode:
+            raise ValueError("CemConfig.min_successes must lie in [0, rollouts_per_episode]")
+        if self.max_attempts < 1:
+            raise ValueError("CemConfig.max_attempts must be >= 1")
+        low, high = self.initial_quantiles
+        if not 0 <= low < high <= 1:
+            raise ValueError("CemConfig.initial_quantiles must be 0 <= low < high <= 1")
+        low, high = self.disturbance_time_range
+        if not 0 <= low <= high < self.duration:
+            raise ValueError("CemConfig.disturbance_time_range must lie inside [0, duration)")
+
+
+def initial_distribution(
+    uncertainties: np.ndarray, quantiles: Sequence[float]
+) -> tuple[float, float]:
+    """``(mu, sigma)`` so that ``mu +- sigma`` spans the given quantiles of ``uncertainties``."""
+    finite = np.asarray(uncertainties, dtype=float)
+    finite = finite[np.isfinite(finite)]
+    if finite.size == 0:
+        raise ValueError("initial_distribution needs finite uncertainties")
+    low, high = np.quantile(finite, quantiles)
+    return float(0.5 * (low + high)), float(max(0.5 * (high - low), 1e-12))
+
+
+def draw_thresholds(mu: float, sigma: float, count: int, rng: np.random.Generator) -> np.ndarray:
+    """``count`` draws of ``N(mu, sigma^2)`` truncated to ``(0, inf)`` by redrawing."""
+    draws = np.empty(0)
+    for _ in range(10_000):
+        batch = rng.normal(mu, sigma, size=count)
+        draws = np.concatenate([draws, batch[batch > 0]])
+        if draws.size >= count:
+            return draws[:count]
+    raise ValueError(f"N({mu}, {sigma}^2) has almost no mass above 0")
+
+
+def run_cem(
+    pool: RolloutPool,
+    config: CemConfig,
+    cart_mass: float,
+    mu0: float,
+    sigma0: float,
+    checkpoint: Path | None = None,
+    progress: bool = True,
+    label: str = "",
+) -> dict:
+    """Runs Algorithm 2; returns the whole history. Resumes from ``checkpoint`` if present.
+
+    Returns:
+        ``{"mu", "sigma", "learned_threshold", "episodes": [{"episode", "attempts",
+        "thresholds", "rewards", "successes", "mu", "sigma", "total_reward"}...],
+        "converged_episode", "sigma_shrink"}``.
+    """
+    config.validate()
+    stamp = {
+        "config": dataclasses.asdict(config),
+        "cart_mass": cart_mass,
+        "mu0": mu0,
+        "sigma0": sigma0,
+    }
+    state = {"stamp": stamp, "mu": mu0, "sigma": sigma0, "episodes": []}
+    if checkpoint is not None and checkpoint.exists():
+        saved = json.loads(checkpoint.read_text())
+        if saved.get("stamp") == json.loads(json.dumps(stamp)):
+            state = saved
+    mu, sigma = state["mu"], state["sigma"]
+    bar = tqdm(
+        range(config.episodes),
+        desc=f"CEM {label}".strip(),
+        disable=not progress,
+        initial=len(state["episodes"]),
+    )
+    for episode in range(len(state["episodes"]), config.episodes):
+        attempts = []
+        for attempt in range(config.max_attempts):
+            rng = np.random.default_rng(np.random.SeedSequence([config.seed, episode, attempt]))
+            thresholds = draw_thresholds(mu, sigma, config.rollouts_per_episode, rng)
+            specs = [
+                RolloutSpec(
+                    threshold=float(threshold),
+                    seed_words=(config.seed, episode, attempt, index),
+                    cart_mass=cart_mass,
+                    disturbance_time_range=tuple(config.disturbance_time_range),
+                    duration=config.duration,
+                )
+                for index, threshold in enumerate(thresholds)
+            ]
+            outcomes = pool.map(specs)
+            attempts.append([o.to_dict() for o in outcomes])
+            if sum(o.success for o in outcomes) >= config.min_successes:
+                break
+        final = attempts[-1]
+        rewards = np.array([o["reward"] for o in final])
+        thresholds = np.array([o["threshold"] for o in final])
+        # Best first; ties keep the draw order (stable sort) so the refit is deterministic.
+        elite = thresholds[np.argsort(-rewards, kind="stable")[: config.elite_count]]
+        mu = float(np.mean(elite))
+        sigma = float(max(np.std(elite), config.sigma_floor_fraction * sigma0, 1e-12))
+        state["episodes"].append(
+            {
+                "episode": episode,
+                "attempts": len(attempts),
+                "redrawn": [a for a in attempts[:-1]],
+                "thresholds": thresholds.tolist(),
+                "rewards": rewards.tolist(),
+                "successes": [bool(o["success"]) for o in final],
+                "learner_shares": [o["learner_share"] for o in final],
+                "total_reward": float(rewards.sum()),
+                "mu": mu,
+                "sigma": sigma,
+            }
+        )
+        state["mu"], state["sigma"] = mu, sigma
+        if checkpoint is not None:
+            write_json(checkpoint, state)
+        bar.update(1)
+        bar.set_postfix(mu=f"{mu:.3g}", sigma=f"{sigma:.2g}")
+    bar.close()
+    sigmas = [sigma0] + [e["sigma"] for e in state["episodes"]]
+    converged = next(
+        (e["episode"] + 1 for e in state["episodes"] if e["sigma"] <= sigma0 / 5.0), None
+    )
+    return {
+        "mu0": mu0,
+        "sigma0": sigma0,
+        "mu": state["mu"],
+        "sigma": state["sigma"],
+        "learned_threshold": state["mu"],
+        "episodes": state["episodes"],
+        "converged_episode": converged,
+        "sigma_shrink": float(sigmas[0] / sigmas[-1]),
+    }
+
+
+def evaluate_thresholds(
+    pool: RolloutPool,
+    thresholds: Sequence[float],
+    trials: int,
+    cart_mass: float,
+    disturbance_time_range: Sequence[float],
+    duration: float,
+    seed: int,
+) -> list[dict]:
+    """Each threshold on the same ``trials`` seeded rollouts (common random numbers).
+
+    Returns per threshold: success rate, mean learner share after ``t'``, mean reward, median
+    hand-over delay after ``t'`` (over rollouts that handed over), expert solve time.
+    """
+    specs = [
+        RolloutSpec(
+            threshold=float(threshold),
+            seed_words=(seed, 7919, trial),  # 7919: a tag keeping these apart from CEM's seeds
+            cart_mass=cart_mass,
+            disturbance_time_range=tuple(disturbance_time_range),
+            duration=duration,
+        )
+        for threshold in thresholds
+        for trial in range(trials)
+    ]
+    outcomes = pool.map(specs)
+    results = []
+    for index, threshold in enumerate(thresholds):
+        block = outcomes[index * trials : (index + 1) * trials]
+        delays = [o.handover_delay for o in block if not math.isnan(o.handover_delay)]
+        results.append(
+            {
+                "threshold": float(threshold),
+                "trials": trials,
+                "success_rate": float(np.mean([o.success for o in block])),
+                "learner_share": float(np.mean([o.learner_share for o in block])),
+                "mean_reward": float(np.mean([o.reward for o in block])),
+                "handover_fraction": len(delays) / trials,
+                "median_handover_delay_s": float(np.median(delays)) if delays else None,
+                "mean_expert_solve_ms": float(np.mean([o.expert_solve_ms for o in block])),
+            }
+        )
+    return results
