@@ -1,0 +1,119 @@
+"""Algorithm 2 on real rollouts: truncated draws, data-driven start, determinism, resume."""
+
+import functools
+import json
+
+import numpy as np
+import pytest
+from pydrake.common.yaml import yaml_dump_typed
+
+from diagrams.cartpole_fo import CartPoleFoConfig, build_rollout
+from diagrams.cem import (
+    CemConfig,
+    RolloutPool,
+    draw_thresholds,
+    evaluate_thresholds,
+    initial_distribution,
+    run_cem,
+)
+from diagrams.demonstrations import DemonstrationConfig, collect_demonstrations
+from systems.networks import BayesianMLPConfig, TrainingConfig, save_checkpoint
+from systems.networks import train_bayesian_policy as train
+
+TINY_CEM = CemConfig(
+    episodes=2,
+    rollouts_per_episode=4,
+    elite_count=2,
+    min_successes=0,
+    duration=1.5,
+    disturbance_time_range=[0.2, 0.6],
+)
+
+
+@pytest.fixture(scope="module")
+def factory(tmp_path_factory):
+    """A real (small, briefly trained) policy checkpoint and the rollout factory for it."""
+    demonstrations = collect_demonstrations(
+        DemonstrationConfig(episodes=2, duration=3.0), progress=False
+    )
+    result = train(
+        BayesianMLPConfig(input_dim=5, output_dim=1, hidden_sizes=(16, 16)),
+        demonstrations.observations,
+        demonstrations.controls,
+        TrainingConfig(max_epochs=5, patience=5),
+        seed=0,
+        progress=False,
+    )
+    path = tmp_path_factory.mktemp("policy") / "policy.pt"
+    save_checkpoint(path, result.model)
+    return functools.partial(build_rollout, str(path), yaml_dump_typed(CartPoleFoConfig()))
+
+
+def test_draws_are_positive_and_follow_the_normal_above_zero():
+    rng = np.random.default_rng(0)
+    draws = draw_thresholds(1.0, 2.0, 20_000, rng)
+    assert draws.shape == (20_000,) and np.all(draws > 0)
+    # Truncated N(1, 2^2) at 0 has mean 1 + 2 * phi(0.5) / Phi(0.5) = 2.0468.
+    assert draws.mean() == pytest.approx(2.0468, abs=0.05)
+    with pytest.raises(ValueError, match="mass above 0"):
+        draw_thresholds(-100.0, 1.0, 5, rng)
+
+
+def test_initial_distribution_spans_the_quantiles():
+    values = np.linspace(0.0, 10.0, 10_001)
+    mu, sigma = initial_distribution(values, [0.5, 0.9])
+    assert mu - sigma == pytest.approx(5.0) and mu + sigma == pytest.approx(9.0)
+
+
+def test_bad_cem_config_raises_naming_the_field():
+    with pytest.raises(ValueError, match="elite_count"):
+        run_cem(None, CemConfig(elite_count=1), 0.1, 1.0, 1.0)
+
+
+def test_same_seed_same_history_for_one_and_two_workers(factory):
+    with RolloutPool(factory, 1) as pool:
+        serial = run_cem(pool, TINY_CEM, 0.1, 5.0, 3.0, progress=False)
+    with RolloutPool(factory, 2) as pool:
+        parallel = run_cem(pool, TINY_CEM, 0.1, 5.0, 3.0, progress=False)
+    assert json.dumps(serial, sort_keys=True) == json.dumps(parallel, sort_keys=True)
+    first = serial["episodes"][0]
+    assert len(first["thresholds"]) == 4 and all(t > 0 for t in first["thresholds"])
+    elite = np.array(first["thresholds"])[np.argsort(-np.array(first["rewards"]), kind="stable")]
+    assert first["mu"] == pytest.approx(np.mean(elite[:2]))
+    assert first["sigma"] == pytest.approx(np.std(elite[:2]))
+
+
+class InterruptingPool:
+    """A real pool that raises KeyboardInterrupt on its ``after``-th map call (a kill)."""
+
+    def __init__(self, pool, after):
+        self.pool, self.calls, self.after = pool, 0, after
+
+    def map(self, specs):
+        self.calls += 1
+        if self.calls == self.after:
+            raise KeyboardInterrupt
+        return self.pool.map(specs)
+
+
+def test_interrupted_run_resumes_to_the_same_result(factory, tmp_path):
+    with RolloutPool(factory, 1) as pool:
+        reference = run_cem(pool, TINY_CEM, 0.2, 5.0, 3.0, progress=False)
+        checkpoint = tmp_path / "cem.json"
+        with pytest.raises(KeyboardInterrupt):
+            run_cem(InterruptingPool(pool, 2), TINY_CEM, 0.2, 5.0, 3.0, checkpoint, False)
+        saved = json.loads(checkpoint.read_text())
+        assert len(saved["episodes"]) == 1  # episode 0 was checkpointed before the kill
+        resumed_pool = InterruptingPool(pool, after=-1)
+        resumed = run_cem(resumed_pool, TINY_CEM, 0.2, 5.0, 3.0, checkpoint, False)
+        assert resumed_pool.calls == 1  # only the missing episode ran
+    assert json.dumps(resumed, sort_keys=True) == json.dumps(reference, sort_keys=True)
+
+
+def test_evaluation_uses_common_random_numbers(factory):
+    with RolloutPool(factory, 1) as pool:
+        results = evaluate_thresholds(pool, [float("inf"), 0.0], 2, 0.1, [0.2, 0.6], 1.5, 3)
+    learner_only, expert_only = results
+    assert learner_only["learner_share"] == 1.0 and learner_only["handover_fraction"] == 0.0
+    assert expert_only["handover_fraction"] == 1.0
+    assert expert_only["learner_share"] < 0.1  # hands over on the first tick after t'
