@@ -4,7 +4,7 @@ VENV := .venv
 PY := $(VENV)/bin/python
 STAMP := $(VENV)/.installed
 
-.PHONY: venv run test benchmark swingup lint format clean
+.PHONY: venv run test benchmark swingup imitation lint format clean
 
 $(STAMP): requirements.lock pyproject.toml
 	test -x $(PY) || $(PYTHON) -m venv $(VENV)
@@ -17,7 +17,10 @@ venv: $(STAMP)
 
 ## The main job: the cart-pole reproduction with its embedded default config.
 run: $(STAMP)
-	$(PY) scripts/swingup.py
+	$(PY) scripts/cartpole_fo.py
+
+imitation: $(STAMP)
+	$(PY) scripts/imitation.py
 
 swingup: $(STAMP)
 	$(PY) scripts/swingup.py

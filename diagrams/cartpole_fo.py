@@ -56,10 +56,10 @@ class FoEvaluationConfig:
 
     trials: int = 100  # the 100 fresh trials per arm
     grid: list[float] = dataclasses.field(
-        default_factory=lambda: [1.0, 3.0, 10.0, 30.0]
-    )  # round numbers across the nominal uncertainty's range
-    sweep_points: int = 12  # dense enough to locate the success/failure boundary
-    sweep_trials: int = 20  # 5% resolution on each point's success rate
+        default_factory=lambda: [0.3, 3.0, 30.0]
+    )  # round numbers, a decade apart, across the uncertainty's range
+    sweep_points: int = 10  # log-spaced: about 3 points per decade
+    sweep_trials: int = 10  # enough to rank thresholds; the winner gets 100 fresh trials
     sweep_quantiles: list[float] = dataclasses.field(default_factory=lambda: [0.05, 1.0])
     sweep_upper_factor: float = 3.0  # reach past the largest nominal uncertainty
     seed: int = 424242

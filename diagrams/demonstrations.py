@@ -47,14 +47,14 @@ class DemonstrationConfig:
         simulation: Integrator settings.
     """
 
-    episodes: int = 60  # ~24k samples at 8 s and 50 Hz: enough for a 2x128 MLP
+    episodes: int = 100  # 40k samples at 8 s and 50 Hz: 50/50 learner swing-ups in our runs
     duration: float = 8.0  # the task's episode length: swing-up plus holding
     hanging_fraction: float = 0.6  # most data on the task's own start distribution
     hanging_x_range: float = 0.2  # the task's start spread
     hanging_theta_range: float = 0.1  # the task's start spread
     random_x_range: float = 1.0  # recoveries away from the centre
     random_xdot_range: float = 1.0
-    random_thetadot_range: float = 3.0
+    random_thetadot_range: float = 8.0  # a spinning pole: the learner's typical failure
     noise_std_max: float = 3.0  # up to 30% of the force limit: visible recoveries
     seed: int = 0
     mpc: MpcConfig = dataclasses.field(default_factory=MpcConfig)

@@ -125,8 +125,8 @@ class ImitationConfig:
     )  # 6000 held-out samples: the coverage's standard error is ~0.3%
     network: NetworkConfig = dataclasses.field(default_factory=NetworkConfig)
     training: TrainingConfig = dataclasses.field(
-        default_factory=lambda: TrainingConfig(learning_rate=2e-3, max_epochs=300, patience=40)
-    )  # a higher rate converges in ~150 epochs; patience rides out dropout noise
+        default_factory=lambda: TrainingConfig(learning_rate=2e-3, max_epochs=250, patience=40)
+    )  # a higher rate converges in ~170 epochs; patience rides out dropout noise
     training_seed: int = 0
     policy: PolicyConfig = dataclasses.field(default_factory=PolicyConfig)
     mpc: MpcConfig = dataclasses.field(default_factory=MpcConfig)
