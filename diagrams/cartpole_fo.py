@@ -9,7 +9,8 @@ best threshold of a dense sweep.
 Writes ``results/cartpole_fo/``: ``metrics.json``, ``report.md``, per-scenario figures like the
 paper's (reward per CEM episode, threshold per CEM episode, success/failure per sampled
 threshold, reward and success against threshold), plus the demonstrations, the policy
-checkpoint and one CEM checkpoint per scenario (a re-run resumes from them).
+checkpoint and one CEM checkpoint per scenario (a re-run resumes from them). Wall-clock
+figures go to ``timings.json``, so ``metrics.json`` is identical for any worker count.
 
 Run ``python scripts/cartpole_fo.py [--config FILE] [--workers N] [--output DIR]``.
 """
@@ -132,7 +133,6 @@ def _arm(result: dict) -> dict:
         "mean_reward": result["mean_reward"],
         "median_handover_delay_s": result["median_handover_delay_s"],
         "handover_fraction": result["handover_fraction"],
-        "mean_expert_solve_ms": result["mean_expert_solve_ms"],
     }
 
 
@@ -152,7 +152,11 @@ def run_scenario(
     output: Path,
     progress: bool,
 ) -> dict:
-    """CEM, then every arm on the same fresh trials, then the sweep, for one cart mass."""
+    """CEM, then the sweep, then every arm on the same fresh trials, for one cart mass.
+
+    Returns ``(timings, scenario)``: wall-clock figures are kept apart so that the scenario's
+    metrics are identical for any worker count.
+    """
     label = f"m={cart_mass:g}"
     start = time.perf_counter()
     cem = run_cem(
@@ -195,14 +199,26 @@ def run_scenario(
         safe != [] and cem["learned_threshold"] <= max(safe) * 1.0000001
     )
     grid_at_least_as_safe = [g for g in grid if g["success_rate"] >= learned["success_rate"]]
-    return {
+    timings = {
+        "cem_seconds": cem_seconds,
+        "mean_expert_solve_ms": {
+            name: arm["mean_expert_solve_ms"]
+            for name, arm in zip(
+                ["learned", "learner_only", "expert_only", "sweep_best"]
+                + [f"grid_{g['threshold']:g}" for g in grid],
+                arms,
+                strict=True,
+            )
+        },
+    }
+    return timings, {
         "cart_mass": cart_mass,
         "learned_threshold": cem["learned_threshold"],
         "cem": {
             key: cem[key]
             for key in ("mu0", "sigma0", "mu", "sigma", "converged_episode", "sigma_shrink")
         }
-        | {"episodes": cem["episodes"], "seconds": cem_seconds},
+        | {"episodes": cem["episodes"]},
         "arms": {
             "learned": _arm(learned),
             "learner_only": _arm(learner_only),
@@ -274,14 +290,14 @@ def _plot_scenario(scenario: dict, path: Path) -> None:
     save_figure(figure, path)
 
 
-def _report(metrics: dict) -> str:
+def _report(metrics: dict, timings: dict) -> str:
     lines = [
         "# Fully observable cart-pole: learned switching threshold (CEM)",
         "",
         f"Learner alone (nominal mass): {metrics['learner_alone_nominal']}. Held-out force RMSE"
         f" {metrics['heldout']['rmse']:.2f} N, 95% interval coverage"
-        f" {metrics['heldout']['coverage_95']:.3f}. Wall time {metrics['wall_seconds']:.0f} s"
-        f" with {metrics['workers']} workers.",
+        f" {metrics['heldout']['coverage_95']:.3f}. Wall time {timings['wall_seconds']:.0f} s"
+        f" with {timings['workers']} workers.",
         "",
         "| cart mass | arm | threshold | success | learner share | mean reward |"
         " hand-over delay (s) |",
@@ -349,10 +365,10 @@ def run_cartpole_fo(config: CartPoleFoConfig, progress: bool = True) -> dict:
         max(low, 1e-6), high * config.evaluation.sweep_upper_factor, config.evaluation.sweep_points
     )
     factory = functools.partial(build_rollout, str(checkpoint), yaml_dump_typed(config))
+    timings: dict = {"workers": config.workers, "training_seconds": training["train_seconds"]}
     metrics: dict = {
-        "workers": config.workers,
         "heldout": held,
-        "training": {k: v for k, v in training.items() if k != "history"},
+        "training": {k: v for k, v in training.items() if k not in ("history", "train_seconds")},
         "initial_distribution": {"mu0": mu0, "sigma0": sigma0},
         "scenarios": {},
     }
@@ -370,15 +386,18 @@ def run_cartpole_fo(config: CartPoleFoConfig, progress: bool = True) -> dict:
             f"{round(nominal['success_rate'] * nominal['trials'])}/{nominal['trials']}"
         )
         for cart_mass in config.cart_masses:
-            scenario = run_scenario(pool, config, cart_mass, mu0, sigma0, sweep, output, progress)
+            timings[f"{cart_mass:g}"], scenario = run_scenario(
+                pool, config, cart_mass, mu0, sigma0, sweep, output, progress
+            )
             metrics["scenarios"][f"{cart_mass:g}"] = scenario
             _plot_scenario(scenario, output / f"cem_mass_{cart_mass:g}.png")
             write_json(output / "metrics.json", metrics)  # partial results survive a crash
-    metrics["wall_seconds"] = time.perf_counter() - started
+    timings["wall_seconds"] = time.perf_counter() - started
     write_json(output / "metrics.json", metrics)
+    write_json(output / "timings.json", timings)
     write_text(output / "config.yaml", yaml_dump_typed(config))
-    write_text(output / "report.md", _report(metrics))
-    return metrics
+    write_text(output / "report.md", _report(metrics, timings))
+    return metrics | {"timings": timings}
 
 
 def main(argv: list[str] | None = None) -> None:
@@ -405,7 +424,7 @@ def main(argv: list[str] | None = None) -> None:
             f" (learner only {arms['learner_only']['success_rate']:.2f},"
             f" expert only {arms['expert_only']['success_rate']:.2f})"
         )
-    print(f"wall time {metrics['wall_seconds']:.0f} s")
+    print(f"wall time {metrics['timings']['wall_seconds']:.0f} s")
     print(f"outputs written to {Path(config.output_dir).resolve()}")
 
 

@@ -37,3 +37,44 @@ def test_policy_benchmark_reports_its_keys():
     assert results["policy_decision_ms"] > 0
     assert results["mc_batched_speedup"] > 1.0  # one batched pass beats 50 sequential ones
     assert results["learner_episode_realtime_factor"] > 0
+
+
+TINY_FO = """
+imitation:
+  demonstrations: {episodes: 3, duration: 3.0}
+  heldout: {episodes: 1, duration: 3.0, seed: 1}
+  network: {hidden_sizes: [16, 16]}
+  training: {max_epochs: 4, patience: 4}
+cart_masses: [0.1, 0.2, 0.3]
+cem: {episodes: 2, rollouts_per_episode: 3, elite_count: 2, min_successes: 0, duration: 1.5,
+      disturbance_time_range: [0.2, 0.6]}
+evaluation: {trials: 2, grid: [1.0, 10.0], sweep_points: 2, sweep_trials: 1}
+workers: 1
+"""
+
+
+def test_cartpole_fo_cli_writes_the_contracted_metrics_and_figures(tmp_path):
+    from diagrams import cartpole_fo
+
+    config = tmp_path / "tiny.yaml"
+    config.write_text(TINY_FO)
+    output = tmp_path / "fo"
+    cartpole_fo.main(["--config", str(config), "--output", str(output), "--quiet"])
+    metrics = json.loads((output / "metrics.json").read_text())
+    assert set(metrics["scenarios"]) == {"0.1", "0.2", "0.3"}
+    for scenario in metrics["scenarios"].values():
+        assert scenario["learned_threshold"] > 0
+        for arm in ("learned", "learner_only", "expert_only", "grid", "sweep_best"):
+            assert "success_rate" in scenario["arms"][arm]
+            assert "learner_share" in scenario["arms"][arm]
+        assert scenario["arms"]["learner_only"]["learner_share"] == 1.0
+        assert len(scenario["cem"]["episodes"]) == 2
+    for mass in ("0.1", "0.2", "0.3"):
+        assert (output / f"cem_mass_{mass}.png").stat().st_size > 20_000
+    assert "learned" in (output / "report.md").read_text()
+    # A second run reuses every checkpoint (demonstrations, policy, CEM) and agrees.
+    first = metrics["scenarios"]
+    cartpole_fo.main(["--config", str(config), "--output", str(output), "--quiet"])
+    second = json.loads((output / "metrics.json").read_text())["scenarios"]
+    assert json.dumps(first, sort_keys=True) == json.dumps(second, sort_keys=True)
+    assert "wall_seconds" in json.loads((output / "timings.json").read_text())
