@@ -348,10 +348,10 @@ def run_cartpole_fo(config: CartPoleFoConfig, progress: bool = True) -> dict:
     imitation = config.imitation
     imitation.reuse = True
     demonstrations = demonstrations_stage(
-        imitation.demonstrations, output / "demonstrations.npz", True, progress
+        imitation.demonstrations, output / "demonstrations.npz", True, progress, config.workers
     )
     heldout = demonstrations_stage(
-        imitation.heldout, output / "heldout_demonstrations.npz", True, progress
+        imitation.heldout, output / "heldout_demonstrations.npz", True, progress, config.workers
     )
     checkpoint = output / "policy.pt"
     model, training = training_stage(imitation, demonstrations, checkpoint, progress)

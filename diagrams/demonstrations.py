@@ -130,18 +130,21 @@ def draw_start(config: DemonstrationConfig, rng: np.random.Generator) -> np.ndar
     )
 
 
-def collect_demonstrations(config: DemonstrationConfig, progress: bool = True) -> Demonstrations:
-    """Runs the expert episodes and returns their samples."""
-    config.validate()
-    rng = np.random.default_rng(config.seed)
-    expert = DdpMpcController(config.mpc, config.plant)
-    noise = DartNoise(config.mpc.period, 0.0, config.mpc.force_limit)
-    loop = MakeCartPoleDiagram(expert, config.plant, config.mpc.period, actuator=noise)
-    parts = {key: [] for key in ("observations", "controls", "states", "times", "episodes")}
-    for episode in tqdm(range(config.episodes), desc="demonstrations", disable=not progress):
-        start = draw_start(config, rng)
-        noise_std = rng.uniform(0.0, config.noise_std_max)
-        noise_seed = int(rng.integers(2**31))
+class _EpisodeRunner:
+    """Runs demonstration episodes on one expert diagram (one per process)."""
+
+    def __init__(self, config_yaml: str) -> None:
+        config = demonstration_config_from_yaml(config_yaml)
+        self.config = config
+        self.noise = DartNoise(config.mpc.period, 0.0, config.mpc.force_limit)
+        expert = DdpMpcController(config.mpc, config.plant)
+        self.loop = MakeCartPoleDiagram(
+            expert, config.plant, config.mpc.period, actuator=self.noise
+        )
+
+    def __call__(self, episode: tuple[int, np.ndarray, float, int]) -> dict[str, np.ndarray]:
+        index, start, noise_std, noise_seed = episode
+        config, loop, noise = self.config, self.loop, self.noise
         simulator = loop.create_simulator(start, None, config.simulation, initialize=False)
         context = simulator.get_mutable_context()
         noise.set_noise(noise.GetMyMutableContextFromRoot(context), noise_std, noise_seed)
@@ -150,13 +153,65 @@ def collect_demonstrations(config: DemonstrationConfig, progress: bool = True) -
         logs = loop.logs(simulator.get_context())
         count = logs["control"].size
         states = logs["state"][:count]
-        parts["observations"].append(state_to_observation(states))
-        parts["controls"].append(logs["control"][:, None])
-        parts["states"].append(states)
-        parts["times"].append(logs["time"][:count])
-        parts["episodes"].append(np.full(count, episode))
-    arrays = {key: np.concatenate(value) for key, value in parts.items()}
-    return Demonstrations(config_yaml=yaml_dump_typed(config), **arrays)
+        return {
+            "observations": state_to_observation(states),
+            "controls": logs["control"][:, None],
+            "states": states,
+            "times": logs["time"][:count],
+            "episodes": np.full(count, index),
+        }
+
+
+_RUNNER: _EpisodeRunner | None = None
+
+
+def _initialize_runner(config_yaml: str) -> None:
+    global _RUNNER
+    _RUNNER = _EpisodeRunner(config_yaml)
+
+
+def _run_episode(episode) -> dict[str, np.ndarray]:
+    assert _RUNNER is not None
+    return _RUNNER(episode)
+
+
+def collect_demonstrations(
+    config: DemonstrationConfig, progress: bool = True, workers: int = 1
+) -> Demonstrations:
+    """Runs the expert episodes and returns their samples.
+
+    Every episode's start and noise are drawn up front from ``config.seed``, so the data are
+    identical for any number of ``workers`` (processes, each with its own diagram).
+    """
+    config.validate()
+    if workers < 1:
+        raise ValueError(f"workers must be >= 1, got {workers}")
+    rng = np.random.default_rng(config.seed)
+    episodes = []
+    for index in range(config.episodes):
+        start = draw_start(config, rng)
+        noise_std = float(rng.uniform(0.0, config.noise_std_max))
+        episodes.append((index, start, noise_std, int(rng.integers(2**31))))
+    config_yaml = yaml_dump_typed(config)
+    if workers == 1:
+        runner = _EpisodeRunner(config_yaml)
+        results = [runner(e) for e in tqdm(episodes, desc="demonstrations", disable=not progress)]
+    else:
+        import multiprocessing
+
+        with multiprocessing.get_context("forkserver").Pool(
+            workers, _initialize_runner, (config_yaml,)
+        ) as pool:
+            results = list(
+                tqdm(
+                    pool.imap(_run_episode, episodes),
+                    total=len(episodes),
+                    desc="demonstrations",
+                    disable=not progress,
+                )
+            )
+    arrays = {key: np.concatenate([r[key] for r in results]) for key in results[0]}
+    return Demonstrations(config_yaml=config_yaml, **arrays)
 
 
 def save_demonstrations(path: str | Path, demonstrations: Demonstrations) -> Path:

@@ -135,6 +135,7 @@ class ImitationConfig:
         default_factory=ImitationEvaluationConfig
     )
     reuse: bool = True  # a re-run after an interruption skips finished stages
+    workers: int = 2  # demonstration processes (the data do not depend on it)
 
 
 def load_imitation_config(path: str | None) -> ImitationConfig:
@@ -144,14 +145,16 @@ def load_imitation_config(path: str | None) -> ImitationConfig:
     return yaml_load_typed(schema=ImitationConfig, filename=path, defaults=ImitationConfig())
 
 
-def demonstrations_stage(config: DemonstrationConfig, path: Path, reuse: bool, progress: bool):
+def demonstrations_stage(
+    config: DemonstrationConfig, path: Path, reuse: bool, progress: bool, workers: int = 1
+):
     """Loads ``path`` if it was made from the same config, else collects and saves."""
     expected = yaml_dump_typed(config)
     if reuse and path.exists():
         demonstrations = load_demonstrations(path)
         if demonstrations.config_yaml == expected:
             return demonstrations
-    demonstrations = collect_demonstrations(config, progress=progress)
+    demonstrations = collect_demonstrations(config, progress=progress, workers=workers)
     save_demonstrations(path, demonstrations)
     return demonstrations
 
@@ -393,10 +396,18 @@ def run_imitation(config: ImitationConfig, progress: bool = True) -> dict:
     stage_seconds = {}
     start = time.perf_counter()
     demonstrations = demonstrations_stage(
-        config.demonstrations, output / "demonstrations.npz", config.reuse, progress
+        config.demonstrations,
+        output / "demonstrations.npz",
+        config.reuse,
+        progress,
+        config.workers,
     )
     heldout = demonstrations_stage(
-        config.heldout, output / "heldout_demonstrations.npz", config.reuse, progress
+        config.heldout,
+        output / "heldout_demonstrations.npz",
+        config.reuse,
+        progress,
+        config.workers,
     )
     stage_seconds["demonstrations"] = time.perf_counter() - start
     start = time.perf_counter()

@@ -48,8 +48,8 @@ def test_executed_force_differs_from_the_label(demonstrations):
     assert np.median(mismatch) > 1e-3
 
 
-def test_same_seed_same_data(demonstrations):
-    again = collect_demonstrations(SMALL, progress=False)
+def test_same_seed_same_data_for_any_worker_count(demonstrations):
+    again = collect_demonstrations(SMALL, progress=False, workers=2)
     np.testing.assert_array_equal(again.controls, demonstrations.controls)
     np.testing.assert_array_equal(again.states, demonstrations.states)
 
