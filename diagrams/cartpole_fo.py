@@ -185,7 +185,9 @@ def run_scenario(
     best = max(sweep, key=lambda r: (r["mean_reward"], r["threshold"]))
     named = [cem["learned_threshold"], math.inf, 0.0, best["threshold"], *evaluation.grid]
     _LOG.info("%s: evaluating %d arms on %d trials", label, len(named), evaluation.trials)
-    arms = evaluate(named, evaluation.trials, seed=evaluation.seed)
+    # Expert only: threshold 0 armed from t = 0, so the expert drives from the first tick.
+    armed = [False, False, True] + [False] * (len(named) - 3)
+    arms = evaluate(named, evaluation.trials, seed=evaluation.seed, armed_from_start=armed)
     learned, learner_only, expert_only, sweep_best, *grid = arms
     # Where the learned threshold falls against the sweep's success/failure boundary.
     safe = [r["threshold"] for r in sweep if r["success_rate"] >= 0.95]

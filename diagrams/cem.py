@@ -46,6 +46,7 @@ class RolloutSpec:
     cart_mass: float
     disturbance_time_range: tuple[float, float]
     duration: float
+    armed_from_start: bool = False  # arm the switch at t = 0 instead of t' (expert-only arm)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -90,6 +91,7 @@ class RolloutWorker:
             spec.duration,
             threshold=spec.threshold,
             disturbance=Disturbance(disturbance_time, spec.cart_mass),
+            arm_time=0.0 if spec.armed_from_start else None,
             policy_seed=policy_seed,
         )
         return RolloutOutcome(
@@ -347,12 +349,17 @@ def evaluate_thresholds(
     disturbance_time_range: Sequence[float],
     duration: float,
     seed: int,
+    armed_from_start: Sequence[bool] | None = None,
 ) -> list[dict]:
     """Each threshold on the same ``trials`` seeded rollouts (common random numbers).
+
+    ``armed_from_start[i]`` arms threshold ``i``'s switch at t = 0 rather than at ``t'``
+    (with threshold 0: the expert drives the whole episode).
 
     Returns per threshold: success rate, mean learner share after ``t'``, mean reward, median
     hand-over delay after ``t'`` (over rollouts that handed over), expert solve time.
     """
+    armed = [False] * len(thresholds) if armed_from_start is None else list(armed_from_start)
     specs = [
         RolloutSpec(
             threshold=float(threshold),
@@ -360,8 +367,9 @@ def evaluate_thresholds(
             cart_mass=cart_mass,
             disturbance_time_range=tuple(disturbance_time_range),
             duration=duration,
+            armed_from_start=armed_here,
         )
-        for threshold in thresholds
+        for threshold, armed_here in zip(thresholds, armed, strict=True)
         for trial in range(trials)
     ]
     outcomes = pool.map(specs)

@@ -112,8 +112,12 @@ def test_interrupted_run_resumes_to_the_same_result(factory, tmp_path):
 
 def test_evaluation_uses_common_random_numbers(factory):
     with RolloutPool(factory, 1) as pool:
-        results = evaluate_thresholds(pool, [float("inf"), 0.0], 2, 0.1, [0.2, 0.6], 1.5, 3)
-    learner_only, expert_only = results
+        results = evaluate_thresholds(
+            pool, [float("inf"), 0.0, 0.0], 2, 0.1, [0.2, 0.6], 1.5, 3, [False, False, True]
+        )
+    learner_only, handover_at_disturbance, expert_only = results
     assert learner_only["learner_share"] == 1.0 and learner_only["handover_fraction"] == 0.0
-    assert expert_only["handover_fraction"] == 1.0
-    assert expert_only["learner_share"] < 0.1  # hands over on the first tick after t'
+    assert handover_at_disturbance["learner_share"] < 0.1  # the first tick after t'
+    assert 0.0 < handover_at_disturbance["median_handover_delay_s"] <= 0.02
+    assert expert_only["learner_share"] == 0.0
+    assert expert_only["median_handover_delay_s"] < -0.1  # handed over long before t'
