@@ -285,7 +285,8 @@ def MakeCartPoleHybridDiagram(  # noqa: N802 (Drake naming)
     * ``expert``: input ``state`` (4), output ``control`` (1), optional input ``enable`` (1);
     * ``switch``: inputs ``learner_control``, ``expert_control``, ``uncertainty``; outputs
       ``control``, ``mode`` and optionally ``handover_request`` (wired to ``expert.enable`` so
-      the expert idles while the learner drives).
+      the expert idles while the learner drives) and ``learner_enable`` (wired to
+      ``policy.enable`` so the policy idles once the expert drives).
 
     Args:
         policy: The learner.
@@ -330,6 +331,8 @@ def MakeCartPoleHybridDiagram(  # noqa: N802 (Drake naming)
     builder.Connect(switch.GetOutputPort("control"), plant.get_control_input_port())
     if expert.HasInputPort("enable") and switch.HasOutputPort("handover_request"):
         builder.Connect(switch.GetOutputPort("handover_request"), expert.GetInputPort("enable"))
+    if policy.HasInputPort("enable") and switch.HasOutputPort("learner_enable"):
+        builder.Connect(switch.GetOutputPort("learner_enable"), policy.GetInputPort("enable"))
     loggers = {}
     for name, port in (
         ("state", state),

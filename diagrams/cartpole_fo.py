@@ -60,7 +60,7 @@ class FoEvaluationConfig:
         default_factory=lambda: [0.3, 3.0, 30.0]
     )  # round numbers, a decade apart, across the uncertainty's range
     sweep_points: int = 8  # log-spaced: about 2-3 points per decade
-    sweep_trials: int = 8  # enough to rank thresholds; the winner gets 100 fresh trials
+    sweep_trials: int = 16  # common to all points; the winner then gets 100 fresh trials
     sweep_quantiles: list[float] = dataclasses.field(default_factory=lambda: [0.05, 1.0])
     sweep_upper_factor: float = 3.0  # reach past the largest nominal uncertainty
     seed: int = 424242

@@ -1,11 +1,17 @@
 """Algorithm 2: the Cross-Entropy Method learns the uncertainty threshold from Simulator rollouts.
 
-Per CEM episode ``i``: draw ``n_ro`` thresholds from ``N(mu, sigma^2)``, run one rollout of the
-hybrid diagram per threshold (the learner drives from the start; the cart mass changes at ``t'``
-drawn per rollout; the switch is armed from ``t'``), score each with the paper's reward (+1 per
-control step on the learner after ``t'``, plus ``T`` — the number of steps — if the task
-succeeded at the end, whoever drove), refit ``mu, sigma^2`` to the ``b_max`` best, and redo the
-episode (fresh draws) if fewer than ``b_min`` rollouts succeeded.
+Per CEM episode ``i``: draw ``n_ro`` thresholds from ``N(mu, sigma^2)``; run each threshold's
+rollouts of the hybrid diagram (the learner drives from the start; the cart mass changes at
+``t'`` drawn per rollout; the switch is armed from ``t'``); score each rollout with the paper's
+reward (+1 per control step on the learner after ``t'``, plus ``T`` — the number of steps — if the
+task succeeded at the end, whoever drove); refit ``mu, sigma^2`` to the ``b_max`` thresholds with
+the best mean reward; redo the episode (fresh draws) if fewer than ``b_min`` rollouts succeeded.
+
+Common random numbers: Algorithm 2 resets the environment once per episode, and so does this:
+each episode draws ``environments_per_episode`` environments (start state, ``t'``, mask seed)
+and every threshold of the episode is rolled out in the same ones. With a fresh environment
+per rollout the reward differences between thresholds drown in the differences between draws
+(measured: the elite set was picked by the draws and sigma collapsed around the initial mu).
 
 Positivity: a threshold is a variance, so negative draws are meaningless; they are redrawn
 (rejection sampling, i.e. ``N(mu, sigma^2)`` truncated to ``(0, inf)``).
@@ -173,6 +179,8 @@ class CemConfig:
     Attributes:
         episodes: ``n_RL``, CEM episodes.
         rollouts_per_episode: ``n_ro``, thresholds drawn per episode.
+        environments_per_episode: Environments (start, ``t'``, seed) shared by every threshold
+            of an episode; a threshold's reward is its mean over them.
         elite_count: ``b_max``, the best rollouts the distribution is refitted to.
         min_successes: ``b_min``; an episode with fewer successful rollouts is redrawn.
         max_attempts: Redraws per episode before the episode is accepted anyway (recorded).
@@ -186,7 +194,8 @@ class CemConfig:
     """
 
     episodes: int = 6  # sigma shrank 5x within 3-4 episodes in our runs
-    rollouts_per_episode: int = 12  # n_ro: 6 per worker on 2 cores
+    rollouts_per_episode: int = 12  # n_ro thresholds per episode
+    environments_per_episode: int = 3  # each threshold is scored on the same 3 environments
     elite_count: int = 3  # b_max: the top quarter, the usual CEM elite ratio
     min_successes: int = 3  # b_min: at least an elite set's worth must succeed
     max_attempts: int = 3  # bounded redraws: a hopeless scenario still terminates
@@ -206,10 +215,15 @@ class CemConfig:
             raise ValueError(f"CemConfig.episodes must be >= 1, got {self.episodes}")
         if self.rollouts_per_episode < 2:
             raise ValueError("CemConfig.rollouts_per_episode must be >= 2")
+        if self.environments_per_episode < 1:
+            raise ValueError("CemConfig.environments_per_episode must be >= 1")
         if not 2 <= self.elite_count <= self.rollouts_per_episode:
             raise ValueError("CemConfig.elite_count must lie in [2, rollouts_per_episode]")
-        if not 0 <= self.min_successes <= self.rollouts_per_episode:
-            raise ValueError("CemConfig.min_successes must lie in [0, rollouts_per_episode]")
+        if not 0 <= self.min_successes <= self.rollouts_per_episode * self.environments_per_episode:
+            raise ValueError(
+                "CemConfig.min_successes must lie in [0, rollouts_per_episode * "
+                "environments_per_episode]"
+            )
         if self.max_attempts < 1:
             raise ValueError("CemConfig.max_attempts must be >= 1")
         low, high = self.initial_quantiles
@@ -284,23 +298,29 @@ def run_cem(
         for attempt in range(config.max_attempts):
             rng = np.random.default_rng(np.random.SeedSequence([config.seed, episode, attempt]))
             thresholds = draw_thresholds(mu, sigma, config.rollouts_per_episode, rng)
+            environments = config.environments_per_episode
             specs = [
                 RolloutSpec(
                     threshold=float(threshold),
-                    seed_words=(config.seed, episode, attempt, index),
+                    seed_words=(config.seed, episode, attempt, environment),
                     cart_mass=cart_mass,
                     disturbance_time_range=tuple(config.disturbance_time_range),
                     duration=config.duration,
                 )
-                for index, threshold in enumerate(thresholds)
+                for threshold in thresholds
+                for environment in range(environments)
             ]
             outcomes = pool.map(specs)
             attempts.append([o.to_dict() for o in outcomes])
             if sum(o.success for o in outcomes) >= config.min_successes:
                 break
         final = attempts[-1]
-        rewards = np.array([o["reward"] for o in final])
-        thresholds = np.array([o["threshold"] for o in final])
+        count = config.rollouts_per_episode
+        per_threshold = np.array([o["reward"] for o in final]).reshape(count, environments)
+        successes = np.array([o["success"] for o in final]).reshape(count, environments)
+        shares = np.array([o["learner_share"] for o in final]).reshape(count, environments)
+        rewards = per_threshold.mean(axis=1)
+        thresholds = np.array([o["threshold"] for o in final]).reshape(count, environments)[:, 0]
         # Best first; ties keep the draw order (stable sort) so the refit is deterministic.
         elite = thresholds[np.argsort(-rewards, kind="stable")[: config.elite_count]]
         mu = float(np.mean(elite))
@@ -312,9 +332,11 @@ def run_cem(
                 "redrawn": [a for a in attempts[:-1]],
                 "thresholds": thresholds.tolist(),
                 "rewards": rewards.tolist(),
-                "successes": [bool(o["success"]) for o in final],
-                "learner_shares": [o["learner_share"] for o in final],
-                "total_reward": float(rewards.sum()),
+                "rollout_rewards": per_threshold.tolist(),
+                "successes": [bool(s) for s in successes.all(axis=1)],
+                "success_counts": successes.sum(axis=1).tolist(),
+                "learner_shares": shares.mean(axis=1).tolist(),
+                "total_reward": float(per_threshold.sum()),
                 "mu": mu,
                 "sigma": sigma,
             }

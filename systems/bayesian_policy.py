@@ -8,7 +8,9 @@ discrete update draws ``K`` Monte-Carlo dropout samples in one batched forward p
 * ``control``: the predictive mean, clipped to the force limit;
 * ``uncertainty``: ``[total, epistemic, aleatoric]`` predictive variance of the force.
 
-A non-finite observation (or a non-finite network output) stores ``control = nan`` and
+An optional ``enable`` input (the switch's ``learner_enable``) stops the sampling once the
+expert has taken over: the learner's compute is saved as the expert's is while the learner
+drives. A non-finite observation (or a non-finite network output) stores ``control = nan`` and
 ``uncertainty = +inf``: the ``UncertaintySwitch`` then hands control to the expert, so the
 non-finite value never reaches the plant.
 
@@ -126,6 +128,7 @@ class BayesianPolicy(LeafSystem):
             )
         self.decision_ms: list[float] = []
         self._observation_port = self.DeclareVectorInputPort("observation", observation_size)
+        self._enable_port = self.DeclareVectorInputPort("enable", 1)
         self._seed_index = self.DeclareNumericParameter(BasicVector([float(self.config.seed)]))
         self._control_index = self.DeclareDiscreteState(1)
         self._uncertainty_index = self.DeclareDiscreteState(3)
@@ -171,7 +174,13 @@ class BayesianPolicy(LeafSystem):
         torch.manual_seed(int(context.get_numeric_parameter(self._seed_index).GetAtIndex(0)))
         return EventStatus.Succeeded()
 
+    def get_enable_input_port(self):
+        """Optional: while connected and < 0.5 the policy idles (outputs held, no sampling)."""
+        return self._enable_port
+
     def _update(self, context, discrete_state) -> EventStatus:
+        if self._enable_port.HasValue(context) and self._enable_port.Eval(context)[0] < 0.5:
+            return EventStatus.Succeeded()
         start = time.perf_counter()
         control, uncertainty = self.predict(self._observation_port.Eval(context))
         discrete_state.get_mutable_vector(self._control_index).SetAtIndex(0, control)

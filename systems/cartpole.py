@@ -239,7 +239,7 @@ class CartPoleGeometry(LeafSystem):
         )
         add(
             self._pole_frame,
-            Cylinder(0.02, pole_length),
+            Cylinder(0.04, pole_length),
             RigidTransform([0.0, 0.0, pole_length / 2.0]),
             "pole",
             [0.8, 0.3, 0.1, 1.0],

@@ -71,7 +71,9 @@ class UncertaintySwitch(LeafSystem):
     Input ports: ``learner_control`` (1), ``expert_control`` (1), ``uncertainty`` (3: total,
     epistemic, aleatoric). Output ports: ``control`` (1), ``mode`` (1: 0 learner, 1 expert),
     ``handover_request`` (1: the decision the next tick will latch; wire it to the expert's
-    ``enable``). Numeric parameters: ``[threshold, arm_time]``.
+    ``enable``), ``learner_enable`` (1: 1 until the hand-over; wire it to the policy's
+    ``enable`` so the policy stops sampling once it no longer drives). Numeric parameters:
+    ``[threshold, arm_time]``.
     """
 
     def __init__(self, config: SwitchConfig | None = None) -> None:

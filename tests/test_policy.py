@@ -121,6 +121,7 @@ def test_hand_over_at_a_set_time_gives_a_fresh_expert_control(model):
     assert result.handover_time == pytest.approx(1.0)
     assert rollout.expert.statistics.idle_ticks == 50  # ticks 0 .. 0.98
     assert result.expert_solves == 50  # ticks 1.00 .. 1.98
+    assert len(rollout.policy.decision_ms) == 51  # ticks 0 .. 1.00, then the learner idles
     k = int(round(1.0 / 0.02))
     assert result.logs["mode"][k - 1] == 0.0 and result.logs["mode"][k] == 1.0
     assert result.learner_share == 0.5  # no disturbance: every step counts, half on the learner

@@ -1,0 +1,213 @@
+"""The camera of the partially observable cart-pole: a rendered third-person view, frame-stacked.
+
+``AddCartPoleCamera`` adds a ``RenderEngineVtk`` renderer (headless EGL by default) to a
+SceneGraph and a fixed ``RgbdSensor`` looking at the rail from the side. ``ImageStack`` turns the
+colour image into the policy's observation: grayscale (ITU-R BT.601 luma, in [0, 1]), an
+integer-factor area downsample, and the last ``frames`` frames stacked so that a network can
+infer the velocities a single frame does not show.
+
+Timing: ``ImageStack``'s ``observation`` output is a direct feedthrough of the current image plus
+the previous ``frames - 1`` frames kept in discrete state (shifted by a periodic update at the
+control period), so a policy deciding at ``t_k`` sees the frame of ``x(t_k)``. The renderer runs
+once per tick: Drake caches the image per context.
+"""
+
+import dataclasses
+import math
+
+import numpy as np
+from pydrake.common.value import AbstractValue
+from pydrake.geometry import (
+    ClippingRange,
+    ColorRenderCamera,
+    DepthRange,
+    DepthRenderCamera,
+    MakeRenderEngineVtk,
+    RenderCameraCore,
+    RenderEngineVtkParams,
+    SceneGraph,
+)
+from pydrake.math import RigidTransform, RotationMatrix
+from pydrake.systems.framework import DiagramBuilder, EventStatus, LeafSystem
+from pydrake.systems.sensors import CameraInfo, ImageLabel16I, ImageRgba8U, RgbdSensor
+
+RENDERER_NAME = "cartpole_vtk"
+"""Name of the renderer the camera uses."""
+
+
+@dataclasses.dataclass
+class CameraConfig:
+    """The third-person camera and the observation it makes.
+
+    Attributes:
+        render_width: Rendered image width (pixels).
+        render_height: Rendered image height (pixels).
+        downsample: Integer area-averaging factor from render to observation size.
+        frames: Frames stacked in the observation.
+        fov_y_degrees: Vertical field of view.
+        distance: Camera distance from the rail's centre (m), looking along +y.
+        height: Camera height (m).
+        backend: VTK backend: ``"EGL"`` (headless) or ``""`` (VTK's default).
+        background_grey: Clear colour (grey level in [0, 1]).
+        period: Control period (s): when the stack shifts.
+    """
+
+    render_width: int = 128  # renders in a few ms with software EGL
+    render_height: int = 64
+    downsample: int = 2  # 64 x 32 observation frames
+    frames: int = 3  # two differences: velocity and acceleration cues
+    fov_y_degrees: float = 40.0  # with 2:1 pixels, about +-2.9 m of rail at 4.5 m
+    distance: float = 4.5
+    height: float = 0.45  # level with the middle of the pole
+    backend: str = "EGL"
+    background_grey: float = 0.85  # light background: dark cart and pole stand out
+    period: float = 0.02
+
+    def validate(self) -> None:
+        """Raises ValueError naming the bad field."""
+        for name in ("render_width", "render_height", "downsample", "frames"):
+            if int(getattr(self, name)) != getattr(self, name) or getattr(self, name) < 1:
+                raise ValueError(f"CameraConfig.{name} must be a positive integer")
+        if self.render_width % self.downsample or self.render_height % self.downsample:
+            raise ValueError("CameraConfig.downsample must divide render_width and render_height")
+        if not 1.0 < self.fov_y_degrees < 170.0:
+            raise ValueError("CameraConfig.fov_y_degrees must lie in (1, 170)")
+        if not (math.isfinite(self.period) and self.period > 0):
+            raise ValueError("CameraConfig.period must be finite and > 0")
+
+    @property
+    def frame_shape(self) -> tuple[int, int]:
+        """(height, width) of one observation frame."""
+        return self.render_height // self.downsample, self.render_width // self.downsample
+
+    @property
+    def observation_shape(self) -> tuple[int, int, int]:
+        """(frames, height, width) of the stacked observation."""
+        return (self.frames, *self.frame_shape)
+
+
+def camera_pose(config: CameraConfig) -> RigidTransform:
+    """World pose of the camera body: at ``(0, -distance, height)``, looking along +y.
+
+    Drake's camera frame looks along its +z with +x right and +y down.
+    """
+    rotation = RotationMatrix(np.array([[1.0, 0.0, 0.0], [0.0, 0.0, 1.0], [0.0, -1.0, 0.0]]))
+    return RigidTransform(rotation, [0.0, -config.distance, config.height])
+
+
+def AddCartPoleCamera(  # noqa: N802 (Drake naming)
+    builder: DiagramBuilder, scene_graph: SceneGraph, config: CameraConfig | None = None
+) -> RgbdSensor:
+    """Adds the renderer (if missing) and the sensor; connects the sensor to the SceneGraph.
+
+    Returns the ``RgbdSensor`` (named ``camera``; ports ``color_image``, ``label_image``).
+    """
+    config = CameraConfig() if config is None else config
+    config.validate()
+    if not scene_graph.HasRenderer(RENDERER_NAME):
+        grey = config.background_grey
+        params = RenderEngineVtkParams(backend=config.backend, default_clear_color=[grey] * 3)
+        scene_graph.AddRenderer(RENDERER_NAME, MakeRenderEngineVtk(params))
+    intrinsics = CameraInfo(
+        width=config.render_width,
+        height=config.render_height,
+        fov_y=math.radians(config.fov_y_degrees),
+    )
+    core = RenderCameraCore(RENDERER_NAME, intrinsics, ClippingRange(0.1, 20.0), RigidTransform())
+    sensor = RgbdSensor(
+        parent_id=scene_graph.world_frame_id(),
+        X_PB=camera_pose(config),
+        color_camera=ColorRenderCamera(core, show_window=False),
+        depth_camera=DepthRenderCamera(core, DepthRange(0.1, 19.9)),
+    )
+    builder.AddNamedSystem("camera", sensor)
+    builder.Connect(scene_graph.get_query_output_port(), sensor.query_object_input_port())
+    return sensor
+
+
+def rgba_to_grey(rgba: np.ndarray, downsample: int) -> np.ndarray:
+    """``(H, W, 4)`` uint8 -> ``(H / d, W / d)`` float32 luma in [0, 1], area-averaged."""
+    rgb = rgba[..., :3].astype(np.float32) * (1.0 / 255.0)
+    grey = rgb @ np.array([0.299, 0.587, 0.114], dtype=np.float32)
+    height, width = grey.shape
+    return grey.reshape(height // downsample, downsample, width // downsample, downsample).mean(
+        axis=(1, 3)
+    )
+
+
+class ImageStack(LeafSystem):
+    """Colour image -> stacked grayscale observation (``frames x H x W``, flattened).
+
+    Input port ``color_image`` (``ImageRgba8U``); output port ``observation``. Before the first
+    tick the stack repeats the current frame (no black frames at t = 0).
+    """
+
+    def __init__(self, config: CameraConfig | None = None) -> None:
+        super().__init__()
+        self.config = CameraConfig() if config is None else config
+        self.config.validate()
+        height, width = self.config.frame_shape
+        self._frame_size = height * width
+        self._image_port = self.DeclareAbstractInputPort(
+            "color_image", AbstractValue.Make(ImageRgba8U())
+        )
+        # The previous frames - 1 frames, oldest first, and a flag "has history".
+        self._history_index = self.DeclareDiscreteState(
+            max(self.config.frames - 1, 1) * self._frame_size
+        )
+        self._flag_index = self.DeclareDiscreteState(1)
+        self.DeclareVectorOutputPort(
+            "observation",
+            self.config.frames * self._frame_size,
+            self._calc_observation,
+            prerequisites_of_calc={self.all_sources_ticket()},
+        )
+        self.DeclarePeriodicDiscreteUpdateEvent(self.config.period, 0.0, self._shift)
+
+    def get_color_image_input_port(self):
+        """The colour image input."""
+        return self._image_port
+
+    def current_frame(self, context) -> np.ndarray:
+        """The current image as an observation frame ``(H, W)``."""
+        image = self._image_port.Eval(context)
+        expected = (self.config.render_height, self.config.render_width)
+        if (image.height(), image.width()) != expected:
+            raise ValueError(
+                f"ImageStack input color_image is {image.height()}x{image.width()}, "
+                f"expected {expected[0]}x{expected[1]}"
+            )
+        return rgba_to_grey(image.data, self.config.downsample)
+
+    def _stack(self, context) -> np.ndarray:
+        frame = self.current_frame(context).reshape(-1)
+        frames = self.config.frames
+        if frames == 1:
+            return frame
+        if context.get_discrete_state(self._flag_index).GetAtIndex(0) < 0.5:
+            return np.tile(frame, frames)
+        history = context.get_discrete_state(self._history_index).value()
+        return np.concatenate([history, frame])
+
+    def _calc_observation(self, context, output) -> None:
+        output.SetFromVector(self._stack(context))
+
+    def _shift(self, context, discrete_state) -> EventStatus:
+        if self.config.frames > 1:
+            stack = self._stack(context)
+            discrete_state.get_mutable_vector(self._history_index).SetFromVector(
+                stack[self._frame_size :]
+            )
+        discrete_state.get_mutable_vector(self._flag_index).SetAtIndex(0, 1.0)
+        return EventStatus.Succeeded()
+
+
+__all__ = [
+    "AddCartPoleCamera",
+    "CameraConfig",
+    "ImageLabel16I",
+    "ImageStack",
+    "RENDERER_NAME",
+    "camera_pose",
+    "rgba_to_grey",
+]
