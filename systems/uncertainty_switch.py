@@ -112,6 +112,12 @@ class UncertaintySwitch(LeafSystem):
             self._calc_request,
             prerequisites_of_calc={self.all_sources_ticket()},
         )
+        self.DeclareVectorOutputPort(
+            "learner_enable",
+            1,
+            lambda context, output: output.SetAtIndex(0, 1.0 - self._latched(context)),
+            prerequisites_of_calc={self.discrete_state_ticket(self._mode_index)},
+        )
 
     # -- ports and parameters ---------------------------------------------------------------
 
