@@ -47,6 +47,9 @@ from tqdm import tqdm
 
 __all__ = [
     "CHECKPOINT_FORMAT_VERSION",
+    "DropoutVGG",
+    "DropoutVGGConfig",
+    "mc_predict_head",
     "BayesianMLP",
     "BayesianMLPConfig",
     "CheckpointError",
@@ -1156,8 +1159,10 @@ def train_bayesian_policy(
     """
     obs_np = np.asarray(observations, dtype=np.float64)
     tgt_np = np.asarray(targets, dtype=np.float64)
-    if obs_np.ndim != 2:
-        raise ValueError(f"observations must have shape (num_samples, obs_dim), got {obs_np.shape}")
+    if obs_np.ndim < 2:
+        raise ValueError(
+            f"observations must have shape (num_samples, *obs_shape), got {obs_np.shape}"
+        )
     if tgt_np.ndim != 2 or tgt_np.shape[0] != obs_np.shape[0]:
         raise ValueError(
             f"targets must have shape ({obs_np.shape[0]}, output_dim), got {tgt_np.shape}"
@@ -1516,3 +1521,200 @@ def load_checkpoint(
     model.to(map_location)
     model.eval()
     return model, extra
+
+
+# --------------------------------------------------------------------------
+# DropoutVGG (vision) and the fast sampling scheme
+# --------------------------------------------------------------------------
+
+
+@dataclass
+class DropoutVGGConfig:
+    """Architecture of :class:`DropoutVGG` (plain types, so checkpoints load weights-only).
+
+    Args:
+        input_shape: ``(channels, height, width)`` of one observation (e.g. stacked frames).
+        output_dim: Dimension of the predicted mean.
+        channels: Output channels of each VGG block.
+        convs_per_block: 3x3 convolutions per block (VGG uses 2-3).
+        hidden: Width of the dense layer of the head.
+        weight_regularizer: ``l**2 / N`` for every dropout layer.
+        dropout_regularizer: ``2 / N`` for every dropout layer.
+        init_dropout_p: Initial drop probability of every dropout layer.
+    """
+
+    input_shape: tuple[int, ...] = (3, 32, 64)
+    output_dim: int = 1
+    channels: tuple[int, ...] = (16, 32, 64)
+    convs_per_block: int = 2
+    hidden: int = 128
+    weight_regularizer: float = 1e-6
+    dropout_regularizer: float = 1e-5
+    init_dropout_p: float = 0.1
+
+    def __post_init__(self) -> None:
+        self.input_shape = tuple(int(s) for s in self.input_shape)
+        self.channels = tuple(int(c) for c in self.channels)
+        if len(self.input_shape) != 3 or min(self.input_shape) < 1:
+            raise ValueError(
+                f"input_shape must be (channels, height, width), got {self.input_shape}"
+            )
+        _check_positive_int("output_dim", self.output_dim)
+        _check_positive_int("convs_per_block", self.convs_per_block)
+        _check_positive_int("hidden", self.hidden)
+        for width in self.channels:
+            _check_positive_int("channels entries", width)
+        pooled = 2 ** len(self.channels)
+        if self.input_shape[1] % pooled or self.input_shape[2] % pooled:
+            raise ValueError(
+                f"input_shape height and width must be divisible by 2**len(channels) = {pooled}"
+            )
+        _check_probability("init_dropout_p", self.init_dropout_p)
+
+    def to_dict(self) -> dict[str, Any]:
+        """Plain-type dict."""
+        data = asdict(self)
+        data["input_shape"] = list(self.input_shape)
+        data["channels"] = list(self.channels)
+        return data
+
+    @classmethod
+    def from_dict(cls, data: Mapping[str, Any]) -> "DropoutVGGConfig":
+        """Inverse of :meth:`to_dict`."""
+        return cls(**dict(data))
+
+
+class DropoutVGG(nn.Module):
+    """The paper's DropoutVGG: VGG blocks with spatial Concrete Dropout, a dropout dense head.
+
+    Layout: per block ``[SCD(Conv3x3) -> ReLU] * convs_per_block -> MaxPool2``; then
+    ``CD(Linear(flat, hidden)) -> ReLU -> CD(Linear(hidden, 2 * output_dim))``, the output split
+    into mean and log-variance (the paper's split output layer). ``features`` is the
+    convolutional trunk and ``head`` the dense part, so the fast sampling scheme
+    (:func:`mc_predict_head`) can run the trunk once.
+    """
+
+    def __init__(self, config: DropoutVGGConfig | None = None) -> None:
+        super().__init__()
+        self.config = DropoutVGGConfig() if config is None else config
+        cfg = self.config
+        regularizers = {
+            "weight_regularizer": cfg.weight_regularizer,
+            "dropout_regularizer": cfg.dropout_regularizer,
+            "init_p": cfg.init_dropout_p,
+        }
+        layers: list[nn.Module] = []
+        in_channels = cfg.input_shape[0]
+        for out_channels in cfg.channels:
+            for _ in range(cfg.convs_per_block):
+                layers.append(
+                    SpatialConcreteDropout(
+                        nn.Conv2d(in_channels, out_channels, 3, padding=1), **regularizers
+                    )
+                )
+                layers.append(nn.ReLU())
+                in_channels = out_channels
+            layers.append(nn.MaxPool2d(2))
+        self.trunk = nn.Sequential(*layers)
+        pooled = 2 ** len(cfg.channels)
+        flat = in_channels * (cfg.input_shape[1] // pooled) * (cfg.input_shape[2] // pooled)
+        self.dense = ConcreteDropout(nn.Linear(flat, cfg.hidden), **regularizers)
+        self.output = ConcreteDropout(nn.Linear(cfg.hidden, 2 * cfg.output_dim), **regularizers)
+
+    @property
+    def input_shape(self) -> tuple[int, ...]:
+        """Shape of one input sample."""
+        return tuple(self.config.input_shape)
+
+    def features(self, x: torch.Tensor) -> torch.Tensor:
+        """The convolutional trunk, flattened: ``(batch, flat)``."""
+        return self.trunk(x).flatten(1)
+
+    def head(self, features: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """The dense head: ``(mean, log_var)``."""
+        out = self.output(torch.relu(self.dense(features)))
+        dim = self.config.output_dim
+        return out[:, :dim], out[:, dim:]
+
+    def forward(self, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """``(mean, log_var)``, each ``(batch, output_dim)``."""
+        return self.head(self.features(x))
+
+    def regularization(self) -> torch.Tensor:
+        """Sum of the dropout layers' regularisers."""
+        return total_regularization(self)
+
+    def dropout_probabilities(self) -> list[float]:
+        """Drop probability per dropout layer (trunk first)."""
+        return [layer.dropout_probability for layer in concrete_dropout_layers(self)]
+
+    def model_config(self) -> dict[str, Any]:
+        """Plain-type description used by :func:`save_checkpoint`."""
+        return {"type": "DropoutVGG", "config": self.config.to_dict()}
+
+
+def _build_dropout_vgg(config: Mapping[str, Any]) -> nn.Module:
+    return DropoutVGG(DropoutVGGConfig.from_dict(config["config"]))
+
+
+register_model_type("DropoutVGG", _build_dropout_vgg)
+
+
+def _split_model(model: nn.Module):
+    """``(features, head)`` callables in raw units for a model with a trunk and a head."""
+    if isinstance(model, NormalizedPolicy):
+        core = model.core
+
+        def features(x: torch.Tensor) -> torch.Tensor:
+            return core.features((x - model.obs_mean) / model.obs_std)
+
+        def head(f: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+            mean_n, log_var_n = core.head(f)
+            return (
+                mean_n * model.target_std + model.target_mean,
+                log_var_n + 2.0 * torch.log(model.target_std),
+            )
+
+        return features, head, core
+    return model.features, model.head, model
+
+
+def mc_predict_head(
+    model: nn.Module, x: torch.Tensor | np.ndarray, num_samples: int
+) -> MCPrediction:
+    """The fast scheme: the trunk once, deterministically; MC dropout over the head only.
+
+    The convolutional trunk runs once with its (spatial) dropout off — its expectation under
+    inverted dropout — and only the dense head's dropout is sampled ``num_samples`` times, in
+    one batched pass over the repeated features. The cost is one trunk pass plus ``K`` head
+    passes instead of ``K`` full passes; the epistemic variance then reflects the head's
+    dropout alone (a last-layers MC-dropout approximation).
+
+    Args:
+        model: A :class:`DropoutVGG`, or a :class:`NormalizedPolicy` around one (anything with
+            ``features`` and ``head``).
+        x: Inputs ``(batch, *input_shape)``.
+        num_samples: ``K >= 1``.
+    """
+    x, num_samples = _prepare_mc_input(model, x, num_samples)
+    features, head, core = _split_model(model)
+    batch = x.shape[0]
+    trunk_layers = [
+        layer
+        for layer in concrete_dropout_layers(core)
+        if isinstance(layer, SpatialConcreteDropout)
+    ]
+    with _mc_mode(model, force_sampling=True):
+        previous = [layer.sample for layer in trunk_layers]
+        try:
+            for layer in trunk_layers:
+                layer.sample = False
+            shared = features(x)
+        finally:
+            for layer, flag in zip(trunk_layers, previous, strict=True):
+                layer.sample = flag
+        mean, log_var = head(shared.repeat(num_samples, 1))
+        _check_model_output(mean, log_var, num_samples * batch)
+        return _moments(
+            mean.reshape(num_samples, batch, -1), log_var.reshape(num_samples, batch, -1)
+        )
