@@ -296,7 +296,9 @@ def _report(metrics: dict, timings: dict) -> str:
     lines = [
         "# Fully observable cart-pole: learned switching threshold (CEM)",
         "",
-        f"Learner alone (nominal mass): {metrics['learner_alone_nominal']}. Held-out force RMSE"
+        f"Episodes last T = {metrics['episode_duration_s']:g} s; the cart mass changes at t'"
+        f" uniform in {metrics['disturbance_time_range_s']} s. Learner alone at nominal mass:"
+        f" {metrics['learner_alone_nominal']} succeed by T. Held-out force RMSE"
         f" {metrics['heldout']['rmse']:.2f} N, 95% interval coverage"
         f" {metrics['heldout']['coverage_95']:.3f}. Wall time {timings['wall_seconds']:.0f} s"
         f" with {timings['workers']} workers.",
@@ -372,6 +374,8 @@ def run_cartpole_fo(config: CartPoleFoConfig, progress: bool = True) -> dict:
         "heldout": held,
         "training": {k: v for k, v in training.items() if k not in ("history", "train_seconds")},
         "initial_distribution": {"mu0": mu0, "sigma0": sigma0},
+        "episode_duration_s": config.cem.duration,
+        "disturbance_time_range_s": list(config.cem.disturbance_time_range),
         "scenarios": {},
     }
     with RolloutPool(factory, config.workers) as pool:
