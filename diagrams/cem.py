@@ -186,6 +186,9 @@ class CemConfig:
         max_attempts: Redraws per episode before the episode is accepted anyway (recorded).
         sigma_floor_fraction: ``sigma`` never drops below this share of the initial sigma
             (keeps the search alive; 0 disables).
+        smoothing: The refit is ``mu <- a mu_elite + (1 - a) mu`` and likewise for sigma
+            (de Boer et al. 2005's smoothed update; 1 is the plain refit). Without it, elite
+            sets tied by the shared environments collapsed sigma before CEM had explored.
         initial_quantiles: The initial ``mu +- sigma`` spans these quantiles of the learner's
             uncertainty on held-out demonstrations (the data-driven start).
         duration: Episode length ``T`` (s).
@@ -193,13 +196,14 @@ class CemConfig:
         seed: Seed of every draw.
     """
 
-    episodes: int = 6  # sigma shrank 5x within 3-4 episodes in our runs
+    episodes: int = 8  # sigma shrinks 5x in about 5 smoothed episodes
     rollouts_per_episode: int = 12  # n_ro thresholds per episode
-    environments_per_episode: int = 3  # each threshold is scored on the same 3 environments
+    environments_per_episode: int = 4  # each threshold is scored on the same 4 environments
     elite_count: int = 3  # b_max: the top quarter, the usual CEM elite ratio
     min_successes: int = 3  # b_min: at least an elite set's worth must succeed
     max_attempts: int = 3  # bounded redraws: a hopeless scenario still terminates
-    sigma_floor_fraction: float = 0.0  # plain CEM: sigma may shrink freely
+    sigma_floor_fraction: float = 0.0  # sigma may shrink freely
+    smoothing: float = 0.7  # in de Boer et al.'s recommended 0.6-0.9
     initial_quantiles: list[float] = dataclasses.field(
         default_factory=lambda: [0.5, 0.999]
     )  # from the typical to the rarest nominal uncertainty
@@ -226,6 +230,8 @@ class CemConfig:
             )
         if self.max_attempts < 1:
             raise ValueError("CemConfig.max_attempts must be >= 1")
+        if not 0 < self.smoothing <= 1:
+            raise ValueError(f"CemConfig.smoothing must lie in (0, 1], got {self.smoothing}")
         low, high = self.initial_quantiles
         if not 0 <= low < high <= 1:
             raise ValueError("CemConfig.initial_quantiles must be 0 <= low < high <= 1")
@@ -323,8 +329,11 @@ def run_cem(
         thresholds = np.array([o["threshold"] for o in final]).reshape(count, environments)[:, 0]
         # Best first; ties keep the draw order (stable sort) so the refit is deterministic.
         elite = thresholds[np.argsort(-rewards, kind="stable")[: config.elite_count]]
-        mu = float(np.mean(elite))
-        sigma = float(max(np.std(elite), config.sigma_floor_fraction * sigma0, 1e-12))
+        a = config.smoothing
+        mu = float(a * np.mean(elite) + (1.0 - a) * mu)
+        sigma = float(
+            max(a * np.std(elite) + (1.0 - a) * sigma, config.sigma_floor_fraction * sigma0, 1e-12)
+        )
         state["episodes"].append(
             {
                 "episode": episode,

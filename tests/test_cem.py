@@ -23,6 +23,7 @@ from systems.networks import train_bayesian_policy as train
 TINY_CEM = CemConfig(
     episodes=2,
     rollouts_per_episode=4,
+    environments_per_episode=2,
     elite_count=2,
     min_successes=0,
     duration=1.5,
@@ -78,9 +79,14 @@ def test_same_seed_same_history_for_one_and_two_workers(factory):
     assert json.dumps(serial, sort_keys=True) == json.dumps(parallel, sort_keys=True)
     first = serial["episodes"][0]
     assert len(first["thresholds"]) == 4 and all(t > 0 for t in first["thresholds"])
+    # Each threshold's reward is its mean over the episode's shared environments.
+    rollout_rewards = np.array(first["rollout_rewards"])
+    assert rollout_rewards.shape == (4, 2)
+    np.testing.assert_allclose(first["rewards"], rollout_rewards.mean(axis=1))
     elite = np.array(first["thresholds"])[np.argsort(-np.array(first["rewards"]), kind="stable")]
-    assert first["mu"] == pytest.approx(np.mean(elite[:2]))
-    assert first["sigma"] == pytest.approx(np.std(elite[:2]))
+    a = TINY_CEM.smoothing
+    assert first["mu"] == pytest.approx(a * np.mean(elite[:2]) + (1 - a) * 5.0)
+    assert first["sigma"] == pytest.approx(a * np.std(elite[:2]) + (1 - a) * 3.0)
 
 
 class InterruptingPool:
