@@ -5,7 +5,8 @@ threshold, the arming time, the policy's mask seed and the cart mass are all con
 nothing is rebuilt between rollouts (CEM runs many). ``run`` returns an ``EpisodeResult`` with
 the paper's quantities: success at ``T``, who drove each step, the hand-over time, the reward of
 Algorithm 2 (+1 per learner step after the disturbance, plus ``T`` steps on success) and the
-expert's compute.
+expert's compute. By default an episode ends early, as a failure, when the cart leaves the rail
+(``|x| >= 2.4``): Gym's termination, and the end of any reward.
 """
 
 import dataclasses
@@ -14,8 +15,14 @@ import time
 
 import numpy as np
 import torch
+from pydrake.systems.framework import EventStatus
 
-from diagrams.cartpole import MakeCartPoleHybridDiagram, SimulationConfig, is_success
+from diagrams.cartpole import (
+    SUCCESS_X_LIMIT,
+    MakeCartPoleHybridDiagram,
+    SimulationConfig,
+    is_success,
+)
 from systems.bayesian_policy import BayesianPolicy, CartPoleStateObservation, PolicyConfig
 from systems.cartpole import CartPoleParams
 from systems.mpc import DdpMpcController, MpcConfig
@@ -60,7 +67,7 @@ class EpisodeResult:
 
     @property
     def learner_share(self) -> float:
-        """Share of the post-disturbance steps the learner drove (1 if there were none)."""
+        """Share of the executed post-disturbance steps the learner drove (1 if none)."""
         if self.steps_after_disturbance == 0:
             return 1.0
         return self.learner_steps_after_disturbance / self.steps_after_disturbance
@@ -81,6 +88,10 @@ class HybridRollout:
         observation: The observation box (default the full state with sin/cos).
         observation_shape: Shape the policy reshapes its observation to (images).
         with_geometry: Registers the geometry (renderers need it).
+        terminate_off_rail: End an episode when the cart leaves the rail (``|x| >= 2.4``, as
+            Gym terminates): it is a failure and no later step earns reward. Without it a
+            learner that throws the cart off keeps earning +1 per step while failing, which
+            made "never hand over" the reward-optimal threshold.
     """
 
     def __init__(
@@ -95,6 +106,7 @@ class HybridRollout:
         observation=None,
         observation_shape: tuple[int, ...] | None = None,
         with_geometry: bool = False,
+        terminate_off_rail: bool = True,
     ) -> None:
         self.plant_params = CartPoleParams() if plant is None else plant
         self.simulation = SimulationConfig() if simulation is None else simulation
@@ -114,6 +126,16 @@ class HybridRollout:
             with_geometry=with_geometry,
         )
         self.period = self.policy.config.period
+        self.terminate_off_rail = terminate_off_rail
+
+    def _off_rail_monitor(self, root_context) -> EventStatus:
+        """Ends the episode once the cart is off the rail (``|x| >= 2.4``, Gym's termination)."""
+        state = self.loop.plant.get_state_output_port().Eval(
+            self.loop.plant.GetMyContextFromRoot(root_context)
+        )
+        if not abs(state[0]) < SUCCESS_X_LIMIT:  # also catches nan
+            return EventStatus.ReachedTermination(self.loop.plant, "the cart left the rail")
+        return EventStatus.Succeeded()
 
     def run(
         self,
@@ -140,6 +162,8 @@ class HybridRollout:
             arm_time = disturbance.time if math.isfinite(disturbance.time) else 0.0
         loop = self.loop
         simulator = loop.create_simulator(initial_state, None, self.simulation, initialize=False)
+        if self.terminate_off_rail:
+            simulator.set_monitor(self._off_rail_monitor)
         context = simulator.get_mutable_context()
         switch_context = self.switch.GetMyMutableContextFromRoot(context)
         self.switch.set_threshold(switch_context, threshold)
@@ -159,12 +183,14 @@ class HybridRollout:
                     cart_mass=disturbance.cart_mass,
                 )
         simulator.AdvanceTo(duration)
+        left_rail = simulator.get_context().get_time() < duration - 1e-9
         wall = time.perf_counter() - start
         logs = loop.logs(simulator.get_context())
         final = logs["state"][-1]
-        success = is_success(final)
+        success = is_success(final) and not left_rail
         control_times = logs["time"][: logs["control"].size]
-        after = control_times >= (disturbance.time if math.isfinite(disturbance.time) else 0.0)
+        disturbance_time = disturbance.time if math.isfinite(disturbance.time) else 0.0
+        after = control_times >= disturbance_time
         learner_after = int(np.sum(logs["mode"][after] == LEARNER))
         steps = int(round(duration / self.period))
         reward = learner_after + (steps if success else 0)
@@ -174,7 +200,7 @@ class HybridRollout:
             final_state=final,
             reward=float(reward),
             learner_steps_after_disturbance=learner_after,
-            steps_after_disturbance=int(np.sum(after)),
+            steps_after_disturbance=int(np.sum(after)),  # executed steps (the episode may end)
             handover_time=self.switch.handover_time(switch_context),
             expert_solve_ms=float(np.sum(statistics.solve_ms)),
             expert_solves=len(statistics.solve_ms),

@@ -150,3 +150,14 @@ def test_reward_counts_learner_steps_after_the_disturbance(model):
     fresh = rollout.loop.diagram.CreateDefaultContext()
     plant = rollout.loop.plant
     assert plant.get_parameters(plant.GetMyContextFromRoot(fresh))[0] == 1.0  # per rollout only
+
+
+def test_episode_ends_as_a_failure_when_the_cart_leaves_the_rail(model):
+    rollout = HybridRollout(model)
+    # Start beyond the rail's end: the monitor stops the simulation at once.
+    result = rollout.run(np.array([2.5, 3.0, 0.0, 0.0]), 2.0)
+    assert not result.success
+    assert result.logs["time"][-1] < 0.1
+    assert result.reward == result.learner_steps_after_disturbance  # no success bonus
+    kept = HybridRollout(model, terminate_off_rail=False).run(np.array([2.5, 3.0, 0.0, 0.0]), 0.5)
+    assert kept.logs["time"][-1] == pytest.approx(0.5)
