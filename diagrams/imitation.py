@@ -419,6 +419,7 @@ def run_imitation(config: ImitationConfig, progress: bool = True) -> dict:
         config.mpc,
         plant=config.demonstrations.plant,
         simulation=config.simulation,
+        terminate_off_rail=False,  # the checks judge the state at T (the foundation test)
     )
     start = time.perf_counter()
     metrics = {
