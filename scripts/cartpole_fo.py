@@ -1,4 +1,4 @@
-"""Thin CLI: the fully observable cart-pole reproduction, the main job (see diagrams/cartpole_fo.py)."""
+"""Thin CLI: the main job, the fully observable cart-pole reproduction (diagrams/cartpole_fo.py)."""
 
 import os
 import sys
