@@ -29,7 +29,7 @@ from pydrake.geometry import (
 )
 from pydrake.math import RigidTransform, RotationMatrix
 from pydrake.systems.framework import DiagramBuilder, EventStatus, LeafSystem
-from pydrake.systems.sensors import CameraInfo, ImageLabel16I, ImageRgba8U, RgbdSensor
+from pydrake.systems.sensors import CameraInfo, ImageRgba8U, RgbdSensor
 
 RENDERER_NAME = "cartpole_vtk"
 """Name of the renderer the camera uses."""
@@ -205,7 +205,6 @@ class ImageStack(LeafSystem):
 __all__ = [
     "AddCartPoleCamera",
     "CameraConfig",
-    "ImageLabel16I",
     "ImageStack",
     "RENDERER_NAME",
     "camera_pose",
