@@ -47,7 +47,7 @@ class DemonstrationConfig:
         simulation: Integrator settings.
     """
 
-    episodes: int = 100  # 40k samples at 8 s and 50 Hz: 50/50 learner swing-ups in our runs
+    episodes: int = 150  # 60k samples: 100/100 learner swing-ups (100 episodes gave 89/100)
     duration: float = 8.0  # the task's episode length: swing-up plus holding
     hanging_fraction: float = 0.6  # most data on the task's own start distribution
     hanging_x_range: float = 0.2  # the task's start spread
