@@ -338,7 +338,7 @@ def run_cem(
             {
                 "episode": episode,
                 "attempts": len(attempts),
-                "redrawn": [a for a in attempts[:-1]],
+                "redrawn": attempts[:-1],
                 "thresholds": thresholds.tolist(),
                 "rewards": rewards.tolist(),
                 "rollout_rewards": per_threshold.tolist(),

@@ -492,8 +492,6 @@ class DdpSolver:
             qz = lz[t] + ft_t @ vx
             qzz = lzz[t] + ft_t @ vf
             qx, qxx = qz[:n], qzz[:n, :n]
-            if not scalar_control:
-                qu, qux, quu = qz[n:], qzz[n:, :n], qzz[n:, n:]
             if scalar_control:
                 # m = 1: the box QP has a closed form and the value update is rank one.
                 quu0 = qzz[n, n]
@@ -517,6 +515,7 @@ class DdpSolver:
                 dv1 += k0 * qu0
                 dv2 += 0.5 * k0 * k0 * quu0
                 continue
+            qu, qux, quu = qz[n:], qzz[n:, :n], qzz[n:, n:]
             h = quu + mu * np.eye(m)
             try:
                 np.linalg.cholesky(h)
