@@ -4,7 +4,7 @@ VENV := .venv
 PY := $(VENV)/bin/python
 STAMP := $(VENV)/.installed
 
-.PHONY: venv run test benchmark swingup imitation lint format clean
+.PHONY: venv run vision test benchmark swingup imitation lint format clean
 
 $(STAMP): requirements.lock pyproject.toml
 	test -x $(PY) || $(PYTHON) -m venv $(VENV)
@@ -18,6 +18,10 @@ venv: $(STAMP)
 ## The main job: the cart-pole reproduction with its embedded default config.
 run: $(STAMP)
 	$(PY) scripts/cartpole_fo.py
+
+## The partially observable (camera) cart-pole reproduction.
+vision: $(STAMP)
+	$(PY) scripts/cartpole_vision.py
 
 imitation: $(STAMP)
 	$(PY) scripts/imitation.py

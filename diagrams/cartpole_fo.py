@@ -36,6 +36,7 @@ from diagrams.imitation import (
 )
 from diagrams.outputs import save_figure, write_json, write_text
 from systems.networks import load_checkpoint, mc_predict
+from systems.novel_object import NovelObjectConfig
 
 _LOG = logging.getLogger(__name__)
 
@@ -151,33 +152,67 @@ def run_scenario(
     sweep_thresholds: np.ndarray,
     output: Path,
     progress: bool,
-) -> dict:
+) -> tuple[dict, dict]:
     """CEM, then the sweep, then every arm on the same fresh trials, for one cart mass.
 
     Returns ``(timings, scenario)``: wall-clock figures are kept apart so that the scenario's
     metrics are identical for any worker count.
     """
-    label = f"m={cart_mass:g}"
+    return learn_and_evaluate_threshold(
+        pool,
+        config.cem,
+        config.evaluation,
+        mu0,
+        sigma0,
+        sweep_thresholds,
+        output / f"cem_mass_{cart_mass:g}.json",
+        progress,
+        label=f"m={cart_mass:g}",
+        cart_mass=cart_mass,
+    )
+
+
+def learn_and_evaluate_threshold(
+    pool: RolloutPool,
+    cem_config: CemConfig,
+    evaluation: FoEvaluationConfig,
+    mu0: float,
+    sigma0: float,
+    sweep_thresholds: np.ndarray,
+    checkpoint: Path,
+    progress: bool,
+    label: str,
+    cart_mass: float | None = None,
+    novel_objects: NovelObjectConfig | None = None,
+    outcomes_out: dict | None = None,
+) -> tuple[dict, dict]:
+    """One scenario of a threshold experiment (any disturbance): CEM, sweep, arms.
+
+    The disturbance at ``t'`` is a cart-mass change and/or a novel object (see ``run_cem``).
+    If ``outcomes_out`` is a dict, each arm's per-rollout outcomes are stored under its name.
+
+    Returns ``(timings, scenario)``.
+    """
     start = time.perf_counter()
     cem = run_cem(
         pool,
-        config.cem,
+        cem_config,
         cart_mass,
         mu0,
         sigma0,
-        output / f"cem_mass_{cart_mass:g}.json",
+        checkpoint,
         progress,
         label,
+        novel_objects=novel_objects,
     )
     cem_seconds = time.perf_counter() - start
-    evaluation = config.evaluation
-    cem_cfg = config.cem
     evaluate = functools.partial(
         evaluate_thresholds,
         pool,
         cart_mass=cart_mass,
-        disturbance_time_range=cem_cfg.disturbance_time_range,
-        duration=cem_cfg.duration,
+        disturbance_time_range=cem_config.disturbance_time_range,
+        duration=cem_config.duration,
+        novel_objects=novel_objects,
     )
     _LOG.info("%s: sweep over %d thresholds", label, len(sweep_thresholds))
     sweep = evaluate(list(sweep_thresholds), evaluation.sweep_trials, seed=evaluation.seed + 1)
@@ -187,8 +222,22 @@ def run_scenario(
     _LOG.info("%s: evaluating %d arms on %d trials", label, len(named), evaluation.trials)
     # Expert only: threshold 0 armed from t = 0, so the expert drives from the first tick.
     armed = [False, False, True] + [False] * (len(named) - 3)
-    arms = evaluate(named, evaluation.trials, seed=evaluation.seed, armed_from_start=armed)
+    outcomes: list = []
+    arms = evaluate(
+        named,
+        evaluation.trials,
+        seed=evaluation.seed,
+        armed_from_start=armed,
+        outcomes_out=outcomes,
+    )
     learned, learner_only, expert_only, sweep_best, *grid = arms
+    arm_names = ["learned", "learner_only", "expert_only", "sweep_best"] + [
+        f"grid_{g['threshold']:g}" for g in grid
+    ]
+    if outcomes_out is not None:
+        for index, name in enumerate(arm_names):
+            block = outcomes[index * evaluation.trials : (index + 1) * evaluation.trials]
+            outcomes_out[name] = block
     # Where the learned threshold falls against the sweep's success/failure boundary.
     safe = [r["threshold"] for r in sweep if r["success_rate"] >= 0.95]
     unsafe = [r["threshold"] for r in sweep if r["success_rate"] < 0.95]
@@ -204,13 +253,7 @@ def run_scenario(
     timings = {
         "cem_seconds": cem_seconds,
         "mean_expert_solve_ms": {
-            name: arm["mean_expert_solve_ms"]
-            for name, arm in zip(
-                ["learned", "learner_only", "expert_only", "sweep_best"]
-                + [f"grid_{g['threshold']:g}" for g in grid],
-                arms,
-                strict=True,
-            )
+            name: arm["mean_expert_solve_ms"] for name, arm in zip(arm_names, arms, strict=True)
         },
     }
     return timings, {
@@ -240,7 +283,8 @@ def run_scenario(
     }
 
 
-def _plot_scenario(scenario: dict, path: Path) -> None:
+def plot_scenario(scenario: dict, path: Path, title: str) -> None:
+    """The paper's four panels for one scenario (Fig. 4 / Fig. 6 layout)."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -287,7 +331,7 @@ def _plot_scenario(scenario: dict, path: Path) -> None:
     axes[1, 1].axvline(scenario["learned_threshold"], color="k", ls=":", label="learned")
     axes[1, 1].set_title("(d) reward and success against threshold (sweep)")
     axes[1, 1].legend(loc="lower left")
-    figure.suptitle(f"Fully observable cart-pole, cart mass 1.0 -> {scenario['cart_mass']:g}")
+    figure.suptitle(title)
     figure.tight_layout()
     save_figure(figure, path)
 
@@ -396,7 +440,11 @@ def run_cartpole_fo(config: CartPoleFoConfig, progress: bool = True) -> dict:
                 pool, config, cart_mass, mu0, sigma0, sweep, output, progress
             )
             metrics["scenarios"][f"{cart_mass:g}"] = scenario
-            _plot_scenario(scenario, output / f"cem_mass_{cart_mass:g}.png")
+            plot_scenario(
+                scenario,
+                output / f"cem_mass_{cart_mass:g}.png",
+                f"Fully observable cart-pole, cart mass 1.0 -> {cart_mass:g}",
+            )
             write_json(output / "metrics.json", metrics)  # partial results survive a crash
     timings["wall_seconds"] = time.perf_counter() - started
     write_json(output / "metrics.json", metrics)

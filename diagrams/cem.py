@@ -39,6 +39,7 @@ from tqdm import tqdm
 
 from diagrams.evaluation import draw_hanging_start
 from diagrams.outputs import write_json
+from systems.novel_object import NovelObjectConfig, NovelObjectSpec
 
 # -- rollout specification and workers ------------------------------------------------------
 
@@ -49,10 +50,13 @@ class RolloutSpec:
 
     threshold: float
     seed_words: tuple[int, ...]  # SeedSequence entropy of this rollout
-    cart_mass: float
+    cart_mass: float | None  # the cart mass from t' on (None: unchanged)
     disturbance_time_range: tuple[float, float]
     duration: float
     armed_from_start: bool = False  # arm the switch at t = 0 instead of t' (expert-only arm)
+    novel_objects: NovelObjectConfig | None = None  # draw an object appearing at t' from this
+    uncertainty_window: float = 1.0  # mean_uncertainty_after averages over [t', t' + this)
+    record_uncertainty: bool = False  # return the (time, total uncertainty) trace
 
 
 @dataclasses.dataclass(frozen=True)
@@ -66,20 +70,40 @@ class RolloutOutcome:
     disturbance_time: float
     handover_delay: float  # handover time - t' (nan if no hand-over)
     expert_solve_ms: float
+    object_size: float = math.nan  # the novel object's size (nan: none)
+    mean_uncertainty_after: float = math.nan  # mean total uncertainty in the window after t'
+    max_uncertainty_before: float = math.nan  # largest total uncertainty before t'
+    median_decision_ms: float = math.nan  # the policy's median decision time in this rollout
+    uncertainty_trace: list | None = None  # [[time, total], ...] if the spec asked for it
 
     def to_dict(self) -> dict:
-        """Plain-dict form for JSON."""
-        return dataclasses.asdict(self)
+        """Plain-dict form for JSON, without the wall-clock fields (``TIMING_FIELDS``): what
+        is written into histories and metrics must not depend on the machine's load."""
+        data = dataclasses.asdict(self)
+        for name in TIMING_FIELDS:
+            data.pop(name)
+        return data
 
 
-def rollout_draws(spec: RolloutSpec) -> tuple[np.ndarray, float, int]:
-    """The start, the disturbance time and the policy seed of a rollout, from its seed."""
+TIMING_FIELDS = ("expert_solve_ms", "median_decision_ms")
+"""``RolloutOutcome`` fields that measure wall-clock time."""
+
+
+def rollout_draws(spec: RolloutSpec) -> tuple[np.ndarray, float, int, NovelObjectSpec | None]:
+    """The start, the disturbance time, the policy seed and the novel object of a rollout.
+
+    All come from the rollout's own seed; the object is drawn last, so adding objects leaves
+    the other draws unchanged.
+    """
     rng = np.random.default_rng(np.random.SeedSequence(list(spec.seed_words)))
     start = draw_hanging_start(rng)
     low, high = spec.disturbance_time_range
     disturbance_time = float(rng.uniform(low, high))
     policy_seed = int(rng.integers(2**31 - 1))
-    return start, disturbance_time, policy_seed
+    novel_object = None
+    if spec.novel_objects is not None:
+        novel_object = NovelObjectSpec.draw(spec.novel_objects, rng)
+    return start, disturbance_time, policy_seed, novel_object
 
 
 class RolloutWorker:
@@ -91,15 +115,26 @@ class RolloutWorker:
     def __call__(self, spec: RolloutSpec) -> RolloutOutcome:
         from diagrams.rollouts import Disturbance
 
-        start, disturbance_time, policy_seed = rollout_draws(spec)
+        start, disturbance_time, policy_seed, novel_object = rollout_draws(spec)
+        decisions_before = len(self.rollout.policy.decision_ms)
         result = self.rollout.run(
             start,
             spec.duration,
             threshold=spec.threshold,
-            disturbance=Disturbance(disturbance_time, spec.cart_mass),
+            disturbance=Disturbance(disturbance_time, spec.cart_mass, novel_object),
             arm_time=0.0 if spec.armed_from_start else None,
             policy_seed=policy_seed,
         )
+        logs = result.logs
+        times = logs["time"][: logs["uncertainty"].shape[0]]
+        total = logs["uncertainty"][:, 0]
+        after = (times >= disturbance_time) & (times < disturbance_time + spec.uncertainty_window)
+        before = times < disturbance_time
+        decisions = self.rollout.policy.decision_ms[decisions_before:]
+        del self.rollout.policy.decision_ms[:]  # bounded memory over thousands of rollouts
+        trace = None
+        if spec.record_uncertainty:
+            trace = np.stack([times, total], axis=1).tolist()
         return RolloutOutcome(
             threshold=spec.threshold,
             reward=result.reward,
@@ -108,6 +143,11 @@ class RolloutWorker:
             disturbance_time=disturbance_time,
             handover_delay=result.handover_time - disturbance_time,
             expert_solve_ms=result.expert_solve_ms,
+            object_size=math.nan if novel_object is None else float(novel_object.size),
+            mean_uncertainty_after=float(np.mean(total[after])) if after.any() else math.nan,
+            max_uncertainty_before=float(np.max(total[before])) if before.any() else math.nan,
+            median_decision_ms=float(np.median(decisions)) if decisions else math.nan,
+            uncertainty_trace=trace,
         )
 
 
@@ -266,14 +306,18 @@ def draw_thresholds(mu: float, sigma: float, count: int, rng: np.random.Generato
 def run_cem(
     pool: RolloutPool,
     config: CemConfig,
-    cart_mass: float,
+    cart_mass: float | None,
     mu0: float,
     sigma0: float,
     checkpoint: Path | None = None,
     progress: bool = True,
     label: str = "",
+    novel_objects: NovelObjectConfig | None = None,
 ) -> dict:
     """Runs Algorithm 2; returns the whole history. Resumes from ``checkpoint`` if present.
+
+    The scenario is the disturbance at ``t'``: the cart mass becomes ``cart_mass`` (``None``:
+    unchanged) and/or an object drawn from ``novel_objects`` appears in the camera's view.
 
     Returns:
         ``{"mu", "sigma", "learned_threshold", "episodes": [{"episode", "attempts",
@@ -284,6 +328,7 @@ def run_cem(
     stamp = {
         "config": dataclasses.asdict(config),
         "cart_mass": cart_mass,
+        "novel_objects": None if novel_objects is None else dataclasses.asdict(novel_objects),
         "mu0": mu0,
         "sigma0": sigma0,
     }
@@ -312,6 +357,7 @@ def run_cem(
                     cart_mass=cart_mass,
                     disturbance_time_range=tuple(config.disturbance_time_range),
                     duration=config.duration,
+                    novel_objects=novel_objects,
                 )
                 for threshold in thresholds
                 for environment in range(environments)
@@ -376,13 +422,18 @@ def evaluate_thresholds(
     pool: RolloutPool,
     thresholds: Sequence[float],
     trials: int,
-    cart_mass: float,
+    cart_mass: float | None,
     disturbance_time_range: Sequence[float],
     duration: float,
     seed: int,
     armed_from_start: Sequence[bool] | None = None,
+    novel_objects: NovelObjectConfig | None = None,
+    outcomes_out: list | None = None,
 ) -> list[dict]:
     """Each threshold on the same ``trials`` seeded rollouts (common random numbers).
+
+    The disturbance is as in ``run_cem``. If ``outcomes_out`` is a list, every rollout's
+    ``RolloutOutcome`` is appended to it (threshold-major order).
 
     ``armed_from_start[i]`` arms threshold ``i``'s switch at t = 0 rather than at ``t'``
     (with threshold 0: the expert drives the whole episode).
@@ -399,11 +450,14 @@ def evaluate_thresholds(
             disturbance_time_range=tuple(disturbance_time_range),
             duration=duration,
             armed_from_start=armed_here,
+            novel_objects=novel_objects,
         )
         for threshold, armed_here in zip(thresholds, armed, strict=True)
         for trial in range(trials)
     ]
     outcomes = pool.map(specs)
+    if outcomes_out is not None:
+        outcomes_out.extend(outcomes)
     results = []
     for index, threshold in enumerate(thresholds):
         block = outcomes[index * trials : (index + 1) * trials]

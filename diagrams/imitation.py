@@ -40,6 +40,7 @@ from systems.bayesian_policy import PolicyConfig
 from systems.mpc import DdpMpcController, MpcConfig
 from systems.networks import (
     BayesianMLPConfig,
+    MCPrediction,
     TrainingConfig,
     load_checkpoint,
     mc_predict,
@@ -206,13 +207,36 @@ def training_stage(config: ImitationConfig, demonstrations, path: Path, progress
     return result.model, summary
 
 
-def heldout_metrics(model: torch.nn.Module, demonstrations, num_samples: int, seed: int) -> dict:
-    """Imitation RMSE and 95%-interval coverage of the expert's held-out labels."""
+def predict_in_chunks(
+    model: torch.nn.Module,
+    observations: np.ndarray,
+    num_samples: int,
+    seed: int,
+    predict=mc_predict,
+    chunk: int = 2048,
+) -> MCPrediction:
+    """``predict(model, x, K)`` over ``observations`` in chunks (bounded memory), seeded."""
+    parts = []
     with torch.random.fork_rng(devices=[]):
         torch.manual_seed(seed)
-        prediction = mc_predict(
-            model, torch.as_tensor(demonstrations.observations, dtype=torch.float32), num_samples
-        )
+        for begin in range(0, len(observations), chunk):
+            x = torch.as_tensor(observations[begin : begin + chunk], dtype=torch.float32)
+            parts.append(predict(model, x, num_samples))
+    return MCPrediction(
+        *(torch.cat([getattr(p, f.name) for p in parts]) for f in dataclasses.fields(MCPrediction))
+    )
+
+
+def heldout_metrics(
+    model: torch.nn.Module, demonstrations, num_samples: int, seed: int, predict=mc_predict
+) -> dict:
+    """Imitation RMSE and 95%-interval coverage of the expert's held-out labels.
+
+    ``predict`` is the Monte-Carlo scheme (``mc_predict``, or ``mc_predict_head`` for images).
+    """
+    prediction = predict_in_chunks(
+        model, demonstrations.observations, num_samples, seed, predict=predict
+    )
     mean = prediction.mean.numpy()[:, 0]
     target = demonstrations.controls[:, 0]
     error = mean - target

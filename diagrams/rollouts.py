@@ -26,15 +26,24 @@ from diagrams.cartpole import (
 from systems.bayesian_policy import BayesianPolicy, CartPoleStateObservation, PolicyConfig
 from systems.cartpole import CartPoleParams
 from systems.mpc import DdpMpcController, MpcConfig
+from systems.novel_object import NovelObjectSpec
 from systems.uncertainty_switch import EXPERT, LEARNER, SwitchConfig, UncertaintySwitch
 
 
 @dataclasses.dataclass
 class Disturbance:
-    """A cart-mass change at ``time`` (s) to ``cart_mass`` (kg); ``time = inf`` means none."""
+    """What happens at ``time`` (s; ``inf``: nothing happens).
+
+    Attributes:
+        time: ``t'``.
+        cart_mass: The cart mass from ``t'`` on (kg); ``None`` keeps it.
+        novel_object: An object that appears in the camera's view at ``t'`` (the observation
+            box must be a ``CartPoleCameraObservation`` with a novel object); ``None``: none.
+    """
 
     time: float = math.inf
-    cart_mass: float = 1.0
+    cart_mass: float | None = None
+    novel_object: NovelObjectSpec | None = None
 
 
 @dataclasses.dataclass
@@ -170,9 +179,18 @@ class HybridRollout:
         self.switch.set_arm_time(switch_context, arm_time)
         self.policy.set_seed(self.policy.GetMyMutableContextFromRoot(context), policy_seed)
         self.expert.reset_statistics()
+        observation = loop.observation
+        if disturbance.novel_object is not None or hasattr(observation, "configure_novel_object"):
+            if not hasattr(observation, "configure_novel_object"):
+                raise ValueError(
+                    "Disturbance.novel_object needs an observation box that renders one "
+                    f"(CartPoleCameraObservation), got {type(observation).__name__}"
+                )
+            observation.configure_novel_object(context, disturbance.novel_object, disturbance.time)
         start = time.perf_counter()
         simulator.Initialize()
-        if math.isfinite(disturbance.time) and disturbance.time < duration:
+        mass_changes = disturbance.cart_mass is not None
+        if mass_changes and math.isfinite(disturbance.time) and disturbance.time < duration:
             simulator.AdvanceTo(disturbance.time)
             loop.plant.set_cart_mass(
                 loop.plant.GetMyMutableContextFromRoot(context), disturbance.cart_mass

@@ -29,7 +29,10 @@ import numpy as np
 import torch
 from pydrake.systems.framework import BasicVector, EventStatus, LeafSystem
 
-from systems.networks import mc_predict
+from systems.networks import mc_predict, mc_predict_head
+
+SAMPLING_SCHEMES = {"full": mc_predict, "head": mc_predict_head}
+"""The Monte-Carlo schemes ``PolicyConfig.sampling`` selects."""
 
 
 def state_to_observation(states: np.ndarray) -> np.ndarray:
@@ -75,12 +78,17 @@ class PolicyConfig:
         num_samples: Monte-Carlo dropout samples ``K`` per decision.
         force_limit: The mean is clipped to ``+-force_limit`` (N).
         seed: Default seed of the dropout masks (a context parameter).
+        sampling: ``"full"``: MC dropout over every layer, ``K`` whole forward passes
+            (``networks.mc_predict``); ``"head"``: the convolutional trunk once,
+            deterministically, and MC over the dropout head only (``networks.mc_predict_head``,
+            for ``DropoutVGG``-like models with ``features`` and ``head``).
     """
 
     period: float = 0.02  # 50 Hz, the expert's rate
     num_samples: int = 50  # K: the epistemic variance's relative error is ~sqrt(2/K) = 20%
     force_limit: float = 10.0  # Gym force_mag
     seed: int = 0  # one seed per rollout makes the masks reproducible
+    sampling: str = "full"  # the paper's MC dropout; "head" is the fast scheme for images
 
     def validate(self) -> None:
         """Raises ValueError naming the bad field."""
@@ -92,6 +100,16 @@ class PolicyConfig:
             )
         if not (math.isfinite(self.force_limit) and self.force_limit > 0):
             raise ValueError("PolicyConfig.force_limit must be finite and > 0")
+        if self.sampling not in SAMPLING_SCHEMES:
+            raise ValueError(
+                f"PolicyConfig.sampling must be one of {sorted(SAMPLING_SCHEMES)}, "
+                f"got {self.sampling!r}"
+            )
+
+
+def _has_trunk_and_head(model: torch.nn.Module) -> bool:
+    core = getattr(model, "core", model)
+    return hasattr(core, "features") and hasattr(core, "head")
 
 
 class BayesianPolicy(LeafSystem):
@@ -118,6 +136,12 @@ class BayesianPolicy(LeafSystem):
         self.config.validate()
         self.model = model
         self.model.eval()
+        self._predict = SAMPLING_SCHEMES[self.config.sampling]
+        if self.config.sampling == "head" and not _has_trunk_and_head(model):
+            raise ValueError(
+                "PolicyConfig.sampling 'head' needs a model with a convolutional trunk and a "
+                f"dropout head (features, head), got {type(model).__name__}"
+            )
         self.observation_shape = (
             (observation_size,) if observation_shape is None else tuple(observation_shape)
         )
@@ -155,7 +179,7 @@ class BayesianPolicy(LeafSystem):
         if not np.all(np.isfinite(observation)):
             return math.nan, np.full(3, math.inf)
         batch = torch.from_numpy(observation).reshape((1,) + self.observation_shape)
-        prediction = mc_predict(self.model, batch, int(self.config.num_samples))
+        prediction = self._predict(self.model, batch, int(self.config.num_samples))
         mean = float(prediction.mean[0, 0])
         uncertainty = np.array(
             [

@@ -981,6 +981,9 @@ class TrainingConfig:
         patience: Stop after this many epochs without a new best validation NLL.
         length_scale: Prior length-scale ``l``; ``weight_regularizer = l**2 / N``.
         eval_batch_size: Chunk size for validation forward passes.
+        observation_normalization: ``"per_feature"``: each input feature by its own training
+            mean/std (state vectors); ``"global"``: one mean/std over all features (images:
+            a pixel that never changed in training must not be divided by a tiny std).
     """
 
     validation_fraction: float = 0.2  # standard 80/20 split; enough held-out data for a stable NLL
@@ -992,6 +995,7 @@ class TrainingConfig:
     patience: int = 20  # tolerates validation-NLL noise from dropout while stopping overfitting
     length_scale: float = 1e-4  # Gal's reference prior length-scale (wr = l^2/N: very weak decay)
     eval_batch_size: int = 4096  # validation in few chunks; bounds memory for large data sets
+    observation_normalization: str = "per_feature"  # state vectors; "global" for images
 
     def __post_init__(self) -> None:
         self.validate()
@@ -1011,6 +1015,11 @@ class TrainingConfig:
             raise ValueError(f"learning_rate must be > 0, got {self.learning_rate!r}")
         if not (math.isfinite(self.length_scale) and self.length_scale > 0):
             raise ValueError(f"length_scale must be > 0, got {self.length_scale!r}")
+        if self.observation_normalization not in ("per_feature", "global"):
+            raise ValueError(
+                "observation_normalization must be 'per_feature' or 'global', "
+                f"got {self.observation_normalization!r}"
+            )
 
 
 @dataclass
@@ -1157,7 +1166,9 @@ def train_bayesian_policy(
             whose output does not match the targets.
         FloatingPointError: If the training loss or validation NLL becomes non-finite.
     """
-    obs_np = np.asarray(observations, dtype=np.float64)
+    obs_np = np.asarray(observations)
+    if obs_np.dtype != np.float32:  # float32 (images) stays float32: it bounds the memory
+        obs_np = obs_np.astype(np.float64)
     tgt_np = np.asarray(targets, dtype=np.float64)
     if obs_np.ndim < 2:
         raise ValueError(
@@ -1179,8 +1190,13 @@ def train_bayesian_policy(
     rng = np.random.default_rng(seed)
     perm = rng.permutation(n_total)
     train_idx, val_idx = perm[:n_train], perm[n_train:]
-    obs_mean = obs_np[train_idx].mean(axis=0)
-    obs_std = _std_floor(obs_np[train_idx].std(axis=0))
+    obs_train = obs_np[train_idx]
+    if config.observation_normalization == "global":
+        obs_mean = np.full(obs_np.shape[1:], obs_train.mean(dtype=np.float64))
+        obs_std = np.full(obs_np.shape[1:], float(_std_floor(obs_train.std(dtype=np.float64))))
+    else:
+        obs_mean = obs_train.mean(axis=0, dtype=np.float64)
+        obs_std = _std_floor(obs_train.std(axis=0, dtype=np.float64))
     tgt_mean = tgt_np[train_idx].mean(axis=0)
     tgt_std = _std_floor(tgt_np[train_idx].std(axis=0))
 
@@ -1197,7 +1213,8 @@ def train_bayesian_policy(
         def as_t(a: np.ndarray) -> torch.Tensor:
             return torch.as_tensor(a, dtype=dtype, device=device)
 
-        x_train = as_t((obs_np[train_idx] - obs_mean) / obs_std)
+        x_train = as_t((obs_train - obs_mean.astype(obs_np.dtype)) / obs_std.astype(obs_np.dtype))
+        del obs_train
         y_train = as_t((tgt_np[train_idx] - tgt_mean) / tgt_std)
         x_val_raw = as_t(obs_np[val_idx])
         y_val_raw = as_t(tgt_np[val_idx])

@@ -1,0 +1,650 @@
+"""The partially observable cart-pole experiment of the paper, end to end, from camera images.
+
+Only the observation, the network and the disturbance differ from the fully observable job
+(``diagrams.cartpole_fo``), whose CEM and evaluation code this reuses:
+
+* observation: ``CartPoleCameraObservation`` renders the cart-pole (``RenderEngineVtk``, EGL)
+  and stacks the last grayscale frames; the learner never sees the state, the expert does;
+* network: ``DropoutVGG`` (spatial concrete dropout in the conv blocks, a concrete-dropout
+  head, split mean / log-variance output) trained with the heteroscedastic loss;
+* disturbance: at ``t'`` a never-seen object (shape, size, grey level, position drawn from
+  ``NovelObjectConfig``) appears in the camera's view, with a perception role only.
+
+Pipeline: expert demonstrations (the same DART runs as the state-based job) -> each recorded
+state rendered by the same camera diagram and stacked as ``ImageStack`` stacks in the loop
+(the label images prove no training frame shows the object) -> DropoutVGG training -> learner
+alone without objects -> uncertainty before vs after the object appears (AUROC) for full MC and
+the fast head-only scheme -> CEM threshold -> the arms on 100 fresh trials -> mean uncertainty
+against object size.
+
+Writes ``results/cartpole_vision/``: ``metrics.json``, ``report.md``, ``timings.json``,
+``cem_vision.png`` (the paper's four panels), ``uncertainty_vs_size.png``,
+``uncertainty_auroc.png``, ``frames.png`` (what the network sees), the checkpoints.
+
+Run ``python scripts/cartpole_vision.py [--config FILE] [--workers N] [--output DIR]``.
+"""
+
+import argparse
+import dataclasses
+import functools
+import logging
+import math
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+from pydrake.common.yaml import yaml_dump_typed, yaml_load_typed
+
+from diagrams.cartpole import SimulationConfig
+from diagrams.cartpole_fo import (
+    FoEvaluationConfig,
+    learn_and_evaluate_threshold,
+    plot_scenario,
+)
+from diagrams.cem import (
+    CemConfig,
+    RolloutOutcome,
+    RolloutPool,
+    RolloutSpec,
+    evaluate_thresholds,
+    initial_distribution,
+    rollout_draws,
+)
+from diagrams.demonstrations import DemonstrationConfig
+from diagrams.evaluation import auroc
+from diagrams.imitation import demonstrations_stage, heldout_metrics, predict_in_chunks
+from diagrams.outputs import save_figure, write_json, write_text
+from diagrams.vision import render_frames, stack_frames
+from systems.bayesian_policy import SAMPLING_SCHEMES, PolicyConfig
+from systems.camera import CameraConfig
+from systems.cartpole import CartPoleParams
+from systems.mpc import MpcConfig
+from systems.networks import (
+    DropoutVGG,
+    DropoutVGGConfig,
+    TrainingConfig,
+    load_checkpoint,
+    save_checkpoint,
+    train_bayesian_policy,
+)
+from systems.novel_object import NovelObjectConfig
+
+_LOG = logging.getLogger(__name__)
+
+
+@dataclasses.dataclass
+class VisionNetworkConfig:
+    """The DropoutVGG of the vision learner (see ``systems.networks.DropoutVGGConfig``).
+
+    Attributes:
+        channels: Output channels of each VGG block (each block halves the image).
+        convs_per_block: 3x3 convolutions per block.
+        hidden: Width of the dense head layer.
+        init_dropout_p: Initial drop probability of every concrete-dropout layer.
+    """
+
+    channels: list[int] = dataclasses.field(
+        default_factory=lambda: [16, 32, 32]
+    )  # three blocks: 32x64 -> 4x8; small enough to train on 2 CPU cores in minutes
+    convs_per_block: int = 1  # one conv per block keeps the trunk ~2 MMAC per frame stack
+    hidden: int = 128  # the head MC samples are cheap at this width
+    init_dropout_p: float = 0.1  # concrete dropout learns the rates from here
+
+
+@dataclasses.dataclass
+class VisionEvaluationConfig:
+    """Checks specific to the vision learner.
+
+    Attributes:
+        learner_alone_trials: Seeded hanging starts for the learner alone, without objects.
+        learner_alone_duration: Their length (s): swing-up plus holding.
+        auroc_runs: Runs with an object (and their object-free twins) for the AUROC.
+        uncertainty_window: Seconds after ``t'`` that count as "after the object appears".
+        seed: Seed of these checks (disjoint from CEM's and the arms').
+    """
+
+    learner_alone_trials: int = 100  # the issue's 100 seeded trials
+    learner_alone_duration: float = 8.0  # as the state-based learner-alone check
+    auroc_runs: int = 24  # x 200 ticks on each side: thousands of samples per AUROC
+    uncertainty_window: float = 1.0  # the object stays; the first second is the hand-over's
+    seed: int = 777
+
+
+@dataclasses.dataclass
+class CartPoleVisionConfig:
+    """The whole vision reproduction. Defaults are the experiment's embedded config.
+
+    Attributes:
+        output_dir: Where everything is written.
+        demonstrations: Expert DART demonstrations (states; rendered afterwards).
+        heldout: Held-out demonstrations (another seed) for RMSE, coverage and the CEM start.
+        camera: The camera and the frame stack.
+        network: The DropoutVGG.
+        training: Training hyper-parameters.
+        training_seed: Seed of initialisation, split, shuffling and masks.
+        policy: The learner system; ``sampling`` picks full MC or the fast head-only scheme.
+        mpc: The expert.
+        simulation: Integrator settings.
+        plant: The cart-pole.
+        novel_objects: Where the novel objects are drawn from.
+        cem: Algorithm 2's settings (the disturbance window, T).
+        evaluation: The arms (trials, grid, sweep) as in the fully observable job.
+        checks: Learner alone, AUROC.
+        workers: Rollout and rendering processes (results do not depend on it).
+        reuse: Reuse the demonstrations and the trained network when their configs match.
+    """
+
+    output_dir: str = "results/cartpole_vision"
+    demonstrations: DemonstrationConfig = dataclasses.field(
+        default_factory=DemonstrationConfig
+    )  # the state-based job's DART runs: 150 episodes, 60k frames
+    heldout: DemonstrationConfig = dataclasses.field(
+        default_factory=lambda: DemonstrationConfig(episodes=15, seed=1)
+    )  # 6k held-out frames from another seed
+    camera: CameraConfig = dataclasses.field(default_factory=CameraConfig)
+    network: VisionNetworkConfig = dataclasses.field(default_factory=VisionNetworkConfig)
+    training: TrainingConfig = dataclasses.field(
+        default_factory=lambda: TrainingConfig(
+            batch_size=128,
+            max_epochs=40,
+            learning_rate=1e-3,
+            patience=6,
+            observation_normalization="global",
+        )
+    )  # CNN epochs are costly on CPU: fewer, with early stopping; images normalised globally
+    training_seed: int = 0
+    policy: PolicyConfig = dataclasses.field(
+        default_factory=lambda: PolicyConfig(num_samples=32, sampling="head")
+    )  # the issue's K = 32 with the fast scheme; full MC is measured beside it
+    mpc: MpcConfig = dataclasses.field(default_factory=MpcConfig)
+    simulation: SimulationConfig = dataclasses.field(default_factory=SimulationConfig)
+    plant: CartPoleParams = dataclasses.field(default_factory=CartPoleParams)
+    novel_objects: NovelObjectConfig = dataclasses.field(default_factory=NovelObjectConfig)
+    cem: CemConfig = dataclasses.field(
+        default_factory=lambda: CemConfig(disturbance_time_range=[0.5, 2.0])
+    )  # the object may appear during the swing-up or once balancing
+    evaluation: FoEvaluationConfig = dataclasses.field(default_factory=FoEvaluationConfig)
+    checks: VisionEvaluationConfig = dataclasses.field(default_factory=VisionEvaluationConfig)
+    workers: int = 2  # this machine's cores
+    reuse: bool = True
+
+
+def load_vision_config(path: str | None) -> CartPoleVisionConfig:
+    """The default config, overridden by the YAML file at ``path`` if given."""
+    if path is None:
+        return CartPoleVisionConfig()
+    return yaml_load_typed(
+        schema=CartPoleVisionConfig, filename=path, defaults=CartPoleVisionConfig()
+    )
+
+
+def vgg_config(config: CartPoleVisionConfig, **regularizers: float) -> DropoutVGGConfig:
+    """The ``DropoutVGGConfig`` of ``config`` (input shape from the camera)."""
+    network = config.network
+    return DropoutVGGConfig(
+        input_shape=config.camera.observation_shape,
+        output_dim=1,
+        channels=tuple(network.channels),
+        convs_per_block=network.convs_per_block,
+        hidden=network.hidden,
+        init_dropout_p=network.init_dropout_p,
+        **regularizers,
+    )
+
+
+def build_vision_rollout(checkpoint: str, config_yaml: str, sampling: str | None = None):
+    """Worker-side factory: the hybrid loop with the camera observation (picklable args).
+
+    ``sampling`` overrides ``policy.sampling`` (to run full MC beside the fast scheme).
+    """
+    from diagrams.rollouts import HybridRollout
+    from diagrams.vision import CartPoleCameraObservation
+
+    config = yaml_load_typed(schema=CartPoleVisionConfig, data=config_yaml)
+    policy = config.policy
+    if sampling is not None:
+        policy = dataclasses.replace(policy, sampling=sampling)
+    model, _ = load_checkpoint(checkpoint)
+    observation = CartPoleCameraObservation(config.camera, config.plant, with_novel_object=True)
+    return HybridRollout(
+        model,
+        policy,
+        config.mpc,
+        plant=config.plant,
+        simulation=config.simulation,
+        observation=observation,
+        observation_shape=observation.observation_shape,
+    )
+
+
+# -- stages ---------------------------------------------------------------------------------
+
+
+def image_observations(demonstrations, config: CartPoleVisionConfig, progress: bool):
+    """Renders every demonstration state; returns ``(observations, frames_with_object)``."""
+    rendered = render_frames(
+        demonstrations.states,
+        config.camera,
+        config.plant,
+        check_labels=True,
+        workers=config.workers,
+        progress=progress,
+    )
+    observations = stack_frames(rendered.frames, demonstrations.episodes, config.camera.frames)
+    return observations, int(np.count_nonzero(rendered.novel_object_pixels != 0))
+
+
+def train_vision_policy(
+    config: CartPoleVisionConfig, observations: np.ndarray, demonstrations, path: Path, progress
+):
+    """Trains (or reuses) the DropoutVGG; returns ``(model, training summary)``."""
+    stamp = yaml_dump_typed(config.network) + yaml_dump_typed(config.training)
+    stamp += yaml_dump_typed(config.camera) + demonstrations.config_yaml
+    stamp += f"seed: {config.training_seed}\n"
+    if config.reuse and path.exists():
+        model, extra = load_checkpoint(path)
+        if extra.get("stamp") == stamp:
+            return model, extra["summary"]
+
+    def factory(weight_regularizer: float, dropout_regularizer: float) -> DropoutVGG:
+        return DropoutVGG(
+            vgg_config(
+                config,
+                weight_regularizer=weight_regularizer,
+                dropout_regularizer=dropout_regularizer,
+            )
+        )
+
+    start = time.perf_counter()
+    result = train_bayesian_policy(
+        factory,
+        observations,
+        demonstrations.controls,
+        config.training,
+        seed=config.training_seed,
+        progress=progress,
+    )
+    summary = {
+        "train_seconds": time.perf_counter() - start,
+        "epochs_run": result.epochs_run,
+        "best_epoch": result.best_epoch,
+        "validation_nll": result.val_nll,
+        "num_train": result.num_train,
+        "dropout_probabilities": [float(p) for p in result.dropout_probabilities],
+        "val_nll_history": [float(v) for v in result.history.val_nll],
+    }
+    save_checkpoint(path, result.model, {"stamp": stamp, "summary": summary})
+    return result.model, summary
+
+
+def _traces_specs(config: CartPoleVisionConfig, with_objects: bool) -> list[RolloutSpec]:
+    checks = config.checks
+    return [
+        RolloutSpec(
+            threshold=math.inf,
+            seed_words=(checks.seed, 31, run),  # object and twin share start, t' and masks
+            cart_mass=None,
+            disturbance_time_range=tuple(config.cem.disturbance_time_range),
+            duration=config.cem.duration,
+            novel_objects=config.novel_objects if with_objects else None,
+            uncertainty_window=checks.uncertainty_window,
+            record_uncertainty=True,
+        )
+        for run in range(checks.auroc_runs)
+    ]
+
+
+def uncertainty_separation(
+    pool: RolloutPool, config: CartPoleVisionConfig, label: str
+) -> tuple[dict, list[RolloutOutcome], list[RolloutOutcome]]:
+    """AUROC of the total uncertainty: object-free twins (negatives) vs after ``t'``.
+
+    Each run with an object has an object-free twin (same start, ``t'``, masks). Negatives
+    are every tick of the twins; positives the ticks in ``[t', t' + window)`` of the object
+    runs. ``before_vs_after`` uses the object runs' own ticks before ``t'`` as negatives.
+    The learner drives throughout (no hand-over).
+    """
+    window = config.checks.uncertainty_window
+    objects = pool.map(_traces_specs(config, True))
+    twins = pool.map(_traces_specs(config, False))
+    negatives, positives, before = [], [], []
+    for run, twin in zip(objects, twins, strict=True):
+        times, total = np.asarray(run.uncertainty_trace).T
+        positives.append(
+            total[(times >= run.disturbance_time) & (times < run.disturbance_time + window)]
+        )
+        before.append(total[times < run.disturbance_time])
+        negatives.append(np.asarray(twin.uncertainty_trace)[:, 1])
+    negatives, positives, before = (
+        np.nan_to_num(np.concatenate(v), posinf=1e12) for v in (negatives, positives, before)
+    )
+    return (
+        {
+            "scheme": label,
+            "runs": len(objects),
+            "auroc": auroc(negatives, positives),
+            "auroc_before_vs_after": auroc(before, positives),
+            "median_without_object": float(np.median(negatives)),
+            "median_after_object": float(np.median(positives)),
+        },
+        objects,
+        twins,
+    )
+
+
+def size_relation(outcomes: list[RolloutOutcome]) -> dict:
+    """Mean uncertainty after ``t'`` against object size (learner-only rollouts)."""
+    sizes = np.array([o.object_size for o in outcomes])
+    means = np.array([o.mean_uncertainty_after for o in outcomes])
+    keep = np.isfinite(sizes) & np.isfinite(means)
+    sizes, means = sizes[keep], means[keep]
+    ranks = np.argsort(np.argsort(sizes)), np.argsort(np.argsort(means))
+    spearman = float(np.corrcoef(*ranks)[0, 1]) if len(sizes) > 2 else math.nan
+    edges = np.quantile(sizes, [0.0, 1 / 3, 2 / 3, 1.0]) if len(sizes) else np.zeros(4)
+    bins = []
+    for low, high in zip(edges[:-1], edges[1:], strict=True):
+        inside = (sizes >= low) & (sizes <= high)
+        bins.append(
+            {
+                "size_range_m": [float(low), float(high)],
+                "median_uncertainty": float(np.median(means[inside])) if inside.any() else None,
+            }
+        )
+    return {
+        "spearman_size_vs_uncertainty": spearman,
+        "by_size_tercile": bins,
+        "sizes_m": sizes.tolist(),
+        "mean_uncertainty_after": means.tolist(),
+    }
+
+
+# -- figures and report ---------------------------------------------------------------------
+
+
+def _plot_size(relation: dict, path: Path) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    figure, axis = plt.subplots(figsize=(6, 4))
+    axis.scatter(relation["sizes_m"], relation["mean_uncertainty_after"], s=12)
+    axis.set_yscale("log")
+    axis.set_xlabel("novel object size [m]")
+    axis.set_ylabel("mean total uncertainty, 1 s after t' [N^2]")
+    axis.set_title(f"Spearman rho = {relation['spearman_size_vs_uncertainty']:.2f}")
+    figure.tight_layout()
+    save_figure(figure, path)
+
+
+def _plot_auroc(object_runs: list[RolloutOutcome], path: Path, scheme: str) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    figure, axis = plt.subplots(figsize=(7, 4))
+    for run in object_runs[:6]:
+        times, total = np.asarray(run.uncertainty_trace).T
+        line = axis.semilogy(times - run.disturbance_time, total, lw=1)[0]
+        line.set_label(f"object {run.object_size:.2f} m")
+    axis.axvline(0.0, color="k", ls=":")
+    axis.set_xlabel("time since the object appeared [s]")
+    axis.set_ylabel("total uncertainty [N^2]")
+    axis.set_title(f"Learner-only runs ({scheme} sampling)")
+    axis.legend(fontsize=7)
+    figure.tight_layout()
+    save_figure(figure, path)
+
+
+def _plot_frames(config: CartPoleVisionConfig, states: np.ndarray, path: Path) -> None:
+    """What the network sees: one frame stack without and with a drawn novel object."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    _, _, _, novel_object = rollout_draws(_traces_specs(config, True)[0])
+    frames = config.camera.frames
+    stacks = [
+        render_frames(states, config.camera, config.plant, False, progress=False, **extra).frames
+        for extra in ({}, {"novel_object": novel_object})
+    ]
+    figure, axes = plt.subplots(2, frames, figsize=(3 * frames, 3.2), squeeze=False)
+    for row, (stack, name) in enumerate(zip(stacks, ("no object", "novel object"), strict=True)):
+        for column in range(frames):
+            axes[row, column].imshow(stack[column], cmap="gray", vmin=0, vmax=1)
+            axes[row, column].set_title(f"{name}, frame t{column - frames + 1:+d}", fontsize=8)
+            axes[row, column].axis("off")
+    figure.tight_layout()
+    save_figure(figure, path)
+
+
+def _report(metrics: dict, timings: dict) -> str:
+    arms = metrics["scenario"]["arms"]
+    rows = [
+        ("learned", arms["learned"]),
+        ("learner only", arms["learner_only"]),
+        ("expert only", arms["expert_only"]),
+        ("sweep best", arms["sweep_best"]),
+    ] + [(f"grid {g['threshold']:g}", g) for g in arms["grid"]["per_threshold"]]
+    separation = metrics["uncertainty_separation"]
+    lines = [
+        "# Partially observable cart-pole (camera images): learned switching threshold",
+        "",
+        f"Learner alone without objects: {metrics['learner_alone']}. Held-out force RMSE"
+        f" {metrics['heldout']['rmse']:.2f} N, 95% coverage"
+        f" {metrics['heldout']['coverage_95']:.3f}."
+        f" Training frames with novel-object pixels: {metrics['training_frames_with_object']}."
+        f" Wall time {timings['wall_seconds']:.0f} s with {timings['workers']} workers.",
+        "",
+        "| sampling | AUROC (object-free twins vs after t') | AUROC (before vs after t') |"
+        " decision ms (median) |",
+        "|---|---|---|---|",
+    ]
+    for scheme, values in separation.items():
+        lines.append(
+            f"| {scheme} | {values['auroc']:.3f} | {values['auroc_before_vs_after']:.3f} |"
+            f" {timings['decision_ms'].get(scheme, math.nan):.2f} |"
+        )
+    lines += [
+        "",
+        "| arm | threshold | success | learner share | mean reward | hand-over delay (s) |",
+        "|---|---|---|---|---|---|",
+    ]
+    for name, arm in rows:
+        delay = arm["median_handover_delay_s"]
+        lines.append(
+            f"| {name} | {arm['threshold']:.4g} | {arm['success_rate']:.2f} |"
+            f" {arm['learner_share']:.3f} | {arm['mean_reward']:.1f} |"
+            f" {'-' if delay is None else f'{delay:.2f}'} |"
+        )
+    cem = metrics["scenario"]["cem"]
+    size = metrics["uncertainty_vs_object_size"]
+    lines += [
+        "",
+        f"CEM: mu0 {cem['mu0']:.3g} -> learned {metrics['scenario']['learned_threshold']:.3g};"
+        f" sigma shrink {cem['sigma_shrink']:.1f}x; converged at episode"
+        f" {cem['converged_episode']}.",
+        f"Object size vs mean uncertainty after t' (learner only): Spearman"
+        f" {size['spearman_size_vs_uncertainty']:.2f}; terciles "
+        + ", ".join(
+            f"{b['size_range_m'][0]:.2f}-{b['size_range_m'][1]:.2f} m: "
+            f"{b['median_uncertainty']:.3g}"
+            for b in size["by_size_tercile"]
+            if b["median_uncertainty"] is not None
+        ),
+        "",
+        "Figures: `cem_vision.png` (panels a-d as in the paper), `uncertainty_vs_size.png`,"
+        " `uncertainty_auroc.png`, `frames.png`.",
+    ]
+    return "\n".join(lines) + "\n"
+
+
+# -- the job --------------------------------------------------------------------------------
+
+
+def run_cartpole_vision(config: CartPoleVisionConfig, progress: bool = True) -> dict:
+    """The whole vision reproduction; writes the outputs and returns the metrics."""
+    started = time.perf_counter()
+    output = Path(config.output_dir)
+    output.mkdir(parents=True, exist_ok=True)
+    torch.set_num_threads(max(1, config.workers))
+    timings: dict = {"workers": config.workers}
+    demonstrations = demonstrations_stage(
+        config.demonstrations, output / "demonstrations.npz", config.reuse, progress, config.workers
+    )
+    heldout = demonstrations_stage(
+        config.heldout,
+        output / "heldout_demonstrations.npz",
+        config.reuse,
+        progress,
+        config.workers,
+    )
+    stage = time.perf_counter()
+    observations, frames_with_object = image_observations(demonstrations, config, progress)
+    heldout_observations, heldout_with_object = image_observations(heldout, config, progress)
+    timings["render_seconds"] = time.perf_counter() - stage
+    checkpoint = output / "policy.pt"
+    model, training = train_vision_policy(
+        config, observations, demonstrations, checkpoint, progress
+    )
+    del observations
+    timings["training_seconds"] = training["train_seconds"]
+    predict = SAMPLING_SCHEMES[config.policy.sampling]
+    held = heldout_metrics(
+        model,
+        dataclasses.replace(heldout, observations=heldout_observations),
+        config.policy.num_samples,
+        config.training_seed,
+        predict=predict,
+    )
+    uncertainty = predict_in_chunks(
+        model, heldout_observations, config.policy.num_samples, config.training_seed, predict
+    ).total.numpy()[:, 0]
+    del heldout_observations
+    mu0, sigma0 = initial_distribution(uncertainty, config.cem.initial_quantiles)
+    low, high = np.quantile(uncertainty, config.evaluation.sweep_quantiles)
+    sweep = np.geomspace(
+        max(low, 1e-6), high * config.evaluation.sweep_upper_factor, config.evaluation.sweep_points
+    )
+    torch.set_num_threads(1)
+    config_yaml = yaml_dump_typed(config)
+    metrics: dict = {
+        "training_frames_with_object": frames_with_object + heldout_with_object,
+        "training_frames": int(len(demonstrations) + len(heldout)),
+        "heldout": held,
+        "training": {k: v for k, v in training.items() if k != "train_seconds"},
+        "initial_distribution": {"mu0": mu0, "sigma0": sigma0},
+        "episode_duration_s": config.cem.duration,
+        "disturbance_time_range_s": list(config.cem.disturbance_time_range),
+        "uncertainty_separation": {},
+    }
+    timings["decision_ms"] = {}
+    schemes = [config.policy.sampling] + [
+        s for s in SAMPLING_SCHEMES if s != config.policy.sampling
+    ]
+    object_runs = None
+    for scheme in schemes:
+        factory = functools.partial(build_vision_rollout, str(checkpoint), config_yaml, scheme)
+        with RolloutPool(factory, config.workers) as pool:
+            stage = time.perf_counter()
+            separation, runs, twins = uncertainty_separation(pool, config, scheme)
+            metrics["uncertainty_separation"][scheme] = separation
+            timings["decision_ms"][scheme] = float(
+                np.median([r.median_decision_ms for r in runs + twins])
+            )
+            timings[f"auroc_seconds_{scheme}"] = time.perf_counter() - stage
+            if scheme != config.policy.sampling:
+                continue
+            object_runs = runs
+            checks = config.checks
+            nominal = evaluate_thresholds(
+                pool,
+                [math.inf],
+                checks.learner_alone_trials,
+                None,
+                config.cem.disturbance_time_range,
+                checks.learner_alone_duration,
+                checks.seed,
+            )[0]
+            metrics["learner_alone"] = (
+                f"{round(nominal['success_rate'] * nominal['trials'])}/{nominal['trials']}"
+            )
+            metrics["learner_alone_success_rate"] = nominal["success_rate"]
+            outcomes: dict = {}
+            timings["scenario"], scenario = learn_and_evaluate_threshold(
+                pool,
+                config.cem,
+                config.evaluation,
+                mu0,
+                sigma0,
+                sweep,
+                output / "cem_vision.json",
+                progress,
+                label="vision",
+                novel_objects=config.novel_objects,
+                outcomes_out=outcomes,
+            )
+            metrics["scenario"] = scenario | {
+                "novel_objects": dataclasses.asdict(config.novel_objects)
+            }
+            metrics["uncertainty_vs_object_size"] = size_relation(outcomes["learner_only"])
+            write_json(output / "metrics.json", metrics)  # partial results survive a crash
+    separation = metrics["uncertainty_separation"]
+    metrics["fast_scheme_auroc_gap"] = abs(
+        separation["full"]["auroc"] - separation["head"]["auroc"]
+    )
+    plot_scenario(
+        metrics["scenario"],
+        output / "cem_vision.png",
+        "Partially observable cart-pole (images), novel object at t'",
+    )
+    _plot_size(metrics["uncertainty_vs_object_size"], output / "uncertainty_vs_size.png")
+    _plot_auroc(object_runs, output / "uncertainty_auroc.png", config.policy.sampling)
+    _plot_frames(config, heldout.states[50 : 50 + config.camera.frames], output / "frames.png")
+    timings["wall_seconds"] = time.perf_counter() - started
+    write_json(output / "metrics.json", metrics)
+    write_json(output / "timings.json", timings)
+    write_text(output / "config.yaml", config_yaml)
+    write_text(output / "report.md", _report(metrics, timings))
+    return metrics | {"timings": timings}
+
+
+def main(argv: list[str] | None = None) -> None:
+    """Command-line entry point."""
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--config", help="YAML overriding the default CartPoleVisionConfig")
+    parser.add_argument("--output", help="output folder (overrides output_dir)")
+    parser.add_argument("--workers", type=int, help="rollout processes (default: config)")
+    parser.add_argument("--quiet", action="store_true", help="no progress bars")
+    args = parser.parse_args(argv)
+    logging.basicConfig(level=logging.INFO, format="%(levelname)s %(name)s: %(message)s")
+    config = load_vision_config(args.config)
+    if args.output:
+        config.output_dir = args.output
+    if args.workers:
+        config.workers = args.workers
+    metrics = run_cartpole_vision(config, progress=not args.quiet)
+    arms = metrics["scenario"]["arms"]
+    separation = metrics["uncertainty_separation"]
+    print(f"learner alone (no objects): {metrics['learner_alone']}")
+    print(
+        "AUROC full MC {:.3f}, head-only {:.3f}".format(
+            separation["full"]["auroc"], separation["head"]["auroc"]
+        )
+    )
+    print(
+        f"learned threshold {metrics['scenario']['learned_threshold']:.4g}:"
+        f" success {arms['learned']['success_rate']:.2f},"
+        f" learner share {arms['learned']['learner_share']:.3f}"
+        f" (learner only {arms['learner_only']['success_rate']:.2f},"
+        f" expert only {arms['expert_only']['success_rate']:.2f})"
+    )
+    print(f"wall time {metrics['timings']['wall_seconds']:.0f} s")
+    print(f"outputs written to {Path(config.output_dir).resolve()}")
+
+
+if __name__ == "__main__":
+    main()
