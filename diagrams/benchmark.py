@@ -18,8 +18,18 @@ Each section adds its keys to the file (existing keys from other sections are ke
 * ``learner_episode_realtime_factor``: simulated over wall seconds of an 8 s learner-only episode
   of the full hybrid diagram (the expert idles).
 
-The policy sections time an untrained network of the experiment's architecture (the cost does
-not depend on the weights), or ``--checkpoint`` if given.
+* ``vision_decision_ms``: median of one camera decision with the fast scheme: a new state
+  rendered (``RenderEngineVtk``, EGL) and stacked, then K = 32 samples with the trunk once and MC
+  over the dropout head (``PolicyConfig.sampling = "head"``).
+* ``vision_decision_full_mc_ms``: the same decision with full MC dropout (32 whole passes).
+* ``vision_head_vs_full_mc_speedup``: their ratio (same states, same process).
+* ``vision_episode_realtime_factor``: simulated over wall seconds of an 8 s learner-only episode
+  with the camera in the loop.
+
+The policy section times an untrained network of the experiment's architecture (the cost does
+not depend on the weights), or ``--checkpoint`` if given; the vision section uses
+``results/cartpole_vision/policy.pt`` if it exists, else an untrained DropoutVGG of the
+experiment's architecture (``vision_model`` says which).
 
 Everything runs on one core (the process is pinned to CPU 0, one torch thread).
 Run ``python scripts/benchmark.py [--output benchmark.json] [--sections mpc]``.
@@ -169,7 +179,86 @@ def benchmark_policy(checkpoint: str | None = None, repeats: int = 300) -> dict:
     }
 
 
-SECTIONS = {"mpc": benchmark_mpc, "policy": benchmark_policy}
+def _vision_model(checkpoint: str | None):
+    import torch
+
+    from diagrams.cartpole_vision import CartPoleVisionConfig, vgg_config
+    from systems.networks import DropoutVGG, load_checkpoint
+
+    if checkpoint and Path(checkpoint).exists():
+        return load_checkpoint(checkpoint)[0], checkpoint
+    torch.manual_seed(0)
+    model = DropoutVGG(vgg_config(CartPoleVisionConfig())).eval()
+    return model, "untrained DropoutVGG of the vision experiment's default architecture"
+
+
+def benchmark_vision(
+    checkpoint: str | None = "results/cartpole_vision/policy.pt", repeats: int = 100
+) -> dict:
+    """Camera decision latency (render + preprocess + K = 32 MC), both schemes; episode speed.
+
+    One decision: a new state on the camera box's input (so the renderer runs), the stacked
+    observation evaluated, then ``BayesianPolicy.predict`` with ``sampling`` = ``head`` (the
+    fast scheme, ``vision_decision_ms``) or ``full`` (``vision_decision_full_mc_ms``), on the
+    same states in the same process. The realtime factor is simulated over wall seconds of 8 s
+    learner-only episodes of the full hybrid diagram with the camera in the loop.
+    """
+    from diagrams.rollouts import HybridRollout
+    from diagrams.vision import CartPoleCameraObservation
+    from systems.bayesian_policy import BayesianPolicy, PolicyConfig
+
+    model, source = _vision_model(checkpoint)
+    camera = CartPoleCameraObservation()
+    context = camera.CreateDefaultContext()
+    state_port = camera.GetInputPort("state")
+    observation_port = camera.GetOutputPort("observation")
+    shape = camera.observation_shape
+    size = int(np.prod(shape))
+    rng = np.random.default_rng(0)
+    states = np.column_stack(
+        [
+            rng.uniform(-1.5, 1.5, repeats + 10),
+            rng.normal(size=repeats + 10),
+            rng.uniform(-np.pi, np.pi, repeats + 10),
+            rng.normal(size=repeats + 10),
+        ]
+    )
+    results: dict = {"vision_model": source, "vision_num_samples": 32}
+    for scheme, key in (("head", "vision_decision_ms"), ("full", "vision_decision_full_mc_ms")):
+        policy = BayesianPolicy(model, size, PolicyConfig(num_samples=32, sampling=scheme), shape)
+        times = []
+        for index, state in enumerate(states):
+            start = time.perf_counter()
+            state_port.FixValue(context, state)
+            policy.predict(observation_port.Eval(context))
+            if index >= 10:  # the first calls warm the renderer and torch up
+                times.append((time.perf_counter() - start) * 1e3)
+        results[key] = float(np.median(times))
+        results[f"{key.removesuffix('_ms')}_p90_ms"] = float(np.percentile(times, 90))
+    render = []
+    for state in states[:30]:
+        start = time.perf_counter()
+        state_port.FixValue(context, state)
+        observation_port.Eval(context)
+        render.append((time.perf_counter() - start) * 1e3)
+    results["vision_render_and_stack_ms"] = float(np.median(render[10:]))
+    results["vision_head_vs_full_mc_speedup"] = (
+        results["vision_decision_full_mc_ms"] / results["vision_decision_ms"]
+    )
+    rollout = HybridRollout(
+        model,
+        PolicyConfig(num_samples=32, sampling="head"),
+        observation=CartPoleCameraObservation(),
+        observation_shape=shape,
+    )
+    walls = [
+        rollout.run(np.array([0.0, 0.0, np.pi, 0.0]), 8.0, policy_seed=i).wall_s for i in range(3)
+    ]
+    results["vision_episode_realtime_factor"] = float(8.0 / np.median(walls))
+    return results
+
+
+SECTIONS = {"mpc": benchmark_mpc, "policy": benchmark_policy, "vision": benchmark_vision}
 
 
 def run_benchmarks(output: Path, sections: list[str]) -> dict:

@@ -78,3 +78,11 @@ def test_cartpole_fo_cli_writes_the_contracted_metrics_and_figures(tmp_path):
     second = json.loads((output / "metrics.json").read_text())["scenarios"]
     assert json.dumps(first, sort_keys=True) == json.dumps(second, sort_keys=True)
     assert "wall_seconds" in json.loads((output / "timings.json").read_text())
+
+
+def test_vision_benchmark_reports_its_keys():
+    results = benchmark.benchmark_vision(checkpoint=None, repeats=15)
+    for key in ("vision_decision_ms", "vision_decision_full_mc_ms", "vision_render_and_stack_ms"):
+        assert results[key] > 0
+    assert results["vision_episode_realtime_factor"] > 0
+    assert results["vision_model"].startswith("untrained")
