@@ -203,12 +203,14 @@ def benchmark_vision(
     same states in the same process. The realtime factor is simulated over wall seconds of 8 s
     learner-only episodes of the full hybrid diagram with the camera in the loop.
     """
+    from diagrams.cartpole_vision import CartPoleVisionConfig
     from diagrams.rollouts import HybridRollout
     from diagrams.vision import CartPoleCameraObservation
     from systems.bayesian_policy import BayesianPolicy, PolicyConfig
 
+    camera_config = CartPoleVisionConfig().camera
     model, source = _vision_model(checkpoint)
-    camera = CartPoleCameraObservation()
+    camera = CartPoleCameraObservation(camera_config)
     context = camera.CreateDefaultContext()
     state_port = camera.GetInputPort("state")
     observation_port = camera.GetOutputPort("observation")
@@ -248,7 +250,7 @@ def benchmark_vision(
     rollout = HybridRollout(
         model,
         PolicyConfig(num_samples=32, sampling="head"),
-        observation=CartPoleCameraObservation(),
+        observation=CartPoleCameraObservation(camera_config),
         observation_shape=shape,
     )
     walls = [

@@ -142,7 +142,9 @@ class CartPoleVisionConfig:
     heldout: DemonstrationConfig = dataclasses.field(
         default_factory=lambda: DemonstrationConfig(episodes=15, seed=1)
     )  # 6k held-out frames from another seed
-    camera: CameraConfig = dataclasses.field(default_factory=CameraConfig)
+    camera: CameraConfig = dataclasses.field(
+        default_factory=lambda: CameraConfig(frames=4, frame_interval=2)
+    )  # 4 frames 0.04 s apart: the stack spans 0.12 s, so sub-pixel motion adds up
     network: VisionNetworkConfig = dataclasses.field(default_factory=VisionNetworkConfig)
     training: TrainingConfig = dataclasses.field(
         default_factory=lambda: TrainingConfig(
@@ -222,7 +224,11 @@ def build_vision_rollout(checkpoint: str, config_yaml: str, sampling: str | None
 
 
 def image_observations(demonstrations, config: CartPoleVisionConfig, progress: bool):
-    """Renders every demonstration state; returns ``(observations, frames_with_object)``."""
+    """Renders every demonstration state; returns ``(observations, frames_with_object)``.
+
+    Raises RuntimeError if any frame's label image shows the novel object: the learner must
+    never have seen it.
+    """
     rendered = render_frames(
         demonstrations.states,
         config.camera,
@@ -231,8 +237,14 @@ def image_observations(demonstrations, config: CartPoleVisionConfig, progress: b
         workers=config.workers,
         progress=progress,
     )
-    observations = stack_frames(rendered.frames, demonstrations.episodes, config.camera.frames)
-    return observations, int(np.count_nonzero(rendered.novel_object_pixels != 0))
+    camera = config.camera
+    observations = stack_frames(
+        rendered.frames, demonstrations.episodes, camera.frames, camera.frame_interval
+    )
+    with_object = int(np.count_nonzero(rendered.novel_object_pixels != 0))
+    if with_object:
+        raise RuntimeError(f"{with_object} demonstration frames show the novel object")
+    return observations, with_object
 
 
 def train_vision_policy(

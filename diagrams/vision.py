@@ -188,25 +188,28 @@ def render_frames(
     )
 
 
-def stack_indices(episodes: np.ndarray, frames: int) -> np.ndarray:
+def stack_indices(episodes: np.ndarray, frames: int, interval: int = 1) -> np.ndarray:
     """``(S, frames)`` indices of each sample's stack, oldest first, as ``ImageStack`` builds it.
 
     Samples are consecutive control ticks of their episode, in order. At the ``k``-th tick of
-    an episode the stack holds ticks ``k - frames + 1 .. k``, where ticks before the first
-    repeat the first one (``ImageStack`` repeats the current frame before its first shift).
+    an episode the stack holds ticks ``k - (frames - 1) * interval, ..., k - interval, k``,
+    where ticks before the first repeat the first one (``ImageStack`` repeats the current frame
+    before its first shift).
     """
     episodes = np.asarray(episodes)
     count = len(episodes)
     starts = np.ones(count, dtype=bool)
     starts[1:] = episodes[1:] != episodes[:-1]
     first = np.maximum.accumulate(np.where(starts, np.arange(count), 0))
-    offsets = np.arange(frames - 1, -1, -1)
+    offsets = np.arange(frames - 1, -1, -1) * interval
     return np.maximum(np.arange(count)[:, None] - offsets[None, :], first[:, None])
 
 
-def stack_frames(frames: np.ndarray, episodes: np.ndarray, count: int) -> np.ndarray:
+def stack_frames(
+    frames: np.ndarray, episodes: np.ndarray, count: int, interval: int = 1
+) -> np.ndarray:
     """Observations ``(S, count, H, W)`` from frames ``(S, H, W)`` (see ``stack_indices``)."""
-    return frames[stack_indices(episodes, count)]
+    return frames[stack_indices(episodes, count, interval)]
 
 
 __all__ = [

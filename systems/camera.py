@@ -44,6 +44,9 @@ class CameraConfig:
         render_height: Rendered image height (pixels).
         downsample: Integer area-averaging factor from render to observation size.
         frames: Frames stacked in the observation.
+        frame_interval: Control ticks between stacked frames (1: consecutive ticks). A wider
+            spacing makes the motion between frames span more pixels, so velocities read
+            better from small images.
         fov_y_degrees: Vertical field of view.
         distance: Camera distance from the rail's centre (m), looking along +y.
         height: Camera height (m).
@@ -56,6 +59,7 @@ class CameraConfig:
     render_height: int = 64
     downsample: int = 2  # 64 x 32 observation frames
     frames: int = 3  # two differences: velocity and acceleration cues
+    frame_interval: int = 1  # consecutive ticks
     fov_y_degrees: float = 40.0  # with 2:1 pixels, about +-2.9 m of rail at 4.5 m
     distance: float = 4.5
     height: float = 0.45  # level with the middle of the pole
@@ -65,7 +69,7 @@ class CameraConfig:
 
     def validate(self) -> None:
         """Raises ValueError naming the bad field."""
-        for name in ("render_width", "render_height", "downsample", "frames"):
+        for name in ("render_width", "render_height", "downsample", "frames", "frame_interval"):
             if int(getattr(self, name)) != getattr(self, name) or getattr(self, name) < 1:
                 raise ValueError(f"CameraConfig.{name} must be a positive integer")
         if self.render_width % self.downsample or self.render_height % self.downsample:
@@ -138,8 +142,10 @@ def rgba_to_grey(rgba: np.ndarray, downsample: int) -> np.ndarray:
 class ImageStack(LeafSystem):
     """Colour image -> stacked grayscale observation (``frames x H x W``, flattened).
 
-    Input port ``color_image`` (``ImageRgba8U``); output port ``observation``. Before the first
-    tick the stack repeats the current frame (no black frames at t = 0).
+    Input port ``color_image`` (``ImageRgba8U``); output port ``observation``, oldest frame
+    first: at tick ``k`` the frames of ticks ``k - (frames - 1) * frame_interval, ...,
+    k - frame_interval, k``. Ticks before the first repeat the first frame (no black frames at
+    t = 0). The discrete state keeps the last ``(frames - 1) * frame_interval`` frames.
     """
 
     def __init__(self, config: CameraConfig | None = None) -> None:
@@ -151,10 +157,9 @@ class ImageStack(LeafSystem):
         self._image_port = self.DeclareAbstractInputPort(
             "color_image", AbstractValue.Make(ImageRgba8U())
         )
-        # The previous frames - 1 frames, oldest first, and a flag "has history".
-        self._history_index = self.DeclareDiscreteState(
-            max(self.config.frames - 1, 1) * self._frame_size
-        )
+        # The previous (frames - 1) * interval frames, oldest first, and a flag "has history".
+        self._history_frames = max((self.config.frames - 1) * self.config.frame_interval, 1)
+        self._history_index = self.DeclareDiscreteState(self._history_frames * self._frame_size)
         self._flag_index = self.DeclareDiscreteState(1)
         self.DeclareVectorOutputPort(
             "observation",
@@ -179,24 +184,32 @@ class ImageStack(LeafSystem):
             )
         return rgba_to_grey(image.data, self.config.downsample)
 
+    def _history(self, context, frame: np.ndarray) -> np.ndarray:
+        """The kept frames ``(history_frames, H * W)``, oldest first."""
+        if context.get_discrete_state(self._flag_index).GetAtIndex(0) < 0.5:
+            return np.tile(frame, (self._history_frames, 1))
+        return (
+            context.get_discrete_state(self._history_index)
+            .value()
+            .reshape(self._history_frames, self._frame_size)
+        )
+
     def _stack(self, context) -> np.ndarray:
         frame = self.current_frame(context).reshape(-1)
-        frames = self.config.frames
-        if frames == 1:
+        if self.config.frames == 1:
             return frame
-        if context.get_discrete_state(self._flag_index).GetAtIndex(0) < 0.5:
-            return np.tile(frame, frames)
-        history = context.get_discrete_state(self._history_index).value()
-        return np.concatenate([history, frame])
+        kept = self._history(context, frame)[:: self.config.frame_interval]
+        return np.concatenate([kept.reshape(-1), frame])
 
     def _calc_observation(self, context, output) -> None:
         output.SetFromVector(self._stack(context))
 
     def _shift(self, context, discrete_state) -> EventStatus:
         if self.config.frames > 1:
-            stack = self._stack(context)
+            frame = self.current_frame(context).reshape(-1)
+            history = np.concatenate([self._history(context, frame)[1:], frame[None]])
             discrete_state.get_mutable_vector(self._history_index).SetFromVector(
-                stack[self._frame_size :]
+                history.reshape(-1)
             )
         discrete_state.get_mutable_vector(self._flag_index).SetAtIndex(0, 1.0)
         return EventStatus.Succeeded()

@@ -29,13 +29,13 @@ from systems.novel_object import NovelObjectSpec
 IN_VIEW = NovelObjectSpec(shape="box", size=0.5, grey=0.1, position=np.array([0.8, -0.5, 0.5]))
 
 
-def _closed_loop_observations(ticks: int):
+def _closed_loop_observations(ticks: int, camera: CameraConfig):
     """Plant under a constant force with the camera box; what a policy sees at each tick."""
     builder = DiagramBuilder()
     plant = builder.AddSystem(CartPolePlant())
     force = builder.AddSystem(ConstantVectorSource([4.0]))
     builder.Connect(force.get_output_port(), plant.get_control_input_port())
-    camera = builder.AddSystem(CartPoleCameraObservation())
+    camera = builder.AddSystem(CartPoleCameraObservation(camera))
     builder.Connect(plant.get_state_output_port(), camera.GetInputPort("state"))
     simulator = Simulator(builder.Build())
     context = simulator.get_mutable_context()
@@ -53,10 +53,12 @@ def _closed_loop_observations(ticks: int):
     return np.array(states), np.array(observations)
 
 
-def test_offline_stacks_equal_what_the_policy_sees_in_the_loop():
-    states, observations = _closed_loop_observations(ticks=7)
-    rendered = render_frames(states, progress=False)
-    stacks = stack_frames(rendered.frames, np.zeros(len(states), dtype=int), 3)
+@pytest.mark.parametrize("frames, interval", [(3, 1), (4, 2)])
+def test_offline_stacks_equal_what_the_policy_sees_in_the_loop(frames, interval):
+    camera = CameraConfig(frames=frames, frame_interval=interval)
+    states, observations = _closed_loop_observations(ticks=9, camera=camera)
+    rendered = render_frames(states, camera, progress=False)
+    stacks = stack_frames(rendered.frames, np.zeros(len(states), dtype=int), frames, interval)
     np.testing.assert_array_equal(stacks.reshape(len(states), -1), observations)
     # The pole moves: consecutive frames differ, so the stack carries velocity.
     assert np.abs(rendered.frames[1] - rendered.frames[0]).max() > 0.05
@@ -66,6 +68,10 @@ def test_stack_indices_restart_at_every_episode():
     indices = stack_indices(np.array([0, 0, 0, 0, 1, 1]), 3)
     np.testing.assert_array_equal(
         indices, [[0, 0, 0], [0, 0, 1], [0, 1, 2], [1, 2, 3], [4, 4, 4], [4, 4, 5]]
+    )
+    spaced = stack_indices(np.array([0, 0, 0, 0, 0, 1]), 3, interval=2)
+    np.testing.assert_array_equal(
+        spaced, [[0, 0, 0], [0, 0, 1], [0, 0, 2], [0, 1, 3], [0, 2, 4], [5, 5, 5]]
     )
 
 
