@@ -427,7 +427,8 @@ def _plot_frames(config: CartPoleVisionConfig, states: np.ndarray, path: Path) -
     for row, (stack, name) in enumerate(zip(stacks, ("no object", "novel object"), strict=True)):
         for column in range(frames):
             axes[row, column].imshow(stack[column], cmap="gray", vmin=0, vmax=1)
-            axes[row, column].set_title(f"{name}, frame t{column - frames + 1:+d}", fontsize=8)
+            ticks = (column - frames + 1) * config.camera.frame_interval
+            axes[row, column].set_title(f"{name}, tick {ticks:+d}", fontsize=8)
             axes[row, column].axis("off")
     figure.tight_layout()
     save_figure(figure, path)
@@ -615,7 +616,9 @@ def run_cartpole_vision(config: CartPoleVisionConfig, progress: bool = True) -> 
     )
     _plot_size(metrics["uncertainty_vs_object_size"], output / "uncertainty_vs_size.png")
     _plot_auroc(object_runs, output / "uncertainty_auroc.png", config.policy.sampling)
-    _plot_frames(config, heldout.states[50 : 50 + config.camera.frames], output / "frames.png")
+    interval = config.camera.frame_interval
+    stack_states = heldout.states[50 : 51 + (config.camera.frames - 1) * interval : interval]
+    _plot_frames(config, stack_states, output / "frames.png")
     timings["wall_seconds"] = time.perf_counter() - started
     write_json(output / "metrics.json", metrics)
     write_json(output / "timings.json", timings)

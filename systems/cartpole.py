@@ -90,14 +90,16 @@ def cartpole_dynamics(state: Any, force: Any, parameters: Any) -> np.ndarray:
     Returns:
         Array of shape ``(4, ...)``: ``[xdot, xddot, thetadot, thetaddot]``.
     """
+    sin, cos = np.sin, np.cos
     if type(state) is np.ndarray and state.shape == (4,) and state.dtype == np.float64:
         # One float state (the DDP forward pass, the plant): the same formula on Python floats,
         # about 3x cheaper than numpy's per-call overhead on 4-element arrays.
-        return _float_dynamics(*state.tolist(), float(force), *map(float, parameters[:4]))
+        state, force, parameters = state.tolist(), float(force), [float(p) for p in parameters]
+        sin, cos = math.sin, math.cos
     cart_mass, pole_mass, half_length, gravity = (parameters[i] for i in range(4))
     theta_dot = state[3]
-    sin_theta = np.sin(state[2])
-    cos_theta = np.cos(state[2])
+    sin_theta = sin(state[2])
+    cos_theta = cos(state[2])
     total_mass = cart_mass + pole_mass
     pole_mass_length = pole_mass * half_length
     temp = (force + pole_mass_length * theta_dot * theta_dot * sin_theta) / total_mass
@@ -106,31 +108,6 @@ def cartpole_dynamics(state: Any, force: Any, parameters: Any) -> np.ndarray:
     )
     x_acc = temp - pole_mass_length * theta_acc * cos_theta / total_mass
     return np.array([state[1], x_acc, theta_dot, theta_acc])
-
-
-def _float_dynamics(
-    x: float,
-    x_dot: float,
-    theta: float,
-    theta_dot: float,
-    force: float,
-    cart_mass: float,
-    pole_mass: float,
-    half_length: float,
-    gravity: float,
-) -> np.ndarray:
-    """``cartpole_dynamics`` for one float state (same operations, same order)."""
-    del x  # the dynamics do not depend on the cart's position
-    sin_theta = math.sin(theta)
-    cos_theta = math.cos(theta)
-    total_mass = cart_mass + pole_mass
-    pole_mass_length = pole_mass * half_length
-    temp = (force + pole_mass_length * theta_dot * theta_dot * sin_theta) / total_mass
-    theta_acc = (gravity * sin_theta - cos_theta * temp) / (
-        half_length * (4.0 / 3.0 - pole_mass * cos_theta * cos_theta / total_mass)
-    )
-    x_acc = temp - pole_mass_length * theta_acc * cos_theta / total_mass
-    return np.array([x_dot, x_acc, theta_dot, theta_acc])
 
 
 def _saturate(value: Any, limit: float) -> Any:
