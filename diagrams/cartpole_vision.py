@@ -122,6 +122,7 @@ class CartPoleVisionConfig:
         camera: The camera and the frame stack.
         network: The DropoutVGG.
         training: Training hyper-parameters.
+        training_subsample: Train on every n-th demonstration tick.
         training_seed: Seed of initialisation, split, shuffling and masks.
         policy: The learner system; ``sampling`` picks full MC or the fast head-only scheme.
         mpc: The expert.
@@ -148,13 +149,15 @@ class CartPoleVisionConfig:
     network: VisionNetworkConfig = dataclasses.field(default_factory=VisionNetworkConfig)
     training: TrainingConfig = dataclasses.field(
         default_factory=lambda: TrainingConfig(
-            batch_size=128,
-            max_epochs=40,
+            batch_size=64,
+            max_epochs=30,
             learning_rate=1e-3,
             patience=6,
             observation_normalization="global",
         )
-    )  # CNN epochs are costly on CPU: fewer, with early stopping; images normalised globally
+    )  # CNN epochs are costly on CPU: small batches (more steps per second), early stopping;
+    # images are normalised globally
+    training_subsample: int = 2  # ticks 0.02 s apart are near duplicates: half the cost
     training_seed: int = 0
     policy: PolicyConfig = dataclasses.field(
         default_factory=lambda: PolicyConfig(num_samples=32, sampling="head")
@@ -250,10 +253,13 @@ def image_observations(demonstrations, config: CartPoleVisionConfig, progress: b
 def train_vision_policy(
     config: CartPoleVisionConfig, observations: np.ndarray, demonstrations, path: Path, progress
 ):
-    """Trains (or reuses) the DropoutVGG; returns ``(model, training summary)``."""
+    """Trains (or reuses) the DropoutVGG on every ``training_subsample``-th demonstration tick.
+
+    Returns ``(model, training summary)``.
+    """
     stamp = yaml_dump_typed(config.network) + yaml_dump_typed(config.training)
     stamp += yaml_dump_typed(config.camera) + demonstrations.config_yaml
-    stamp += f"seed: {config.training_seed}\n"
+    stamp += f"seed: {config.training_seed}\nsubsample: {config.training_subsample}\n"
     if config.reuse and path.exists():
         model, extra = load_checkpoint(path)
         if extra.get("stamp") == stamp:
@@ -268,11 +274,12 @@ def train_vision_policy(
             )
         )
 
+    keep = slice(None, None, config.training_subsample)
     start = time.perf_counter()
     result = train_bayesian_policy(
         factory,
-        observations,
-        demonstrations.controls,
+        observations[keep],
+        demonstrations.controls[keep],
         config.training,
         seed=config.training_seed,
         progress=progress,
@@ -500,6 +507,12 @@ def _report(metrics: dict, timings: dict) -> str:
 
 def run_cartpole_vision(config: CartPoleVisionConfig, progress: bool = True) -> dict:
     """The whole vision reproduction; writes the outputs and returns the metrics."""
+    if int(config.training_subsample) != config.training_subsample or config.training_subsample < 1:
+        raise ValueError(
+            "CartPoleVisionConfig.training_subsample must be an integer >= 1, "
+            f"got {config.training_subsample}"
+        )
+    config.camera.validate()
     started = time.perf_counter()
     output = Path(config.output_dir)
     output.mkdir(parents=True, exist_ok=True)
