@@ -546,6 +546,7 @@ def run_cartpole_vision(config: CartPoleVisionConfig, progress: bool = True) -> 
         config.training_seed,
         predict=predict,
     )
+    _LOG.info("held-out RMSE %.2f N, coverage %.3f", held["rmse"], held["coverage_95"])
     uncertainty = predict_in_chunks(
         model, heldout_observations, config.policy.num_samples, config.training_seed, predict
     ).total.numpy()[:, 0]
@@ -578,6 +579,7 @@ def run_cartpole_vision(config: CartPoleVisionConfig, progress: bool = True) -> 
             stage = time.perf_counter()
             separation, runs, twins = uncertainty_separation(pool, config, scheme)
             metrics["uncertainty_separation"][scheme] = separation
+            _LOG.info("%s sampling: AUROC %.3f", scheme, separation["auroc"])
             timings["decision_ms"][scheme] = float(
                 np.median([r.median_decision_ms for r in runs + twins])
             )
@@ -599,6 +601,7 @@ def run_cartpole_vision(config: CartPoleVisionConfig, progress: bool = True) -> 
                 f"{round(nominal['success_rate'] * nominal['trials'])}/{nominal['trials']}"
             )
             metrics["learner_alone_success_rate"] = nominal["success_rate"]
+            _LOG.info("learner alone without objects: %s", metrics["learner_alone"])
             outcomes: dict = {}
             timings["scenario"], scenario = learn_and_evaluate_threshold(
                 pool,
