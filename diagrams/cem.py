@@ -226,9 +226,13 @@ class CemConfig:
         max_attempts: Redraws per episode before the episode is accepted anyway (recorded).
         sigma_floor_fraction: ``sigma`` never drops below this share of the initial sigma
             (keeps the search alive; 0 disables).
-        smoothing: The refit is ``mu <- a mu_elite + (1 - a) mu`` and likewise for sigma
-            (de Boer et al. 2005's smoothed update; 1 is the plain refit). Without it, elite
-            sets tied by the shared environments collapsed sigma before CEM had explored.
+        smoothing: The refit is ``mu <- a mu_elite + (1 - a) mu`` (de Boer et al. 2005's
+            smoothed update; 1 is the plain refit).
+        sigma_smoothing: Likewise ``sigma <- b sigma_elite + (1 - b) sigma``; ``None``: ``b = a``.
+            The elite's spread is far smaller than the search's, so a plain or lightly smoothed
+            refit collapses sigma in one or two episodes (measured: one environment that failed
+            every threshold above 23 in the first episode shrank sigma 3x, and CEM never again
+            sampled the optimum near 30); a smaller ``b`` keeps exploring while ``mu`` moves.
         initial_quantiles: The initial ``mu +- sigma`` spans these quantiles of the learner's
             uncertainty on held-out demonstrations (the data-driven start).
         duration: Episode length ``T`` (s).
@@ -236,14 +240,15 @@ class CemConfig:
         seed: Seed of every draw.
     """
 
-    episodes: int = 6  # measured: sigma shrank 5x by episode 3-4 (and 66-144x by episode 8)
+    episodes: int = 8  # with sigma_smoothing 0.3, sigma shrinks 5x in about 6-7 episodes
     rollouts_per_episode: int = 10  # n_ro thresholds per episode
-    environments_per_episode: int = 6  # each threshold's mean reward over 6 shared environments
+    environments_per_episode: int = 4  # each threshold's mean reward over 4 shared environments
     elite_count: int = 3  # b_max: the top quarter, the usual CEM elite ratio
     min_successes: int = 3  # b_min: at least an elite set's worth must succeed
     max_attempts: int = 3  # bounded redraws: a hopeless scenario still terminates
     sigma_floor_fraction: float = 0.0  # sigma may shrink freely
     smoothing: float = 0.7  # in de Boer et al.'s recommended 0.6-0.9
+    sigma_smoothing: float | None = 0.3  # sigma shrinks at most ~0.7x per episode
     initial_quantiles: list[float] = dataclasses.field(
         default_factory=lambda: [0.5, 0.999]
     )  # from the typical to the rarest nominal uncertainty
@@ -272,6 +277,11 @@ class CemConfig:
             raise ValueError("CemConfig.max_attempts must be >= 1")
         if not 0 < self.smoothing <= 1:
             raise ValueError(f"CemConfig.smoothing must lie in (0, 1], got {self.smoothing}")
+        if self.sigma_smoothing is not None and not 0 < self.sigma_smoothing <= 1:
+            raise ValueError(
+                f"CemConfig.sigma_smoothing must lie in (0, 1] or be null, "
+                f"got {self.sigma_smoothing}"
+            )
         low, high = self.initial_quantiles
         if not 0 <= low < high <= 1:
             raise ValueError("CemConfig.initial_quantiles must be 0 <= low < high <= 1")
@@ -376,9 +386,10 @@ def run_cem(
         # Best first; ties keep the draw order (stable sort) so the refit is deterministic.
         elite = thresholds[np.argsort(-rewards, kind="stable")[: config.elite_count]]
         a = config.smoothing
+        b = a if config.sigma_smoothing is None else config.sigma_smoothing
         mu = float(a * np.mean(elite) + (1.0 - a) * mu)
         sigma = float(
-            max(a * np.std(elite) + (1.0 - a) * sigma, config.sigma_floor_fraction * sigma0, 1e-12)
+            max(b * np.std(elite) + (1.0 - b) * sigma, config.sigma_floor_fraction * sigma0, 1e-12)
         )
         state["episodes"].append(
             {

@@ -84,9 +84,9 @@ def test_same_seed_same_history_for_one_and_two_workers(factory):
     assert rollout_rewards.shape == (4, 2)
     np.testing.assert_allclose(first["rewards"], rollout_rewards.mean(axis=1))
     elite = np.array(first["thresholds"])[np.argsort(-np.array(first["rewards"]), kind="stable")]
-    a = TINY_CEM.smoothing
+    a, b = TINY_CEM.smoothing, TINY_CEM.sigma_smoothing
     assert first["mu"] == pytest.approx(a * np.mean(elite[:2]) + (1 - a) * 5.0)
-    assert first["sigma"] == pytest.approx(a * np.std(elite[:2]) + (1 - a) * 3.0)
+    assert first["sigma"] == pytest.approx(b * np.std(elite[:2]) + (1 - b) * 3.0)
 
 
 class InterruptingPool:
