@@ -133,6 +133,8 @@ class CartPoleVisionConfig:
         evaluation: The arms (trials, grid, sweep) as in the fully observable job.
         checks: Learner alone, AUROC.
         workers: Rollout and rendering processes (results do not depend on it).
+        training_threads: Torch threads for training (a config value, not ``workers``:
+            floating-point reductions depend on the thread count, results must not).
         reuse: Reuse the demonstrations and the trained network when their configs match.
     """
 
@@ -172,6 +174,7 @@ class CartPoleVisionConfig:
     evaluation: FoEvaluationConfig = dataclasses.field(default_factory=FoEvaluationConfig)
     checks: VisionEvaluationConfig = dataclasses.field(default_factory=VisionEvaluationConfig)
     workers: int = 2  # this machine's cores
+    training_threads: int = 2  # this machine's cores
     reuse: bool = True
 
 
@@ -516,7 +519,7 @@ def run_cartpole_vision(config: CartPoleVisionConfig, progress: bool = True) -> 
     started = time.perf_counter()
     output = Path(config.output_dir)
     output.mkdir(parents=True, exist_ok=True)
-    torch.set_num_threads(max(1, config.workers))
+    torch.set_num_threads(max(1, config.training_threads))
     timings: dict = {"workers": config.workers}
     demonstrations = demonstrations_stage(
         config.demonstrations, output / "demonstrations.npz", config.reuse, progress, config.workers
