@@ -454,21 +454,28 @@ def run_cartpole_fo(config: CartPoleFoConfig, progress: bool = True) -> dict:
     return metrics | {"timings": timings}
 
 
-def main(argv: list[str] | None = None) -> None:
-    """Command-line entry point."""
-    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--config", help="YAML overriding the default CartPoleFoConfig")
+def experiment_cli(argv: list[str] | None, description: str, load_config):
+    """The threshold experiments' shared command line: ``--config``, ``--output``, ``--workers``,
+    ``--quiet``. Returns ``(config, progress)`` with the overrides applied; sets up logging."""
+    parser = argparse.ArgumentParser(description=description)
+    parser.add_argument("--config", help="YAML overriding the default config")
     parser.add_argument("--output", help="output folder (overrides output_dir)")
     parser.add_argument("--workers", type=int, help="rollout processes (default: config)")
     parser.add_argument("--quiet", action="store_true", help="no progress bars")
     args = parser.parse_args(argv)
     logging.basicConfig(level=logging.INFO, format="%(levelname)s %(name)s: %(message)s")
-    config = load_fo_config(args.config)
+    config = load_config(args.config)
     if args.output:
         config.output_dir = args.output
     if args.workers:
         config.workers = args.workers
-    metrics = run_cartpole_fo(config, progress=not args.quiet)
+    return config, not args.quiet
+
+
+def main(argv: list[str] | None = None) -> None:
+    """Command-line entry point."""
+    config, progress = experiment_cli(argv, __doc__.splitlines()[0], load_fo_config)
+    metrics = run_cartpole_fo(config, progress=progress)
     for mass, scenario in metrics["scenarios"].items():
         arms = scenario["arms"]
         print(

@@ -24,7 +24,6 @@ Writes ``results/cartpole_vision/``: ``metrics.json``, ``report.md``, ``timings.
 Run ``python scripts/cartpole_vision.py [--config FILE] [--workers N] [--output DIR]``.
 """
 
-import argparse
 import dataclasses
 import functools
 import logging
@@ -39,6 +38,7 @@ from pydrake.common.yaml import yaml_dump_typed, yaml_load_typed
 from diagrams.cartpole import SimulationConfig
 from diagrams.cartpole_fo import (
     FoEvaluationConfig,
+    experiment_cli,
     learn_and_evaluate_threshold,
     plot_scenario,
 )
@@ -53,7 +53,12 @@ from diagrams.cem import (
 )
 from diagrams.demonstrations import DemonstrationConfig
 from diagrams.evaluation import auroc
-from diagrams.imitation import demonstrations_stage, heldout_metrics, predict_in_chunks
+from diagrams.imitation import (
+    demonstrations_stage,
+    predict_in_chunks,
+    prediction_metrics,
+    training_summary,
+)
 from diagrams.outputs import save_figure, write_json, write_text
 from diagrams.vision import render_frames, stack_frames
 from systems.bayesian_policy import SAMPLING_SCHEMES, PolicyConfig
@@ -287,13 +292,7 @@ def train_vision_policy(
         seed=config.training_seed,
         progress=progress,
     )
-    summary = {
-        "train_seconds": time.perf_counter() - start,
-        "epochs_run": result.epochs_run,
-        "best_epoch": result.best_epoch,
-        "validation_nll": result.val_nll,
-        "num_train": result.num_train,
-        "dropout_probabilities": [float(p) for p in result.dropout_probabilities],
+    summary = training_summary(result, time.perf_counter() - start) | {
         "val_nll_history": [float(v) for v in result.history.val_nll],
     }
     save_checkpoint(path, result.model, {"stamp": stamp, "summary": summary})
@@ -541,18 +540,17 @@ def run_cartpole_vision(config: CartPoleVisionConfig, progress: bool = True) -> 
     )
     del observations
     timings["training_seconds"] = training["train_seconds"]
-    predict = SAMPLING_SCHEMES[config.policy.sampling]
-    held = heldout_metrics(
+    # One MC pass over the held-out frames gives both the calibration and the CEM start.
+    prediction = predict_in_chunks(
         model,
-        dataclasses.replace(heldout, observations=heldout_observations),
+        heldout_observations,
         config.policy.num_samples,
         config.training_seed,
-        predict=predict,
+        predict=SAMPLING_SCHEMES[config.policy.sampling],
     )
+    held = prediction_metrics(prediction, heldout.controls)
     _LOG.info("held-out RMSE %.2f N, coverage %.3f", held["rmse"], held["coverage_95"])
-    uncertainty = predict_in_chunks(
-        model, heldout_observations, config.policy.num_samples, config.training_seed, predict
-    ).total.numpy()[:, 0]
+    uncertainty = prediction.total.numpy()[:, 0]
     del heldout_observations
     mu0, sigma0 = initial_distribution(uncertainty, config.cem.initial_quantiles)
     low, high = np.quantile(uncertainty, config.evaluation.sweep_quantiles)
@@ -648,19 +646,8 @@ def run_cartpole_vision(config: CartPoleVisionConfig, progress: bool = True) -> 
 
 def main(argv: list[str] | None = None) -> None:
     """Command-line entry point."""
-    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--config", help="YAML overriding the default CartPoleVisionConfig")
-    parser.add_argument("--output", help="output folder (overrides output_dir)")
-    parser.add_argument("--workers", type=int, help="rollout processes (default: config)")
-    parser.add_argument("--quiet", action="store_true", help="no progress bars")
-    args = parser.parse_args(argv)
-    logging.basicConfig(level=logging.INFO, format="%(levelname)s %(name)s: %(message)s")
-    config = load_vision_config(args.config)
-    if args.output:
-        config.output_dir = args.output
-    if args.workers:
-        config.workers = args.workers
-    metrics = run_cartpole_vision(config, progress=not args.quiet)
+    config, progress = experiment_cli(argv, __doc__.splitlines()[0], load_vision_config)
+    metrics = run_cartpole_vision(config, progress=progress)
     arms = metrics["scenario"]["arms"]
     separation = metrics["uncertainty_separation"]
     print(f"learner alone (no objects): {metrics['learner_alone']}")

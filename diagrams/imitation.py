@@ -160,6 +160,20 @@ def demonstrations_stage(
     return demonstrations
 
 
+def training_summary(result, seconds: float) -> dict:
+    """The plain-type figures of a ``TrainingResult`` that checkpoints and metrics keep."""
+    return {
+        "train_seconds": seconds,
+        "epochs_run": result.epochs_run,
+        "best_epoch": result.best_epoch,
+        "stopped_early": result.stopped_early,
+        "validation_nll": result.val_nll,
+        "num_train": result.num_train,
+        "num_validation": result.num_val,
+        "dropout_probabilities": [float(p) for p in result.dropout_probabilities],
+    }
+
+
 def training_stage(config: ImitationConfig, demonstrations, path: Path, progress: bool):
     """Trains (or reuses) the policy; returns ``(model, training summary)``."""
     stamp = yaml_dump_typed(config.network) + yaml_dump_typed(config.training)
@@ -184,15 +198,7 @@ def training_stage(config: ImitationConfig, demonstrations, path: Path, progress
         seed=config.training_seed,
         progress=progress,
     )
-    summary = {
-        "train_seconds": time.perf_counter() - start,
-        "epochs_run": result.epochs_run,
-        "best_epoch": result.best_epoch,
-        "stopped_early": result.stopped_early,
-        "validation_nll": result.val_nll,
-        "num_train": result.num_train,
-        "num_validation": result.num_val,
-        "dropout_probabilities": [float(p) for p in result.dropout_probabilities],
+    summary = training_summary(result, time.perf_counter() - start) | {
         "initial_dropout_probability": config.network.init_dropout_p,
         "history": {
             "epoch": [int(e) for e in result.history.epoch],
@@ -237,8 +243,13 @@ def heldout_metrics(
     prediction = predict_in_chunks(
         model, demonstrations.observations, num_samples, seed, predict=predict
     )
+    return prediction_metrics(prediction, demonstrations.controls)
+
+
+def prediction_metrics(prediction: MCPrediction, controls: np.ndarray) -> dict:
+    """RMSE, MAE and interval coverage of a prediction against the expert labels ``(S, 1)``."""
     mean = prediction.mean.numpy()[:, 0]
-    target = demonstrations.controls[:, 0]
+    target = controls[:, 0]
     error = mean - target
     return {
         "samples": int(target.size),
