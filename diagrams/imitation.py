@@ -117,6 +117,10 @@ class ImitationConfig:
         evaluation: The checks.
         reuse: Reuse ``demonstrations.npz`` / ``policy.pt`` found in ``output_dir`` when they
             were made with the same config.
+        workers: Demonstration processes (the data do not depend on it).
+        training_threads: Torch threads for training. A config value, not ``workers``: the
+            weights depend on the thread count (floating-point reductions), so it is part of
+            the checkpoint's stamp; for a given count they are the same run to run.
     """
 
     output_dir: str = "results/imitation"
@@ -137,6 +141,7 @@ class ImitationConfig:
     )
     reuse: bool = True  # a re-run after an interruption skips finished stages
     workers: int = 2  # demonstration processes (the data do not depend on it)
+    training_threads: int = 2  # this machine's cores; 1 -> 2 measured 16.4 -> 13.6 s / 12 epochs
 
 
 def load_imitation_config(path: str | None) -> ImitationConfig:
@@ -176,8 +181,13 @@ def training_summary(result, seconds: float) -> dict:
 
 def training_stage(config: ImitationConfig, demonstrations, path: Path, progress: bool):
     """Trains (or reuses) the policy; returns ``(model, training summary)``."""
+    if not (isinstance(config.training_threads, int) and config.training_threads >= 1):
+        raise ValueError(
+            f"ImitationConfig.training_threads must be an int >= 1, got {config.training_threads!r}"
+        )
     stamp = yaml_dump_typed(config.network) + yaml_dump_typed(config.training)
     stamp += demonstrations.config_yaml + f"seed: {config.training_seed}\n"
+    stamp += f"training_threads: {config.training_threads}\n"
     if config.reuse and path.exists():
         model, extra = load_checkpoint(path)
         if extra.get("stamp") == stamp:
@@ -190,14 +200,19 @@ def training_stage(config: ImitationConfig, demonstrations, path: Path, progress
         init_dropout_p=config.network.init_dropout_p,
     )
     start = time.perf_counter()
-    result = train_bayesian_policy(
-        network,
-        demonstrations.observations,
-        demonstrations.controls,
-        config.training,
-        seed=config.training_seed,
-        progress=progress,
-    )
+    threads = torch.get_num_threads()
+    torch.set_num_threads(config.training_threads)
+    try:
+        result = train_bayesian_policy(
+            network,
+            demonstrations.observations,
+            demonstrations.controls,
+            config.training,
+            seed=config.training_seed,
+            progress=progress,
+        )
+    finally:
+        torch.set_num_threads(threads)
     summary = training_summary(result, time.perf_counter() - start) | {
         "initial_dropout_probability": config.network.init_dropout_p,
         "history": {

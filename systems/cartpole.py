@@ -77,6 +77,21 @@ class CartPoleParams:
         return np.array([getattr(self, name) for name in PARAMETER_NAMES], dtype=float)
 
 
+def _accelerations(theta: Any, theta_dot: Any, force: Any, parameters: Any, sin, cos) -> tuple:
+    """Gym's ``(xddot, thetaddot)``: the one formula behind every entry point below."""
+    cart_mass, pole_mass, half_length, gravity = (parameters[i] for i in range(4))
+    sin_theta = sin(theta)
+    cos_theta = cos(theta)
+    total_mass = cart_mass + pole_mass
+    pole_mass_length = pole_mass * half_length
+    temp = (force + pole_mass_length * theta_dot * theta_dot * sin_theta) / total_mass
+    theta_acc = (gravity * sin_theta - cos_theta * temp) / (
+        half_length * (4.0 / 3.0 - pole_mass * cos_theta * cos_theta / total_mass)
+    )
+    x_acc = temp - pole_mass_length * theta_acc * cos_theta / total_mass
+    return x_acc, theta_acc
+
+
 def cartpole_dynamics(state: Any, force: Any, parameters: Any) -> np.ndarray:
     """Gym's cart-pole time derivatives, for any scalar type and any trailing batch axes.
 
@@ -90,24 +105,26 @@ def cartpole_dynamics(state: Any, force: Any, parameters: Any) -> np.ndarray:
     Returns:
         Array of shape ``(4, ...)``: ``[xdot, xddot, thetadot, thetaddot]``.
     """
-    sin, cos = np.sin, np.cos
     if type(state) is np.ndarray and state.shape == (4,) and state.dtype == np.float64:
-        # One float state (the DDP forward pass, the plant): the same formula on Python floats,
-        # about 3x cheaper than numpy's per-call overhead on 4-element arrays.
-        state, force, parameters = state.tolist(), float(force), [float(p) for p in parameters]
-        sin, cos = math.sin, math.cos
-    cart_mass, pole_mass, half_length, gravity = (parameters[i] for i in range(4))
-    theta_dot = state[3]
-    sin_theta = sin(state[2])
-    cos_theta = cos(state[2])
-    total_mass = cart_mass + pole_mass
-    pole_mass_length = pole_mass * half_length
-    temp = (force + pole_mass_length * theta_dot * theta_dot * sin_theta) / total_mass
-    theta_acc = (gravity * sin_theta - cos_theta * temp) / (
-        half_length * (4.0 / 3.0 - pole_mass * cos_theta * cos_theta / total_mass)
-    )
-    x_acc = temp - pole_mass_length * theta_acc * cos_theta / total_mass
-    return np.array([state[1], x_acc, theta_dot, theta_acc])
+        # One float state (the plant): the same formula on Python floats, about 3x cheaper than
+        # numpy's per-call overhead on 4-element arrays, and bit-identical to it.
+        return np.array(
+            cartpole_dynamics_floats(state.tolist(), float(force), [float(p) for p in parameters])
+        )
+    x_acc, theta_acc = _accelerations(state[2], state[3], force, parameters, np.sin, np.cos)
+    return np.array([state[1], x_acc, state[3], theta_acc])
+
+
+def cartpole_dynamics_floats(
+    state: list[float], force: float, parameters: list[float]
+) -> list[float]:
+    """``cartpole_dynamics`` for one state on Python floats (the DDP rollouts' fast path).
+
+    The same formula and the same IEEE operations as the array path, so the results are
+    bit-identical; ``math.sin`` raises ``ValueError`` on an infinite angle.
+    """
+    x_acc, theta_acc = _accelerations(state[2], state[3], force, parameters, math.sin, math.cos)
+    return [state[1], x_acc, state[3], theta_acc]
 
 
 def _saturate(value: Any, limit: float) -> Any:
@@ -309,4 +326,5 @@ __all__ = [
     "PARAMETER_NAMES",
     "STATE_NAMES",
     "cartpole_dynamics",
+    "cartpole_dynamics_floats",
 ]

@@ -74,14 +74,25 @@ class EulerDiscretization:
         num_states: ``n``.
         num_controls: ``m``.
         time_step: ``dt`` in seconds.
+        float_dynamics: Optional: the same model for one state on Python floats,
+            ``(x: list[n], u: list[m]) -> n floats`` (e.g. ``cartpole_dynamics_floats``). With
+            it the solver's rollouts run on floats (``step_floats``), several times cheaper than
+            numpy's per-call overhead on 4-element arrays; without it they use ``step``. The
+            Jacobians always come from ``dynamics`` through autodiff.
     """
 
     def __init__(
-        self, dynamics: ContinuousDynamics, num_states: int, num_controls: int, time_step: float
+        self,
+        dynamics: ContinuousDynamics,
+        num_states: int,
+        num_controls: int,
+        time_step: float,
+        float_dynamics: Callable[[list[float], list[float]], Sequence[float]] | None = None,
     ) -> None:
         if not (time_step > 0 and math.isfinite(time_step)):
             raise ValueError(f"time_step must be finite and > 0, got {time_step}")
         self.dynamics = dynamics
+        self.float_dynamics = float_dynamics
         self.num_states = num_states
         self.num_controls = num_controls
         self.time_step = float(time_step)
@@ -90,6 +101,14 @@ class EulerDiscretization:
     def step(self, x: np.ndarray, u: np.ndarray) -> np.ndarray:
         """One Euler step; vectorised over trailing axes."""
         return x + self.time_step * self.dynamics(x, u)
+
+    def step_floats(self, x: list[float], u: list[float]) -> list[float]:
+        """One Euler step of one state on Python floats (needs ``float_dynamics``).
+
+        The same IEEE operations as ``step``, so the result is bit-identical to it.
+        """
+        dt = self.time_step
+        return [xi + dt * di for xi, di in zip(x, self.float_dynamics(x, u), strict=True)]
 
     def jacobians(self, states: np.ndarray, controls: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Autodiff ``A = I + dt df/dx``, ``B = dt df/du`` at each of the ``N`` knots.
@@ -430,19 +449,43 @@ class DdpSolver:
 
     # -- rollouts ---------------------------------------------------------------------------
 
+    def _float_steps(self) -> Callable[[list[float], list[float]], list[float]] | None:
+        if getattr(self.dynamics, "float_dynamics", None) is None:
+            return None
+        return self.dynamics.step_floats
+
     def rollout(self, x0: np.ndarray, controls: np.ndarray) -> np.ndarray:
-        """Euler rollout of ``controls`` ``(N, m)`` from ``x0``; returns ``(N + 1, n)``."""
-        states = np.empty((controls.shape[0] + 1, x0.size))
+        """Euler rollout of ``controls`` ``(N, m)`` from ``x0``; returns ``(N + 1, n)``.
+
+        A rollout that diverges (an infinite angle) is nan from there on.
+        """
+        horizon = controls.shape[0]
+        step_floats = self._float_steps()
+        if step_floats is not None:
+            x = x0.tolist()
+            rows = [x]
+            try:
+                for u in controls.tolist():
+                    x = step_floats(x, u)
+                    rows.append(x)
+            except (ValueError, OverflowError):
+                rows.extend([[math.nan] * x0.size] * (horizon + 1 - len(rows)))
+            return np.array(rows)
+        states = np.empty((horizon + 1, x0.size))
         states[0] = x0
-        for t in range(controls.shape[0]):
+        for t in range(horizon):
             states[t + 1] = self.dynamics.step(states[t], controls[t])
         return states
 
     def _forward(self, x0, states, controls, feedforward, gains, alpha):
         """Rolls out ``u = controls + alpha k + K (x - states)``, clamped into the bounds.
 
-        Returns the new states ``(N + 1, n)``, controls ``(N, m)`` and cost.
+        Returns the new states ``(N + 1, n)``, controls ``(N, m)`` and cost (``inf`` if the
+        rollout diverged).
         """
+        step_floats = self._float_steps()
+        if step_floats is not None:
+            return self._forward_floats(x0, states, controls, feedforward, gains, alpha)
         horizon = controls.shape[0]
         new_states = np.empty_like(states)
         new_controls = np.empty_like(controls)
@@ -459,6 +502,37 @@ class DdpSolver:
                 new_controls[t] = u
                 x = step(x, u)
                 new_states[t + 1] = x
+            cost = float(self.cost.total(new_states, new_controls, self.dynamics.time_step))
+        return new_states, new_controls, cost
+
+    def _forward_floats(self, x0, states, controls, feedforward, gains, alpha):
+        """``_forward`` on Python floats (``step_floats``): the same loop without numpy's
+        per-call overhead on 4-element arrays."""
+        step_floats = self.dynamics.step_floats
+        nominal = states.tolist()
+        shifted = (controls + alpha * feedforward).tolist()
+        gain_rows = gains.tolist()
+        lower, upper = self.control_lower.tolist(), self.control_upper.tolist()
+        x = x0.tolist()
+        new_states = [x]
+        new_controls = []
+        try:
+            # zip stops at the N controls (``nominal`` holds N + 1 states).
+            for u_nominal, gain, x_nominal in zip(shifted, gain_rows, nominal, strict=False):
+                u = []
+                for u_j, row, lo, hi in zip(u_nominal, gain, lower, upper, strict=True):
+                    for g, a, b in zip(row, x, x_nominal, strict=True):
+                        u_j += g * (a - b)
+                    u.append(min(max(u_j, lo), hi))
+                new_controls.append(u)
+                x = step_floats(x, u)
+                new_states.append(x)
+        except (ValueError, OverflowError):
+            # Diverged (e.g. math.sin of an infinite angle): the line search rejects the step.
+            return states, controls, math.inf
+        new_states = np.array(new_states)
+        new_controls = np.array(new_controls)
+        with np.errstate(invalid="ignore", over="ignore"):
             cost = float(self.cost.total(new_states, new_controls, self.dynamics.time_step))
         return new_states, new_controls, cost
 

@@ -33,7 +33,12 @@ import time
 import numpy as np
 from pydrake.systems.framework import BasicVector, EventStatus, LeafSystem
 
-from systems.cartpole import PARAMETER_NAMES, CartPoleParams, cartpole_dynamics
+from systems.cartpole import (
+    PARAMETER_NAMES,
+    CartPoleParams,
+    cartpole_dynamics,
+    cartpole_dynamics_floats,
+)
 from systems.ddp import AngleAwareQuadraticCost, DdpOptions, DdpSolver, EulerDiscretization
 
 _LOG = logging.getLogger(__name__)
@@ -173,8 +178,14 @@ class DdpMpcController(LeafSystem):
         cfg = self.config
         self._model_vector = model_params.as_vector()
         model_vector = self._model_vector  # shared with the dynamics closure, refreshed per tick
+        model_floats = model_vector.tolist()  # the same parameters as Python floats
+        self._model_floats = model_floats
         self._dynamics = EulerDiscretization(
-            lambda x, u: cartpole_dynamics(x, u[0], model_vector), 4, 1, cfg.period
+            lambda x, u: cartpole_dynamics(x, u[0], model_vector),
+            4,
+            1,
+            cfg.period,
+            float_dynamics=lambda x, u: cartpole_dynamics_floats(x, u[0], model_floats),
         )
         self._solver = DdpSolver(
             self._dynamics, cfg.make_cost(), [-cfg.force_limit], [cfg.force_limit], cfg.ddp
@@ -263,6 +274,7 @@ class DdpMpcController(LeafSystem):
                 )
             return EventStatus.Succeeded()
         self._model_vector[:] = context.get_numeric_parameter(self._parameter_index).value()
+        self._model_floats[:] = self._model_vector.tolist()
         solver_state = context.get_discrete_state(self._solver_index).value()
         mu, has_plan = float(solver_state[0]), bool(solver_state[1] > 0.5)
         if has_plan:

@@ -874,7 +874,8 @@ def _moments(means: torch.Tensor, log_vars: torch.Tensor) -> MCPrediction:
 @contextmanager
 def _mc_mode(model: nn.Module, force_sampling: bool) -> Iterator[None]:
     was_training = model.training
-    model.eval()  # e.g. batch norm uses running statistics; dropout is governed by `sample`
+    if was_training:  # eval()/train() walk every module: skip them when already in eval mode
+        model.eval()  # e.g. batch norm uses running statistics; dropout is governed by `sample`
     try:
         if force_sampling:
             with dropout_sampling(model, True), torch.inference_mode():
@@ -883,7 +884,8 @@ def _mc_mode(model: nn.Module, force_sampling: bool) -> Iterator[None]:
             with torch.inference_mode():
                 yield
     finally:
-        model.train(was_training)
+        if was_training:
+            model.train()
 
 
 def mc_predict(

@@ -3,7 +3,12 @@
 import numpy as np
 import pytest
 
-from systems.cartpole import CartPoleParams, CartPolePlant, cartpole_dynamics
+from systems.cartpole import (
+    CartPoleParams,
+    CartPolePlant,
+    cartpole_dynamics,
+    cartpole_dynamics_floats,
+)
 from systems.ddp import (
     AngleAwareQuadraticCost,
     DdpOptions,
@@ -173,3 +178,48 @@ def test_bad_solve_inputs_raise():
         solver.solve([0.0, np.nan, 0.0, 0.0], np.zeros((10, 1)))
     with pytest.raises(ValueError, match="initial_controls"):
         solver.solve([0.0, 0.0, 0.0, 0.0], np.zeros((10, 3)))
+
+
+def cartpole_model_with_floats():
+    parameters = CartPoleParams().as_vector()
+    floats = parameters.tolist()
+    return EulerDiscretization(
+        lambda x, u: cartpole_dynamics(x, u[0], parameters),
+        4,
+        1,
+        DT,
+        float_dynamics=lambda x, u: cartpole_dynamics_floats(x, u[0], floats),
+    )
+
+
+def test_float_rollouts_match_the_array_path():
+    model = cartpole_model_with_floats()
+    rng = np.random.default_rng(3)
+    for _ in range(20):
+        x = rng.normal(size=4) * [1, 1, 3, 3]
+        u = rng.uniform(-10, 10, size=1)
+        # The same IEEE operations: bit-identical, not merely close.
+        assert model.step_floats(x.tolist(), u.tolist()) == model.step(x, u).tolist()
+    solver_floats = DdpSolver(model, MpcConfig().make_cost(), [-10.0], [10.0])
+    solver_arrays = DdpSolver(cartpole_model(), MpcConfig().make_cost(), [-10.0], [10.0])
+    for _ in range(10):
+        x0 = rng.normal(size=4) * [1, 1, 3, 3]
+        guess = rng.normal(size=(50, 1)) * 5
+        fast = solver_floats.solve(x0, guess, max_iterations=5)
+        slow = solver_arrays.solve(x0, guess, max_iterations=5)
+        # Only the feedback dot product's summation order differs between the two paths.
+        np.testing.assert_allclose(fast.controls, slow.controls, rtol=1e-7, atol=1e-7)
+        assert fast.cost == pytest.approx(slow.cost, rel=1e-9)
+        assert fast.iterations == slow.iterations
+
+
+def test_a_diverging_float_rollout_is_rejected_not_raised():
+    solver = DdpSolver(cartpole_model_with_floats(), MpcConfig().make_cost(), [-1e308], [1e308])
+    x0 = np.array([0.0, 0.0, np.pi, 0.0])
+    states = solver.rollout(x0, np.full((50, 1), 1e308))
+    assert np.isnan(states[-1]).all()  # math.sin of an infinite angle ends the rollout
+    nominal = solver.rollout(x0, np.zeros((50, 1)))
+    feedforward = np.full((50, 1), 1e308)
+    gains = np.zeros((50, 1, 4))
+    _, _, cost = solver._forward(x0, nominal, np.zeros((50, 1)), feedforward, gains, 1.0)
+    assert cost == np.inf
