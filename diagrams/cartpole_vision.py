@@ -26,6 +26,7 @@ Run ``python scripts/cartpole_vision.py [--config FILE] [--workers N] [--output 
 
 import dataclasses
 import functools
+import io
 import logging
 import math
 import time
@@ -59,7 +60,7 @@ from diagrams.imitation import (
     prediction_metrics,
     training_summary,
 )
-from diagrams.outputs import save_figure, write_json, write_text
+from diagrams.outputs import atomic_path, save_figure, write_json, write_text
 from diagrams.vision import render_frames, stack_frames
 from systems.bayesian_policy import SAMPLING_SCHEMES, PolicyConfig
 from systems.camera import CameraConfig
@@ -117,6 +118,49 @@ class VisionEvaluationConfig:
 
 
 @dataclasses.dataclass
+class DaggerConfig:
+    """DAgger rounds after behaviour cloning (Ross, Gordon & Bagnell 2011).
+
+    Each round the current learner drives alone from the task's hanging starts; the expert
+    labels every state it visited (``DdpMpcController.label_states``: the same warm-started
+    receding-horizon solves as in closed loop); the frames of those states are rendered and
+    stacked as in the loop; the network is refit on all data so far, starting from the last
+    round's weights. A cloned learner drifts into states the demonstrations never show; this
+    shows it what the expert does there.
+
+    Attributes:
+        rounds: Rounds (0: behaviour cloning only).
+        episodes: Learner episodes per round.
+        duration: Their length (s).
+        training: The refit of each round (from the previous weights, so few epochs).
+        seed: Seed of the rounds' starts and masks (disjoint from the checks' and CEM's).
+    """
+
+    rounds: int = 2
+    episodes: int = 40  # x 400 ticks: 16k visited states per round
+    duration: float = 8.0  # the learner-alone check's length: swing-up plus holding
+    training: TrainingConfig = dataclasses.field(
+        default_factory=lambda: TrainingConfig(
+            batch_size=64,
+            max_epochs=8,
+            learning_rate=5e-4,
+            patience=3,
+            observation_normalization="global",
+        )
+    )  # fine-tuning: the weights start from the last round
+    seed: int = 31337
+
+    def validate(self) -> None:
+        """Raises ValueError naming the bad field."""
+        if int(self.rounds) != self.rounds or self.rounds < 0:
+            raise ValueError(f"DaggerConfig.rounds must be an integer >= 0, got {self.rounds}")
+        if int(self.episodes) != self.episodes or self.episodes < 1:
+            raise ValueError(f"DaggerConfig.episodes must be an integer >= 1, got {self.episodes}")
+        if not (math.isfinite(self.duration) and self.duration > 0):
+            raise ValueError(f"DaggerConfig.duration must be finite and > 0, got {self.duration}")
+
+
+@dataclasses.dataclass
 class CartPoleVisionConfig:
     """The whole vision reproduction. Defaults are the experiment's embedded config.
 
@@ -128,6 +172,7 @@ class CartPoleVisionConfig:
         network: The DropoutVGG.
         training: Training hyper-parameters.
         training_subsample: Train on every n-th demonstration tick.
+        dagger: DAgger rounds after the behaviour-cloning fit.
         training_seed: Seed of initialisation, split, shuffling and masks.
         policy: The learner system; ``sampling`` picks full MC or the fast head-only scheme.
         mpc: The expert.
@@ -165,6 +210,7 @@ class CartPoleVisionConfig:
     )  # CNN epochs are costly on CPU: small batches (more steps per second), early stopping;
     # images are normalised globally
     training_subsample: int = 2  # ticks 0.02 s apart are near duplicates: half the cost
+    dagger: DaggerConfig = dataclasses.field(default_factory=DaggerConfig)
     training_seed: int = 0
     policy: PolicyConfig = dataclasses.field(
         default_factory=lambda: PolicyConfig(num_samples=32, sampling="head")
@@ -258,6 +304,30 @@ def image_observations(demonstrations, config: CartPoleVisionConfig, progress: b
     return observations, with_object
 
 
+def _training_stamp(config: CartPoleVisionConfig, demonstrations) -> str:
+    """What the behaviour-cloning fit depends on (a checkpoint is reused only if it matches)."""
+    stamp = yaml_dump_typed(config.network) + yaml_dump_typed(config.training)
+    stamp += yaml_dump_typed(config.camera) + demonstrations.config_yaml
+    stamp += f"seed: {config.training_seed}\nsubsample: {config.training_subsample}\n"
+    stamp += f"training_threads: {config.training_threads}\n"
+    return stamp
+
+
+def _fit_or_reuse(path: Path, stamp: str, reuse: bool, fit) -> tuple[torch.nn.Module, dict]:
+    """Loads ``path`` if its stamp matches (and ``reuse``), else runs ``fit()`` and saves it."""
+    if reuse and path.exists():
+        model, extra = load_checkpoint(path)
+        if extra.get("stamp") == stamp:
+            return model, extra["summary"]
+    start = time.perf_counter()
+    result = fit()
+    summary = training_summary(result, time.perf_counter() - start) | {
+        "val_nll_history": [float(v) for v in result.history.val_nll],
+    }
+    save_checkpoint(path, result.model, {"stamp": stamp, "summary": summary})
+    return result.model, summary
+
+
 def train_vision_policy(
     config: CartPoleVisionConfig, observations: np.ndarray, demonstrations, path: Path, progress
 ):
@@ -265,13 +335,6 @@ def train_vision_policy(
 
     Returns ``(model, training summary)``.
     """
-    stamp = yaml_dump_typed(config.network) + yaml_dump_typed(config.training)
-    stamp += yaml_dump_typed(config.camera) + demonstrations.config_yaml
-    stamp += f"seed: {config.training_seed}\nsubsample: {config.training_subsample}\n"
-    if config.reuse and path.exists():
-        model, extra = load_checkpoint(path)
-        if extra.get("stamp") == stamp:
-            return model, extra["summary"]
 
     def factory(weight_regularizer: float, dropout_regularizer: float) -> DropoutVGG:
         return DropoutVGG(
@@ -283,20 +346,137 @@ def train_vision_policy(
         )
 
     keep = slice(None, None, config.training_subsample)
-    start = time.perf_counter()
-    result = train_bayesian_policy(
-        factory,
-        observations[keep],
-        demonstrations.controls[keep],
-        config.training,
-        seed=config.training_seed,
-        progress=progress,
+    return _fit_or_reuse(
+        path,
+        _training_stamp(config, demonstrations),
+        config.reuse,
+        lambda: train_bayesian_policy(
+            factory,
+            observations[keep],
+            demonstrations.controls[keep],
+            config.training,
+            seed=config.training_seed,
+            progress=progress,
+        ),
     )
-    summary = training_summary(result, time.perf_counter() - start) | {
-        "val_nll_history": [float(v) for v in result.history.val_nll],
+
+
+def _learner_visits(
+    config: CartPoleVisionConfig, checkpoint: Path, round_index: int, path: Path, stamp: str
+) -> dict[str, np.ndarray]:
+    """One DAgger round's data: the learner drives alone, the expert labels what it visited.
+
+    Saved to ``path`` (``states``, ``labels``, ``episodes``, ``success``) and reused when its
+    stamp matches.
+    """
+    if config.reuse and path.exists():
+        with np.load(path, allow_pickle=False) as data:
+            if str(data["stamp"]) == stamp:
+                return {key: data[key] for key in ("states", "labels", "episodes", "success")}
+    dagger = config.dagger
+    specs = [
+        RolloutSpec(
+            threshold=math.inf,
+            seed_words=(dagger.seed, round_index, episode),
+            cart_mass=None,
+            disturbance_time_range=tuple(config.cem.disturbance_time_range),
+            duration=dagger.duration,
+            relabel=True,
+        )
+        for episode in range(dagger.episodes)
+    ]
+    factory = functools.partial(build_vision_rollout, str(checkpoint), yaml_dump_typed(config))
+    with RolloutPool(factory, config.workers) as pool:
+        outcomes = pool.map(specs)
+    data = {
+        "states": np.concatenate([o.states for o in outcomes]),
+        "labels": np.concatenate([o.expert_labels for o in outcomes]),
+        "episodes": np.concatenate(
+            [np.full(len(o.states), index) for index, o in enumerate(outcomes)]
+        ),
+        "success": np.array([o.success for o in outcomes]),
     }
-    save_checkpoint(path, result.model, {"stamp": stamp, "summary": summary})
-    return result.model, summary
+    buffer = io.BytesIO()
+    np.savez_compressed(buffer, stamp=np.array(stamp), **data)
+    with atomic_path(path) as temporary:
+        temporary.write_bytes(buffer.getvalue())
+    return data
+
+
+def dagger_stage(
+    config: CartPoleVisionConfig,
+    model: torch.nn.Module,
+    checkpoint: Path,
+    observations: np.ndarray,
+    demonstrations,
+    progress: bool,
+) -> tuple[torch.nn.Module, Path, list[dict]]:
+    """``config.dagger.rounds`` DAgger rounds after the behaviour-cloning fit ``checkpoint``.
+
+    Returns the final model, its checkpoint and one summary per round (the learner's success
+    on that round's starts before the refit, the states it added, the refit's summary).
+    """
+    dagger = config.dagger
+    dagger.validate()
+    camera = config.camera
+    keep = slice(None, None, config.training_subsample)
+    observation_parts = [observations[keep]]
+    label_parts = [np.asarray(demonstrations.controls[keep], dtype=float)]
+    stamp = _training_stamp(config, demonstrations) + yaml_dump_typed(dagger)
+    output = Path(config.output_dir)
+    rounds = []
+    for round_index in range(dagger.rounds):
+        stamp += f"round: {round_index}\n"
+        visits = _learner_visits(
+            config, checkpoint, round_index, output / f"dagger_round_{round_index}.npz", stamp
+        )
+        rendered = render_frames(
+            visits["states"],
+            camera,
+            config.plant,
+            check_labels=True,
+            workers=config.workers,
+            progress=progress,
+        )
+        if np.count_nonzero(rendered.novel_object_pixels != 0):
+            raise RuntimeError("a DAgger frame shows the novel object")
+        observation_parts.append(
+            stack_frames(rendered.frames, visits["episodes"], camera.frames, camera.frame_interval)
+        )
+        label_parts.append(visits["labels"][:, None])
+        success = float(np.mean(visits["success"]))
+        _LOG.info(
+            "DAgger round %d: learner alone %.2f on its starts, %d states added",
+            round_index,
+            success,
+            len(visits["states"]),
+        )
+        network = model.core
+        checkpoint = output / f"policy_dagger_{round_index}.pt"
+        model, summary = _fit_or_reuse(
+            checkpoint,
+            stamp,
+            config.reuse,
+            functools.partial(
+                train_bayesian_policy,
+                network,
+                np.concatenate(observation_parts),
+                np.concatenate(label_parts),
+                dagger.training,
+                seed=config.training_seed + 1 + round_index,
+                progress=progress,
+            ),
+        )
+        rounds.append(
+            {
+                "round": round_index,
+                "learner_success_rate_before_refit": success,
+                "states_added": int(len(visits["states"])),
+                "training_samples": int(sum(len(part) for part in label_parts)),
+                "training": summary,
+            }
+        )
+    return model, checkpoint, rounds
 
 
 def _traces_specs(config: CartPoleVisionConfig, with_objects: bool) -> list[RolloutSpec]:
@@ -538,8 +718,13 @@ def run_cartpole_vision(config: CartPoleVisionConfig, progress: bool = True) -> 
     model, training = train_vision_policy(
         config, observations, demonstrations, checkpoint, progress
     )
-    del observations
     timings["training_seconds"] = training["train_seconds"]
+    stage = time.perf_counter()
+    model, checkpoint, dagger_rounds = dagger_stage(
+        config, model, checkpoint, observations, demonstrations, progress
+    )
+    del observations
+    timings["dagger_seconds"] = time.perf_counter() - stage
     # One MC pass over the held-out frames gives both the calibration and the CEM start.
     prediction = predict_in_chunks(
         model,
@@ -564,6 +749,15 @@ def run_cartpole_vision(config: CartPoleVisionConfig, progress: bool = True) -> 
         "training_frames": int(len(demonstrations) + len(heldout)),
         "heldout": held,
         "training": {k: v for k, v in training.items() if k != "train_seconds"},
+        "dagger": [
+            round_summary
+            | {
+                "training": {
+                    k: v for k, v in round_summary["training"].items() if k != "train_seconds"
+                }
+            }
+            for round_summary in dagger_rounds
+        ],
         "initial_distribution": {"mu0": mu0, "sigma0": sigma0},
         "episode_duration_s": config.cem.duration,
         "disturbance_time_range_s": list(config.cem.disturbance_time_range),

@@ -57,6 +57,7 @@ class RolloutSpec:
     novel_objects: NovelObjectConfig | None = None  # draw an object appearing at t' from this
     uncertainty_window: float = 1.0  # mean_uncertainty_after averages over [t', t' + this)
     record_uncertainty: bool = False  # return the (time, total uncertainty) trace
+    relabel: bool = False  # return the visited states and the expert's labels (DAgger)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -75,12 +76,15 @@ class RolloutOutcome:
     max_uncertainty_before: float = math.nan  # largest total uncertainty before t'
     median_decision_ms: float = math.nan  # the policy's median decision time in this rollout
     uncertainty_trace: list | None = None  # [[time, total], ...] if the spec asked for it
+    states: np.ndarray | None = None  # (ticks, 4) states at the control ticks (``relabel``)
+    expert_labels: np.ndarray | None = None  # (ticks,) the expert's force at each (``relabel``)
 
     def to_dict(self) -> dict:
         """Plain-dict form for JSON, without the wall-clock fields (``TIMING_FIELDS``): what
-        is written into histories and metrics must not depend on the machine's load."""
+        is written into histories and metrics must not depend on the machine's load. The
+        DAgger arrays are left out too."""
         data = dataclasses.asdict(self)
-        for name in TIMING_FIELDS:
+        for name in TIMING_FIELDS + ("states", "expert_labels"):
             data.pop(name)
         return data
 
@@ -135,6 +139,11 @@ class RolloutWorker:
         trace = None
         if spec.record_uncertainty:
             trace = np.stack([times, total], axis=1).tolist()
+        states = labels = None
+        if spec.relabel:
+            # The state each control tick decided from, and what the expert would have done.
+            states = logs["state"][: logs["control"].shape[0]]
+            labels = self.rollout.expert.label_states(states)
         return RolloutOutcome(
             threshold=spec.threshold,
             reward=result.reward,
@@ -148,6 +157,8 @@ class RolloutWorker:
             max_uncertainty_before=float(np.max(total[before])) if before.any() else math.nan,
             median_decision_ms=float(np.median(decisions)) if decisions else math.nan,
             uncertainty_trace=trace,
+            states=states,
+            expert_labels=labels,
         )
 
 

@@ -53,7 +53,13 @@ class CartPoleCameraObservation(Diagram):
         builder = DiagramBuilder()
         scene_graph = builder.AddNamedSystem("scene_graph", SceneGraph())
         state = builder.AddNamedSystem("state", PassThrough(4))
-        CartPoleGeometry.AddToBuilder(builder, state.get_output_port(), scene_graph, plant_params)
+        CartPoleGeometry.AddToBuilder(
+            builder,
+            state.get_output_port(),
+            scene_graph,
+            plant_params,
+            pole_radius=self.camera_config.pole_radius,
+        )
         self.novel_object = (
             NovelObject.AddToBuilder(builder, scene_graph) if with_novel_object else None
         )

@@ -53,6 +53,8 @@ class CameraConfig:
         backend: VTK backend: ``"EGL"`` (headless) or ``""`` (VTK's default).
         background_grey: Clear colour (grey level in [0, 1]).
         period: Control period (s): when the stack shifts.
+        pole_radius: Radius of the pole as drawn for this camera (m; no physics). At 64 px
+            across the rail a 0.04 m pole is under one pixel wide.
     """
 
     render_width: int = 128  # renders in a few ms with software EGL
@@ -66,6 +68,7 @@ class CameraConfig:
     backend: str = "EGL"
     background_grey: float = 0.85  # light background: dark cart and pole stand out
     period: float = 0.02
+    pole_radius: float = 0.04
 
     def validate(self) -> None:
         """Raises ValueError naming the bad field."""
@@ -78,6 +81,8 @@ class CameraConfig:
             raise ValueError("CameraConfig.fov_y_degrees must lie in (1, 170)")
         if not (math.isfinite(self.period) and self.period > 0):
             raise ValueError("CameraConfig.period must be finite and > 0")
+        if not (math.isfinite(self.pole_radius) and 0 < self.pole_radius < 0.5):
+            raise ValueError("CameraConfig.pole_radius must lie in (0, 0.5) m")
 
     @property
     def frame_shape(self) -> tuple[int, int]:

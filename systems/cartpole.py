@@ -226,13 +226,22 @@ class CartPoleGeometry(LeafSystem):
     POLE_LABEL = RenderLabel(2)
     RAIL_LABEL = RenderLabel(3)
 
-    def __init__(self, scene_graph: SceneGraph, params: CartPoleParams | None = None) -> None:
+    def __init__(
+        self,
+        scene_graph: SceneGraph,
+        params: CartPoleParams | None = None,
+        pole_radius: float = 0.04,
+    ) -> None:
         """Registers the geometry with ``scene_graph``.
 
         Args:
             scene_graph: The SceneGraph to register a new source with.
             params: Only ``pole_half_length`` is used (the drawn pole's length).
+            pole_radius: The drawn pole's radius (m); it has no physics. A low-resolution
+                camera sees a thicker pole better.
         """
+        if not (math.isfinite(pole_radius) and pole_radius > 0):
+            raise ValueError(f"pole_radius must be finite and > 0, got {pole_radius!r}")
         super().__init__()
         params = CartPoleParams() if params is None else params
         self._source_id = scene_graph.RegisterSource("cartpole")
@@ -262,7 +271,7 @@ class CartPoleGeometry(LeafSystem):
         )
         add(
             self._pole_frame,
-            Cylinder(0.04, pole_length),
+            Cylinder(pole_radius, pole_length),
             RigidTransform([0.0, 0.0, pole_length / 2.0]),
             "pole",
             [0.8, 0.3, 0.1, 1.0],
@@ -305,10 +314,11 @@ class CartPoleGeometry(LeafSystem):
         cartpole_state_port,
         scene_graph: SceneGraph,
         params: CartPoleParams | None = None,
+        pole_radius: float = 0.04,
     ) -> "CartPoleGeometry":
         """Adds the geometry system and connects it to the plant state and the SceneGraph."""
         geometry = builder.AddNamedSystem(
-            "cartpole_geometry", CartPoleGeometry(scene_graph, params)
+            "cartpole_geometry", CartPoleGeometry(scene_graph, params, pole_radius)
         )
         builder.Connect(cartpole_state_port, geometry.get_state_input_port())
         builder.Connect(

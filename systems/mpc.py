@@ -222,6 +222,29 @@ class DdpMpcController(LeafSystem):
         """The force output port (held between ticks)."""
         return self._control_port
 
+    def label_states(self, states: np.ndarray) -> np.ndarray:
+        """The forces this expert commands along a given state sequence (DAgger's labels).
+
+        Row ``k`` of ``states`` is the state at control tick ``k`` of one trajectory (e.g. one
+        a learner drove). Each row runs this system's own periodic update on a fresh context,
+        so the first tick cold-starts and the later ones warm-start from the shifted plan,
+        exactly as in closed loop; the internal model is the context's default (nominal).
+
+        Returns:
+            ``(len(states),)`` forces. A non-finite state holds the last force, as in closed
+            loop.
+        """
+        states = np.asarray(states, dtype=float)
+        if states.ndim != 2 or states.shape[1] != 4:
+            raise ValueError(f"states must have shape (ticks, 4), got {states.shape}")
+        context = self.CreateDefaultContext()
+        forces = np.empty(len(states))
+        for index, state in enumerate(states):
+            self._state_port.FixValue(context, state)
+            context.SetDiscreteState(self.EvalUniquePeriodicDiscreteUpdate(context))
+            forces[index] = context.get_discrete_state(self._control_index).GetAtIndex(0)
+        return forces
+
     def set_model_parameters(self, context, **values: float) -> None:
         """Sets the internal model's physical parameters in ``context`` (e.g. ``cart_mass``)."""
         vector = context.get_mutable_numeric_parameter(self._parameter_index)

@@ -148,3 +148,18 @@ def test_wrong_size_state_fixed_on_the_port_raises():
     context = mpc.CreateDefaultContext()
     with pytest.raises(RuntimeError, match="size"):
         mpc.get_state_input_port().FixValue(context, np.zeros(3))
+
+
+def test_label_states_replays_the_closed_loop_commands_and_validates():
+    # DAgger's relabelling: along the expert's own closed-loop trajectory, label_states
+    # (a fresh context, cold start, then warm starts) commands what the loop commanded.
+    config = MpcConfig(horizon=30)
+    loop = MakeCartPoleDiagram(DdpMpcController(config))
+    simulator = loop.create_simulator(hanging_start(3))
+    simulator.AdvanceTo(1.0)
+    logs = loop.logs(simulator.get_context())
+    states = logs["state"][: logs["control"].size]
+    labels = DdpMpcController(config).label_states(states)
+    np.testing.assert_allclose(labels, logs["control"], rtol=0, atol=1e-9)
+    with pytest.raises(ValueError, match=r"states must have shape \(ticks, 4\)"):
+        DdpMpcController(config).label_states(np.zeros((5, 3)))

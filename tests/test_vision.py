@@ -168,6 +168,8 @@ cem: {episodes: 2, rollouts_per_episode: 3, environments_per_episode: 1, elite_c
       min_successes: 0, duration: 1.0, disturbance_time_range: [0.3, 0.6]}
 evaluation: {trials: 2, grid: [1.0], sweep_points: 2, sweep_trials: 1}
 checks: {learner_alone_trials: 2, learner_alone_duration: 1.0, auroc_runs: 2}
+dagger: {rounds: 1, episodes: 2, duration: 0.5,
+         training: {max_epochs: 1, patience: 1, batch_size: 64, observation_normalization: global}}
 workers: 1
 """
 
@@ -182,6 +184,13 @@ def test_cartpole_vision_cli_writes_the_contracted_outputs(tmp_path):
     metrics = json.loads((output / "metrics.json").read_text())
     assert metrics["training_frames_with_object"] == 0
     assert metrics["training_frames"] == 3 * 100 + 100
+    # One DAgger round: 2 learner episodes of 0.5 s (25 ticks each, or fewer off the rail),
+    # labelled by the expert and added to the 150 subsampled demonstration frames.
+    (dagger_round,) = metrics["dagger"]
+    assert 0 < dagger_round["states_added"] <= 2 * 25
+    assert dagger_round["training_samples"] == 150 + dagger_round["states_added"]
+    assert 0.0 <= dagger_round["learner_success_rate_before_refit"] <= 1.0
+    assert (output / "policy_dagger_0.pt").exists()
     assert set(metrics["uncertainty_separation"]) == {"full", "head"}
     for values in metrics["uncertainty_separation"].values():
         assert 0.0 <= values["auroc"] <= 1.0
