@@ -324,6 +324,18 @@ def draw_thresholds(mu: float, sigma: float, count: int, rng: np.random.Generato
     raise ValueError(f"N({mu}, {sigma}^2) has almost no mass above 0")
 
 
+def elite_order(rewards: np.ndarray, thresholds: np.ndarray) -> np.ndarray:
+    """Indices from best to worst: highest mean reward first, ties to the larger threshold.
+
+    Equal rewards mean equal learner steps and equal success, so the larger threshold is at
+    least as good and trusts the learner more. On a plateau of equal rewards (every drawn
+    threshold hands over at the same tick) this moves ``mu`` up the plateau towards its
+    failure edge, as the paper describes, instead of refitting to an arbitrary subset that
+    leaves ``sigma`` where it was.
+    """
+    return np.lexsort((-np.asarray(thresholds), -np.asarray(rewards)))
+
+
 def run_cem(
     pool: RolloutPool,
     config: CemConfig,
@@ -394,8 +406,7 @@ def run_cem(
         shares = np.array([o["learner_share"] for o in final]).reshape(count, environments)
         rewards = per_threshold.mean(axis=1)
         thresholds = np.array([o["threshold"] for o in final]).reshape(count, environments)[:, 0]
-        # Best first; ties keep the draw order (stable sort) so the refit is deterministic.
-        elite = thresholds[np.argsort(-rewards, kind="stable")[: config.elite_count]]
+        elite = thresholds[elite_order(rewards, thresholds)[: config.elite_count]]
         a = config.smoothing
         b = a if config.sigma_smoothing is None else config.sigma_smoothing
         mu = float(a * np.mean(elite) + (1.0 - a) * mu)

@@ -83,7 +83,9 @@ def test_same_seed_same_history_for_one_and_two_workers(factory):
     rollout_rewards = np.array(first["rollout_rewards"])
     assert rollout_rewards.shape == (4, 2)
     np.testing.assert_allclose(first["rewards"], rollout_rewards.mean(axis=1))
-    elite = np.array(first["thresholds"])[np.argsort(-np.array(first["rewards"]), kind="stable")]
+    # Elite: highest reward first, equal rewards to the larger threshold.
+    rewards, drawn = np.array(first["rewards"]), np.array(first["thresholds"])
+    elite = sorted(drawn, key=lambda t: (-rewards[list(drawn).index(t)], -t))
     a, b = TINY_CEM.smoothing, TINY_CEM.sigma_smoothing
     assert first["mu"] == pytest.approx(a * np.mean(elite[:2]) + (1 - a) * 5.0)
     assert first["sigma"] == pytest.approx(b * np.std(elite[:2]) + (1 - b) * 3.0)
@@ -127,3 +129,12 @@ def test_evaluation_uses_common_random_numbers(factory):
     assert 0.0 < handover_at_disturbance["median_handover_delay_s"] <= 0.02
     assert expert_only["learner_share"] == 0.0
     assert expert_only["median_handover_delay_s"] < -0.1  # handed over long before t'
+
+
+def test_elite_order_prefers_reward_then_the_larger_threshold():
+    from diagrams.cem import elite_order
+
+    rewards = np.array([200.0, 206.0, 206.0, 150.0, 206.0])
+    thresholds = np.array([50.0, 20.0, 35.0, 90.0, 30.0])
+    # The plateau at 206 is ordered by threshold, largest first; then 200, then 150.
+    assert elite_order(rewards, thresholds).tolist() == [2, 4, 1, 0, 3]
