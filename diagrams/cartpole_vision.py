@@ -196,8 +196,13 @@ class CartPoleVisionConfig:
         default_factory=lambda: DemonstrationConfig(episodes=15, seed=1)
     )  # 6k held-out frames from another seed
     camera: CameraConfig = dataclasses.field(
-        default_factory=lambda: CameraConfig(frames=4, frame_interval=2)
-    )  # 4 frames 0.04 s apart: the stack spans 0.12 s, so sub-pixel motion adds up
+        default_factory=lambda: CameraConfig(
+            frames=4, frame_interval=2, pole_radius=0.08, height=0.1, fov_y_degrees=34.0
+        )
+    )  # 4 frames 0.04 s apart: the stack spans 0.12 s, so sub-pixel motion adds up. Level
+    # with the pivot, +-2.75 m of rail (the track's +-2.4 m and the cart) fill the 64 px, and
+    # the pole is drawn 0.16 m thick (~2 px): held-out NLL 2.09 after 14 epochs against 2.15
+    # with the default view and a 0.08 m pole
     network: VisionNetworkConfig = dataclasses.field(default_factory=VisionNetworkConfig)
     training: TrainingConfig = dataclasses.field(
         default_factory=lambda: TrainingConfig(
