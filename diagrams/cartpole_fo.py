@@ -169,6 +169,7 @@ def run_scenario(
         progress,
         label=f"m={cart_mass:g}",
         cart_mass=cart_mass,
+        stream=int(round(cart_mass * 1000)),  # independent CEM draws per scenario
     )
 
 
@@ -185,11 +186,14 @@ def learn_and_evaluate_threshold(
     cart_mass: float | None = None,
     novel_objects: NovelObjectConfig | None = None,
     outcomes_out: dict | None = None,
+    stream: int = 0,
 ) -> tuple[dict, dict]:
     """One scenario of a threshold experiment (any disturbance): CEM, sweep, arms.
 
     The disturbance at ``t'`` is a cart-mass change and/or a novel object (see ``run_cem``).
     If ``outcomes_out`` is a dict, each arm's per-rollout outcomes are stored under its name.
+    ``stream`` is CEM's random stream (``run_cem``); the sweep and the arms use
+    ``evaluation.seed`` in every scenario (the same fresh trials).
 
     Returns ``(timings, scenario)``.
     """
@@ -204,6 +208,7 @@ def learn_and_evaluate_threshold(
         progress,
         label,
         novel_objects=novel_objects,
+        stream=stream,
     )
     cem_seconds = time.perf_counter() - start
     evaluate = functools.partial(

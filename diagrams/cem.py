@@ -346,8 +346,13 @@ def run_cem(
     progress: bool = True,
     label: str = "",
     novel_objects: NovelObjectConfig | None = None,
+    stream: int = 0,
 ) -> dict:
     """Runs Algorithm 2; returns the whole history. Resumes from ``checkpoint`` if present.
+
+    ``stream`` selects an independent random stream under ``config.seed`` (thresholds and
+    environments): scenarios of one job pass different streams so that their CEM runs do not
+    share draws.
 
     The scenario is the disturbance at ``t'``: the cart mass becomes ``cart_mass`` (``None``:
     unchanged) and/or an object drawn from ``novel_objects`` appears in the camera's view.
@@ -364,6 +369,7 @@ def run_cem(
         "novel_objects": None if novel_objects is None else dataclasses.asdict(novel_objects),
         "mu0": mu0,
         "sigma0": sigma0,
+        "stream": stream,
     }
     state = {"stamp": stamp, "mu": mu0, "sigma": sigma0, "episodes": []}
     if checkpoint is not None and checkpoint.exists():
@@ -380,13 +386,15 @@ def run_cem(
     for episode in range(len(state["episodes"]), config.episodes):
         attempts = []
         for attempt in range(config.max_attempts):
-            rng = np.random.default_rng(np.random.SeedSequence([config.seed, episode, attempt]))
+            rng = np.random.default_rng(
+                np.random.SeedSequence([config.seed, stream, episode, attempt])
+            )
             thresholds = draw_thresholds(mu, sigma, config.rollouts_per_episode, rng)
             environments = config.environments_per_episode
             specs = [
                 RolloutSpec(
                     threshold=float(threshold),
-                    seed_words=(config.seed, episode, attempt, environment),
+                    seed_words=(config.seed, stream, episode, attempt, environment),
                     cart_mass=cart_mass,
                     disturbance_time_range=tuple(config.disturbance_time_range),
                     duration=config.duration,
