@@ -125,8 +125,8 @@ class DaggerConfig:
     labels every state it visited (``DdpMpcController.label_states``: the same warm-started
     receding-horizon solves as in closed loop); the frames of those states are rendered and
     stacked as in the loop; the network is refit on all data so far, starting from the last
-    round's weights. A cloned learner drifts into states the demonstrations never show; this
-    shows it what the expert does there.
+    round's weights and scaling. A cloned learner drifts into states the demonstrations never
+    show; this shows it what the expert does there.
 
     Attributes:
         rounds: Rounds (0: behaviour cloning only).
@@ -456,7 +456,7 @@ def dagger_stage(
             success,
             len(visits["states"]),
         )
-        network = model.core
+        network = model  # fine-tuned in place, with its observation and force scaling
         checkpoint = output / f"policy_dagger_{round_index}.pt"
         model, summary = _fit_or_reuse(
             checkpoint,

@@ -1152,8 +1152,11 @@ def train_bayesian_policy(
 
     Args:
         model: A network in normalised units (trained in place; its regularisers
-            are overwritten), a :class:`BayesianMLPConfig`, or a factory
-            ``(weight_regularizer, dropout_regularizer) -> nn.Module``.
+            are overwritten), a :class:`BayesianMLPConfig`, a factory
+            ``(weight_regularizer, dropout_regularizer) -> nn.Module``, or a trained
+            :class:`NormalizedPolicy` to fine-tune: its core is trained in place and
+            its observation and target scaling are kept (new statistics would shift
+            what the trained weights see and predict).
         observations: Array of shape ``(num_samples, obs_dim)``.
         targets: Array of shape ``(num_samples, output_dim)``.
         config: Training hyper-parameters.
@@ -1193,14 +1196,27 @@ def train_bayesian_policy(
     perm = rng.permutation(n_total)
     train_idx, val_idx = perm[:n_train], perm[n_train:]
     obs_train = obs_np[train_idx]
-    if config.observation_normalization == "global":
+    fine_tune = isinstance(model, NormalizedPolicy)
+    if fine_tune:
+        if tuple(model.input_shape) != tuple(obs_np.shape[1:]):
+            raise ValueError(
+                f"observations have shape {obs_np.shape[1:]} per sample, the policy to "
+                f"fine-tune expects {tuple(model.input_shape)}"
+            )
+        obs_mean = model.obs_mean.detach().cpu().numpy().astype(np.float64)
+        obs_std = model.obs_std.detach().cpu().numpy().astype(np.float64)
+        tgt_mean = model.target_mean.detach().cpu().numpy().astype(np.float64)
+        tgt_std = model.target_std.detach().cpu().numpy().astype(np.float64)
+        model = model.core
+    elif config.observation_normalization == "global":
         obs_mean = np.full(obs_np.shape[1:], obs_train.mean(dtype=np.float64))
         obs_std = np.full(obs_np.shape[1:], float(_std_floor(obs_train.std(dtype=np.float64))))
     else:
         obs_mean = obs_train.mean(axis=0, dtype=np.float64)
         obs_std = _std_floor(obs_train.std(axis=0, dtype=np.float64))
-    tgt_mean = tgt_np[train_idx].mean(axis=0)
-    tgt_std = _std_floor(tgt_np[train_idx].std(axis=0))
+    if not fine_tune:
+        tgt_mean = tgt_np[train_idx].mean(axis=0)
+        tgt_std = _std_floor(tgt_np[train_idx].std(axis=0))
 
     weight_reg = config.length_scale**2 / n_train
     dropout_reg = 2.0 / n_train

@@ -683,3 +683,28 @@ def test_failed_save_leaves_no_partial_file(tmp_path) -> None:
     with pytest.raises(CheckpointError, match="model_config"):
         save_checkpoint(tmp_path / "conv.pt", _TinyConvNet())
     assert sorted(os.listdir(tmp_path)) == ["policy.pt"]
+
+
+def test_fine_tuning_a_normalized_policy_keeps_its_scaling() -> None:
+    x, y, _ = _hetero_data(300, seed=3)
+    cfg = TrainingConfig(max_epochs=2, batch_size=64)
+    first = train_bayesian_policy(BayesianMLPConfig(1, 1, hidden_sizes=(8,)), x, y, cfg, 0, False)
+    scaling = [t.clone() for t in (first.model.obs_mean, first.model.obs_std)]
+    targets = [t.clone() for t in (first.model.target_mean, first.model.target_std)]
+    core = first.model.core
+    # New data with other statistics (DAgger's added states): the scaling must not follow it.
+    again = train_bayesian_policy(first.model, x * 3.0 + 1.0, y * 2.0 - 5.0, cfg, 1, False)
+    assert again.model.core is core  # trained in place
+    for kept, now in zip(
+        scaling + targets,
+        [
+            again.model.obs_mean,
+            again.model.obs_std,
+            again.model.target_mean,
+            again.model.target_std,
+        ],
+        strict=True,
+    ):
+        assert torch.equal(kept, now)
+    with pytest.raises(ValueError, match="fine-tune expects"):
+        train_bayesian_policy(first.model, np.zeros((300, 2)), y, cfg, 0, False)
