@@ -462,14 +462,16 @@ def dagger_stage(
             checkpoint,
             stamp,
             config.reuse,
-            functools.partial(
-                train_bayesian_policy,
-                network,
-                np.concatenate(observation_parts),
-                np.concatenate(label_parts),
-                dagger.training,
-                seed=config.training_seed + 1 + round_index,
-                progress=progress,
+            # Called only when no matching checkpoint exists: the 2 GB concatenation with it.
+            lambda network=network, seed=config.training_seed + 1 + round_index: (
+                train_bayesian_policy(
+                    network,
+                    np.concatenate(observation_parts),
+                    np.concatenate(label_parts),
+                    dagger.training,
+                    seed=seed,
+                    progress=progress,
+                )
             ),
         )
         rounds.append(

@@ -485,7 +485,9 @@ class DdpSolver:
         """
         step_floats = self._float_steps()
         if step_floats is not None:
-            return self._forward_floats(x0, states, controls, feedforward, gains, alpha)
+            return self._forward_floats(
+                step_floats, x0, states, controls, feedforward, gains, alpha
+            )
         horizon = controls.shape[0]
         new_states = np.empty_like(states)
         new_controls = np.empty_like(controls)
@@ -505,10 +507,9 @@ class DdpSolver:
             cost = float(self.cost.total(new_states, new_controls, self.dynamics.time_step))
         return new_states, new_controls, cost
 
-    def _forward_floats(self, x0, states, controls, feedforward, gains, alpha):
+    def _forward_floats(self, step_floats, x0, states, controls, feedforward, gains, alpha):
         """``_forward`` on Python floats (``step_floats``): the same loop without numpy's
         per-call overhead on 4-element arrays."""
-        step_floats = self.dynamics.step_floats
         nominal = states.tolist()
         shifted = (controls + alpha * feedforward).tolist()
         gain_rows = gains.tolist()
