@@ -79,7 +79,12 @@ class CartPoleParams:
 
 def _accelerations(theta: Any, theta_dot: Any, force: Any, parameters: Any, sin, cos) -> tuple:
     """Gym's ``(xddot, thetaddot)``: the one formula behind every entry point below."""
-    cart_mass, pole_mass, half_length, gravity = (parameters[i] for i in range(4))
+    cart_mass, pole_mass, half_length, gravity = (
+        parameters[0],
+        parameters[1],
+        parameters[2],
+        parameters[3],
+    )  # indexed, not unpacked: works for lists, arrays and Drake vectors alike
     sin_theta = sin(theta)
     cos_theta = cos(theta)
     total_mass = cart_mass + pole_mass

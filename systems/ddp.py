@@ -554,42 +554,34 @@ class DdpSolver:
         lzz[:, :n, :n] = lxx * dt
         lzz[:, n:, n:] = luu * dt
         ft = np.transpose(f, (0, 2, 1))
-        feedforward = np.empty((horizon, m))
-        gains = np.empty((horizon, m, n))
         lower = self.control_lower - controls
         upper = self.control_upper - controls
+        recursion = self._backward_scalar_control if m == 1 else self._backward_general
+        return recursion(f, ft, lz, lzz, vx, vxx, lower, upper, mu)
+
+    def _backward_general(self, f, ft, lz, lzz, vx, vxx, lower, upper, mu):
+        """``_backward``'s recursion for any number of controls (a box QP per knot).
+
+        Args:
+            f: ``[A B]`` per knot ``(N, n, n + m)``; ``ft`` its transpose.
+            lz, lzz: Running cost gradient ``(N, n + m)`` and Hessian ``(N, n + m, n + m)``
+                (times ``dt``).
+            vx, vxx: Terminal value gradient and Hessian.
+            lower, upper: Bounds on the control step ``(N, m)``.
+            mu: Regularisation of ``Q_uu``.
+        """
+        horizon, n = f.shape[0], f.shape[1]
+        m = f.shape[2] - n
+        feedforward = np.empty((horizon, m))
+        gains = np.empty((horizon, m, n))
         dv1 = 0.0
         dv2 = 0.0
-        scalar_control = m == 1
         for t in range(horizon - 1, -1, -1):
             ft_t = ft[t]
             vf = vxx @ f[t]
             qz = lz[t] + ft_t @ vx
             qzz = lzz[t] + ft_t @ vf
             qx, qxx = qz[:n], qzz[:n, :n]
-            if scalar_control:
-                # m = 1: the box QP has a closed form and the value update is rank one.
-                quu0 = qzz[n, n]
-                h = quu0 + mu
-                if not h > 0:
-                    return None
-                qu0 = qz[n]
-                qux0 = qzz[n, :n]
-                k0 = -qu0 / h
-                if lower[t, 0] <= k0 <= upper[t, 0]:
-                    gain = qux0 * (-1.0 / h)
-                    vx = qx + gain * (quu0 * k0 + qu0) + qux0 * k0
-                    vxx = qxx + np.multiply.outer(qux0, qux0) * (quu0 / (h * h) - 2.0 / h)
-                    gains[t, 0] = gain
-                else:
-                    k0 = lower[t, 0] if k0 < lower[t, 0] else upper[t, 0]
-                    vx = qx + qux0 * k0
-                    vxx = qxx
-                    gains[t, 0] = 0.0
-                feedforward[t, 0] = k0
-                dv1 += k0 * qu0
-                dv2 += 0.5 * k0 * k0 * quu0
-                continue
             qu, qux, quu = qz[n:], qzz[n:, :n], qzz[n:, n:]
             h = quu + mu * np.eye(m)
             try:
@@ -610,6 +602,49 @@ class DdpSolver:
             vx = qx + kt_quu @ k + big_k.T @ qu + qux.T @ k
             vxx = qxx + kt_quu @ big_k + big_k.T @ qux + qux.T @ big_k
             vxx = 0.5 * (vxx + vxx.T)
+        return feedforward, gains, dv1, dv2
+
+    @staticmethod
+    def _backward_scalar_control(f, ft, lz, lzz, vx, vxx, lower, upper, mu):
+        """``_backward``'s recursion for one control (``m = 1``), the MPC's case.
+
+        The box QP has a closed form and the value update is rank one. Per knot this is three
+        small matrix products and two rank-one updates; the scalars stay Python floats, so the
+        loop makes about half the numpy calls of ``_backward_general`` (the same result to
+        rounding; a test compares them), and this loop is most of the expert's time outside
+        the Jacobians. Arguments as ``_backward_general``.
+        """
+        horizon, n = f.shape[0], f.shape[1]
+        feedforward = np.empty((horizon, 1))
+        gains = np.empty((horizon, 1, n))
+        lower_bounds = lower[:, 0].tolist()
+        upper_bounds = upper[:, 0].tolist()
+        dv1 = 0.0
+        dv2 = 0.0
+        for t in range(horizon - 1, -1, -1):
+            ft_t = ft[t]
+            qz = lz[t] + ft_t @ vx
+            qzz = lzz[t] + ft_t @ (vxx @ f[t])
+            quu0 = float(qzz[n, n])
+            h = quu0 + mu
+            if not h > 0:
+                return None
+            qu0 = float(qz[n])
+            qux0 = qzz[n, :n]
+            k0 = -qu0 / h
+            if lower_bounds[t] <= k0 <= upper_bounds[t]:
+                gain = qux0 * (-1.0 / h)
+                gains[t, 0] = gain
+                vx = qz[:n] + gain * (quu0 * k0 + qu0) + qux0 * k0
+                vxx = qzz[:n, :n] + np.multiply.outer(qux0, qux0) * (quu0 / (h * h) - 2.0 / h)
+            else:
+                k0 = lower_bounds[t] if k0 < lower_bounds[t] else upper_bounds[t]
+                gains[t, 0] = 0.0
+                vx = qz[:n] + qux0 * k0
+                vxx = qzz[:n, :n]
+            feedforward[t, 0] = k0
+            dv1 += k0 * qu0
+            dv2 += 0.5 * k0 * k0 * quu0
         return feedforward, gains, dv1, dv2
 
     # -- main loop --------------------------------------------------------------------------

@@ -223,3 +223,29 @@ def test_a_diverging_float_rollout_is_rejected_not_raised():
     gains = np.zeros((50, 1, 4))
     _, _, cost = solver._forward(x0, nominal, np.zeros((50, 1)), feedforward, gains, 1.0)
     assert cost == np.inf
+
+
+def test_scalar_control_recursion_matches_the_general_one():
+    # The m = 1 fast path of the backward pass against the general box-QP recursion, with
+    # knots where the bounds bind (large feed-forward) and where they do not.
+    solver = DdpSolver(cartpole_model_with_floats(), MpcConfig().make_cost(), [-10.0], [10.0])
+    rng = np.random.default_rng(11)
+    for _ in range(6):
+        x0 = rng.normal(size=4) * [1, 1, 3, 3]
+        controls = np.clip(rng.normal(size=(50, 1)) * 8, -10, 10)
+        states = solver.rollout(x0, controls)
+        a, b = solver.dynamics.jacobians(states[:-1], controls)
+        lx, lu, lxx, luu = solver.cost.running_derivatives(states[:-1], controls)
+        vx, vxx = solver.cost.terminal_derivatives(states[-1])
+        f = np.concatenate([a, b], axis=2)
+        lz = np.concatenate([lx, lu], axis=1) * DT
+        lzz = np.zeros((50, 5, 5))
+        lzz[:, :4, :4] = lxx * DT
+        lzz[:, 4:, 4:] = luu * DT
+        args = (f, np.transpose(f, (0, 2, 1)), lz, lzz, vx, vxx, -10.0 - controls, 10.0 - controls)
+        fast = solver._backward_scalar_control(*args, 1e-3)
+        general = solver._backward_general(*args, 1e-3)
+        clamped = (fast[1][:, 0] == 0).all(axis=1)
+        assert clamped.any() and not clamped.all()  # both branches are exercised
+        for got, want in zip(fast, general, strict=True):
+            np.testing.assert_allclose(got, want, rtol=1e-9, atol=1e-9)
