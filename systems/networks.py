@@ -986,6 +986,11 @@ class TrainingConfig:
         observation_normalization: ``"per_feature"``: each input feature by its own training
             mean/std (state vectors); ``"global"``: one mean/std over all features (images:
             a pixel that never changed in training must not be divided by a tiny std).
+        learning_rate_schedule: ``"constant"``: Adam at ``learning_rate`` throughout;
+            ``"cosine"``: annealed from ``learning_rate`` towards 0 over ``max_epochs``, per
+            minibatch (``torch.optim.lr_scheduler.CosineAnnealingLR``). Annealing lets noisy
+            minibatch gradients (small batches, dropout masks, heteroscedastic weights) settle
+            instead of the weights wandering around the optimum.
     """
 
     validation_fraction: float = 0.2  # standard 80/20 split; enough held-out data for a stable NLL
@@ -998,6 +1003,7 @@ class TrainingConfig:
     length_scale: float = 1e-4  # Gal's reference prior length-scale (wr = l^2/N: very weak decay)
     eval_batch_size: int = 4096  # validation in few chunks; bounds memory for large data sets
     observation_normalization: str = "per_feature"  # state vectors; "global" for images
+    learning_rate_schedule: str = "constant"  # "cosine" anneals to 0 over max_epochs
 
     def __post_init__(self) -> None:
         self.validate()
@@ -1022,6 +1028,11 @@ class TrainingConfig:
                 "observation_normalization must be 'per_feature' or 'global', "
                 f"got {self.observation_normalization!r}"
             )
+        if self.learning_rate_schedule not in ("constant", "cosine"):
+            raise ValueError(
+                "learning_rate_schedule must be 'constant' or 'cosine', "
+                f"got {self.learning_rate_schedule!r}"
+            )
 
 
 @dataclass
@@ -1035,6 +1046,8 @@ class TrainingHistory:
         train_nll: Mean over minibatches of the heteroscedastic loss alone.
         val_nll: Validation Gaussian NLL (nats, raw units, dropout off).
         dropout_probabilities: Drop probability of each layer after the epoch.
+        learning_rate: Adam's learning rate at the end of the epoch (see
+            ``TrainingConfig.learning_rate_schedule``).
     """
 
     epoch: list[int] = field(default_factory=list)
@@ -1042,6 +1055,7 @@ class TrainingHistory:
     train_nll: list[float] = field(default_factory=list)
     val_nll: list[float] = field(default_factory=list)
     dropout_probabilities: list[list[float]] = field(default_factory=list)
+    learning_rate: list[float] = field(default_factory=list)
 
     def to_dict(self) -> dict[str, list]:
         """Plain-type copy (suitable for a checkpoint's ``extra``).
@@ -1250,6 +1264,12 @@ def train_bayesian_policy(
 
         generator = torch.Generator(device="cpu").manual_seed(seed)
         optimizer = torch.optim.Adam(core.parameters(), lr=config.learning_rate)
+        scheduler = None
+        if config.learning_rate_schedule == "cosine":
+            steps_per_epoch = -(-n_train // config.batch_size)
+            scheduler = torch.optim.lr_scheduler.CosineAnnealingLR(
+                optimizer, T_max=config.max_epochs * steps_per_epoch
+            )
         history = TrainingHistory()
         best_nll = math.inf
         best_state: dict[str, torch.Tensor] | None = None
@@ -1274,6 +1294,8 @@ def train_bayesian_policy(
                 optimizer.zero_grad(set_to_none=True)
                 loss.backward()
                 optimizer.step()
+                if scheduler is not None:
+                    scheduler.step()
                 loss_sum += float(loss.detach())
                 nll_sum += float(nll.detach())
                 n_batches += 1
@@ -1288,6 +1310,7 @@ def train_bayesian_policy(
             history.dropout_probabilities.append(
                 [layer.dropout_probability for layer in concrete_dropout_layers(core)]
             )
+            history.learning_rate.append(float(optimizer.param_groups[0]["lr"]))
             if val_nll < best_nll:
                 best_nll, best_epoch = val_nll, epoch
                 best_state = {k: v.detach().clone() for k, v in core.state_dict().items()}

@@ -513,6 +513,27 @@ def test_training_is_seeded_and_validates_inputs() -> None:
         TrainingConfig(validation_fraction=1.0)
 
 
+def test_cosine_schedule_anneals_the_learning_rate() -> None:
+    x, y, _ = _hetero_data(300, seed=1)
+    constant = TrainingConfig(max_epochs=4, patience=4, batch_size=64, learning_rate=2e-3)
+    cosine = TrainingConfig(
+        max_epochs=4, patience=4, batch_size=64, learning_rate=2e-3, learning_rate_schedule="cosine"
+    )
+    flat = train_bayesian_policy(
+        BayesianMLPConfig(1, 1, hidden_sizes=(8,)), x, y, constant, 3, False
+    )
+    annealed = train_bayesian_policy(
+        BayesianMLPConfig(1, 1, hidden_sizes=(8,)), x, y, cosine, 3, False
+    )
+    assert flat.history.learning_rate == [2e-3] * 4
+    rates = annealed.history.learning_rate
+    # Half a cosine over the 4 epochs, stepped per minibatch: 2e-3 * (1 + cos(pi k / 4)) / 2.
+    np.testing.assert_allclose(rates, 1e-3 * (1 + np.cos(np.pi * np.arange(1, 5) / 4)), atol=1e-12)
+    assert annealed.history.train_loss != flat.history.train_loss
+    with pytest.raises(ValueError, match="learning_rate_schedule"):
+        TrainingConfig(learning_rate_schedule="linear")
+
+
 def test_training_accepts_module_and_factory() -> None:
     x, y, _ = _hetero_data(200, seed=2)
     cfg = TrainingConfig(max_epochs=1, batch_size=64, length_scale=1e-2)
