@@ -24,6 +24,7 @@ Writes ``results/cartpole_vision/``: ``metrics.json``, ``report.md``, ``timings.
 Run ``python scripts/cartpole_vision.py [--config FILE] [--workers N] [--output DIR]``.
 """
 
+import copy
 import dataclasses
 import functools
 import io
@@ -136,7 +137,7 @@ class DaggerConfig:
         seed: Seed of the rounds' starts and masks (disjoint from the checks' and CEM's).
     """
 
-    rounds: int = 2
+    rounds: int = 1  # one round of 40 episodes: about 9 minutes with its selection on 2 cores
     episodes: int = 40  # x 400 ticks: 16k visited states per round
     duration: float = 8.0  # the learner-alone check's length: swing-up plus holding
     training: TrainingConfig = dataclasses.field(
@@ -146,6 +147,7 @@ class DaggerConfig:
             learning_rate=5e-4,
             patience=3,
             observation_normalization="global",
+            snapshot_interval=2,
         )
     )  # fine-tuning: the weights start from the last round
     seed: int = 31337
@@ -161,6 +163,47 @@ class DaggerConfig:
 
 
 @dataclasses.dataclass
+class CheckpointSelectionConfig:
+    """How a fit picks its weights among the epochs it went through.
+
+    ``"validation_nll"`` keeps the epoch with the lowest held-out NLL. ``"closed_loop"``
+    rolls every candidate out alone (no objects) from ``trials`` seeded hanging starts of
+    its own and keeps the one that succeeds most often. Ties go to the lower NLL. The
+    candidates are the fit's snapshots from ``first_epoch`` on (every
+    ``TrainingConfig.snapshot_interval`` epochs), its best-NLL epoch and, for a DAgger refit,
+    the network it started from. The held-out NLL of the vision network is a poor guide to
+    whether it balances (measured: NLL 2.083 succeeded in 1 of 40 runs, 2.076 in 6 of 40).
+
+    Attributes:
+        method: ``"closed_loop"`` or ``"validation_nll"``.
+        first_epoch: Earlier snapshots are not candidates (they are far from converged).
+        trials: Learner-alone runs per candidate.
+        duration: Their length (s).
+        seed: Seed of their starts and masks (disjoint from the checks', DAgger's and CEM's).
+    """
+
+    method: str = "closed_loop"
+    first_epoch: int = 6
+    trials: int = 20  # x 400 ticks: about 25 s per candidate with 2 workers
+    duration: float = 8.0  # the learner-alone check's length
+    seed: int = 2718
+
+    def validate(self) -> None:
+        """Raises ValueError naming the bad field."""
+        if self.method not in ("closed_loop", "validation_nll"):
+            raise ValueError(
+                "CheckpointSelectionConfig.method must be 'closed_loop' or 'validation_nll', "
+                f"got {self.method!r}"
+            )
+        for name in ("first_epoch", "trials"):
+            value = getattr(self, name)
+            if int(value) != value or value < 1:
+                raise ValueError(f"CheckpointSelectionConfig.{name} must be an integer >= 1")
+        if not (math.isfinite(self.duration) and self.duration > 0):
+            raise ValueError("CheckpointSelectionConfig.duration must be finite and > 0")
+
+
+@dataclasses.dataclass
 class CartPoleVisionConfig:
     """The whole vision reproduction. Defaults are the experiment's embedded config.
 
@@ -172,6 +215,7 @@ class CartPoleVisionConfig:
         network: The DropoutVGG.
         training: Training hyper-parameters.
         training_subsample: Train on every n-th demonstration tick.
+        selection: How the behaviour-cloning fit and each DAgger refit pick their weights.
         dagger: DAgger rounds after the behaviour-cloning fit.
         training_seed: Seed of initialisation, split, shuffling and masks.
         policy: The learner system; ``sampling`` picks full MC or the fast head-only scheme.
@@ -211,10 +255,14 @@ class CartPoleVisionConfig:
             learning_rate=1e-3,
             patience=6,
             observation_normalization="global",
+            snapshot_interval=2,
         )
     )  # CNN epochs are costly on CPU: small batches (more steps per second), early stopping;
-    # images are normalised globally
+    # images are normalised globally; snapshots every 2 epochs for the closed-loop selection
     training_subsample: int = 2  # ticks 0.02 s apart are near duplicates: half the cost
+    selection: CheckpointSelectionConfig = dataclasses.field(
+        default_factory=CheckpointSelectionConfig
+    )
     dagger: DaggerConfig = dataclasses.field(default_factory=DaggerConfig)
     training_seed: int = 0
     policy: PolicyConfig = dataclasses.field(
@@ -315,22 +363,117 @@ def _training_stamp(config: CartPoleVisionConfig, demonstrations) -> str:
     stamp += yaml_dump_typed(config.camera) + demonstrations.config_yaml
     stamp += f"seed: {config.training_seed}\nsubsample: {config.training_subsample}\n"
     stamp += f"training_threads: {config.training_threads}\n"
+    stamp += yaml_dump_typed(config.selection)
     return stamp
 
 
-def _fit_or_reuse(path: Path, stamp: str, reuse: bool, fit) -> tuple[torch.nn.Module, dict]:
-    """Loads ``path`` if its stamp matches (and ``reuse``), else runs ``fit()`` and saves it."""
+def _learner_alone_success(
+    config: CartPoleVisionConfig, model: torch.nn.Module, path: Path
+) -> float:
+    """Success rate of ``model`` driving alone on the selection's seeded starts (no objects).
+
+    The model is written to ``path`` for the worker processes and removed afterwards.
+    """
+    selection = config.selection
+    save_checkpoint(path, model, {})
+    try:
+        factory = functools.partial(build_vision_rollout, str(path), yaml_dump_typed(config))
+        with RolloutPool(factory, config.workers) as pool:
+            result = evaluate_thresholds(
+                pool,
+                [math.inf],
+                selection.trials,
+                None,
+                config.cem.disturbance_time_range,
+                selection.duration,
+                selection.seed,
+            )[0]
+    finally:
+        path.unlink(missing_ok=True)
+    return result["success_rate"]
+
+
+def select_weights(
+    config: CartPoleVisionConfig,
+    result,
+    path: Path,
+    first_epoch: int,
+    starting_model: torch.nn.Module | None = None,
+) -> tuple[torch.nn.Module, dict]:
+    """Picks a fit's weights by ``config.selection`` (see ``CheckpointSelectionConfig``).
+
+    Args:
+        config: The experiment (its selection, workers, camera and expert).
+        result: The fit's ``TrainingResult`` (with snapshots for the closed-loop method).
+        path: The checkpoint being made; candidates are written beside it while evaluated.
+        first_epoch: Snapshots before this epoch are not candidates.
+        starting_model: For a refit, the network it started from (a candidate too, listed as
+            epoch 0; it wins only if it succeeds strictly more often).
+
+    Returns:
+        ``(model, summary)``; the summary lists every candidate's epoch, validation NLL and
+        learner-alone success rate, and the chosen epoch.
+    """
+    selection = config.selection
+    selection.validate()
+    if selection.method == "validation_nll":
+        return result.model, {"method": selection.method, "chosen_epoch": result.best_epoch}
+    history = result.history.val_nll
+    candidates = [(result.best_epoch, result.model, float(result.val_nll))]
+    candidates += [
+        (epoch, result.policy_at(epoch), float(history[epoch - 1]))
+        for epoch in sorted(result.snapshots)
+        if epoch >= first_epoch and epoch != result.best_epoch
+    ]
+    if len(candidates) == 1 and starting_model is None:
+        _LOG.warning(
+            "closed-loop selection has one candidate: no snapshots from epoch %d on", first_epoch
+        )
+    if starting_model is not None:
+        candidates.append((0, starting_model, math.inf))
+    rows = []
+    for epoch, model, nll in candidates:
+        success = _learner_alone_success(
+            config, model, path.with_name(f"{path.stem}.candidate_{epoch}.pt")
+        )
+        _LOG.info("selection: epoch %d, NLL %.4f, learner alone %.2f", epoch, nll, success)
+        rows.append({"epoch": epoch, "validation_nll": nll, "learner_success_rate": success})
+    # Most successes first, then the lower NLL (the starting network's is inf: it loses ties).
+    best = min(
+        range(len(rows)),
+        key=lambda i: (-rows[i]["learner_success_rate"], rows[i]["validation_nll"]),
+    )
+    summary = {
+        "method": selection.method,
+        "trials": selection.trials,
+        "candidates": rows,
+        "chosen_epoch": rows[best]["epoch"],
+    }
+    return candidates[best][1], summary
+
+
+def _fit_or_reuse(
+    path: Path, stamp: str, reuse: bool, fit, select=None
+) -> tuple[torch.nn.Module, dict]:
+    """Loads ``path`` if its stamp matches (and ``reuse``), else runs ``fit()`` and saves it.
+
+    ``select(result) -> (model, selection summary)`` picks the weights to keep (default: the
+    fit's best validation NLL).
+    """
     if reuse and path.exists():
         model, extra = load_checkpoint(path)
         if extra.get("stamp") == stamp:
             return model, extra["summary"]
     start = time.perf_counter()
     result = fit()
+    model, selection = (result.model, None) if select is None else select(result)
     summary = training_summary(result, time.perf_counter() - start) | {
         "val_nll_history": [float(v) for v in result.history.val_nll],
     }
-    save_checkpoint(path, result.model, {"stamp": stamp, "summary": summary})
-    return result.model, summary
+    if selection is not None:
+        summary["selection"] = selection
+    save_checkpoint(path, model, {"stamp": stamp, "summary": summary})
+    return model, summary
 
 
 def train_vision_policy(
@@ -363,6 +506,7 @@ def train_vision_policy(
             seed=config.training_seed,
             progress=progress,
         ),
+        lambda result: select_weights(config, result, path, config.selection.first_epoch),
     )
 
 
@@ -457,6 +601,7 @@ def dagger_stage(
             len(visits["states"]),
         )
         network = model  # fine-tuned in place, with its observation and force scaling
+        starting_network = copy.deepcopy(model)  # a selection candidate, untouched by the refit
         checkpoint = output / f"policy_dagger_{round_index}.pt"
         model, summary = _fit_or_reuse(
             checkpoint,
@@ -472,6 +617,10 @@ def dagger_stage(
                     seed=seed,
                     progress=progress,
                 )
+            ),
+            # The refit may be worse than the network it started from: that one competes too.
+            lambda result, start=starting_network, path=checkpoint: select_weights(
+                config, result, path, 1, starting_model=start
             ),
         )
         rounds.append(
@@ -702,6 +851,7 @@ def run_cartpole_vision(config: CartPoleVisionConfig, progress: bool = True) -> 
             f"got {config.training_subsample}"
         )
     config.camera.validate()
+    config.selection.validate()
     started = time.perf_counter()
     output = Path(config.output_dir)
     output.mkdir(parents=True, exist_ok=True)

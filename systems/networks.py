@@ -991,6 +991,9 @@ class TrainingConfig:
             minibatch (``torch.optim.lr_scheduler.CosineAnnealingLR``). Annealing lets noisy
             minibatch gradients (small batches, dropout masks, heteroscedastic weights) settle
             instead of the weights wandering around the optimum.
+        snapshot_interval: Keep a copy of the weights every this many epochs in
+            ``TrainingResult.snapshots`` (0: none), for a selection by another criterion than
+            the validation NLL (e.g. closed-loop success).
     """
 
     validation_fraction: float = 0.2  # standard 80/20 split; enough held-out data for a stable NLL
@@ -1004,6 +1007,7 @@ class TrainingConfig:
     eval_batch_size: int = 4096  # validation in few chunks; bounds memory for large data sets
     observation_normalization: str = "per_feature"  # state vectors; "global" for images
     learning_rate_schedule: str = "constant"  # "cosine" anneals to 0 over max_epochs
+    snapshot_interval: int = 0  # no snapshots: the best validation NLL is returned
 
     def __post_init__(self) -> None:
         self.validate()
@@ -1027,6 +1031,10 @@ class TrainingConfig:
             raise ValueError(
                 "observation_normalization must be 'per_feature' or 'global', "
                 f"got {self.observation_normalization!r}"
+            )
+        if int(self.snapshot_interval) != self.snapshot_interval or self.snapshot_interval < 0:
+            raise ValueError(
+                f"snapshot_interval must be an integer >= 0, got {self.snapshot_interval!r}"
             )
         if self.learning_rate_schedule not in ("constant", "cosine"):
             raise ValueError(
@@ -1083,6 +1091,9 @@ class TrainingResult:
         num_val: Validation-set size.
         train_indices: Row indices of the training split.
         val_indices: Row indices of the validation split.
+        snapshots: Epoch -> the core's weights (``state_dict`` copies) after that epoch, every
+            ``TrainingConfig.snapshot_interval`` epochs; load one with
+            :meth:`TrainingResult.policy_at`.
     """
 
     model: NormalizedPolicy
@@ -1096,6 +1107,16 @@ class TrainingResult:
     num_val: int
     train_indices: np.ndarray
     val_indices: np.ndarray
+    snapshots: dict[int, dict[str, torch.Tensor]] = field(default_factory=dict)
+
+    def policy_at(self, epoch: int) -> NormalizedPolicy:
+        """A copy of ``model`` holding the weights snapshotted after ``epoch`` (eval mode)."""
+        if epoch not in self.snapshots:
+            raise ValueError(f"no snapshot of epoch {epoch}; have {sorted(self.snapshots)}")
+        policy = copy.deepcopy(self.model)
+        policy.core.load_state_dict(self.snapshots[epoch])
+        policy.eval()
+        return policy
 
 
 ModelSpec = nn.Module | BayesianMLPConfig | Callable[[float, float], nn.Module]
@@ -1273,6 +1294,7 @@ def train_bayesian_policy(
         history = TrainingHistory()
         best_nll = math.inf
         best_state: dict[str, torch.Tensor] | None = None
+        snapshots: dict[int, dict[str, torch.Tensor]] = {}
         best_epoch = 0
         stopped_early = False
         epoch = 0
@@ -1311,6 +1333,8 @@ def train_bayesian_policy(
                 [layer.dropout_probability for layer in concrete_dropout_layers(core)]
             )
             history.learning_rate.append(float(optimizer.param_groups[0]["lr"]))
+            if config.snapshot_interval and epoch % config.snapshot_interval == 0:
+                snapshots[epoch] = {k: v.detach().clone() for k, v in core.state_dict().items()}
             if val_nll < best_nll:
                 best_nll, best_epoch = val_nll, epoch
                 best_state = {k: v.detach().clone() for k, v in core.state_dict().items()}
@@ -1336,6 +1360,7 @@ def train_bayesian_policy(
         num_val=n_val,
         train_indices=train_idx,
         val_indices=val_idx,
+        snapshots=snapshots,
     )
 
 

@@ -534,6 +534,36 @@ def test_cosine_schedule_anneals_the_learning_rate() -> None:
         TrainingConfig(learning_rate_schedule="linear")
 
 
+def test_snapshots_keep_the_weights_of_every_nth_epoch() -> None:
+    x, y, _ = _hetero_data(300, seed=2)
+    config = TrainingConfig(max_epochs=4, patience=4, batch_size=64, snapshot_interval=2)
+    result = train_bayesian_policy(
+        BayesianMLPConfig(1, 1, hidden_sizes=(8,)), x, y, config, 5, False
+    )
+    assert sorted(result.snapshots) == [2, 4]
+    probe = torch.linspace(-1, 1, 5)[:, None]
+    with torch.no_grad(), dropout_sampling(result.model, False):
+        best = result.model(probe)[0]
+    for epoch in (2, 4):
+        policy = result.policy_at(epoch)
+        assert policy is not result.model and not policy.training
+        with torch.no_grad(), dropout_sampling(policy, False):
+            mean = policy(probe)[0]
+        assert torch.equal(mean, best) == (epoch == result.best_epoch)
+    with torch.no_grad(), dropout_sampling(result.model, False):
+        assert torch.equal(result.model(probe)[0], best)  # policy_at copies, never mutates
+    with pytest.raises(ValueError, match="no snapshot of epoch 3"):
+        result.policy_at(3)
+    assert (
+        train_bayesian_policy(
+            BayesianMLPConfig(1, 1, hidden_sizes=(8,)), x, y, TrainingConfig(max_epochs=2), 5, False
+        ).snapshots
+        == {}
+    )
+    with pytest.raises(ValueError, match="snapshot_interval"):
+        TrainingConfig(snapshot_interval=-1)
+
+
 def test_training_accepts_module_and_factory() -> None:
     x, y, _ = _hetero_data(200, seed=2)
     cfg = TrainingConfig(max_epochs=1, batch_size=64, length_scale=1e-2)

@@ -170,6 +170,7 @@ evaluation: {trials: 2, grid: [1.0], sweep_points: 2, sweep_trials: 1}
 checks: {learner_alone_trials: 2, learner_alone_duration: 1.0, auroc_runs: 2}
 dagger: {rounds: 1, episodes: 2, duration: 0.5,
          training: {max_epochs: 1, patience: 1, batch_size: 64, observation_normalization: global}}
+selection: {trials: 2, duration: 0.5, first_epoch: 1}
 workers: 1
 """
 
@@ -191,6 +192,16 @@ def test_cartpole_vision_cli_writes_the_contracted_outputs(tmp_path):
     assert dagger_round["training_samples"] == 150 + dagger_round["states_added"]
     assert 0.0 <= dagger_round["learner_success_rate_before_refit"] <= 1.0
     assert (output / "policy_dagger_0.pt").exists()
+    # Closed-loop selection: the fit's epochs (snapshots every 2, and the best NLL) compete on
+    # 2 learner-alone runs; the refit also against the network it started from (epoch 0).
+    selection = metrics["training"]["selection"]
+    epochs = [row["epoch"] for row in selection["candidates"]]
+    assert metrics["training"]["best_epoch"] in epochs and 2 in epochs
+    assert selection["chosen_epoch"] in epochs
+    assert all(0.0 <= row["learner_success_rate"] <= 1.0 for row in selection["candidates"])
+    refit = dagger_round["training"]["selection"]
+    assert 0 in [row["epoch"] for row in refit["candidates"]]
+    assert not [p for p in output.iterdir() if "candidate" in p.name]
     assert set(metrics["uncertainty_separation"]) == {"full", "head"}
     for values in metrics["uncertainty_separation"].values():
         assert 0.0 <= values["auroc"] <= 1.0
