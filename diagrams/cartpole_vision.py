@@ -779,6 +779,14 @@ def _plot_frames(config: CartPoleVisionConfig, states: np.ndarray, path: Path) -
     save_figure(figure, path)
 
 
+def _chosen_row(selection: dict) -> dict | None:
+    """The selection table's row of the chosen epoch (None for the NLL-only method)."""
+    for row in selection.get("candidates", []):
+        if row["epoch"] == selection["chosen_epoch"]:
+            return row
+    return None
+
+
 def _report(metrics: dict, timings: dict) -> str:
     arms = metrics["scenario"]["arms"]
     rows = [
@@ -788,6 +796,19 @@ def _report(metrics: dict, timings: dict) -> str:
         ("sweep best", arms["sweep_best"]),
     ] + [(f"grid {g['threshold']:g}", g) for g in arms["grid"]["per_threshold"]]
     separation = metrics["uncertainty_separation"]
+    fits = [("behaviour cloning", metrics["training"])] + [
+        (f"DAgger round {r['round']}", r["training"]) for r in metrics["dagger"]
+    ]
+    kept = []
+    for name, fit in fits:
+        selection = fit.get("selection")
+        if selection is None:
+            continue
+        text = f"{name}: epoch {selection['chosen_epoch']} ({selection['method']}"
+        row = _chosen_row(selection)
+        if row is not None:
+            text += f", alone {row['learner_success_rate']:.2f} on {selection['trials']} starts"
+        kept.append(text + ")")
     lines = [
         "# Partially observable cart-pole (camera images): learned switching threshold",
         "",
@@ -797,6 +818,7 @@ def _report(metrics: dict, timings: dict) -> str:
         f" Training frames with novel-object pixels: {metrics['training_frames_with_object']}."
         f" Wall time {timings['wall_seconds']:.0f} s with {timings['workers']} workers.",
         "",
+        *([f"Weights kept: {'; '.join(kept)}.", ""] if kept else []),
         "| sampling | AUROC (object-free twins vs after t') | AUROC (before vs after t') |"
         " decision ms (median) |",
         "|---|---|---|---|",

@@ -220,7 +220,9 @@ def test_cartpole_vision_cli_writes_the_contracted_outputs(tmp_path):
         "frames.png",
     ):
         assert (output / name).stat().st_size > 5_000
-    assert "Partially observable cart-pole" in (output / "report.md").read_text()
+    report = (output / "report.md").read_text()
+    assert "Partially observable cart-pole" in report
+    assert "Weights kept: behaviour cloning: epoch" in report and "DAgger round 0" in report
     timings = json.loads((output / "timings.json").read_text())
     assert timings["decision_ms"]["head"] > 0
     assert not [p for p in output.iterdir() if p.name.startswith(".")]
