@@ -18,7 +18,9 @@ import dataclasses
 import math
 from typing import Any
 
+import numba
 import numpy as np
+from numba.extending import register_jitable
 from pydrake.common.value import AbstractValue
 from pydrake.geometry import (
     Box,
@@ -37,6 +39,8 @@ from pydrake.math import max as drake_max
 from pydrake.math import min as drake_min
 from pydrake.systems.framework import BasicVector_, DiagramBuilder, LeafSystem, LeafSystem_
 from pydrake.systems.scalar_conversion import TemplateSystem
+
+from systems.ddp_compiled import COMPILED_DYNAMICS_SIGNATURE
 
 STATE_NAMES = ("x", "xdot", "theta", "thetadot")
 """Names of the four state coordinates, in order."""
@@ -77,6 +81,7 @@ class CartPoleParams:
         return np.array([getattr(self, name) for name in PARAMETER_NAMES], dtype=float)
 
 
+@register_jitable  # callable from numba kernels too; Python calls are unchanged
 def _accelerations(theta: Any, theta_dot: Any, force: Any, parameters: Any, sin, cos) -> tuple:
     """Gym's ``(xddot, thetaddot)``: the one formula behind every entry point below."""
     cart_mass, pole_mass, half_length, gravity = (
@@ -130,6 +135,37 @@ def cartpole_dynamics_floats(
     """
     x_acc, theta_acc = _accelerations(state[2], state[3], force, parameters, math.sin, math.cos)
     return [state[1], x_acc, state[3], theta_acc]
+
+
+@numba.njit(cache=True)
+def _compiled_sin(value: float) -> float:
+    return math.sin(value)
+
+
+@numba.njit(cache=True)
+def _compiled_cos(value: float) -> float:
+    return math.cos(value)
+
+
+@numba.cfunc(COMPILED_DYNAMICS_SIGNATURE, cache=True)
+def cartpole_dynamics_compiled(
+    state: np.ndarray, control: np.ndarray, parameters: np.ndarray, out: np.ndarray
+) -> None:
+    """``cartpole_dynamics`` for one state, compiled (the DDP kernels' model): a
+    ``numba.cfunc`` of ``systems.ddp_compiled.COMPILED_DYNAMICS_SIGNATURE``.
+
+    Writes ``[xdot, xddot, thetadot, thetaddot]`` into ``out`` (shape ``(4,)``) from ``state``
+    ``(4,)``, ``control`` ``(1,)`` (the force) and ``parameters`` ``(4,)``. The formula is
+    ``_accelerations`` itself, with the same IEEE operations (a test checks the results are
+    bit-identical to ``cartpole_dynamics_floats``).
+    """
+    x_acc, theta_acc = _accelerations(
+        state[2], state[3], control[0], parameters, _compiled_sin, _compiled_cos
+    )
+    out[0] = state[1]
+    out[1] = x_acc
+    out[2] = state[3]
+    out[3] = theta_acc
 
 
 def _saturate(value: Any, limit: float) -> Any:
@@ -341,5 +377,6 @@ __all__ = [
     "PARAMETER_NAMES",
     "STATE_NAMES",
     "cartpole_dynamics",
+    "cartpole_dynamics_compiled",
     "cartpole_dynamics_floats",
 ]

@@ -43,6 +43,8 @@ from typing import Protocol
 import numpy as np
 from pydrake.autodiffutils import ExtractGradient, InitializeAutoDiff
 
+from systems import ddp_compiled
+
 ContinuousDynamics = Callable[[np.ndarray, np.ndarray], np.ndarray]
 """``f(x, u) -> xdot`` for ``x`` of shape ``(n, ...)`` and ``u`` of shape ``(m, ...)``, written
 generically over the scalar type (float and ``AutoDiffXd`` object arrays)."""
@@ -79,6 +81,12 @@ class EulerDiscretization:
             it the solver's rollouts run on floats (``step_floats``), several times cheaper than
             numpy's per-call overhead on 4-element arrays; without it they use ``step``. The
             Jacobians always come from ``dynamics`` through autodiff.
+        compiled_dynamics: Optional: the same model as a ``numba.njit`` function
+            ``(x, u, parameters, out) -> None`` writing ``xdot`` into ``out`` (e.g.
+            ``cartpole_dynamics_compiled``). With it (and ``DdpOptions.compiled``) the solver's
+            rollouts and its ``m = 1`` backward pass run compiled (``systems.ddp_compiled``).
+        parameters: The float array passed to ``compiled_dynamics`` (read at every call, so
+            changing it in place changes the model).
     """
 
     def __init__(
@@ -88,11 +96,22 @@ class EulerDiscretization:
         num_controls: int,
         time_step: float,
         float_dynamics: Callable[[list[float], list[float]], Sequence[float]] | None = None,
+        compiled_dynamics: Callable[..., None] | None = None,
+        parameters: np.ndarray | None = None,
     ) -> None:
         if not (time_step > 0 and math.isfinite(time_step)):
             raise ValueError(f"time_step must be finite and > 0, got {time_step}")
         self.dynamics = dynamics
         self.float_dynamics = float_dynamics
+        if compiled_dynamics is not None and parameters is None:
+            raise ValueError("EulerDiscretization.compiled_dynamics needs its parameters array")
+        self.compiled_dynamics = compiled_dynamics
+        self.parameters = None if parameters is None else np.asarray(parameters, dtype=float)
+        if self.parameters is not None and self.parameters is not parameters:
+            raise ValueError(
+                "EulerDiscretization.parameters must be a float64 numpy array (it is shared, "
+                f"not copied), got {type(parameters).__name__}"
+            )
         self.num_states = num_states
         self.num_controls = num_controls
         self.time_step = float(time_step)
@@ -317,6 +336,9 @@ class DdpOptions:
         line_search_steps: Step sizes tried on the feed-forward term, largest first.
         armijo: Accept a step whose actual decrease is at least this share of the predicted one.
         boxqp_iterations: Projected-Newton iterations for the ``m > 1`` box QP.
+        compiled: Run the rollouts and the ``m = 1`` backward recursion as numba-compiled
+            loops (``systems.ddp_compiled``) when the model offers compiled dynamics; False runs
+            the interpreted reference loops (the same operations, several times slower).
     """
 
     max_iterations: int = 100  # offline solves converge in tens; MPC passes its own 1-2
@@ -330,6 +352,7 @@ class DdpOptions:
     )  # halving first, then coarse: few rollouts before giving up
     armijo: float = 1e-4  # classic sufficient-decrease constant
     boxqp_iterations: int = 50  # projected Newton converges in a handful for small m
+    compiled: bool = True  # the expert's loops compiled: about half of its time per tick
 
     def validate(self) -> None:
         """Raises ValueError naming the offending field."""
@@ -449,6 +472,13 @@ class DdpSolver:
 
     # -- rollouts ---------------------------------------------------------------------------
 
+    def _compiled_model(self):
+        """``(dynamics, parameters)`` for the compiled kernels, or None to interpret."""
+        compiled = getattr(self.dynamics, "compiled_dynamics", None)
+        if compiled is None or not self.options.compiled:
+            return None
+        return compiled, self.dynamics.parameters
+
     def _float_steps(self) -> Callable[[list[float], list[float]], list[float]] | None:
         if getattr(self.dynamics, "float_dynamics", None) is None:
             return None
@@ -460,6 +490,14 @@ class DdpSolver:
         A rollout that diverges (an infinite angle) is nan from there on.
         """
         horizon = controls.shape[0]
+        model = self._compiled_model()
+        if model is not None:
+            return ddp_compiled.rollout(
+                *model,
+                self.dynamics.time_step,
+                np.ascontiguousarray(x0, dtype=float),
+                np.ascontiguousarray(controls, dtype=float),
+            )
         step_floats = self._float_steps()
         if step_floats is not None:
             x = x0.tolist()
@@ -483,6 +521,25 @@ class DdpSolver:
         Returns the new states ``(N + 1, n)``, controls ``(N, m)`` and cost (``inf`` if the
         rollout diverged).
         """
+        model = self._compiled_model()
+        if model is not None:
+            new_states, new_controls, finite = ddp_compiled.forward_pass(
+                *model,
+                self.dynamics.time_step,
+                x0,
+                states,
+                controls,
+                feedforward,
+                gains,
+                float(alpha),
+                self.control_lower,
+                self.control_upper,
+            )
+            if not finite:
+                return states, controls, math.inf
+            with np.errstate(invalid="ignore", over="ignore"):
+                cost = float(self.cost.total(new_states, new_controls, self.dynamics.time_step))
+            return new_states, new_controls, cost
         step_floats = self._float_steps()
         if step_floats is not None:
             return self._forward_floats(
@@ -556,6 +613,11 @@ class DdpSolver:
         ft = np.transpose(f, (0, 2, 1))
         lower = self.control_lower - controls
         upper = self.control_upper - controls
+        if m == 1 and self.options.compiled:
+            feedforward, gains, dv1, dv2, positive = ddp_compiled.backward_scalar_control(
+                f, lz, lzz, np.ascontiguousarray(vx), np.ascontiguousarray(vxx), lower, upper, mu
+            )
+            return (feedforward, gains, dv1, dv2) if positive else None
         recursion = self._backward_scalar_control if m == 1 else self._backward_general
         return recursion(f, ft, lz, lzz, vx, vxx, lower, upper, mu)
 

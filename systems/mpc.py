@@ -37,6 +37,7 @@ from systems.cartpole import (
     PARAMETER_NAMES,
     CartPoleParams,
     cartpole_dynamics,
+    cartpole_dynamics_compiled,
     cartpole_dynamics_floats,
 )
 from systems.ddp import AngleAwareQuadraticCost, DdpOptions, DdpSolver, EulerDiscretization
@@ -186,6 +187,8 @@ class DdpMpcController(LeafSystem):
             1,
             cfg.period,
             float_dynamics=lambda x, u: cartpole_dynamics_floats(x, u[0], model_floats),
+            compiled_dynamics=cartpole_dynamics_compiled,
+            parameters=model_vector,
         )
         self._solver = DdpSolver(
             self._dynamics, cfg.make_cost(), [-cfg.force_limit], [cfg.force_limit], cfg.ddp

@@ -3,10 +3,12 @@
 import numpy as np
 import pytest
 
+from systems import ddp_compiled
 from systems.cartpole import (
     CartPoleParams,
     CartPolePlant,
     cartpole_dynamics,
+    cartpole_dynamics_compiled,
     cartpole_dynamics_floats,
 )
 from systems.ddp import (
@@ -225,6 +227,90 @@ def test_a_diverging_float_rollout_is_rejected_not_raised():
     assert cost == np.inf
 
 
+def cartpole_model_compiled():
+    parameters = CartPoleParams().as_vector()
+    floats = parameters.tolist()
+    return EulerDiscretization(
+        lambda x, u: cartpole_dynamics(x, u[0], parameters),
+        4,
+        1,
+        DT,
+        float_dynamics=lambda x, u: cartpole_dynamics_floats(x, u[0], floats),
+        compiled_dynamics=cartpole_dynamics_compiled,
+        parameters=parameters,
+    )
+
+
+def test_compiled_dynamics_are_bit_identical_to_the_float_path():
+    rng = np.random.default_rng(5)
+    parameters = np.array([0.3, 0.1, 0.5, 9.8])
+    out = np.empty(4)
+    for _ in range(50):
+        x = rng.normal(size=4) * [1, 1, 3, 8]
+        u = rng.uniform(-10, 10, size=1)
+        cartpole_dynamics_compiled(x, u, parameters, out)
+        assert out.tolist() == cartpole_dynamics_floats(
+            x.tolist(), float(u[0]), [0.3, 0.1, 0.5, 9.8]
+        )
+
+
+def test_compiled_solver_matches_the_interpreted_one():
+    model = cartpole_model_compiled()
+    cost = MpcConfig().make_cost()
+    compiled = DdpSolver(model, cost, [-10.0], [10.0], DdpOptions(compiled=True))
+    interpreted = DdpSolver(model, cost, [-10.0], [10.0], DdpOptions(compiled=False))
+    rng = np.random.default_rng(8)
+    for _ in range(8):
+        x0 = rng.normal(size=4) * [1, 1, 3, 3]
+        guess = rng.normal(size=(50, 1)) * 5
+        # Rollouts: the same operations in the same order, so bit-identical.
+        np.testing.assert_array_equal(compiled.rollout(x0, guess), interpreted.rollout(x0, guess))
+        fast = compiled.solve(x0, guess, max_iterations=5)
+        slow = interpreted.solve(x0, guess, max_iterations=5)
+        # The backward pass's small matrix products sum in another order than BLAS.
+        np.testing.assert_allclose(fast.controls, slow.controls, rtol=1e-9, atol=1e-9)
+        np.testing.assert_allclose(fast.feedback_gains, slow.feedback_gains, rtol=1e-7, atol=1e-7)
+        assert fast.cost == pytest.approx(slow.cost, rel=1e-12)
+        assert fast.iterations == slow.iterations
+    # The model's parameters are read at every call: changing them in place changes the plan.
+    x0 = np.array([0.0, 0.0, np.pi, 0.0])
+    guess = np.ones((50, 1))
+    before = compiled.rollout(x0, guess)
+    model.parameters[0] = 0.2
+    after = compiled.rollout(x0, guess)
+    assert not np.array_equal(after, before)
+    for t in range(50):  # the array path reads the same (changed) parameter array
+        np.testing.assert_array_equal(after[t + 1], model.step(after[t], guess[t]))
+
+
+def test_a_diverging_compiled_rollout_is_rejected():
+    solver = DdpSolver(cartpole_model_compiled(), MpcConfig().make_cost(), [-1e308], [1e308])
+    x0 = np.array([0.0, 0.0, np.pi, 0.0])
+    states = solver.rollout(x0, np.full((50, 1), 1e308))
+    assert np.isnan(states[-1]).all()
+    nominal = solver.rollout(x0, np.zeros((50, 1)))
+    feedforward = np.full((50, 1), 1e308)
+    gains = np.zeros((50, 1, 4))
+    _, _, cost = solver._forward(x0, nominal, np.zeros((50, 1)), feedforward, gains, 1.0)
+    assert cost == np.inf
+
+
+def test_compiled_model_needs_a_shared_float_parameter_array():
+    with pytest.raises(ValueError, match="parameters"):
+        EulerDiscretization(
+            cartpole_dynamics, 4, 1, DT, compiled_dynamics=cartpole_dynamics_compiled
+        )
+    with pytest.raises(ValueError, match="parameters must be a float64 numpy array"):
+        EulerDiscretization(
+            cartpole_dynamics,
+            4,
+            1,
+            DT,
+            compiled_dynamics=cartpole_dynamics_compiled,
+            parameters=[1.0, 0.1, 0.5, 9.8],
+        )
+
+
 def test_scalar_control_recursion_matches_the_general_one():
     # The m = 1 fast path of the backward pass against the general box-QP recursion, with
     # knots where the bounds bind (large feed-forward) and where they do not.
@@ -249,3 +335,11 @@ def test_scalar_control_recursion_matches_the_general_one():
         assert clamped.any() and not clamped.all()  # both branches are exercised
         for got, want in zip(fast, general, strict=True):
             np.testing.assert_allclose(got, want, rtol=1e-9, atol=1e-9)
+        # The compiled kernel of the same recursion (DdpOptions.compiled).
+        *kernel, positive = ddp_compiled.backward_scalar_control(*args[:1], *args[2:], 1e-3)
+        assert positive
+        for got, want in zip(kernel, fast, strict=True):
+            np.testing.assert_allclose(got, want, rtol=1e-9, atol=1e-9)
+        # A Q_uu that regularisation cannot make positive: both report it.
+        assert solver._backward_scalar_control(*args, -1e9) is None
+        assert not ddp_compiled.backward_scalar_control(*args[:1], *args[2:], -1e9)[-1]
