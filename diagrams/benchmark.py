@@ -10,6 +10,9 @@ Each section adds its keys to the file (existing keys from other sections are ke
 * ``ddp_jacobian_batched_speedup``: per-knot ``ToAutoDiffXd()`` system Jacobians
   (``SystemEulerDiscretization``) over one batched ``InitializeAutoDiff`` evaluation of the
   whole horizon (``EulerDiscretization``), same trajectory, same process.
+* ``ddp_solve_N50_one_iteration_ms`` / ``ddp_compiled_vs_interpreted_ratio``: one warm-started
+  N = 50 iteration of the expert's solver with its numba kernels (``systems.ddp_compiled``)
+  and with the interpreted reference loops (``DdpOptions.compiled = False``), interleaved.
 
 * ``policy_decision_ms``: median of one ``BayesianPolicy`` decision (K = 50 MC samples in one
   batched pass, the default 2 x 256 BayesianMLP), observation to (control, uncertainty).
@@ -120,6 +123,30 @@ def benchmark_mpc(episodes: int = 3, duration: float = 4.0) -> dict:
         "backward_recursion": backward_total - jacobians - cost_derivatives,
         "forward_pass_one_step_size": forward,
     }
+
+    # The expert's own solver: one warm-started N = 50 iteration with the compiled kernels
+    # against the interpreted reference loops, interleaved in this process.
+    expert = DdpMpcController(MpcConfig())
+    solver50 = expert.solver
+    plan50 = solver50.solve(x0, expert.config.initial_guess(), max_iterations=30)
+    shifted = np.concatenate([plan50.controls[1:], plan50.controls[-1:]])
+    solve_times: dict[bool, list[float]] = {True: [], False: []}
+    for _ in range(repeats):
+        for compiled in (False, True):
+            solver50.options.compiled = compiled
+            start = time.perf_counter()
+            solver50.solve(
+                plan50.states[1], shifted, max_iterations=1, regularization=plan50.regularization
+            )
+            solve_times[compiled].append((time.perf_counter() - start) * 1e3)
+    solver50.options.compiled = True
+    compiled_ms = float(np.median(solve_times[True]))
+    interpreted_ms = float(np.median(solve_times[False]))
+    results["ddp_solve_N50_one_iteration_ms"] = {
+        "compiled": compiled_ms,
+        "interpreted": interpreted_ms,
+    }
+    results["ddp_compiled_vs_interpreted_ratio"] = compiled_ms / interpreted_ms
 
     plant = CartPolePlant()
     per_knot = SystemEulerDiscretization(plant, plant.CreateDefaultContext(), config.period)

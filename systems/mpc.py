@@ -270,6 +270,12 @@ class DdpMpcController(LeafSystem):
         """Summary of all solves since construction or ``reset_statistics``."""
         return self.statistics.summary()
 
+    @property
+    def solver(self) -> DdpSolver:
+        """The DDP solver behind the expert (``solver.options`` may be changed, e.g.
+        ``compiled``, between episodes)."""
+        return self._solver
+
     def reset_statistics(self) -> None:
         """Forgets the recorded solve times."""
         self.statistics = SolveStatistics()
