@@ -63,13 +63,15 @@ from diagrams.imitation import (
 )
 from diagrams.outputs import atomic_path, save_figure, write_json, write_text
 from diagrams.vision import render_frames, stack_frames
-from systems.bayesian_policy import SAMPLING_SCHEMES, PolicyConfig
+from systems.bayesian_policy import SAMPLING_SCHEMES, PolicyConfig, state_to_observation
 from systems.camera import CameraConfig
 from systems.cartpole import CartPoleParams
 from systems.mpc import MpcConfig
 from systems.networks import (
+    BayesianMLPConfig,
     DropoutVGG,
     DropoutVGGConfig,
+    PerceptionControlPolicy,
     TrainingConfig,
     load_checkpoint,
     save_checkpoint,
@@ -203,6 +205,78 @@ class CheckpointSelectionConfig:
             raise ValueError("CheckpointSelectionConfig.duration must be finite and > 0")
 
 
+LEARNERS = ("perception", "end_to_end")
+"""``CartPoleVisionConfig.learner`` values."""
+
+
+@dataclasses.dataclass
+class PerceptionLearnerConfig:
+    """The default camera learner: ``PerceptionControlPolicy`` with perception DAgger.
+
+    A ``DropoutVGG`` perception learns the state from the frame stack. Its targets are the
+    simulator's states, ``[x, xdot, sin theta, cos theta, thetadot]``, fitted with the
+    heteroscedastic loss. A Bayesian MLP controller learns the expert's control from the state,
+    fitted on the demonstrations. Then each of ``dagger_rounds`` rounds does three things:
+    the composed learner drives alone (``DaggerConfig.episodes`` runs of
+    ``DaggerConfig.duration`` from ``DaggerConfig.seed``); the frames of the states it visited
+    are rendered; the perception is refit on all frames so far.
+
+    The refit needs no expert. Every rendered frame has its state, so the learner's own visits
+    are labelled for free. Its perception errors are worst there: measured with a plain CNN,
+    theta and thetadot errors on the learner's near-upright states were 7x and 10x those on
+    the demonstrations. The same refit, done with scratch scripts, took a composed learner from
+    3/30 to 19/30 to 28/30 alone over two rounds. Cloning the expert's force straight from
+    pixels (``"end_to_end"``) reached 16/100.
+
+    Attributes:
+        training: The perception's fit on the demonstration frames.
+        controller_hidden_sizes: Hidden layers of the controller ``BayesianMLP``.
+        controller_training: The controller's fit (demonstration states -> expert force).
+        dagger_rounds: Perception refits on the learner's visits.
+        dagger_training: Each refit (from the last weights and scaling, so few epochs).
+    """
+
+    training: TrainingConfig = dataclasses.field(
+        default_factory=lambda: TrainingConfig(
+            batch_size=64,
+            max_epochs=10,
+            learning_rate=1e-3,
+            patience=3,
+            observation_normalization="global",
+        )
+    )  # about 25 s per epoch on 24k frames (2 cores)
+    controller_hidden_sizes: list[int] = dataclasses.field(default_factory=lambda: [256, 256])
+    controller_training: TrainingConfig = dataclasses.field(
+        default_factory=lambda: TrainingConfig(
+            batch_size=256,
+            max_epochs=120,
+            learning_rate=2e-3,
+            patience=25,
+            observation_normalization="per_feature",
+        )
+    )  # the state-based job's recipe, shorter: about 1 s per epoch
+    dagger_rounds: int = 2
+    dagger_training: TrainingConfig = dataclasses.field(
+        default_factory=lambda: TrainingConfig(
+            batch_size=64,
+            max_epochs=3,
+            learning_rate=1e-3,
+            patience=3,
+            observation_normalization="global",
+        )
+    )
+
+    def validate(self) -> None:
+        """Raises ValueError naming the bad field."""
+        if int(self.dagger_rounds) != self.dagger_rounds or self.dagger_rounds < 0:
+            raise ValueError(
+                "PerceptionLearnerConfig.dagger_rounds must be an integer >= 0, "
+                f"got {self.dagger_rounds}"
+            )
+        if not self.controller_hidden_sizes or min(self.controller_hidden_sizes) < 1:
+            raise ValueError("PerceptionLearnerConfig.controller_hidden_sizes must be widths >= 1")
+
+
 @dataclasses.dataclass
 class CartPoleVisionConfig:
     """The whole vision reproduction. Defaults are the experiment's embedded config.
@@ -215,8 +289,13 @@ class CartPoleVisionConfig:
         network: The DropoutVGG.
         training: Training hyper-parameters.
         training_subsample: Train on every n-th demonstration tick.
-        selection: How the behaviour-cloning fit and each DAgger refit pick their weights.
-        dagger: DAgger rounds after the behaviour-cloning fit.
+        learner: ``"perception"`` (default: ``PerceptionLearnerConfig``) or ``"end_to_end"``
+            (the DropoutVGG clones the expert's force from the frames, then expert-relabelled
+            DAgger rounds with closed-loop checkpoint selection).
+        perception: The perception learner's settings.
+        selection: How the end-to-end fit and each of its DAgger refits pick their weights.
+        dagger: DAgger rounds: their rollouts serve both learners; ``rounds`` and
+            ``training`` are the end-to-end learner's.
         training_seed: Seed of initialisation, split, shuffling and masks.
         policy: The learner system; ``sampling`` picks full MC or the fast head-only scheme.
         mpc: The expert.
@@ -241,9 +320,10 @@ class CartPoleVisionConfig:
     )  # 6k held-out frames from another seed
     camera: CameraConfig = dataclasses.field(
         default_factory=lambda: CameraConfig(
-            frames=4, frame_interval=2, pole_radius=0.08, height=0.1, fov_y_degrees=34.0
+            frames=4, frame_interval=4, pole_radius=0.08, height=0.1, fov_y_degrees=34.0
         )
-    )  # 4 frames 0.04 s apart: the stack spans 0.12 s, so sub-pixel motion adds up. Level
+    )  # 4 frames 0.08 s apart: the stack spans 0.24 s, so sub-pixel motion adds up (a CNN
+    # read thetadot near upright with R^2 0.75 from this stack, 0.64 with 0.04 s spacing). Level
     # with the pivot, +-2.75 m of rail (the track's +-2.4 m and the cart) fill the 64 px, and
     # the pole is drawn 0.16 m thick (~2 px): held-out NLL 2.09 after 14 epochs against 2.15
     # with the default view and a 0.08 m pole
@@ -260,6 +340,8 @@ class CartPoleVisionConfig:
     )  # CNN epochs are costly on CPU: small batches (more steps per second), early stopping;
     # images are normalised globally; snapshots every 2 epochs for the closed-loop selection
     training_subsample: int = 2  # ticks 0.02 s apart are near duplicates: half the cost
+    learner: str = "perception"
+    perception: PerceptionLearnerConfig = dataclasses.field(default_factory=PerceptionLearnerConfig)
     selection: CheckpointSelectionConfig = dataclasses.field(
         default_factory=CheckpointSelectionConfig
     )
@@ -291,12 +373,14 @@ def load_vision_config(path: str | None) -> CartPoleVisionConfig:
     )
 
 
-def vgg_config(config: CartPoleVisionConfig, **regularizers: float) -> DropoutVGGConfig:
+def vgg_config(
+    config: CartPoleVisionConfig, output_dim: int = 1, **regularizers: float
+) -> DropoutVGGConfig:
     """The ``DropoutVGGConfig`` of ``config`` (input shape from the camera)."""
     network = config.network
     return DropoutVGGConfig(
         input_shape=config.camera.observation_shape,
-        output_dim=1,
+        output_dim=output_dim,
         channels=tuple(network.channels),
         convs_per_block=network.convs_per_block,
         hidden=network.hidden,
@@ -567,7 +651,6 @@ def dagger_stage(
     """
     dagger = config.dagger
     dagger.validate()
-    camera = config.camera
     keep = slice(None, None, config.training_subsample)
     observation_parts = [observations[keep]]
     label_parts = [np.asarray(demonstrations.controls[keep], dtype=float)]
@@ -579,19 +662,7 @@ def dagger_stage(
         visits = _learner_visits(
             config, checkpoint, round_index, output / f"dagger_round_{round_index}.npz", stamp
         )
-        rendered = render_frames(
-            visits["states"],
-            camera,
-            config.plant,
-            check_labels=True,
-            workers=config.workers,
-            progress=progress,
-        )
-        if np.count_nonzero(rendered.novel_object_pixels != 0):
-            raise RuntimeError("a DAgger frame shows the novel object")
-        observation_parts.append(
-            stack_frames(rendered.frames, visits["episodes"], camera.frames, camera.frame_interval)
-        )
+        observation_parts.append(_render_visits(config, visits, progress))
         label_parts.append(visits["labels"][:, None])
         success = float(np.mean(visits["success"]))
         _LOG.info(
@@ -633,6 +704,143 @@ def dagger_stage(
             }
         )
     return model, checkpoint, rounds
+
+
+def _render_visits(config: CartPoleVisionConfig, visits: dict, progress: bool) -> np.ndarray:
+    """The stacked observations of a round's visited states (no frame may show the object)."""
+    camera = config.camera
+    rendered = render_frames(
+        visits["states"],
+        camera,
+        config.plant,
+        check_labels=True,
+        workers=config.workers,
+        progress=progress,
+    )
+    if np.count_nonzero(rendered.novel_object_pixels != 0):
+        raise RuntimeError("a DAgger frame shows the novel object")
+    return stack_frames(rendered.frames, visits["episodes"], camera.frames, camera.frame_interval)
+
+
+def perception_stage(
+    config: CartPoleVisionConfig,
+    observations: np.ndarray,
+    demonstrations,
+    progress: bool,
+) -> tuple[torch.nn.Module, Path, dict, list[dict]]:
+    """Trains (or reuses) the perception learner (``PerceptionLearnerConfig``).
+
+    Returns the composed policy, its checkpoint (``policy.pt``), the summaries of the
+    perception's and the controller's fits, and one summary per perception DAgger round (the
+    learner's success on that round's starts before the refit, the states it added, the refit).
+    """
+    settings = config.perception
+    settings.validate()
+    config.dagger.validate()
+    output = Path(config.output_dir)
+    keep = slice(None, None, config.training_subsample)
+    frames = [observations[keep]]
+    states = [state_to_observation(demonstrations.states[keep])]
+    stamp = _training_stamp(config, demonstrations) + yaml_dump_typed(settings)
+
+    def perception_factory(weight_regularizer: float, dropout_regularizer: float) -> DropoutVGG:
+        return DropoutVGG(
+            vgg_config(
+                config,
+                output_dim=states[0].shape[1],
+                weight_regularizer=weight_regularizer,
+                dropout_regularizer=dropout_regularizer,
+            )
+        )
+
+    perception, perception_summary = _fit_or_reuse(
+        output / "perception.pt",
+        stamp,
+        config.reuse,
+        lambda: train_bayesian_policy(
+            perception_factory,
+            frames[0],
+            states[0],
+            settings.training,
+            seed=config.training_seed,
+            progress=progress,
+        ),
+    )
+    controller_inputs = state_to_observation(demonstrations.states)
+    controller, controller_summary = _fit_or_reuse(
+        output / "controller.pt",
+        stamp,
+        config.reuse,
+        lambda: train_bayesian_policy(
+            BayesianMLPConfig(
+                input_dim=controller_inputs.shape[1],
+                output_dim=1,
+                hidden_sizes=tuple(settings.controller_hidden_sizes),
+                init_dropout_p=config.network.init_dropout_p,
+            ),
+            controller_inputs,
+            demonstrations.controls,
+            settings.controller_training,
+            seed=config.training_seed,
+            progress=progress,
+        ),
+    )
+    checkpoint = output / "policy.pt"
+    model = PerceptionControlPolicy(perception, controller)
+    save_checkpoint(checkpoint, model, {"stamp": stamp})
+    rounds = []
+    for round_index in range(settings.dagger_rounds):
+        stamp += f"perception round: {round_index}\n"
+        visits = _learner_visits(
+            config,
+            checkpoint,
+            round_index,
+            output / f"perception_round_{round_index}.npz",
+            stamp,
+        )
+        frames.append(_render_visits(config, visits, progress))
+        states.append(state_to_observation(visits["states"]))
+        success = float(np.mean(visits["success"]))
+        _LOG.info(
+            "perception round %d: learner alone %.2f on its starts, %d states added",
+            round_index,
+            success,
+            len(visits["states"]),
+        )
+        perception, summary = _fit_or_reuse(
+            output / f"perception_round_{round_index}.pt",
+            stamp,
+            config.reuse,
+            # Fine-tunes ``perception`` in place (its image and state scaling are kept).
+            lambda network=perception, seed=config.training_seed + 1 + round_index: (
+                train_bayesian_policy(
+                    network,
+                    np.concatenate(frames),
+                    np.concatenate(states),
+                    settings.dagger_training,
+                    seed=seed,
+                    progress=progress,
+                )
+            ),
+        )
+        model = PerceptionControlPolicy(perception, controller)
+        save_checkpoint(checkpoint, model, {"stamp": stamp})
+        rounds.append(
+            {
+                "round": round_index,
+                "learner_success_rate_before_refit": success,
+                "states_added": int(len(visits["states"])),
+                "training_samples": int(sum(len(part) for part in states)),
+                "training": summary,
+            }
+        )
+    training = {
+        "learner": "perception",
+        "perception": perception_summary,
+        "controller": controller_summary,
+        "train_seconds": perception_summary["train_seconds"] + controller_summary["train_seconds"],
+    }
+    return model, checkpoint, training, rounds
 
 
 def _traces_specs(config: CartPoleVisionConfig, with_objects: bool) -> list[RolloutSpec]:
@@ -872,6 +1080,10 @@ def run_cartpole_vision(config: CartPoleVisionConfig, progress: bool = True) -> 
             "CartPoleVisionConfig.training_subsample must be an integer >= 1, "
             f"got {config.training_subsample}"
         )
+    if config.learner not in LEARNERS:
+        raise ValueError(
+            f"CartPoleVisionConfig.learner must be one of {LEARNERS}, got {config.learner!r}"
+        )
     config.camera.validate()
     config.selection.validate()
     started = time.perf_counter()
@@ -893,17 +1105,26 @@ def run_cartpole_vision(config: CartPoleVisionConfig, progress: bool = True) -> 
     observations, frames_with_object = image_observations(demonstrations, config, progress)
     heldout_observations, heldout_with_object = image_observations(heldout, config, progress)
     timings["render_seconds"] = time.perf_counter() - stage
-    checkpoint = output / "policy.pt"
-    model, training = train_vision_policy(
-        config, observations, demonstrations, checkpoint, progress
-    )
-    timings["training_seconds"] = training["train_seconds"]
-    stage = time.perf_counter()
-    model, checkpoint, dagger_rounds = dagger_stage(
-        config, model, checkpoint, observations, demonstrations, progress
-    )
+    if config.learner == "perception":
+        stage = time.perf_counter()
+        model, checkpoint, training, dagger_rounds = perception_stage(
+            config, observations, demonstrations, progress
+        )
+        timings["training_seconds"] = training["train_seconds"]
+        timings["dagger_seconds"] = sum(r["training"]["train_seconds"] for r in dagger_rounds)
+        timings["perception_stage_seconds"] = time.perf_counter() - stage
+    else:
+        checkpoint = output / "policy.pt"
+        model, training = train_vision_policy(
+            config, observations, demonstrations, checkpoint, progress
+        )
+        timings["training_seconds"] = training["train_seconds"]
+        stage = time.perf_counter()
+        model, checkpoint, dagger_rounds = dagger_stage(
+            config, model, checkpoint, observations, demonstrations, progress
+        )
+        timings["dagger_seconds"] = time.perf_counter() - stage
     del observations
-    timings["dagger_seconds"] = time.perf_counter() - stage
     # One MC pass over the held-out frames gives both the calibration and the CEM start.
     prediction = predict_in_chunks(
         model,

@@ -34,7 +34,7 @@ import math
 import numbers
 import os
 import tempfile
-from collections.abc import Callable, Iterator, Mapping
+from collections.abc import Callable, Iterator, Mapping, Sequence
 from contextlib import contextmanager
 from dataclasses import asdict, dataclass, field, fields, replace
 from pathlib import Path
@@ -56,6 +56,7 @@ __all__ = [
     "ConcreteDropout",
     "MCPrediction",
     "NormalizedPolicy",
+    "PerceptionControlPolicy",
     "SpatialConcreteDropout",
     "TrainingConfig",
     "TrainingHistory",
@@ -1743,6 +1744,104 @@ def _build_dropout_vgg(config: Mapping[str, Any]) -> nn.Module:
 register_model_type("DropoutVGG", _build_dropout_vgg)
 
 
+class PerceptionControlPolicy(nn.Module):
+    """A camera policy in two Bayesian parts: perception, then control.
+
+    ``perception`` (a :class:`NormalizedPolicy` around a :class:`DropoutVGG`) maps the frame
+    stack to the state it shows, as mean and log-variance. It is trained with the
+    heteroscedastic loss on the simulator's states (privileged labels that exist for every
+    rendered frame, the demonstrations' and the learner's own). ``controller`` (a
+    :class:`NormalizedPolicy` around a :class:`BayesianMLP`) maps the state estimate to the
+    expert's control. Each ``(sin, cos)`` pair named in ``unit_pairs`` is projected back onto
+    the unit circle before the controller sees it.
+
+    ``features`` is the perception's mean (the state estimate) and ``head`` the controller, so
+    the fast scheme (:func:`mc_predict_head`) runs the perception once, deterministically, and
+    MC dropout over the controller. Full MC (:func:`mc_predict`) samples both parts' dropout
+    masks, so the perception's epistemic uncertainty reaches the force's.
+
+    Args:
+        perception: Raw images ``(batch, *input_shape)`` -> raw state features.
+        controller: Raw state features -> raw control.
+        unit_pairs: Index pairs ``(sin, cos)`` of the state features.
+    """
+
+    def __init__(
+        self,
+        perception: nn.Module,
+        controller: nn.Module,
+        unit_pairs: Sequence[tuple[int, int]] = ((2, 3),),
+    ) -> None:
+        super().__init__()
+        features = int(getattr(perception, "output_dim", -1))
+        inputs = tuple(getattr(controller, "input_shape", ()))
+        if inputs != (features,):
+            raise ValueError(
+                f"controller input shape {inputs} must be the perception's output ({features},)"
+            )
+        pairs = [(int(a), int(b)) for a, b in unit_pairs]
+        if any(not (0 <= i < features) for pair in pairs for i in pair):
+            raise ValueError(f"unit_pairs {pairs} must index the {features} state features")
+        self.perception = perception
+        self.controller = controller
+        self.unit_pairs = pairs
+
+    @property
+    def input_shape(self) -> tuple[int, ...]:
+        """Shape of one raw observation (the perception's)."""
+        return tuple(self.perception.input_shape)
+
+    @property
+    def output_dim(self) -> int:
+        """Dimension of the predicted control."""
+        return int(self.controller.output_dim)
+
+    def feature_dropout_layers(self) -> list[nn.Module]:
+        """The dropout layers ``mc_predict_head`` switches off while computing ``features``."""
+        return concrete_dropout_layers(self.perception)
+
+    def features(self, x: torch.Tensor) -> torch.Tensor:
+        """The state estimate ``(batch, state features)`` from raw images."""
+        estimate, _ = self.perception(x)
+        if not self.unit_pairs:
+            return estimate
+        columns = list(estimate.unbind(1))
+        for sin_index, cos_index in self.unit_pairs:
+            radius = torch.sqrt(columns[sin_index] ** 2 + columns[cos_index] ** 2)
+            radius = radius.clamp_min(1e-6)
+            columns[sin_index] = columns[sin_index] / radius
+            columns[cos_index] = columns[cos_index] / radius
+        return torch.stack(columns, 1)
+
+    def head(self, features: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """The controller: raw ``(mean, log_var)`` of the control."""
+        return self.controller(features)
+
+    def forward(self, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """Raw ``(mean, log_var)`` of the control from raw images."""
+        return self.head(self.features(x))
+
+    def model_config(self) -> dict[str, Any]:
+        """Plain-type description used by :func:`save_checkpoint`."""
+        return {
+            "type": "PerceptionControlPolicy",
+            "perception": _model_config_of(self.perception),
+            "controller": _model_config_of(self.controller),
+            "unit_pairs": [list(pair) for pair in self.unit_pairs],
+        }
+
+
+def _build_perception_control(config: Mapping[str, Any]) -> nn.Module:
+    return PerceptionControlPolicy(
+        build_model_from_config(config["perception"]),
+        build_model_from_config(config["controller"]),
+        [tuple(pair) for pair in config["unit_pairs"]],
+    )
+
+
+register_model_type("PerceptionControlPolicy", _build_perception_control)
+
+
 def _split_model(model: nn.Module):
     """``(features, head)`` callables in raw units for a model with a trunk and a head."""
     if isinstance(model, NormalizedPolicy):
@@ -1774,19 +1873,23 @@ def mc_predict_head(
     dropout alone (a last-layers MC-dropout approximation).
 
     Args:
-        model: A :class:`DropoutVGG`, or a :class:`NormalizedPolicy` around one (anything with
-            ``features`` and ``head``).
+        model: A :class:`DropoutVGG`, a :class:`NormalizedPolicy` around one, or a
+            :class:`PerceptionControlPolicy` (anything with ``features`` and ``head``; a model
+            with ``feature_dropout_layers()`` has exactly those switched off for the trunk).
         x: Inputs ``(batch, *input_shape)``.
         num_samples: ``K >= 1``.
     """
     x, num_samples = _prepare_mc_input(model, x, num_samples)
     features, head, core = _split_model(model)
     batch = x.shape[0]
-    trunk_layers = [
-        layer
-        for layer in concrete_dropout_layers(core)
-        if isinstance(layer, SpatialConcreteDropout)
-    ]
+    if hasattr(core, "feature_dropout_layers"):  # e.g. PerceptionControlPolicy
+        trunk_layers = list(core.feature_dropout_layers())
+    else:
+        trunk_layers = [
+            layer
+            for layer in concrete_dropout_layers(core)
+            if isinstance(layer, SpatialConcreteDropout)
+        ]
     with _mc_mode(model, force_sampling=True):
         previous = [layer.sample for layer in trunk_layers]
         try:

@@ -174,12 +174,24 @@ selection: {trials: 2, duration: 0.5, first_epoch: 1}
 workers: 1
 """
 
+TINY_END_TO_END = TINY_VISION + "learner: end_to_end\n"
+
+TINY_PERCEPTION = TINY_VISION + """learner: perception
+perception: {training: {max_epochs: 1, patience: 1, batch_size: 64,
+                        observation_normalization: global},
+             controller_hidden_sizes: [16],
+             controller_training: {max_epochs: 2, patience: 2, batch_size: 64},
+             dagger_rounds: 1,
+             dagger_training: {max_epochs: 1, patience: 1, batch_size: 64,
+                               observation_normalization: global}}
+"""
+
 
 def test_cartpole_vision_cli_writes_the_contracted_outputs(tmp_path):
     from diagrams import cartpole_vision
 
     config = tmp_path / "tiny.yaml"
-    config.write_text(TINY_VISION)
+    config.write_text(TINY_END_TO_END)
     output = tmp_path / "out"
     cartpole_vision.main(["--config", str(config), "--output", str(output), "--quiet"])
     metrics = json.loads((output / "metrics.json").read_text())
@@ -225,4 +237,33 @@ def test_cartpole_vision_cli_writes_the_contracted_outputs(tmp_path):
     assert "Weights kept: behaviour cloning: epoch" in report and "DAgger round 0" in report
     timings = json.loads((output / "timings.json").read_text())
     assert timings["decision_ms"]["head"] > 0
+    assert not [p for p in output.iterdir() if p.name.startswith(".")]
+
+
+def test_perception_learner_runs_the_whole_job(tmp_path):
+    # The default learner: a DropoutVGG perception fitted on the states of the rendered
+    # frames, a Bayesian MLP controller on the expert's force, one perception DAgger round.
+    from diagrams import cartpole_vision
+    from systems.networks import PerceptionControlPolicy, load_checkpoint
+
+    config = tmp_path / "tiny.yaml"
+    config.write_text(TINY_PERCEPTION)
+    output = tmp_path / "out"
+    cartpole_vision.main(["--config", str(config), "--output", str(output), "--quiet"])
+    metrics = json.loads((output / "metrics.json").read_text())
+    assert metrics["training"]["learner"] == "perception"
+    assert metrics["training"]["perception"]["best_epoch"] == 1
+    (round_0,) = metrics["dagger"]
+    # 2 learner episodes of 0.5 s (25 ticks each, or fewer off the rail), rendered and added
+    # to the 150 subsampled demonstration frames with their states as targets.
+    assert 0 < round_0["states_added"] <= 2 * 25
+    assert round_0["training_samples"] == 150 + round_0["states_added"]
+    assert metrics["training_frames_with_object"] == 0
+    model, _ = load_checkpoint(output / "policy.pt")
+    assert isinstance(model, PerceptionControlPolicy)
+    assert model.input_shape == (4, 32, 64) and model.output_dim == 1
+    for name in ("perception.pt", "controller.pt", "perception_round_0.pt", "report.md"):
+        assert (output / name).exists()
+    assert 0.0 <= metrics["learner_alone_success_rate"] <= 1.0
+    assert set(metrics["uncertainty_separation"]) == {"full", "head"}
     assert not [p for p in output.iterdir() if p.name.startswith(".")]
