@@ -176,7 +176,9 @@ workers: 1
 
 TINY_END_TO_END = TINY_VISION + "learner: end_to_end\n"
 
-TINY_PERCEPTION = TINY_VISION + """learner: perception
+TINY_PERCEPTION = (
+    TINY_VISION
+    + """learner: perception
 perception: {training: {max_epochs: 1, patience: 1, batch_size: 64,
                         observation_normalization: global},
              controller_hidden_sizes: [16],
@@ -185,6 +187,7 @@ perception: {training: {max_epochs: 1, patience: 1, batch_size: 64,
              dagger_training: {max_epochs: 1, patience: 1, batch_size: 64,
                                observation_normalization: global}}
 """
+)
 
 
 def test_cartpole_vision_cli_writes_the_contracted_outputs(tmp_path):

@@ -86,3 +86,71 @@ def test_trains_on_images_and_round_trips_through_a_checkpoint(tmp_path):
     b = mc_predict_head(loaded, x, 8)
     torch.testing.assert_close(a.mean, b.mean)
     torch.testing.assert_close(a.total, b.total)
+
+
+def _perception_control(seed: int = 0):
+    from systems.networks import BayesianMLP, BayesianMLPConfig, PerceptionControlPolicy
+
+    torch.manual_seed(seed)
+    vgg = DropoutVGG(
+        DropoutVGGConfig(input_shape=(2, 16, 32), output_dim=5, channels=(4, 8), hidden=16)
+    )
+    perception = NormalizedPolicy(
+        vgg,
+        torch.full((2, 16, 32), 0.5),
+        torch.full((2, 16, 32), 0.2),
+        torch.tensor([0.0, 0.0, 0.0, 1.0, 0.0]),
+        torch.tensor([1.0, 2.0, 0.5, 0.5, 3.0]),
+    )
+    mlp = BayesianMLP(config=BayesianMLPConfig(input_dim=5, output_dim=1, hidden_sizes=(8,)))
+    controller = NormalizedPolicy(
+        mlp, torch.zeros(5), torch.ones(5), torch.zeros(1), torch.full((1,), 4.0)
+    )
+    return PerceptionControlPolicy(perception, controller)
+
+
+def test_perception_control_policy_composes_projects_and_round_trips(tmp_path):
+    from systems.networks import PerceptionControlPolicy
+
+    model = _perception_control().eval()
+    x = torch.rand(6, 2, 16, 32)
+    with torch.no_grad():
+        features = model.features(x)
+    assert features.shape == (6, 5)
+    # The (sin, cos) estimate is projected onto the unit circle before the controller.
+    np.testing.assert_allclose(features[:, 2] ** 2 + features[:, 3] ** 2, 1.0, rtol=1e-5)
+    assert model.input_shape == (2, 16, 32) and model.output_dim == 1
+    save_checkpoint(tmp_path / "composite.pt", model)
+    loaded, _ = load_checkpoint(tmp_path / "composite.pt")
+    assert isinstance(loaded, PerceptionControlPolicy)
+    torch.manual_seed(3)
+    want = mc_predict(model, x, 16)
+    torch.manual_seed(3)
+    got = mc_predict(loaded, x, 16)
+    torch.testing.assert_close(got.mean, want.mean)
+    torch.testing.assert_close(got.total, want.total)
+    with pytest.raises(ValueError, match="controller input shape"):
+        PerceptionControlPolicy(model.perception, model.perception)
+    with pytest.raises(ValueError, match="unit_pairs"):
+        PerceptionControlPolicy(model.perception, model.controller, [(2, 7)])
+
+
+def test_perception_control_fast_scheme_runs_the_perception_once():
+    model = _perception_control(seed=2).eval()
+    x = torch.rand(3, 2, 16, 32)
+    torch.manual_seed(5)
+    fast = mc_predict_head(model, x, 64)
+    # The head scheme: the state estimate with every perception dropout layer off, then MC
+    # over the controller alone. Rebuild it by hand.
+    from systems.networks import dropout_sampling
+
+    with torch.no_grad(), dropout_sampling(model.perception, False):
+        features = model.features(x)
+    torch.manual_seed(5)
+    by_hand = mc_predict(model.controller, features, 64)
+    torch.testing.assert_close(fast.mean, by_hand.mean)
+    torch.testing.assert_close(fast.epistemic, by_hand.epistemic)
+    # Full MC also samples the perception: more epistemic variance on the same inputs.
+    torch.manual_seed(5)
+    full = mc_predict(model, x, 64)
+    assert bool((full.epistemic > 0).all())
