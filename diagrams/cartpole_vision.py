@@ -6,13 +6,19 @@ Only the observation, the network and the disturbance differ from the fully obse
 * observation: ``CartPoleCameraObservation`` renders the cart-pole (``RenderEngineVtk``, EGL)
   and stacks the last grayscale frames; the learner never sees the state, the expert does;
 * network: ``DropoutVGG`` (spatial concrete dropout in the conv blocks, a concrete-dropout
-  head, split mean / log-variance output) trained with the heteroscedastic loss;
+  head, split mean / log-variance output) trained with the heteroscedastic loss. By default
+  (``learner = "perception"``) it is the perception of a ``PerceptionControlPolicy``: it
+  learns the state each rendered frame stack shows, a Bayesian MLP controller learns the
+  expert's force from the state, and perception DAgger rounds refit the perception on the
+  frames the learner itself visits (``PerceptionLearnerConfig``). ``"end_to_end"`` clones the
+  expert's force straight from the frames instead, with expert-relabelled DAgger rounds;
 * disturbance: at ``t'`` a never-seen object (shape, size, grey level, position drawn from
   ``NovelObjectConfig``) appears in the camera's view, with a perception role only.
 
 Pipeline: expert demonstrations (the same DART runs as the state-based job) -> each recorded
 state rendered by the same camera diagram and stacked as ``ImageStack`` stacks in the loop
-(the label images prove no training frame shows the object) -> DropoutVGG training -> learner
+(the label images prove no training frame shows the object) -> the learner's training (and its
+DAgger rounds, whose frames are checked the same way) -> learner
 alone without objects -> uncertainty before vs after the object appears (AUROC) for full MC and
 the fast head-only scheme -> CEM threshold -> the arms on 100 fresh trials -> mean uncertainty
 against object size.
@@ -229,6 +235,7 @@ class PerceptionLearnerConfig:
     pixels (``"end_to_end"``) reached 16/100.
 
     Attributes:
+        network: The perception's ``DropoutVGG`` (its output is the 5 state features).
         training: The perception's fit on the demonstration frames.
         controller_hidden_sizes: Hidden layers of the controller ``BayesianMLP``.
         controller_training: The controller's fit (demonstration states -> expert force).
@@ -236,15 +243,19 @@ class PerceptionLearnerConfig:
         dagger_training: Each refit (from the last weights and scaling, so few epochs).
     """
 
+    network: VisionNetworkConfig = dataclasses.field(
+        default_factory=lambda: VisionNetworkConfig(convs_per_block=2)
+    )  # two convs per block, as VGG: the state wants more precision than one conv gave
     training: TrainingConfig = dataclasses.field(
         default_factory=lambda: TrainingConfig(
             batch_size=64,
-            max_epochs=10,
-            learning_rate=1e-3,
-            patience=3,
+            max_epochs=16,
+            learning_rate=2e-3,
+            patience=16,
             observation_normalization="global",
+            learning_rate_schedule="cosine",
         )
-    )  # about 25 s per epoch on 24k frames (2 cores)
+    )  # annealed to the end: with 1e-3 constant the NLL still fell at epoch 10 of 10
     controller_hidden_sizes: list[int] = dataclasses.field(default_factory=lambda: [256, 256])
     controller_training: TrainingConfig = dataclasses.field(
         default_factory=lambda: TrainingConfig(
@@ -255,7 +266,7 @@ class PerceptionLearnerConfig:
             observation_normalization="per_feature",
         )
     )  # the state-based job's recipe, shorter: about 1 s per epoch
-    dagger_rounds: int = 2
+    dagger_rounds: int = 3
     dagger_training: TrainingConfig = dataclasses.field(
         default_factory=lambda: TrainingConfig(
             batch_size=64,
@@ -263,6 +274,7 @@ class PerceptionLearnerConfig:
             learning_rate=1e-3,
             patience=3,
             observation_normalization="global",
+            learning_rate_schedule="cosine",
         )
     )
 
@@ -374,10 +386,14 @@ def load_vision_config(path: str | None) -> CartPoleVisionConfig:
 
 
 def vgg_config(
-    config: CartPoleVisionConfig, output_dim: int = 1, **regularizers: float
+    config: CartPoleVisionConfig,
+    output_dim: int = 1,
+    network: VisionNetworkConfig | None = None,
+    **regularizers: float,
 ) -> DropoutVGGConfig:
-    """The ``DropoutVGGConfig`` of ``config`` (input shape from the camera)."""
-    network = config.network
+    """The ``DropoutVGGConfig`` of ``network`` (default ``config.network``; input shape from
+    the camera)."""
+    network = config.network if network is None else network
     return DropoutVGGConfig(
         input_shape=config.camera.observation_shape,
         output_dim=output_dim,
@@ -748,6 +764,7 @@ def perception_stage(
             vgg_config(
                 config,
                 output_dim=states[0].shape[1],
+                network=settings.network,
                 weight_regularizer=weight_regularizer,
                 dropout_regularizer=dropout_regularizer,
             )
