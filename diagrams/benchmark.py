@@ -209,14 +209,14 @@ def benchmark_policy(checkpoint: str | None = None, repeats: int = 300) -> dict:
 def _vision_model(checkpoint: str | None):
     import torch
 
-    from diagrams.cartpole_vision import CartPoleVisionConfig, vgg_config
-    from systems.networks import DropoutVGG, load_checkpoint
+    from diagrams.cartpole_vision import CartPoleVisionConfig, untrained_learner
+    from systems.networks import load_checkpoint
 
     if checkpoint and Path(checkpoint).exists():
         return load_checkpoint(checkpoint)[0], checkpoint
     torch.manual_seed(0)
-    model = DropoutVGG(vgg_config(CartPoleVisionConfig())).eval()
-    return model, "untrained DropoutVGG of the vision experiment's default architecture"
+    model = untrained_learner(CartPoleVisionConfig())
+    return model, f"untrained {type(model).__name__} of the vision experiment's default learner"
 
 
 def benchmark_vision(

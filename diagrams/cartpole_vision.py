@@ -74,9 +74,11 @@ from systems.camera import CameraConfig
 from systems.cartpole import CartPoleParams
 from systems.mpc import MpcConfig
 from systems.networks import (
+    BayesianMLP,
     BayesianMLPConfig,
     DropoutVGG,
     DropoutVGGConfig,
+    NormalizedPolicy,
     PerceptionControlPolicy,
     TrainingConfig,
     load_checkpoint,
@@ -403,6 +405,36 @@ def vgg_config(
         init_dropout_p=network.init_dropout_p,
         **regularizers,
     )
+
+
+def untrained_learner(config: CartPoleVisionConfig) -> torch.nn.Module:
+    """A randomly initialised network of ``config``'s learner architecture (for timing: the
+    cost of a decision does not depend on the weights)."""
+    if config.learner == "end_to_end":
+        return DropoutVGG(vgg_config(config)).eval()
+    shape = config.camera.observation_shape
+    features = 5  # state_to_observation: x, xdot, sin, cos, thetadot
+    perception = NormalizedPolicy(
+        DropoutVGG(vgg_config(config, output_dim=features, network=config.perception.network)),
+        torch.zeros(shape),
+        torch.ones(shape),
+        torch.zeros(features),
+        torch.ones(features),
+    )
+    controller = NormalizedPolicy(
+        BayesianMLP(
+            config=BayesianMLPConfig(
+                input_dim=features,
+                output_dim=1,
+                hidden_sizes=tuple(config.perception.controller_hidden_sizes),
+            )
+        ),
+        torch.zeros(features),
+        torch.ones(features),
+        torch.zeros(1),
+        torch.ones(1),
+    )
+    return PerceptionControlPolicy(perception, controller).eval()
 
 
 def build_vision_rollout(checkpoint: str, config_yaml: str, sampling: str | None = None):
