@@ -7,11 +7,12 @@ Only the observation, the network and the disturbance differ from the fully obse
   and stacks the last grayscale frames; the learner never sees the state, the expert does;
 * network: ``DropoutVGG`` (spatial concrete dropout in the conv blocks, a concrete-dropout
   head, split mean / log-variance output) trained with the heteroscedastic loss. By default
-  (``learner = "perception"``) it is the perception of a ``PerceptionControlPolicy``: it
-  learns the state each rendered frame stack shows, a Bayesian MLP controller learns the
-  expert's force from the state, and perception DAgger rounds refit the perception on the
-  frames the learner itself visits (``PerceptionLearnerConfig``). ``"end_to_end"`` clones the
-  expert's force straight from the frames instead, with expert-relabelled DAgger rounds;
+  (``learner = "end_to_end"``) it clones the expert's force straight from the frames, then
+  expert-relabelled DAgger rounds refit it. ``"perception"`` (experimental) makes it the
+  perception of a ``PerceptionControlPolicy`` instead. There it learns the state each rendered
+  frame stack shows, a Bayesian MLP controller learns the expert's force from the state, and
+  perception DAgger rounds refit the perception on the frames the learner itself visits
+  (``PerceptionLearnerConfig``);
 * disturbance: at ``t'`` a never-seen object (shape, size, grey level, position drawn from
   ``NovelObjectConfig``) appears in the camera's view, with a perception role only.
 
@@ -99,6 +100,7 @@ class VisionNetworkConfig:
         convs_per_block: 3x3 convolutions per block.
         hidden: Width of the dense head layer.
         init_dropout_p: Initial drop probability of every concrete-dropout layer.
+        input_dropout: Spatial dropout on the input frames too (``DropoutVGGConfig``).
     """
 
     channels: list[int] = dataclasses.field(
@@ -107,6 +109,7 @@ class VisionNetworkConfig:
     convs_per_block: int = 1  # one conv per block keeps the trunk ~2 MMAC per frame stack
     hidden: int = 128  # the head MC samples are cheap at this width
     init_dropout_p: float = 0.1  # concrete dropout learns the rates from here
+    input_dropout: bool = True  # Gal's layout (the end-to-end learner's measured figures)
 
 
 @dataclasses.dataclass
@@ -219,7 +222,7 @@ LEARNERS = ("perception", "end_to_end")
 
 @dataclasses.dataclass
 class PerceptionLearnerConfig:
-    """The default camera learner: ``PerceptionControlPolicy`` with perception DAgger.
+    """An experimental camera learner: ``PerceptionControlPolicy`` with perception DAgger.
 
     A ``DropoutVGG`` perception learns the state from the frame stack. Its targets are the
     simulator's states, ``[x, xdot, sin theta, cos theta, thetadot]``, fitted with the
@@ -232,9 +235,18 @@ class PerceptionLearnerConfig:
     The refit needs no expert. Every rendered frame has its state, so the learner's own visits
     are labelled for free. Its perception errors are worst there: measured with a plain CNN,
     theta and thetadot errors on the learner's near-upright states were 7x and 10x those on
-    the demonstrations. The same refit, done with scratch scripts, took a composed learner from
-    3/30 to 19/30 to 28/30 alone over two rounds. Cloning the expert's force straight from
-    pixels (``"end_to_end"``) reached 16/100.
+    the demonstrations. The same refit, done with scratch scripts, took a composed learner (a
+    plain deterministic CNN fitted to the state by squared error, then the state-based
+    policy) from 3/30 to 19/30 to 28/30 alone over two rounds, with the stack 0.08 s apart
+    (``camera.frame_interval = 4``). Cloning the expert's force straight from pixels
+    (``"end_to_end"``) reached 16/100.
+
+    With the ``DropoutVGG`` as the perception it does not work yet (session 5, interval 4).
+    The perception read thetadot on held-out demonstrations with R^2 0.71-0.75, against the
+    plain CNN's 0.86. That held across every variant tried: 6-16 epochs, one or two convs per
+    block, beta-NLL, no input dropout, an initial dropout rate of 0.01. The composed learner
+    then succeeded in 0/40 and 1/40 of its DAgger rounds' runs. Why the Bayesian perception
+    reads the rate worse is open.
 
     Attributes:
         network: The perception's ``DropoutVGG`` (its output is the 5 state features).
@@ -246,8 +258,8 @@ class PerceptionLearnerConfig:
     """
 
     network: VisionNetworkConfig = dataclasses.field(
-        default_factory=lambda: VisionNetworkConfig(convs_per_block=2)
-    )  # two convs per block, as VGG: the state wants more precision than one conv gave
+        default_factory=lambda: VisionNetworkConfig(convs_per_block=2, input_dropout=False)
+    )  # two convs per block, as VGG; no dropout on the input frames (it hides their motion)
     training: TrainingConfig = dataclasses.field(
         default_factory=lambda: TrainingConfig(
             batch_size=64,
@@ -303,9 +315,9 @@ class CartPoleVisionConfig:
         network: The DropoutVGG.
         training: Training hyper-parameters.
         training_subsample: Train on every n-th demonstration tick.
-        learner: ``"perception"`` (default: ``PerceptionLearnerConfig``) or ``"end_to_end"``
-            (the DropoutVGG clones the expert's force from the frames, then expert-relabelled
-            DAgger rounds with closed-loop checkpoint selection).
+        learner: ``"end_to_end"`` (default: the DropoutVGG clones the expert's force from the
+            frames, then expert-relabelled DAgger rounds with closed-loop checkpoint
+            selection) or ``"perception"`` (experimental: ``PerceptionLearnerConfig``).
         perception: The perception learner's settings.
         selection: How the end-to-end fit and each of its DAgger refits pick their weights.
         dagger: DAgger rounds: their rollouts serve both learners; ``rounds`` and
@@ -334,10 +346,10 @@ class CartPoleVisionConfig:
     )  # 6k held-out frames from another seed
     camera: CameraConfig = dataclasses.field(
         default_factory=lambda: CameraConfig(
-            frames=4, frame_interval=4, pole_radius=0.08, height=0.1, fov_y_degrees=34.0
+            frames=4, frame_interval=2, pole_radius=0.08, height=0.1, fov_y_degrees=34.0
         )
-    )  # 4 frames 0.08 s apart: the stack spans 0.24 s, so sub-pixel motion adds up (a CNN
-    # read thetadot near upright with R^2 0.75 from this stack, 0.64 with 0.04 s spacing). Level
+    )  # 4 frames 0.04 s apart: the stack spans 0.12 s, so sub-pixel motion adds up (a plain
+    # CNN read thetadot near upright with R^2 0.64 from it, 0.75 with 0.08 s spacing). Level
     # with the pivot, +-2.75 m of rail (the track's +-2.4 m and the cart) fill the 64 px, and
     # the pole is drawn 0.16 m thick (~2 px): held-out NLL 2.09 after 14 epochs against 2.15
     # with the default view and a 0.08 m pole
@@ -354,7 +366,7 @@ class CartPoleVisionConfig:
     )  # CNN epochs are costly on CPU: small batches (more steps per second), early stopping;
     # images are normalised globally; snapshots every 2 epochs for the closed-loop selection
     training_subsample: int = 2  # ticks 0.02 s apart are near duplicates: half the cost
-    learner: str = "perception"
+    learner: str = "end_to_end"  # the measured one; "perception" is experimental (see above)
     perception: PerceptionLearnerConfig = dataclasses.field(default_factory=PerceptionLearnerConfig)
     selection: CheckpointSelectionConfig = dataclasses.field(
         default_factory=CheckpointSelectionConfig
@@ -403,6 +415,7 @@ def vgg_config(
         convs_per_block=network.convs_per_block,
         hidden=network.hidden,
         init_dropout_p=network.init_dropout_p,
+        input_dropout=network.input_dropout,
         **regularizers,
     )
 

@@ -65,6 +65,7 @@ __all__ = [
     "concrete_dropout_layers",
     "dropout_sampling",
     "gaussian_nll",
+    "beta_heteroscedastic_loss",
     "heteroscedastic_loss",
     "load_checkpoint",
     "mc_predict",
@@ -786,6 +787,36 @@ def heteroscedastic_loss(
     return per_elem.sum(dim=1).mean()
 
 
+def beta_heteroscedastic_loss(
+    mean: torch.Tensor, log_var: torch.Tensor, target: torch.Tensor, beta: float
+) -> torch.Tensor:
+    """The beta-NLL of Seitzer et al. (ICLR 2022) on the heteroscedastic loss.
+
+    ``loss = mean_b sum_d sg(exp(beta s_bd)) [exp(-s_bd) (y_bd - mu_bd)^2 + s_bd]`` with
+    ``sg`` a stop-gradient: ``beta = 0`` is :func:`heteroscedastic_loss`; ``beta = 1`` gives
+    the mean the gradient of a squared error, so targets the network finds hard are not
+    down-weighted by the variance it predicts for them.
+
+    Args:
+        mean: Predicted mean, shape ``(batch, output_dim)``.
+        log_var: Predicted log-variance, same shape as ``mean``.
+        target: Targets, same shape as ``mean``.
+        beta: In ``[0, 1]``.
+
+    Returns:
+        0-d tensor.
+
+    Raises:
+        ValueError: If a shape is wrong or ``beta`` is outside ``[0, 1]``.
+    """
+    _check_loss_shapes(mean, log_var, target)
+    if not 0.0 <= float(beta) <= 1.0:
+        raise ValueError(f"beta must lie in [0, 1], got {beta!r}")
+    weight = torch.exp(float(beta) * log_var.detach())
+    per_elem = weight * (torch.exp(-log_var) * (target - mean).pow(2) + log_var)
+    return per_elem.sum(dim=1).mean()
+
+
 def gaussian_nll(mean: torch.Tensor, log_var: torch.Tensor, target: torch.Tensor) -> torch.Tensor:
     """Gaussian negative log-likelihood in nats, summed over dims, mean over batch.
 
@@ -995,6 +1026,12 @@ class TrainingConfig:
         snapshot_interval: Keep a copy of the weights every this many epochs in
             ``TrainingResult.snapshots`` (0: none), for a selection by another criterion than
             the validation NLL (e.g. closed-loop success).
+        nll_beta: 0: the paper's heteroscedastic loss. ``beta`` in ``(0, 1]``: the beta-NLL of
+            Seitzer et al. (ICLR 2022), each sample's term weighted by its own predicted
+            variance to the power ``beta``, held constant in the gradient
+            (:func:`beta_heteroscedastic_loss`). The plain loss lets a network give up on
+            hard targets by predicting a large variance for them; with ``beta = 1`` the mean
+            gets the gradient of a squared error while the variance is still learned.
     """
 
     validation_fraction: float = 0.2  # standard 80/20 split; enough held-out data for a stable NLL
@@ -1009,6 +1046,7 @@ class TrainingConfig:
     observation_normalization: str = "per_feature"  # state vectors; "global" for images
     learning_rate_schedule: str = "constant"  # "cosine" anneals to 0 over max_epochs
     snapshot_interval: int = 0  # no snapshots: the best validation NLL is returned
+    nll_beta: float = 0.0  # the paper's loss
 
     def __post_init__(self) -> None:
         self.validate()
@@ -1042,6 +1080,8 @@ class TrainingConfig:
                 "learning_rate_schedule must be 'constant' or 'cosine', "
                 f"got {self.learning_rate_schedule!r}"
             )
+        if not (isinstance(self.nll_beta, (int, float)) and 0.0 <= self.nll_beta <= 1.0):
+            raise ValueError(f"nll_beta must lie in [0, 1], got {self.nll_beta!r}")
 
 
 @dataclass
@@ -1310,7 +1350,10 @@ def train_bayesian_policy(
             for start in range(0, n_train, config.batch_size):
                 idx = order[start : start + config.batch_size]
                 mean, log_var = core(x_train[idx])
-                nll = heteroscedastic_loss(mean, log_var, y_train[idx])
+                if config.nll_beta > 0:
+                    nll = beta_heteroscedastic_loss(mean, log_var, y_train[idx], config.nll_beta)
+                else:
+                    nll = heteroscedastic_loss(mean, log_var, y_train[idx])
                 loss = nll + total_regularization(core).to(nll.device)
                 if not torch.isfinite(loss):
                     raise FloatingPointError(f"non-finite training loss at epoch {epoch}")
@@ -1625,6 +1668,10 @@ class DropoutVGGConfig:
         weight_regularizer: ``l**2 / N`` for every dropout layer.
         dropout_regularizer: ``2 / N`` for every dropout layer.
         init_dropout_p: Initial drop probability of every dropout layer.
+        input_dropout: ``True``: spatial dropout in front of the first convolution too (Gal's
+            layout: every weight layer). ``False``: the first convolution sees every input
+            channel. For a frame stack an input channel is a whole frame, and dropping one
+            hides the motion between frames, which is how velocities are read.
     """
 
     input_shape: tuple[int, ...] = (3, 32, 64)
@@ -1635,6 +1682,7 @@ class DropoutVGGConfig:
     weight_regularizer: float = 1e-6
     dropout_regularizer: float = 1e-5
     init_dropout_p: float = 0.1
+    input_dropout: bool = True
 
     def __post_init__(self) -> None:
         self.input_shape = tuple(int(s) for s in self.input_shape)
@@ -1671,7 +1719,8 @@ class DropoutVGGConfig:
 class DropoutVGG(nn.Module):
     """The paper's DropoutVGG: VGG blocks with spatial Concrete Dropout, a dropout dense head.
 
-    Layout: per block ``[SCD(Conv3x3) -> ReLU] * convs_per_block -> MaxPool2``; then
+    Layout: per block ``[SCD(Conv3x3) -> ReLU] * convs_per_block -> MaxPool2`` (the first
+    convolution without its dropout if ``input_dropout`` is False); then
     ``CD(Linear(flat, hidden)) -> ReLU -> CD(Linear(hidden, 2 * output_dim))``, the output split
     into mean and log-variance (the paper's split output layer). ``features`` is the
     convolutional trunk and ``head`` the dense part, so the fast sampling scheme
@@ -1691,11 +1740,11 @@ class DropoutVGG(nn.Module):
         in_channels = cfg.input_shape[0]
         for out_channels in cfg.channels:
             for _ in range(cfg.convs_per_block):
-                layers.append(
-                    SpatialConcreteDropout(
-                        nn.Conv2d(in_channels, out_channels, 3, padding=1), **regularizers
-                    )
-                )
+                conv = nn.Conv2d(in_channels, out_channels, 3, padding=1)
+                if layers or cfg.input_dropout:
+                    layers.append(SpatialConcreteDropout(conv, **regularizers))
+                else:
+                    layers.append(conv)  # the input frames are never dropped
                 layers.append(nn.ReLU())
                 in_channels = out_channels
             layers.append(nn.MaxPool2d(2))

@@ -261,6 +261,28 @@ def test_heteroscedastic_loss_matches_formula() -> None:
     assert 2 * nll - 3 * math.log(2 * math.pi) == pytest.approx(expected, rel=1e-12)
 
 
+def test_beta_nll_interpolates_between_the_paper_loss_and_squared_error() -> None:
+    from systems.networks import TrainingConfig, beta_heteroscedastic_loss
+
+    gen = torch.Generator().manual_seed(4)
+    target = torch.randn(8, 2, generator=gen, dtype=torch.float64)
+    log_var = torch.randn(8, 2, generator=gen, dtype=torch.float64)
+    mean = torch.randn(8, 2, generator=gen, dtype=torch.float64, requires_grad=True)
+    plain = heteroscedastic_loss(mean, log_var, target)
+    assert beta_heteroscedastic_loss(mean, log_var, target, 0.0).item() == pytest.approx(
+        plain.item(), rel=1e-12
+    )
+    # beta = 1: the mean's gradient is the squared error's, whatever variance is predicted.
+    (gradient,) = torch.autograd.grad(beta_heteroscedastic_loss(mean, log_var, target, 1.0), mean)
+    squared = ((target - mean) ** 2).sum(dim=1).mean()
+    (expected,) = torch.autograd.grad(squared, mean)
+    torch.testing.assert_close(gradient, expected)
+    with pytest.raises(ValueError, match="beta"):
+        beta_heteroscedastic_loss(mean, log_var, target, 1.5)
+    with pytest.raises(ValueError, match="nll_beta"):
+        TrainingConfig(nll_beta=-0.1).validate()
+
+
 @pytest.mark.parametrize(
     ("mean_shape", "log_var_shape", "target_shape", "name"),
     [

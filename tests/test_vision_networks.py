@@ -31,6 +31,12 @@ def test_layout_outputs_and_dropout_everywhere():
     assert len(spatial) == 4 and len(layers) == 6  # every conv and both dense layers
     with pytest.raises(ValueError, match="divisible"):
         DropoutVGGConfig(input_shape=(2, 10, 32), channels=(4, 8))
+    # Without input dropout the first convolution sees every frame of the stack.
+    import dataclasses
+
+    plain_input = DropoutVGG(dataclasses.replace(SMALL, input_dropout=False))
+    assert isinstance(plain_input.trunk[0], torch.nn.Conv2d)
+    assert len(concrete_dropout_layers(plain_input)) == 5
 
 
 def test_head_scheme_samples_only_the_head():
