@@ -182,15 +182,20 @@ def test_bad_solve_inputs_raise():
         solver.solve([0.0, 0.0, 0.0, 0.0], np.zeros((10, 3)))
 
 
-def cartpole_model_with_floats():
+def cartpole_model_with_floats(compiled: bool = False):
+    """The cart-pole model with its float path, and with its compiled path if ``compiled``."""
     parameters = CartPoleParams().as_vector()
     floats = parameters.tolist()
+    extra = {}
+    if compiled:
+        extra = {"compiled_dynamics": cartpole_dynamics_compiled, "parameters": parameters}
     return EulerDiscretization(
         lambda x, u: cartpole_dynamics(x, u[0], parameters),
         4,
         1,
         DT,
         float_dynamics=lambda x, u: cartpole_dynamics_floats(x, u[0], floats),
+        **extra,
     )
 
 
@@ -227,20 +232,6 @@ def test_a_diverging_float_rollout_is_rejected_not_raised():
     assert cost == np.inf
 
 
-def cartpole_model_compiled():
-    parameters = CartPoleParams().as_vector()
-    floats = parameters.tolist()
-    return EulerDiscretization(
-        lambda x, u: cartpole_dynamics(x, u[0], parameters),
-        4,
-        1,
-        DT,
-        float_dynamics=lambda x, u: cartpole_dynamics_floats(x, u[0], floats),
-        compiled_dynamics=cartpole_dynamics_compiled,
-        parameters=parameters,
-    )
-
-
 def test_compiled_dynamics_are_bit_identical_to_the_float_path():
     rng = np.random.default_rng(5)
     parameters = np.array([0.3, 0.1, 0.5, 9.8])
@@ -255,7 +246,7 @@ def test_compiled_dynamics_are_bit_identical_to_the_float_path():
 
 
 def test_compiled_solver_matches_the_interpreted_one():
-    model = cartpole_model_compiled()
+    model = cartpole_model_with_floats(compiled=True)
     cost = MpcConfig().make_cost()
     compiled = DdpSolver(model, cost, [-10.0], [10.0], DdpOptions(compiled=True))
     interpreted = DdpSolver(model, cost, [-10.0], [10.0], DdpOptions(compiled=False))
@@ -284,7 +275,9 @@ def test_compiled_solver_matches_the_interpreted_one():
 
 
 def test_a_diverging_compiled_rollout_is_rejected():
-    solver = DdpSolver(cartpole_model_compiled(), MpcConfig().make_cost(), [-1e308], [1e308])
+    solver = DdpSolver(
+        cartpole_model_with_floats(compiled=True), MpcConfig().make_cost(), [-1e308], [1e308]
+    )
     x0 = np.array([0.0, 0.0, np.pi, 0.0])
     states = solver.rollout(x0, np.full((50, 1), 1e308))
     assert np.isnan(states[-1]).all()

@@ -190,14 +190,19 @@ perception: {training: {max_epochs: 1, patience: 1, batch_size: 64,
 )
 
 
-def test_cartpole_vision_cli_writes_the_contracted_outputs(tmp_path):
+def _run_vision_cli(tmp_path, config_text: str):
+    """Runs the vision CLI on ``config_text``; returns its output folder and metrics."""
     from diagrams import cartpole_vision
 
     config = tmp_path / "tiny.yaml"
-    config.write_text(TINY_END_TO_END)
+    config.write_text(config_text)
     output = tmp_path / "out"
     cartpole_vision.main(["--config", str(config), "--output", str(output), "--quiet"])
-    metrics = json.loads((output / "metrics.json").read_text())
+    return output, json.loads((output / "metrics.json").read_text())
+
+
+def test_cartpole_vision_cli_writes_the_contracted_outputs(tmp_path):
+    output, metrics = _run_vision_cli(tmp_path, TINY_END_TO_END)
     assert metrics["training_frames_with_object"] == 0
     assert metrics["training_frames"] == 3 * 100 + 100
     # One DAgger round: 2 learner episodes of 0.5 s (25 ticks each, or fewer off the rail),
@@ -244,16 +249,11 @@ def test_cartpole_vision_cli_writes_the_contracted_outputs(tmp_path):
 
 
 def test_perception_learner_runs_the_whole_job(tmp_path):
-    # The default learner: a DropoutVGG perception fitted on the states of the rendered
+    # The experimental learner: a DropoutVGG perception fitted on the states of the rendered
     # frames, a Bayesian MLP controller on the expert's force, one perception DAgger round.
-    from diagrams import cartpole_vision
     from systems.networks import PerceptionControlPolicy, load_checkpoint
 
-    config = tmp_path / "tiny.yaml"
-    config.write_text(TINY_PERCEPTION)
-    output = tmp_path / "out"
-    cartpole_vision.main(["--config", str(config), "--output", str(output), "--quiet"])
-    metrics = json.loads((output / "metrics.json").read_text())
+    output, metrics = _run_vision_cli(tmp_path, TINY_PERCEPTION)
     assert metrics["training"]["learner"] == "perception"
     assert metrics["training"]["perception"]["best_epoch"] == 1
     (round_0,) = metrics["dagger"]
