@@ -101,6 +101,8 @@ class VisionNetworkConfig:
         hidden: Width of the dense head layer.
         init_dropout_p: Initial drop probability of every concrete-dropout layer.
         input_dropout: Spatial dropout on the input frames too (``DropoutVGGConfig``).
+        faithful_variance: The log-variance read through a stop-gradient
+            (``DropoutVGGConfig.faithful_variance``).
     """
 
     channels: list[int] = dataclasses.field(
@@ -110,6 +112,7 @@ class VisionNetworkConfig:
     hidden: int = 128  # the head MC samples are cheap at this width
     init_dropout_p: float = 0.1  # concrete dropout learns the rates from here
     input_dropout: bool = True  # Gal's layout (the end-to-end learner's measured figures)
+    faithful_variance: bool = False  # the paper's jointly trained split output layer
 
 
 @dataclasses.dataclass
@@ -241,12 +244,14 @@ class PerceptionLearnerConfig:
     (``camera.frame_interval = 4``). Cloning the expert's force straight from pixels
     (``"end_to_end"``) reached 16/100.
 
-    With the ``DropoutVGG`` as the perception it does not work yet (session 5, interval 4).
-    The perception read thetadot on held-out demonstrations with R^2 0.71-0.75, against the
-    plain CNN's 0.86. That held across every variant tried: 6-16 epochs, one or two convs per
-    block, beta-NLL, no input dropout, an initial dropout rate of 0.01. The composed learner
-    then succeeded in 0/40 and 1/40 of its DAgger rounds' runs. Why the Bayesian perception
-    reads the rate worse is open.
+    The perception is trained with the faithful heteroscedastic loss (Stirn et al. 2023:
+    ``TrainingConfig.loss = "faithful"`` with ``DropoutVGGConfig.faithful_variance``): the
+    mean gets a squared error's gradient and the variance is fitted on the same features
+    through a stop-gradient. With the paper's joint loss the same ``DropoutVGG`` read thetadot
+    on held-out demonstration frames with R^2 0.63 (0.66 with beta-NLL), with the faithful
+    loss 0.84, a squared error alone 0.86: the variance's gradient reshaped the features and
+    the rate was read worse (session 6, ``/tmp/s6`` probes, 6 epochs, interval 4). One-cycle
+    beats cosine annealing on the near-upright rate (R^2 0.73 vs 0.50 with a squared error).
 
     Attributes:
         network: The perception's ``DropoutVGG`` (its output is the 5 state features).
@@ -258,18 +263,22 @@ class PerceptionLearnerConfig:
     """
 
     network: VisionNetworkConfig = dataclasses.field(
-        default_factory=lambda: VisionNetworkConfig(convs_per_block=2, input_dropout=False)
-    )  # two convs per block, as VGG; no dropout on the input frames (it hides their motion)
+        default_factory=lambda: VisionNetworkConfig(
+            convs_per_block=1, input_dropout=False, faithful_variance=True
+        )
+    )  # no dropout on the input frames (it hides their motion); two convs per block read no
+    # better (R^2 0.74 vs 0.75 in session 5) at twice the first block's cost
     training: TrainingConfig = dataclasses.field(
         default_factory=lambda: TrainingConfig(
             batch_size=64,
-            max_epochs=16,
-            learning_rate=2e-3,
-            patience=16,
+            max_epochs=6,
+            learning_rate=3e-3,
+            patience=6,
             observation_normalization="global",
-            learning_rate_schedule="cosine",
+            learning_rate_schedule="one_cycle",
+            loss="faithful",
         )
-    )  # annealed to the end: with 1e-3 constant the NLL still fell at epoch 10 of 10
+    )  # 6 one-cycle epochs: about 2 minutes on 2 cores; validation NLL still falls at the end
     controller_hidden_sizes: list[int] = dataclasses.field(default_factory=lambda: [256, 256])
     controller_training: TrainingConfig = dataclasses.field(
         default_factory=lambda: TrainingConfig(
@@ -285,12 +294,13 @@ class PerceptionLearnerConfig:
         default_factory=lambda: TrainingConfig(
             batch_size=64,
             max_epochs=3,
-            learning_rate=1e-3,
+            learning_rate=1.5e-3,
             patience=3,
             observation_normalization="global",
-            learning_rate_schedule="cosine",
+            learning_rate_schedule="one_cycle",
+            loss="faithful",
         )
-    )
+    )  # the scratch recipe that took a composed learner from 3/30 to 28/30 in two rounds
 
     def validate(self) -> None:
         """Raises ValueError naming the bad field."""
@@ -416,6 +426,7 @@ def vgg_config(
         hidden=network.hidden,
         init_dropout_p=network.init_dropout_p,
         input_dropout=network.input_dropout,
+        faithful_variance=network.faithful_variance,
         **regularizers,
     )
 

@@ -817,6 +817,35 @@ def beta_heteroscedastic_loss(
     return per_elem.sum(dim=1).mean()
 
 
+def faithful_heteroscedastic_loss(
+    mean: torch.Tensor, log_var: torch.Tensor, target: torch.Tensor
+) -> torch.Tensor:
+    """The faithful heteroscedastic loss of Stirn et al. (AISTATS 2023).
+
+    ``loss = mean_b sum_d [(y_bd - mu_bd)^2 + exp(-s_bd) (y_bd - sg(mu_bd))^2 + s_bd]`` with
+    ``sg`` a stop-gradient: the mean gets exactly a squared error's gradient, the
+    log-variance exactly the heteroscedastic loss's (which punishes over-confidence
+    exponentially, unlike beta-NLL's). Pair it with a network whose log-variance reads its
+    features through a stop-gradient (``DropoutVGGConfig.faithful_variance``), so the
+    variance's fit cannot reshape the features the mean is read from.
+
+    Args:
+        mean: Predicted mean, shape ``(batch, output_dim)``.
+        log_var: Predicted log-variance, same shape as ``mean``.
+        target: Targets, same shape as ``mean``.
+
+    Returns:
+        0-d tensor.
+
+    Raises:
+        ValueError: If a shape is wrong (the message names the argument).
+    """
+    _check_loss_shapes(mean, log_var, target)
+    squared = (target - mean).pow(2)
+    per_elem = squared + torch.exp(-log_var) * (target - mean.detach()).pow(2) + log_var
+    return per_elem.sum(dim=1).mean()
+
+
 def gaussian_nll(mean: torch.Tensor, log_var: torch.Tensor, target: torch.Tensor) -> torch.Tensor:
     """Gaussian negative log-likelihood in nats, summed over dims, mean over batch.
 
@@ -1022,7 +1051,12 @@ class TrainingConfig:
             ``"cosine"``: annealed from ``learning_rate`` towards 0 over ``max_epochs``, per
             minibatch (``torch.optim.lr_scheduler.CosineAnnealingLR``). Annealing lets noisy
             minibatch gradients (small batches, dropout masks, heteroscedastic weights) settle
-            instead of the weights wandering around the optimum.
+            instead of the weights wandering around the optimum. ``"one_cycle"``: Smith's
+            one-cycle policy (``torch.optim.lr_scheduler.OneCycleLR`` with its defaults:
+            ``learning_rate`` is the peak, reached after 30 % of the steps from a 25x lower
+            start, then annealed far below the start; Adam's beta1 cycles 0.95 -> 0.85 ->
+            0.95). It fits image regressors to fine detail better than cosine (measured on
+            the cart-pole perception: thetadot near upright R^2 0.73 vs 0.50).
         snapshot_interval: Keep a copy of the weights every this many epochs in
             ``TrainingResult.snapshots`` (0: none), for a selection by another criterion than
             the validation NLL (e.g. closed-loop success).
@@ -1032,6 +1066,9 @@ class TrainingConfig:
             (:func:`beta_heteroscedastic_loss`). The plain loss lets a network give up on
             hard targets by predicting a large variance for them; with ``beta = 1`` the mean
             gets the gradient of a squared error while the variance is still learned.
+        loss: ``"heteroscedastic"``: the paper's loss (or beta-NLL, see ``nll_beta``);
+            ``"faithful"``: :func:`faithful_heteroscedastic_loss` (``nll_beta`` must be 0),
+            for a network whose variance reads its features through a stop-gradient.
     """
 
     validation_fraction: float = 0.2  # standard 80/20 split; enough held-out data for a stable NLL
@@ -1044,9 +1081,10 @@ class TrainingConfig:
     length_scale: float = 1e-4  # Gal's reference prior length-scale (wr = l^2/N: very weak decay)
     eval_batch_size: int = 4096  # validation in few chunks; bounds memory for large data sets
     observation_normalization: str = "per_feature"  # state vectors; "global" for images
-    learning_rate_schedule: str = "constant"  # "cosine" anneals to 0 over max_epochs
+    learning_rate_schedule: str = "constant"  # "cosine"/"one_cycle" anneal over max_epochs
     snapshot_interval: int = 0  # no snapshots: the best validation NLL is returned
     nll_beta: float = 0.0  # the paper's loss
+    loss: str = "heteroscedastic"  # the paper's loss
 
     def __post_init__(self) -> None:
         self.validate()
@@ -1075,13 +1113,17 @@ class TrainingConfig:
             raise ValueError(
                 f"snapshot_interval must be an integer >= 0, got {self.snapshot_interval!r}"
             )
-        if self.learning_rate_schedule not in ("constant", "cosine"):
+        if self.learning_rate_schedule not in ("constant", "cosine", "one_cycle"):
             raise ValueError(
-                "learning_rate_schedule must be 'constant' or 'cosine', "
+                "learning_rate_schedule must be 'constant', 'cosine' or 'one_cycle', "
                 f"got {self.learning_rate_schedule!r}"
             )
         if not (isinstance(self.nll_beta, (int, float)) and 0.0 <= self.nll_beta <= 1.0):
             raise ValueError(f"nll_beta must lie in [0, 1], got {self.nll_beta!r}")
+        if self.loss not in ("heteroscedastic", "faithful"):
+            raise ValueError(f"loss must be 'heteroscedastic' or 'faithful', got {self.loss!r}")
+        if self.loss == "faithful" and self.nll_beta != 0:
+            raise ValueError(f"nll_beta must be 0 with loss 'faithful', got {self.nll_beta!r}")
 
 
 @dataclass
@@ -1327,10 +1369,12 @@ def train_bayesian_policy(
         generator = torch.Generator(device="cpu").manual_seed(seed)
         optimizer = torch.optim.Adam(core.parameters(), lr=config.learning_rate)
         scheduler = None
+        total_steps = config.max_epochs * -(-n_train // config.batch_size)
         if config.learning_rate_schedule == "cosine":
-            steps_per_epoch = -(-n_train // config.batch_size)
-            scheduler = torch.optim.lr_scheduler.CosineAnnealingLR(
-                optimizer, T_max=config.max_epochs * steps_per_epoch
+            scheduler = torch.optim.lr_scheduler.CosineAnnealingLR(optimizer, T_max=total_steps)
+        elif config.learning_rate_schedule == "one_cycle":
+            scheduler = torch.optim.lr_scheduler.OneCycleLR(
+                optimizer, max_lr=config.learning_rate, total_steps=total_steps
             )
         history = TrainingHistory()
         best_nll = math.inf
@@ -1350,7 +1394,9 @@ def train_bayesian_policy(
             for start in range(0, n_train, config.batch_size):
                 idx = order[start : start + config.batch_size]
                 mean, log_var = core(x_train[idx])
-                if config.nll_beta > 0:
+                if config.loss == "faithful":
+                    nll = faithful_heteroscedastic_loss(mean, log_var, y_train[idx])
+                elif config.nll_beta > 0:
                     nll = beta_heteroscedastic_loss(mean, log_var, y_train[idx], config.nll_beta)
                 else:
                     nll = heteroscedastic_loss(mean, log_var, y_train[idx])
@@ -1672,6 +1718,14 @@ class DropoutVGGConfig:
             layout: every weight layer). ``False``: the first convolution sees every input
             channel. For a frame stack an input channel is a whole frame, and dropping one
             hides the motion between frames, which is how velocities are read.
+        faithful_variance: ``True``: the log-variance rows of the output layer read the
+            hidden features through a stop-gradient (the same dropout mask), so fitting the
+            variance cannot reshape the features the mean is read from ("faithful"
+            heteroscedastic regression, Stirn et al., AISTATS 2023). With
+            ``TrainingConfig.loss = "faithful"`` the trunk then learns exactly as under a
+            squared error. Measured on the cart-pole perception (thetadot from a frame stack, R^2 on
+            held-out frames): a squared error 0.86, the joint heteroscedastic loss 0.63
+            (beta = 0) and 0.66 (beta = 1).
     """
 
     input_shape: tuple[int, ...] = (3, 32, 64)
@@ -1683,6 +1737,7 @@ class DropoutVGGConfig:
     dropout_regularizer: float = 1e-5
     init_dropout_p: float = 0.1
     input_dropout: bool = True
+    faithful_variance: bool = False  # the paper's split output layer, trained jointly
 
     def __post_init__(self) -> None:
         self.input_shape = tuple(int(s) for s in self.input_shape)
@@ -1765,9 +1820,17 @@ class DropoutVGG(nn.Module):
 
     def head(self, features: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """The dense head: ``(mean, log_var)``."""
-        out = self.output(torch.relu(self.dense(features)))
+        hidden = torch.relu(self.dense(features))
         dim = self.config.output_dim
-        return out[:, :dim], out[:, dim:]
+        if not self.config.faithful_variance:
+            out = self.output(hidden)
+            return out[:, :dim], out[:, dim:]
+        if self.output.sample:  # one mask for both halves, as in the joint layer
+            hidden = hidden * self.output.sample_mask(hidden)
+        weight, bias = self.output.layer.weight, self.output.layer.bias
+        mean = nn.functional.linear(hidden, weight[:dim], bias[:dim])
+        log_var = nn.functional.linear(hidden.detach(), weight[dim:], bias[dim:])
+        return mean, log_var
 
     def forward(self, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """``(mean, log_var)``, each ``(batch, output_dim)``."""

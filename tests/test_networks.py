@@ -283,6 +283,47 @@ def test_beta_nll_interpolates_between_the_paper_loss_and_squared_error() -> Non
         TrainingConfig(nll_beta=-0.1).validate()
 
 
+def test_faithful_loss_gives_the_mean_a_squared_error_and_the_variance_the_nll() -> None:
+    from systems.networks import TrainingConfig, faithful_heteroscedastic_loss
+
+    gen = torch.Generator().manual_seed(5)
+    target = torch.randn(8, 2, generator=gen, dtype=torch.float64)
+    log_var = torch.randn(8, 2, generator=gen, dtype=torch.float64, requires_grad=True)
+    mean = torch.randn(8, 2, generator=gen, dtype=torch.float64, requires_grad=True)
+    loss = faithful_heteroscedastic_loss(mean, log_var, target)
+    squared = ((target - mean) ** 2).sum(dim=1).mean()
+    plain = heteroscedastic_loss(mean, log_var, target)
+    assert loss.item() == pytest.approx(squared.item() + plain.item(), rel=1e-12)
+    mean_gradient, log_var_gradient = torch.autograd.grad(loss, (mean, log_var))
+    torch.testing.assert_close(mean_gradient, torch.autograd.grad(squared, mean)[0])
+    (expected_log_var_gradient,) = torch.autograd.grad(plain, log_var)
+    torch.testing.assert_close(log_var_gradient, expected_log_var_gradient)
+    with pytest.raises(ValueError, match="loss"):
+        TrainingConfig(loss="mse")
+    with pytest.raises(ValueError, match="nll_beta must be 0 with loss 'faithful'"):
+        TrainingConfig(loss="faithful", nll_beta=0.5)
+
+
+def test_one_cycle_schedule_warms_up_then_anneals() -> None:
+    x, y, _ = _hetero_data(300, seed=1)
+    config = TrainingConfig(
+        max_epochs=6,
+        patience=6,
+        batch_size=64,
+        learning_rate=2e-3,
+        learning_rate_schedule="one_cycle",
+        loss="faithful",
+    )
+    result = train_bayesian_policy(
+        BayesianMLPConfig(1, 1, hidden_sizes=(8,)), x, y, config, 3, False
+    )
+    rates = result.history.learning_rate
+    peak = int(np.argmax(rates))
+    assert 0 < peak < len(rates) - 1  # up to learning_rate after 30 % of the steps, then down
+    assert max(rates) <= 2e-3 + 1e-12 and rates[-1] < rates[0] < max(rates)
+    assert np.isfinite(result.val_nll) and result.epochs_run == 6
+
+
 @pytest.mark.parametrize(
     ("mean_shape", "log_var_shape", "target_shape", "name"),
     [

@@ -39,6 +39,39 @@ def test_layout_outputs_and_dropout_everywhere():
     assert len(concrete_dropout_layers(plain_input)) == 5
 
 
+def test_faithful_variance_same_outputs_but_no_variance_gradient_into_the_features():
+    import dataclasses
+
+    torch.manual_seed(3)
+    joint = DropoutVGG(SMALL)
+    faithful = DropoutVGG(dataclasses.replace(SMALL, faithful_variance=True))
+    faithful.load_state_dict(joint.state_dict())
+    x = torch.rand(4, 2, 16, 32)
+    for sampling in (False, True):
+        for model in (joint, faithful):
+            for layer in concrete_dropout_layers(model):
+                layer.sample = sampling
+        torch.manual_seed(7)  # the same masks for both: the faithful head reuses one mask
+        expected = joint(x)
+        torch.manual_seed(7)
+        actual = faithful(x)
+        for a, b in zip(actual, expected, strict=True):
+            torch.testing.assert_close(a, b)
+    # The log-variance reaches only the output layer's own parameters.
+    faithful.zero_grad()
+    faithful(x)[1].sum().backward()
+    output_parameters = {id(p) for p in faithful.output.layer.parameters()}
+    for parameter in faithful.parameters():
+        if id(parameter) not in output_parameters:
+            assert parameter.grad is None or torch.all(parameter.grad == 0)
+    assert torch.any(faithful.output.layer.weight.grad != 0)
+    # The mean still trains the whole network.
+    faithful.zero_grad()
+    faithful(x)[0].sum().backward()
+    assert torch.any(faithful.dense.layer.weight.grad != 0)
+    assert DropoutVGGConfig.from_dict(faithful.config.to_dict()).faithful_variance
+
+
 def test_head_scheme_samples_only_the_head():
     torch.manual_seed(1)
     model = DropoutVGG(SMALL).eval()
