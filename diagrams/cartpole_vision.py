@@ -225,7 +225,7 @@ LEARNERS = ("perception", "end_to_end")
 
 @dataclasses.dataclass
 class PerceptionLearnerConfig:
-    """An experimental camera learner: ``PerceptionControlPolicy`` with perception DAgger.
+    """The default camera learner: ``PerceptionControlPolicy`` with perception DAgger.
 
     A ``DropoutVGG`` perception learns the state from the frame stack. Its targets are the
     simulator's states, ``[x, xdot, sin theta, cos theta, thetadot]``, fitted with the
@@ -241,8 +241,10 @@ class PerceptionLearnerConfig:
     the demonstrations. The same refit, done with scratch scripts, took a composed learner (a
     plain deterministic CNN fitted to the state by squared error, then the state-based
     policy) from 3/30 to 19/30 to 28/30 alone over two rounds, with the stack 0.08 s apart
-    (``camera.frame_interval = 4``). Cloning the expert's force straight from pixels
-    (``"end_to_end"``) reached 16/100.
+    (``camera.frame_interval = 4``). With this config the product learner went 0.00, 0.05
+    and 0.60 on its three rounds' starts and 97/100 alone after the last refit (session 6).
+    Cloning the expert's force straight from pixels (``"end_to_end"``, stack 0.04 s apart)
+    reached 16/100 (session 4) and 40/100 (session 5).
 
     The perception is trained with the faithful heteroscedastic loss (Stirn et al. 2023:
     ``TrainingConfig.loss = "faithful"`` with ``DropoutVGGConfig.faithful_variance``): the
@@ -325,9 +327,10 @@ class CartPoleVisionConfig:
         network: The DropoutVGG.
         training: Training hyper-parameters.
         training_subsample: Train on every n-th demonstration tick.
-        learner: ``"end_to_end"`` (default: the DropoutVGG clones the expert's force from the
-            frames, then expert-relabelled DAgger rounds with closed-loop checkpoint
-            selection) or ``"perception"`` (experimental: ``PerceptionLearnerConfig``).
+        learner: ``"perception"`` (default: ``PerceptionLearnerConfig``, a DropoutVGG
+            perception of the state and a Bayesian MLP controller, perception DAgger) or
+            ``"end_to_end"`` (the DropoutVGG clones the expert's force from the frames, then
+            expert-relabelled DAgger rounds with closed-loop checkpoint selection).
         perception: The perception learner's settings.
         selection: How the end-to-end fit and each of its DAgger refits pick their weights.
         dagger: DAgger rounds: their rollouts serve both learners; ``rounds`` and
@@ -356,10 +359,10 @@ class CartPoleVisionConfig:
     )  # 6k held-out frames from another seed
     camera: CameraConfig = dataclasses.field(
         default_factory=lambda: CameraConfig(
-            frames=4, frame_interval=2, pole_radius=0.08, height=0.1, fov_y_degrees=34.0
+            frames=4, frame_interval=4, pole_radius=0.08, height=0.1, fov_y_degrees=34.0
         )
-    )  # 4 frames 0.04 s apart: the stack spans 0.12 s, so sub-pixel motion adds up (a plain
-    # CNN read thetadot near upright with R^2 0.64 from it, 0.75 with 0.08 s spacing). Level
+    )  # 4 frames 0.08 s apart: the stack spans 0.24 s, so sub-pixel motion adds up (a plain
+    # CNN read thetadot near upright with R^2 0.75 from it, 0.64 with 0.04 s spacing). Level
     # with the pivot, +-2.75 m of rail (the track's +-2.4 m and the cart) fill the 64 px, and
     # the pole is drawn 0.16 m thick (~2 px): held-out NLL 2.09 after 14 epochs against 2.15
     # with the default view and a 0.08 m pole
@@ -376,7 +379,7 @@ class CartPoleVisionConfig:
     )  # CNN epochs are costly on CPU: small batches (more steps per second), early stopping;
     # images are normalised globally; snapshots every 2 epochs for the closed-loop selection
     training_subsample: int = 2  # ticks 0.02 s apart are near duplicates: half the cost
-    learner: str = "end_to_end"  # the measured one; "perception" is experimental (see above)
+    learner: str = "perception"  # 97/100 alone; "end_to_end" reached 40/100 (interval 2)
     perception: PerceptionLearnerConfig = dataclasses.field(default_factory=PerceptionLearnerConfig)
     selection: CheckpointSelectionConfig = dataclasses.field(
         default_factory=CheckpointSelectionConfig

@@ -249,7 +249,7 @@ def test_cartpole_vision_cli_writes_the_contracted_outputs(tmp_path):
 
 
 def test_perception_learner_runs_the_whole_job(tmp_path):
-    # The experimental learner: a DropoutVGG perception fitted on the states of the rendered
+    # The default learner: a DropoutVGG perception fitted on the states of the rendered
     # frames, a Bayesian MLP controller on the expert's force, one perception DAgger round.
     from systems.networks import PerceptionControlPolicy, load_checkpoint
 
