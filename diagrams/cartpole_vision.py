@@ -6,13 +6,13 @@ Only the observation, the network and the disturbance differ from the fully obse
 * observation: ``CartPoleCameraObservation`` renders the cart-pole (``RenderEngineVtk``, EGL)
   and stacks the last grayscale frames; the learner never sees the state, the expert does;
 * network: ``DropoutVGG`` (spatial concrete dropout in the conv blocks, a concrete-dropout
-  head, split mean / log-variance output) trained with the heteroscedastic loss. By default
-  (``learner = "end_to_end"``) it clones the expert's force straight from the frames, then
-  expert-relabelled DAgger rounds refit it. ``"perception"`` (experimental) makes it the
-  perception of a ``PerceptionControlPolicy`` instead. There it learns the state each rendered
-  frame stack shows, a Bayesian MLP controller learns the expert's force from the state, and
-  perception DAgger rounds refit the perception on the frames the learner itself visits
-  (``PerceptionLearnerConfig``);
+  head, split mean / log-variance output). By default (``learner = "perception"``) it is the
+  perception of a ``PerceptionControlPolicy``: it learns the state each rendered frame stack
+  shows (the faithful heteroscedastic loss), a Bayesian MLP controller learns the expert's
+  force from the state, and perception DAgger rounds refit the perception on the frames the
+  learner itself visits (``PerceptionLearnerConfig``). ``"end_to_end"`` clones the expert's
+  force straight from the frames with the paper's heteroscedastic loss, then
+  expert-relabelled DAgger rounds refit it;
 * disturbance: at ``t'`` a never-seen object (shape, size, grey level, position drawn from
   ``NovelObjectConfig``) appears in the camera's view, with a perception role only.
 
@@ -394,8 +394,13 @@ class CartPoleVisionConfig:
     plant: CartPoleParams = dataclasses.field(default_factory=CartPoleParams)
     novel_objects: NovelObjectConfig = dataclasses.field(default_factory=NovelObjectConfig)
     cem: CemConfig = dataclasses.field(
-        default_factory=lambda: CemConfig(disturbance_time_range=[0.5, 2.0])
-    )  # the object may appear during the swing-up or once balancing
+        default_factory=lambda: CemConfig(
+            disturbance_time_range=[0.5, 2.0], environments_per_episode=8
+        )
+    )  # the object may appear during the swing-up or once balancing. 8 shared environments
+    # per threshold, not the state job's 4: with 4, CEM settled at 18.7, whose mean reward
+    # over the 100 evaluation trials (189) was below expert-only's (200): the 4-environment
+    # estimate of the reward was too noisy for the object's failure rate at that threshold
     evaluation: FoEvaluationConfig = dataclasses.field(default_factory=FoEvaluationConfig)
     checks: VisionEvaluationConfig = dataclasses.field(default_factory=VisionEvaluationConfig)
     workers: int = 2  # this machine's cores
