@@ -229,9 +229,9 @@ class PerceptionLearnerConfig:
 
     A ``DropoutVGG`` perception learns the state from the frame stack. Its targets are the
     simulator's states, ``[x, xdot, sin theta, cos theta, thetadot]``, fitted with the
-    heteroscedastic loss. A Bayesian MLP controller learns the expert's control from the state,
-    fitted on the demonstrations. Then each of ``dagger_rounds`` rounds does three things:
-    the composed learner drives alone (``DaggerConfig.episodes`` runs of
+    faithful heteroscedastic loss (below). A Bayesian MLP controller learns the expert's
+    control from the state, fitted on the demonstrations. Then each of ``dagger_rounds``
+    rounds does three things: the composed learner drives alone (``DaggerConfig.episodes`` runs of
     ``DaggerConfig.duration`` from ``DaggerConfig.seed``); the frames of the states it visited
     are rendered; the perception is refit on all frames so far.
 
@@ -242,7 +242,8 @@ class PerceptionLearnerConfig:
     plain deterministic CNN fitted to the state by squared error, then the state-based
     policy) from 3/30 to 19/30 to 28/30 alone over two rounds, with the stack 0.08 s apart
     (``camera.frame_interval = 4``). With this config the product learner went 0.00, 0.05
-    and 0.60 on its three rounds' starts and 97/100 alone after the last refit (session 6).
+    and 0.60 on its three rounds' starts and 97/100 alone after the last refit (session 6;
+    7/100 with a novel object in view).
     Cloning the expert's force straight from pixels (``"end_to_end"``, stack 0.04 s apart)
     reached 16/100 (session 4) and 40/100 (session 5).
 
@@ -252,7 +253,7 @@ class PerceptionLearnerConfig:
     through a stop-gradient. With the paper's joint loss the same ``DropoutVGG`` read thetadot
     on held-out demonstration frames with R^2 0.63 (0.66 with beta-NLL), with the faithful
     loss 0.84, a squared error alone 0.86: the variance's gradient reshaped the features and
-    the rate was read worse (session 6, ``/tmp/s6`` probes, 6 epochs, interval 4). One-cycle
+    the rate was read worse (session 6, one-off probes, 6 epochs, interval 4). One-cycle
     beats cosine annealing on the near-upright rate (R^2 0.73 vs 0.50 with a squared error).
 
     Attributes:
