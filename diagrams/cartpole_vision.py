@@ -111,7 +111,8 @@ class VisionNetworkConfig:
     convs_per_block: int = 1  # one conv per block keeps the trunk ~2 MMAC per frame stack
     hidden: int = 128  # the head MC samples are cheap at this width
     init_dropout_p: float = 0.1  # concrete dropout learns the rates from here
-    input_dropout: bool = True  # Gal's layout (the end-to-end learner's measured figures)
+    input_dropout: bool = True  # Gal's layout (the end-to-end learner's measured figures,
+    # taken with camera.frame_interval: 2; set it to reproduce them)
     faithful_variance: bool = False  # the paper's jointly trained split output layer
 
 
@@ -269,8 +270,9 @@ class PerceptionLearnerConfig:
         default_factory=lambda: VisionNetworkConfig(
             convs_per_block=1, input_dropout=False, faithful_variance=True
         )
-    )  # no dropout on the input frames (it hides their motion); two convs per block read no
-    # better (R^2 0.74 vs 0.75 in session 5) at twice the first block's cost
+    )  # no dropout on the input frames (it hides their motion); with the joint loss (session
+    # 5) two convs per block read thetadot no better than one (R^2 0.74 vs 0.75) at twice the
+    # first block's cost
     training: TrainingConfig = dataclasses.field(
         default_factory=lambda: TrainingConfig(
             batch_size=64,
@@ -303,7 +305,7 @@ class PerceptionLearnerConfig:
             learning_rate_schedule="one_cycle",
             loss="faithful",
         )
-    )  # the scratch recipe that took a composed learner from 3/30 to 28/30 in two rounds
+    )  # the epochs, peak rate and schedule of the plain-CNN scratch refits (3/30 -> 28/30)
 
     def validate(self) -> None:
         """Raises ValueError naming the bad field."""

@@ -1134,7 +1134,8 @@ class TrainingHistory:
         epoch: Epoch numbers.
         train_loss: Mean over minibatches of heteroscedastic loss + regulariser
             (normalised units).
-        train_nll: Mean over minibatches of the heteroscedastic loss alone.
+        train_nll: Mean over minibatches of the data term alone: the heteroscedastic loss (or
+            beta-NLL), or with ``loss = "faithful"`` the faithful loss (squared error + NLL).
         val_nll: Validation Gaussian NLL (nats, raw units, dropout off).
         dropout_probabilities: Drop probability of each layer after the epoch.
         learning_rate: Adam's learning rate at the end of the epoch (see
@@ -1777,9 +1778,11 @@ class DropoutVGG(nn.Module):
     Layout: per block ``[SCD(Conv3x3) -> ReLU] * convs_per_block -> MaxPool2`` (the first
     convolution without its dropout if ``input_dropout`` is False); then
     ``CD(Linear(flat, hidden)) -> ReLU -> CD(Linear(hidden, 2 * output_dim))``, the output split
-    into mean and log-variance (the paper's split output layer). ``features`` is the
-    convolutional trunk and ``head`` the dense part, so the fast sampling scheme
-    (:func:`mc_predict_head`) can run the trunk once.
+    into mean and log-variance (the paper's split output layer). With ``faithful_variance`` the
+    log-variance rows read the masked hidden features through a stop-gradient, so only the
+    mean trains the trunk, the dense layer and the output layer's drop probability.
+    ``features`` is the convolutional trunk and ``head`` the dense part, so the fast sampling
+    scheme (:func:`mc_predict_head`) can run the trunk once.
     """
 
     def __init__(self, config: DropoutVGGConfig | None = None) -> None:
@@ -1861,8 +1864,9 @@ class PerceptionControlPolicy(nn.Module):
 
     ``perception`` (a :class:`NormalizedPolicy` around a :class:`DropoutVGG`) maps the frame
     stack to the state it shows, as mean and log-variance. It is trained with the
-    heteroscedastic loss on the simulator's states (privileged labels that exist for every
-    rendered frame, the demonstrations' and the learner's own). ``controller`` (a
+    heteroscedastic loss (the vision job: the faithful one) on the simulator's states
+    (privileged labels that exist for every rendered frame, the demonstrations' and the
+    learner's own). ``controller`` (a
     :class:`NormalizedPolicy` around a :class:`BayesianMLP`) maps the state estimate to the
     expert's control. Each ``(sin, cos)`` pair named in ``unit_pairs`` is projected back onto
     the unit circle before the controller sees it.

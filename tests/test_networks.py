@@ -322,6 +322,23 @@ def test_one_cycle_schedule_warms_up_then_anneals() -> None:
     assert 0 < peak < len(rates) - 1  # up to learning_rate after 30 % of the steps, then down
     assert max(rates) <= 2e-3 + 1e-12 and rates[-1] < rates[0] < max(rates)
     assert np.isfinite(result.val_nll) and result.epochs_run == 6
+    # The trainer used the faithful loss: its data term is the heteroscedastic loss plus the
+    # squared error, so it exceeds the same run's fit under the paper's loss by a margin.
+    paper = train_bayesian_policy(
+        BayesianMLPConfig(1, 1, hidden_sizes=(8,)),
+        x,
+        y,
+        TrainingConfig(
+            max_epochs=6,
+            patience=6,
+            batch_size=64,
+            learning_rate=2e-3,
+            learning_rate_schedule="one_cycle",
+        ),
+        3,
+        False,
+    )
+    assert result.history.train_nll[-1] > paper.history.train_nll[-1] + 0.1
 
 
 @pytest.mark.parametrize(

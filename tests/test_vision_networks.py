@@ -70,6 +70,10 @@ def test_faithful_variance_same_outputs_but_no_variance_gradient_into_the_featur
     faithful(x)[0].sum().backward()
     assert torch.any(faithful.dense.layer.weight.grad != 0)
     assert DropoutVGGConfig.from_dict(faithful.config.to_dict()).faithful_variance
+    # A checkpoint written before the field existed loads with the paper's joint layer.
+    old = joint.config.to_dict()
+    del old["faithful_variance"]
+    assert DropoutVGGConfig.from_dict(old).faithful_variance is False
 
 
 def test_head_scheme_samples_only_the_head():
