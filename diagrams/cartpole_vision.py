@@ -70,7 +70,12 @@ from diagrams.imitation import (
 )
 from diagrams.outputs import atomic_path, save_figure, write_json, write_text
 from diagrams.vision import render_frames, stack_frames
-from systems.bayesian_policy import SAMPLING_SCHEMES, PolicyConfig, state_to_observation
+from systems.bayesian_policy import (
+    SAMPLING_SCHEMES,
+    PolicyConfig,
+    state_to_observation,
+    uncertainty_columns,
+)
 from systems.camera import CameraConfig
 from systems.cartpole import CartPoleParams
 from systems.mpc import MpcConfig
@@ -81,12 +86,14 @@ from systems.networks import (
     DropoutVGGConfig,
     NormalizedPolicy,
     PerceptionControlPolicy,
+    PerceptionEnsemble,
     TrainingConfig,
     load_checkpoint,
     save_checkpoint,
     train_bayesian_policy,
 )
 from systems.novel_object import NovelObjectConfig
+from systems.uncertainty_switch import UNCERTAINTY_NAMES, SwitchConfig
 
 _LOG = logging.getLogger(__name__)
 
@@ -264,6 +271,9 @@ class PerceptionLearnerConfig:
         controller_training: The controller's fit (demonstration states -> expert force).
         dagger_rounds: Perception refits on the learner's visits.
         dagger_training: Each refit (from the last weights and scaling, so few epochs).
+        ensemble_size: Perceptions trained from different seeds on the same frames, and
+            each refit in every round: with more than one the perception is a
+            ``PerceptionEnsemble`` (a Monte-Carlo draw is a member and its dropout masks).
     """
 
     network: VisionNetworkConfig = dataclasses.field(
@@ -306,9 +316,17 @@ class PerceptionLearnerConfig:
             loss="faithful",
         )
     )  # the epochs, peak rate and schedule of the plain-CNN scratch refits (3/30 -> 28/30)
+    ensemble_size: int = 5  # one perception's MC dropout variance barely saw the object
+    # (before vs after t' AUROC 0.45); the disagreement of 4 / 5 members did (0.97 / 0.98;
+    # full MC over members and masks 0.956 / 0.963 with the refits' drop rates, session 7)
 
     def validate(self) -> None:
         """Raises ValueError naming the bad field."""
+        if int(self.ensemble_size) != self.ensemble_size or self.ensemble_size < 1:
+            raise ValueError(
+                "PerceptionLearnerConfig.ensemble_size must be an integer >= 1, "
+                f"got {self.ensemble_size}"
+            )
         if int(self.dagger_rounds) != self.dagger_rounds or self.dagger_rounds < 0:
             raise ValueError(
                 "PerceptionLearnerConfig.dagger_rounds must be an integer >= 0, "
@@ -339,7 +357,11 @@ class CartPoleVisionConfig:
         dagger: DAgger rounds: their rollouts serve both learners; ``rounds`` and
             ``training`` are the end-to-end learner's.
         training_seed: Seed of initialisation, split, shuffling and masks.
-        policy: The learner system; ``sampling`` picks full MC or the fast head-only scheme.
+        policy: The learner system; ``sampling`` picks full MC or the fast head-only scheme,
+            ``uncertainty_of`` the force's or the state estimate's variance (``"state"``
+            needs ``learner = "perception"``).
+        switch: Which of the policy's variances the threshold is compared with (the
+            threshold and arming time are set per rollout).
         mpc: The expert.
         simulation: Integrator settings.
         plant: The cart-pole.
@@ -390,8 +412,16 @@ class CartPoleVisionConfig:
     dagger: DaggerConfig = dataclasses.field(default_factory=DaggerConfig)
     training_seed: int = 0
     policy: PolicyConfig = dataclasses.field(
-        default_factory=lambda: PolicyConfig(num_samples=32, sampling="head")
-    )  # the issue's K = 32 with the fast scheme; full MC is measured beside it
+        default_factory=lambda: PolicyConfig(
+            num_samples=32, sampling="head", uncertainty_of="state"
+        )
+    )  # the issue's K = 32 with the fast scheme; full MC is measured beside it. The switch
+    # reads the perception's uncertainty about the state: a novel object is a perception
+    # failure, and the force's variance is dominated by the swing-up's (aleatoric) spread
+    switch: SwitchConfig = dataclasses.field(
+        default_factory=lambda: SwitchConfig(uncertainty="epistemic")
+    )  # the state's epistemic variance: the object is novel input, not label noise (the
+    # perception's aleatoric variance is largest in the swing-up, before any object)
     mpc: MpcConfig = dataclasses.field(default_factory=MpcConfig)
     simulation: SimulationConfig = dataclasses.field(default_factory=SimulationConfig)
     plant: CartPoleParams = dataclasses.field(default_factory=CartPoleParams)
@@ -449,13 +479,17 @@ def untrained_learner(config: CartPoleVisionConfig) -> torch.nn.Module:
         return DropoutVGG(vgg_config(config)).eval()
     shape = config.camera.observation_shape
     features = 5  # state_to_observation: x, xdot, sin, cos, thetadot
-    perception = NormalizedPolicy(
-        DropoutVGG(vgg_config(config, output_dim=features, network=config.perception.network)),
-        torch.zeros(shape),
-        torch.ones(shape),
-        torch.zeros(features),
-        torch.ones(features),
-    )
+    members = [
+        NormalizedPolicy(
+            DropoutVGG(vgg_config(config, output_dim=features, network=config.perception.network)),
+            torch.zeros(shape),
+            torch.ones(shape),
+            torch.zeros(features),
+            torch.ones(features),
+        )
+        for _ in range(int(config.perception.ensemble_size))
+    ]
+    perception = _as_perception(members)
     controller = NormalizedPolicy(
         BayesianMLP(
             config=BayesianMLPConfig(
@@ -490,6 +524,7 @@ def build_vision_rollout(checkpoint: str, config_yaml: str, sampling: str | None
         model,
         policy,
         config.mpc,
+        switch=config.switch,
         plant=config.plant,
         simulation=config.simulation,
         observation=observation,
@@ -805,6 +840,25 @@ def _render_visits(config: CartPoleVisionConfig, visits: dict, progress: bool) -
     return stack_frames(rendered.frames, visits["episodes"], camera.frames, camera.frame_interval)
 
 
+def _member_path(output: Path, stem: str, member: int) -> Path:
+    """``stem.pt`` for member 0 (a single perception's file), ``stem_member_M.pt`` after."""
+    return output / (f"{stem}.pt" if member == 0 else f"{stem}_member_{member}.pt")
+
+
+def _as_perception(members: list[torch.nn.Module]) -> torch.nn.Module:
+    return members[0] if len(members) == 1 else PerceptionEnsemble(members)
+
+
+def _ensemble_summary(summaries: list[dict]) -> dict:
+    """Member 0's fit summary, with every member's beside it and their summed seconds."""
+    if len(summaries) == 1:
+        return summaries[0]
+    return summaries[0] | {
+        "train_seconds": float(sum(summary["train_seconds"] for summary in summaries)),
+        "members": summaries,
+    }
+
+
 def perception_stage(
     config: CartPoleVisionConfig,
     observations: np.ndarray,
@@ -812,6 +866,11 @@ def perception_stage(
     progress: bool,
 ) -> tuple[torch.nn.Module, Path, dict, list[dict]]:
     """Trains (or reuses) the perception learner (``PerceptionLearnerConfig``).
+
+    With ``ensemble_size`` M > 1, M perceptions are fitted from seeds ``training_seed +
+    100 m`` and each is refit in every round; the learner that drives the rounds uses the
+    ``PerceptionEnsemble``. Member 0 and the controller keep the single perception's stamps
+    and files, so growing an ensemble reuses them; the rounds' stamps include M.
 
     Returns the composed policy, its checkpoint (``policy.pt``), the summaries of the
     perception's and the controller's fits, and one summary per perception DAgger round (the
@@ -824,7 +883,10 @@ def perception_stage(
     keep = slice(None, None, config.training_subsample)
     frames = [observations[keep]]
     states = [state_to_observation(demonstrations.states[keep])]
-    stamp = _training_stamp(config, demonstrations) + yaml_dump_typed(settings)
+    size = int(settings.ensemble_size)
+    settings_text = yaml_dump_typed(dataclasses.replace(settings, ensemble_size=1))
+    settings_text = settings_text.replace("ensemble_size: 1\n", "")
+    stamp = _training_stamp(config, demonstrations) + settings_text
 
     def perception_factory(weight_regularizer: float, dropout_regularizer: float) -> DropoutVGG:
         return DropoutVGG(
@@ -837,19 +899,24 @@ def perception_stage(
             )
         )
 
-    perception, perception_summary = _fit_or_reuse(
-        output / "perception.pt",
-        stamp,
-        config.reuse,
-        lambda: train_bayesian_policy(
-            perception_factory,
-            frames[0],
-            states[0],
-            settings.training,
-            seed=config.training_seed,
-            progress=progress,
-        ),
-    )
+    members, summaries = [], []
+    for member in range(size):
+        network, summary = _fit_or_reuse(
+            _member_path(output, "perception", member),
+            stamp + (f"ensemble member: {member}\n" if member else ""),
+            config.reuse,
+            lambda seed=config.training_seed + 100 * member: train_bayesian_policy(
+                perception_factory,
+                frames[0],
+                states[0],
+                settings.training,
+                seed=seed,
+                progress=progress,
+            ),
+        )
+        members.append(network)
+        summaries.append(summary)
+    perception_summary = _ensemble_summary(summaries)
     controller_inputs = state_to_observation(demonstrations.states)
     controller, controller_summary = _fit_or_reuse(
         output / "controller.pt",
@@ -870,7 +937,9 @@ def perception_stage(
         ),
     )
     checkpoint = output / "policy.pt"
-    model = PerceptionControlPolicy(perception, controller)
+    if size > 1:
+        stamp += f"ensemble size: {size}\n"
+    model = PerceptionControlPolicy(_as_perception(members), controller)
     save_checkpoint(checkpoint, model, {"stamp": stamp})
     rounds = []
     for round_index in range(settings.dagger_rounds):
@@ -891,23 +960,29 @@ def perception_stage(
             success,
             len(visits["states"]),
         )
-        perception, summary = _fit_or_reuse(
-            output / f"perception_round_{round_index}.pt",
-            stamp,
-            config.reuse,
-            # Fine-tunes ``perception`` in place (its image and state scaling are kept).
-            lambda network=perception, seed=config.training_seed + 1 + round_index: (
-                train_bayesian_policy(
-                    network,
-                    np.concatenate(frames),
-                    np.concatenate(states),
-                    settings.dagger_training,
-                    seed=seed,
-                    progress=progress,
-                )
-            ),
-        )
-        model = PerceptionControlPolicy(perception, controller)
+        summaries = []
+        refit_seed = config.training_seed + 1 + round_index
+        round_frames, round_states = np.concatenate(frames), np.concatenate(states)
+        for member in range(size):
+            # Fine-tunes the member in place (its image and state scaling are kept).
+            refit = functools.partial(
+                train_bayesian_policy,
+                members[member],
+                round_frames,
+                round_states,
+                settings.dagger_training,
+                seed=refit_seed + 100 * member,
+                progress=progress,
+            )
+            members[member], summary = _fit_or_reuse(
+                _member_path(output, f"perception_round_{round_index}", member),
+                stamp + (f"ensemble member: {member}\n" if member else ""),
+                config.reuse,
+                refit,
+            )
+            summaries.append(summary)
+        del round_frames, round_states
+        model = PerceptionControlPolicy(_as_perception(members), controller)
         save_checkpoint(checkpoint, model, {"stamp": stamp})
         rounds.append(
             {
@@ -915,11 +990,12 @@ def perception_stage(
                 "learner_success_rate_before_refit": success,
                 "states_added": int(len(visits["states"])),
                 "training_samples": int(sum(len(part) for part in states)),
-                "training": summary,
+                "training": _ensemble_summary(summaries),
             }
         )
     training = {
         "learner": "perception",
+        "ensemble_size": size,
         "perception": perception_summary,
         "controller": controller_summary,
         "train_seconds": perception_summary["train_seconds"] + controller_summary["train_seconds"],
@@ -947,7 +1023,7 @@ def _traces_specs(config: CartPoleVisionConfig, with_objects: bool) -> list[Roll
 def uncertainty_separation(
     pool: RolloutPool, config: CartPoleVisionConfig, label: str
 ) -> tuple[dict, list[RolloutOutcome], list[RolloutOutcome]]:
-    """AUROC of the total uncertainty: object-free twins (negatives) vs after ``t'``.
+    """AUROC of the switching uncertainty: object-free twins (negatives) vs after ``t'``.
 
     Each run with an object has an object-free twin (same start, ``t'``, masks). Negatives
     are every tick of the twins; positives the ticks in ``[t', t' + window)`` of the object
@@ -1011,7 +1087,14 @@ def size_relation(outcomes: list[RolloutOutcome]) -> dict:
 # -- figures and report ---------------------------------------------------------------------
 
 
-def _plot_size(relation: dict, path: Path) -> None:
+def uncertainty_label(config: CartPoleVisionConfig) -> str:
+    """What the switch compares, with its unit (for figures and the report)."""
+    if config.policy.uncertainty_of == "state":
+        return f"state {config.switch.uncertainty} variance [label std^2]"
+    return f"force {config.switch.uncertainty} variance [N^2]"
+
+
+def _plot_size(relation: dict, path: Path, label: str) -> None:
     import matplotlib
 
     matplotlib.use("Agg")
@@ -1021,13 +1104,13 @@ def _plot_size(relation: dict, path: Path) -> None:
     axis.scatter(relation["sizes_m"], relation["mean_uncertainty_after"], s=12)
     axis.set_yscale("log")
     axis.set_xlabel("novel object size [m]")
-    axis.set_ylabel("mean total uncertainty, 1 s after t' [N^2]")
+    axis.set_ylabel(f"mean {label}, 1 s after t'", fontsize=8)
     axis.set_title(f"Spearman rho = {relation['spearman_size_vs_uncertainty']:.2f}")
     figure.tight_layout()
     save_figure(figure, path)
 
 
-def _plot_auroc(object_runs: list[RolloutOutcome], path: Path, scheme: str) -> None:
+def _plot_auroc(object_runs: list[RolloutOutcome], path: Path, scheme: str, label: str) -> None:
     import matplotlib
 
     matplotlib.use("Agg")
@@ -1040,7 +1123,7 @@ def _plot_auroc(object_runs: list[RolloutOutcome], path: Path, scheme: str) -> N
         line.set_label(f"object {run.object_size:.2f} m")
     axis.axvline(0.0, color="k", ls=":")
     axis.set_xlabel("time since the object appeared [s]")
-    axis.set_ylabel("total uncertainty [N^2]")
+    axis.set_ylabel(label, fontsize=8)
     axis.set_title(f"Learner-only runs ({scheme} sampling)")
     axis.legend(fontsize=7)
     figure.tight_layout()
@@ -1168,6 +1251,13 @@ def run_cartpole_vision(config: CartPoleVisionConfig, progress: bool = True) -> 
         raise ValueError(
             f"CartPoleVisionConfig.learner must be one of {LEARNERS}, got {config.learner!r}"
         )
+    config.policy.validate()
+    config.switch.validate()
+    if config.policy.uncertainty_of == "state" and config.learner != "perception":
+        raise ValueError(
+            "CartPoleVisionConfig.policy.uncertainty_of 'state' needs learner 'perception' "
+            f"(the {config.learner!r} learner has no state estimate): use 'control'"
+        )
     config.camera.validate()
     config.selection.validate()
     started = time.perf_counter()
@@ -1219,7 +1309,8 @@ def run_cartpole_vision(config: CartPoleVisionConfig, progress: bool = True) -> 
     )
     held = prediction_metrics(prediction, heldout.controls)
     _LOG.info("held-out RMSE %.2f N, coverage %.3f", held["rmse"], held["coverage_95"])
-    uncertainty = prediction.total.numpy()[:, 0]
+    switch_index = UNCERTAINTY_NAMES.index(config.switch.uncertainty)
+    uncertainty = uncertainty_columns(prediction, config.policy.uncertainty_of)[:, switch_index]
     del heldout_observations
     mu0, sigma0 = initial_distribution(uncertainty, config.cem.initial_quantiles)
     low, high = np.quantile(uncertainty, config.evaluation.sweep_quantiles)
@@ -1309,8 +1400,9 @@ def run_cartpole_vision(config: CartPoleVisionConfig, progress: bool = True) -> 
         output / "cem_vision.png",
         "Partially observable cart-pole (images), novel object at t'",
     )
-    _plot_size(metrics["uncertainty_vs_object_size"], output / "uncertainty_vs_size.png")
-    _plot_auroc(object_runs, output / "uncertainty_auroc.png", config.policy.sampling)
+    label = uncertainty_label(config)
+    _plot_size(metrics["uncertainty_vs_object_size"], output / "uncertainty_vs_size.png", label)
+    _plot_auroc(object_runs, output / "uncertainty_auroc.png", config.policy.sampling, label)
     interval = config.camera.frame_interval
     stack_states = heldout.states[50 : 51 + (config.camera.frames - 1) * interval : interval]
     _plot_frames(config, stack_states, output / "frames.png")

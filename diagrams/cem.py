@@ -72,10 +72,10 @@ class RolloutOutcome:
     handover_delay: float  # handover time - t' (nan if no hand-over)
     expert_solve_ms: float
     object_size: float = math.nan  # the novel object's size (nan: none)
-    mean_uncertainty_after: float = math.nan  # mean total uncertainty in the window after t'
-    max_uncertainty_before: float = math.nan  # largest total uncertainty before t'
+    mean_uncertainty_after: float = math.nan  # mean switching uncertainty in the window after t'
+    max_uncertainty_before: float = math.nan  # largest switching uncertainty before t'
     median_decision_ms: float = math.nan  # the policy's median decision time in this rollout
-    uncertainty_trace: list | None = None  # [[time, total], ...] if the spec asked for it
+    uncertainty_trace: list | None = None  # [[time, switching uncertainty], ...] if asked for
     states: np.ndarray | None = None  # (ticks, 4) states at the control ticks (``relabel``)
     expert_labels: np.ndarray | None = None  # (ticks,) the expert's force at each (``relabel``)
 
@@ -131,7 +131,8 @@ class RolloutWorker:
         )
         logs = result.logs
         times = logs["time"][: logs["uncertainty"].shape[0]]
-        total = logs["uncertainty"][:, 0]
+        # The entry the switch compares (SwitchConfig.uncertainty: total by default).
+        total = logs["uncertainty"][:, self.rollout.switch.uncertainty_index]
         after = (times >= disturbance_time) & (times < disturbance_time + spec.uncertainty_window)
         before = times < disturbance_time
         decisions = self.rollout.policy.decision_ms[decisions_before:]

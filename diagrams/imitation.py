@@ -243,9 +243,7 @@ def predict_in_chunks(
         for begin in range(0, len(observations), chunk):
             x = torch.as_tensor(observations[begin : begin + chunk], dtype=torch.float32)
             parts.append(predict(model, x, num_samples))
-    return MCPrediction(
-        *(torch.cat([getattr(p, f.name) for p in parts]) for f in dataclasses.fields(MCPrediction))
-    )
+    return MCPrediction.concatenate(parts)
 
 
 def heldout_metrics(

@@ -6,7 +6,10 @@ discrete update draws ``K`` Monte-Carlo dropout samples in one batched forward p
 (``networks.mc_predict``, dropout sampling on, ``torch.inference_mode``) and stores
 
 * ``control``: the predictive mean, clipped to the force limit;
-* ``uncertainty``: ``[total, epistemic, aleatoric]`` predictive variance of the force.
+* ``uncertainty``: ``[total, epistemic, aleatoric]`` predictive variance of the force, or
+  (``PolicyConfig.uncertainty_of = "state"``, for a perception-control model) of the state the
+  perception reads from the images, summed over its features in units of their training
+  standard deviations.
 
 An optional ``enable`` input (the switch's ``learner_enable``) stops the sampling once the
 expert has taken over: the learner's compute is saved as the expert's is while the learner
@@ -29,10 +32,42 @@ import numpy as np
 import torch
 from pydrake.systems.framework import BasicVector, EventStatus, LeafSystem
 
-from systems.networks import mc_predict, mc_predict_head
+from systems.networks import MCPrediction, mc_predict, mc_predict_head
 
 SAMPLING_SCHEMES = {"full": mc_predict, "head": mc_predict_head}
 """The Monte-Carlo schemes ``PolicyConfig.sampling`` selects."""
+
+UNCERTAINTY_SOURCES = ("control", "state")
+"""What ``PolicyConfig.uncertainty_of`` may name: the force, or the perception's state estimate."""
+
+
+def uncertainty_columns(prediction: MCPrediction, uncertainty_of: str = "control") -> np.ndarray:
+    """The ``(batch, 3)`` ``[total, epistemic, aleatoric]`` a :class:`BayesianPolicy` reports.
+
+    Args:
+        prediction: Monte-Carlo moments (``mc_predict`` or ``mc_predict_head``).
+        uncertainty_of: ``"control"``: the first output's variances (N^2 for the force);
+            ``"state"``: the state estimate's (``prediction.state``), summed over its features
+            in units of their training standard deviations (dimensionless).
+
+    Raises:
+        ValueError: For an unknown ``uncertainty_of``, or ``"state"`` without a state.
+    """
+    if uncertainty_of == "control":
+        moments = [prediction.total[:, 0], prediction.epistemic[:, 0], prediction.aleatoric[:, 0]]
+    elif uncertainty_of == "state":
+        if prediction.state is None:
+            raise ValueError(
+                "uncertainty_of 'state' needs a model with a state estimate "
+                "(forward_with_state, e.g. PerceptionControlPolicy)"
+            )
+        state = prediction.state
+        moments = [state.total.sum(1), state.epistemic.sum(1), state.aleatoric.sum(1)]
+    else:
+        raise ValueError(
+            f"uncertainty_of must be one of {UNCERTAINTY_SOURCES}, got {uncertainty_of!r}"
+        )
+    return torch.stack(moments, dim=1).double().numpy()
 
 
 def state_to_observation(states: np.ndarray) -> np.ndarray:
@@ -82,6 +117,10 @@ class PolicyConfig:
             (``networks.mc_predict``); ``"head"``: the convolutional trunk once,
             deterministically, and MC over the dropout head only (``networks.mc_predict_head``,
             for ``DropoutVGG``-like models with ``features`` and ``head``).
+        uncertainty_of: ``"control"``: the ``uncertainty`` port holds the force's variances
+            (the paper's); ``"state"``: the variances of the state estimate of a
+            perception-control model (``forward_with_state``), summed over its features in
+            units of their training standard deviations (see ``uncertainty_columns``).
     """
 
     period: float = 0.02  # 50 Hz, the expert's rate
@@ -89,6 +128,7 @@ class PolicyConfig:
     force_limit: float = 10.0  # Gym force_mag
     seed: int = 0  # one seed per rollout makes the masks reproducible
     sampling: str = "full"  # the paper's MC dropout; "head" is the fast scheme for images
+    uncertainty_of: str = "control"  # the force's predictive variance, as in the paper
 
     def validate(self) -> None:
         """Raises ValueError naming the bad field."""
@@ -100,6 +140,11 @@ class PolicyConfig:
             )
         if not (math.isfinite(self.force_limit) and self.force_limit > 0):
             raise ValueError("PolicyConfig.force_limit must be finite and > 0")
+        if self.uncertainty_of not in UNCERTAINTY_SOURCES:
+            raise ValueError(
+                f"PolicyConfig.uncertainty_of must be one of {UNCERTAINTY_SOURCES}, "
+                f"got {self.uncertainty_of!r}"
+            )
         if self.sampling not in SAMPLING_SCHEMES:
             raise ValueError(
                 f"PolicyConfig.sampling must be one of {sorted(SAMPLING_SCHEMES)}, "
@@ -142,6 +187,11 @@ class BayesianPolicy(LeafSystem):
                 "PolicyConfig.sampling 'head' needs a model with a convolutional trunk and a "
                 f"dropout head (features, head), got {type(model).__name__}"
             )
+        if self.config.uncertainty_of == "state" and not hasattr(model, "forward_with_state"):
+            raise ValueError(
+                "PolicyConfig.uncertainty_of 'state' needs a model with a state estimate "
+                f"(forward_with_state, e.g. PerceptionControlPolicy), got {type(model).__name__}"
+            )
         self.observation_shape = (
             (observation_size,) if observation_shape is None else tuple(observation_shape)
         )
@@ -170,7 +220,8 @@ class BayesianPolicy(LeafSystem):
         context.get_mutable_numeric_parameter(self._seed_index).SetAtIndex(0, float(seed))
 
     def predict(self, observation: np.ndarray) -> tuple[float, np.ndarray]:
-        """One decision outside a simulation: (clipped mean force, [total, epi, alea]).
+        """One decision outside a simulation: (clipped mean force, [total, epi, alea])
+        (of the force or the state estimate: ``PolicyConfig.uncertainty_of``).
 
         Returns ``(nan, [inf, inf, inf])`` for a non-finite observation or mean; a variance
         that overflows is reported as ``inf``.
@@ -181,13 +232,7 @@ class BayesianPolicy(LeafSystem):
         batch = torch.from_numpy(observation).reshape((1,) + self.observation_shape)
         prediction = self._predict(self.model, batch, int(self.config.num_samples))
         mean = float(prediction.mean[0, 0])
-        uncertainty = np.array(
-            [
-                float(prediction.total[0, 0]),
-                float(prediction.epistemic[0, 0]),
-                float(prediction.aleatoric[0, 0]),
-            ]
-        )
+        uncertainty = uncertainty_columns(prediction, self.config.uncertainty_of)[0]
         if not math.isfinite(mean):
             return math.nan, np.full(3, math.inf)
         uncertainty[~np.isfinite(uncertainty)] = math.inf  # an overflowing variance is huge

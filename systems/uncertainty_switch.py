@@ -129,6 +129,11 @@ class UncertaintySwitch(LeafSystem):
         """The expert's control."""
         return self._expert_port
 
+    @property
+    def uncertainty_index(self) -> int:
+        """The entry of the ``uncertainty`` input the threshold is compared with."""
+        return self._index
+
     def get_uncertainty_input_port(self):
         """The policy's ``[total, epistemic, aleatoric]`` uncertainty."""
         return self._uncertainty_port

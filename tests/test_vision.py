@@ -174,7 +174,11 @@ selection: {trials: 2, duration: 0.5, first_epoch: 1}
 workers: 1
 """
 
-TINY_END_TO_END = TINY_VISION + "learner: end_to_end\n"
+# The end-to-end learner has no state estimate: its switch reads the force's total variance.
+TINY_END_TO_END = (
+    TINY_VISION.replace("sampling: head}", "sampling: head, uncertainty_of: control}")
+    + "learner: end_to_end\nswitch: {uncertainty: total}\n"
+)
 
 TINY_PERCEPTION = (
     TINY_VISION
@@ -183,7 +187,7 @@ perception: {training: {max_epochs: 1, patience: 1, batch_size: 64,
                         observation_normalization: global},
              controller_hidden_sizes: [16],
              controller_training: {max_epochs: 2, patience: 2, batch_size: 64},
-             dagger_rounds: 1,
+             dagger_rounds: 1, ensemble_size: 2,
              dagger_training: {max_epochs: 1, patience: 1, batch_size: 64,
                                observation_normalization: global}}
 """
@@ -251,7 +255,7 @@ def test_cartpole_vision_cli_writes_the_contracted_outputs(tmp_path):
 def test_perception_learner_runs_the_whole_job(tmp_path):
     # The default learner: a DropoutVGG perception fitted on the states of the rendered
     # frames, a Bayesian MLP controller on the expert's force, one perception DAgger round.
-    from systems.networks import PerceptionControlPolicy, load_checkpoint
+    from systems.networks import PerceptionControlPolicy, PerceptionEnsemble, load_checkpoint
 
     output, metrics = _run_vision_cli(tmp_path, TINY_PERCEPTION)
     assert metrics["training"]["learner"] == "perception"
@@ -264,9 +268,23 @@ def test_perception_learner_runs_the_whole_job(tmp_path):
     assert metrics["training_frames_with_object"] == 0
     model, _ = load_checkpoint(output / "policy.pt")
     assert isinstance(model, PerceptionControlPolicy)
+    assert isinstance(model.perception, PerceptionEnsemble) and len(model.perception) == 2
     assert model.input_shape == (4, 32, 64) and model.output_dim == 1
-    for name in ("perception.pt", "controller.pt", "perception_round_0.pt", "report.md"):
+    assert metrics["training"]["ensemble_size"] == 2
+    assert len(metrics["training"]["perception"]["members"]) == 2
+    assert len(round_0["training"]["members"]) == 2
+    for name in (
+        "perception.pt",
+        "perception_member_1.pt",
+        "controller.pt",
+        "perception_round_0.pt",
+        "perception_round_0_member_1.pt",
+        "report.md",
+    ):
         assert (output / name).exists()
+    # The switch reads the state estimate's epistemic variance: traces and the CEM start use
+    # the same signal, so every AUROC is of that signal.
+    assert metrics["initial_distribution"]["mu0"] > 0
     assert 0.0 <= metrics["learner_alone_success_rate"] <= 1.0
     assert set(metrics["uncertainty_separation"]) == {"full", "head"}
     assert not [p for p in output.iterdir() if p.name.startswith(".")]

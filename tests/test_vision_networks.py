@@ -11,9 +11,11 @@ from systems.networks import (
     SpatialConcreteDropout,
     TrainingConfig,
     concrete_dropout_layers,
+    dropout_sampling,
     load_checkpoint,
     mc_predict,
     mc_predict_head,
+    mc_predict_sequential,
     save_checkpoint,
     train_bayesian_policy,
 )
@@ -158,10 +160,10 @@ def test_perception_control_policy_composes_projects_and_round_trips(tmp_path):
     model = _perception_control().eval()
     x = torch.rand(6, 2, 16, 32)
     with torch.no_grad():
-        features = model.features(x)
-    assert features.shape == (6, 5)
+        estimate = model.state_estimate(x)
+    assert estimate.shape == (6, 5)
     # The (sin, cos) estimate is projected onto the unit circle before the controller.
-    np.testing.assert_allclose(features[:, 2] ** 2 + features[:, 3] ** 2, 1.0, rtol=1e-5)
+    np.testing.assert_allclose(estimate[:, 2] ** 2 + estimate[:, 3] ** 2, 1.0, rtol=1e-5)
     assert model.input_shape == (2, 16, 32) and model.output_dim == 1
     save_checkpoint(tmp_path / "composite.pt", model)
     loaded, _ = load_checkpoint(tmp_path / "composite.pt")
@@ -178,22 +180,115 @@ def test_perception_control_policy_composes_projects_and_round_trips(tmp_path):
         PerceptionControlPolicy(model.perception, model.controller, [(2, 7)])
 
 
-def test_perception_control_fast_scheme_runs_the_perception_once():
+def test_perception_control_fast_scheme_runs_the_conv_trunk_once():
     model = _perception_control(seed=2).eval()
     x = torch.rand(3, 2, 16, 32)
     torch.manual_seed(5)
     fast = mc_predict_head(model, x, 64)
-    # The head scheme: the state estimate with every perception dropout layer off, then MC
-    # over the controller alone. Rebuild it by hand.
-    from systems.networks import dropout_sampling
-
-    with torch.no_grad(), dropout_sampling(model.perception, False):
+    # The head scheme: the perception's conv trunk once with its spatial dropout off, then MC
+    # over the perception's dense head and the controller. Rebuild it by hand.
+    trunk = [m for m in model.perception.modules() if isinstance(m, SpatialConcreteDropout)]
+    assert trunk and model.feature_dropout_layers() == trunk
+    with torch.no_grad(), dropout_sampling(model, True):
+        for layer in trunk:
+            layer.sample = False
         features = model.features(x)
-    torch.manual_seed(5)
-    by_hand = mc_predict(model.controller, features, 64)
-    torch.testing.assert_close(fast.mean, by_hand.mean)
-    torch.testing.assert_close(fast.epistemic, by_hand.epistemic)
-    # Full MC also samples the perception: more epistemic variance on the same inputs.
+        for layer in trunk:
+            layer.sample = True
+        torch.manual_seed(5)
+        mean, log_var, state_mean, _ = model.head_with_state(features.repeat(64, 1))
+    means = mean.reshape(64, 3, 1)
+    torch.testing.assert_close(fast.mean, means.mean(0))
+    torch.testing.assert_close(fast.epistemic, means.var(0, unbiased=False))
+    # The state estimate's moments come from the same draws, in units of its label std.
+    states = state_mean.reshape(64, 3, 5) / model.state_scale
+    torch.testing.assert_close(fast.state.mean, states.mean(0))
+    torch.testing.assert_close(fast.state.epistemic, states.var(0, unbiased=False))
+    assert bool((fast.state.epistemic > 0).all())  # the dense head's dropout reaches the state
+    # Full MC also samples the conv trunk: more state variance on the same inputs.
     torch.manual_seed(5)
     full = mc_predict(model, x, 64)
     assert bool((full.epistemic > 0).all())
+    assert float(full.state.epistemic.sum()) > float(fast.state.epistemic.sum())
+    # The sequential baseline reports the same kind of state moments.
+    assert mc_predict_sequential(model, x, 4).state.epistemic.shape == (3, 5)
+
+
+def _vgg_member(shape: tuple[int, int, int]) -> NormalizedPolicy:
+    vgg = DropoutVGG(DropoutVGGConfig(input_shape=shape, output_dim=5, channels=(4, 8), hidden=16))
+    return NormalizedPolicy(
+        vgg, torch.zeros(shape), torch.ones(shape), torch.zeros(5), torch.ones(5)
+    )
+
+
+def _ensemble_policy(members: int = 3):
+    from systems.networks import PerceptionControlPolicy, PerceptionEnsemble
+
+    parts = [_perception_control(seed=10 + m) for m in range(members)]
+    ensemble = PerceptionEnsemble([part.perception for part in parts])
+    return PerceptionControlPolicy(ensemble, parts[0].controller).eval(), parts
+
+
+def test_perception_ensemble_is_the_mixture_of_its_members():
+    model, parts = _ensemble_policy(3)
+    ensemble = model.perception
+    x = torch.rand(4, 2, 16, 32)
+    with torch.no_grad(), dropout_sampling(model, False):
+        mean, log_var = ensemble(x)
+        outputs = [part.perception(x) for part in parts]
+    means = torch.stack([m for m, _ in outputs])
+    variance = torch.stack([lv.exp() for _, lv in outputs]).mean(0) + means.var(0, unbiased=False)
+    torch.testing.assert_close(mean, means.mean(0))
+    torch.testing.assert_close(log_var, torch.log(variance))
+    # Sampling: every row is one member's draw, dealt in balance (rows / M each).
+    torch.manual_seed(0)
+    with torch.no_grad(), dropout_sampling(model, True):
+        drawn, _ = ensemble(x[:1].repeat(9, 1, 1, 1))
+        torch.manual_seed(0)
+        owners = ensemble._deal(9, x.device)
+        assert [len(rows) for rows in owners] == [3, 3, 3]
+    with torch.no_grad(), dropout_sampling(model, False):
+        member_means = torch.stack([part.perception(x[:1])[0][0] for part in parts])
+    # Tiny drop rates: each draw lies near its own member's deterministic mean.
+    with torch.no_grad():
+        for member, rows in enumerate(owners):
+            nearest = (drawn[rows, None, :] - member_means[None]).norm(dim=2).argmin(1)
+            assert bool((nearest == member).all())
+    # Members that disagree make the state's epistemic variance far larger than one member's.
+    torch.manual_seed(1)
+    mixed = mc_predict(model, x, 30).state.epistemic.sum(1)
+    torch.manual_seed(1)
+    single = mc_predict(parts[0], x, 30).state.epistemic.sum(1)
+    assert bool((mixed > 3 * single).all())
+    torch.manual_seed(1)
+    fast = mc_predict_head(model, x, 30).state.epistemic.sum(1)
+    assert bool((fast > 3 * single).all())
+
+
+def test_perception_ensemble_round_trips_and_rejects_mismatched_members(tmp_path):
+    from systems.networks import PerceptionEnsemble
+
+    model, parts = _ensemble_policy(2)
+    save_checkpoint(tmp_path / "ensemble.pt", model)
+    loaded, _ = load_checkpoint(tmp_path / "ensemble.pt")
+    assert isinstance(loaded.perception, PerceptionEnsemble) and len(loaded.perception) == 2
+    x = torch.rand(3, 2, 16, 32)
+    for predict in (mc_predict, mc_predict_head):
+        torch.manual_seed(4)
+        want = predict(model, x, 8)
+        torch.manual_seed(4)
+        got = predict(loaded, x, 8)
+        torch.testing.assert_close(got.mean, want.mean)
+        torch.testing.assert_close(got.state.epistemic, want.state.epistemic)
+    with pytest.raises(ValueError, match="at least one member"):
+        PerceptionEnsemble([])
+    narrow = DropoutVGG(
+        DropoutVGGConfig(input_shape=(2, 16, 32), output_dim=3, channels=(4, 8), hidden=16)
+    )
+    other = NormalizedPolicy(
+        narrow, torch.zeros(2, 16, 32), torch.ones(2, 16, 32), torch.zeros(3), torch.ones(3)
+    )
+    with pytest.raises(ValueError, match="predicts 3 features"):
+        PerceptionEnsemble([parts[0].perception, other])
+    with pytest.raises(ValueError, match="input_shape"):
+        PerceptionEnsemble([parts[0].perception, _vgg_member((1, 16, 32))])
