@@ -28,11 +28,13 @@ Each section adds its keys to the file (existing keys from other sections are ke
 * ``vision_head_vs_full_mc_speedup``: their ratio (same states, same process).
 * ``vision_episode_realtime_factor``: simulated over wall seconds of an 8 s learner-only episode
   with the camera in the loop.
+* ``vision_perception_members``: the perception ensemble's size (the fast scheme runs that
+  many convolutional trunks once each; full MC deals its 32 passes among the members).
 
 The policy section times an untrained network of the experiment's architecture (the cost does
 not depend on the weights), or ``--checkpoint`` if given; the vision section uses
-``results/cartpole_vision/policy.pt`` if it exists, else an untrained DropoutVGG of the
-experiment's architecture (``vision_model`` says which).
+``results/cartpole_vision/policy.pt`` if it exists, else an untrained learner of the
+experiment's default architecture (``vision_model`` says which).
 
 Everything runs on one core (the process is pinned to CPU 0, one torch thread).
 Run ``python scripts/benchmark.py [--output benchmark.json] [--sections mpc]``.
@@ -235,8 +237,10 @@ def benchmark_vision(
     from diagrams.vision import CartPoleCameraObservation
     from systems.bayesian_policy import BayesianPolicy, PolicyConfig
 
-    camera_config = CartPoleVisionConfig().camera
+    vision_config = CartPoleVisionConfig()
+    camera_config = vision_config.camera
     model, source = _vision_model(checkpoint)
+    perception = getattr(model, "perception", None)
     camera = CartPoleCameraObservation(camera_config)
     context = camera.CreateDefaultContext()
     state_port = camera.GetInputPort("state")
@@ -252,9 +256,20 @@ def benchmark_vision(
             rng.normal(size=repeats + 10),
         ]
     )
-    results: dict = {"vision_model": source, "vision_num_samples": 32}
+    results: dict = {
+        "vision_model": source,
+        "vision_num_samples": 32,
+        "vision_perception_members": len(getattr(perception, "members", [perception])),
+    }
+    # The experiment's policy settings (K = 32; the state estimate's uncertainty for the
+    # perception learner), with each scheme in turn.
+    uncertainty_of = vision_config.policy.uncertainty_of if perception is not None else "control"
+    settings = {
+        scheme: PolicyConfig(num_samples=32, sampling=scheme, uncertainty_of=uncertainty_of)
+        for scheme in ("head", "full")
+    }
     for scheme, key in (("head", "vision_decision_ms"), ("full", "vision_decision_full_mc_ms")):
-        policy = BayesianPolicy(model, size, PolicyConfig(num_samples=32, sampling=scheme), shape)
+        policy = BayesianPolicy(model, size, settings[scheme], shape)
         times = []
         for index, state in enumerate(states):
             start = time.perf_counter()
@@ -276,7 +291,7 @@ def benchmark_vision(
     )
     rollout = HybridRollout(
         model,
-        PolicyConfig(num_samples=32, sampling="head"),
+        settings["head"],
         observation=CartPoleCameraObservation(camera_config),
         observation_shape=shape,
     )

@@ -14,7 +14,7 @@ from systems.bayesian_policy import (
     PolicyConfig,
     state_to_observation,
 )
-from systems.networks import BayesianMLP, mc_predict
+from systems.networks import BayesianMLP, mc_predict, mc_predict_head
 
 
 @pytest.fixture(scope="module")
@@ -89,6 +89,53 @@ def test_bad_policy_config_raises_naming_the_field(model):
         BayesianPolicy(model, 5, PolicyConfig(num_samples=0))
     with pytest.raises(ValueError, match="observation_shape"):
         BayesianPolicy(model, 5, observation_shape=(2, 2))
+    with pytest.raises(ValueError, match="uncertainty_of"):
+        BayesianPolicy(model, 5, PolicyConfig(uncertainty_of="force"))
+    # A state-based MLP has no state estimate whose uncertainty could be reported.
+    with pytest.raises(ValueError, match="uncertainty_of 'state' needs a model with a state"):
+        BayesianPolicy(model, 5, PolicyConfig(uncertainty_of="state"))
+
+
+def test_state_uncertainty_is_the_perceptions_summed_normalised_variance():
+    from systems.networks import (
+        BayesianMLPConfig,
+        DropoutVGG,
+        DropoutVGGConfig,
+        NormalizedPolicy,
+        PerceptionControlPolicy,
+    )
+
+    torch.manual_seed(0)
+    shape = (2, 16, 32)
+    vgg = DropoutVGG(DropoutVGGConfig(input_shape=shape, output_dim=5, channels=(4, 8), hidden=16))
+    label_std = torch.tensor([1.0, 2.0, 0.5, 0.5, 3.0])
+    perception = NormalizedPolicy(
+        vgg, torch.zeros(shape), torch.ones(shape), torch.zeros(5), label_std
+    )
+    controller = BayesianMLP(config=BayesianMLPConfig(input_dim=5, output_dim=1, hidden_sizes=(8,)))
+    model = PerceptionControlPolicy(perception, controller).eval()
+    size = int(np.prod(shape))
+    observation = np.random.default_rng(0).random(size)
+    for sampling in ("full", "head"):
+        config = PolicyConfig(num_samples=16, sampling=sampling, uncertainty_of="state")
+        policy = BayesianPolicy(model, size, config, shape)
+        torch.manual_seed(3)
+        control, uncertainty = policy.predict(observation)
+        torch.manual_seed(3)
+        predict = mc_predict if sampling == "full" else mc_predict_head
+        expected = predict(
+            model, torch.tensor(observation, dtype=torch.float32).reshape(1, *shape), 16
+        )
+        assert control == pytest.approx(float(expected.mean[0, 0]), rel=1e-5)
+        state = expected.state
+        np.testing.assert_allclose(
+            uncertainty,
+            [float(state.total.sum()), float(state.epistemic.sum()), float(state.aleatoric.sum())],
+            rtol=1e-5,
+        )
+        assert uncertainty[1] > 0
+        # In label-std units: the raw state samples' variance divided by label_std^2.
+        assert uncertainty[0] == pytest.approx(uncertainty[1] + uncertainty[2], rel=1e-5)
 
 
 class NanAfter(LeafSystem):
