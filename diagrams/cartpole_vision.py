@@ -7,10 +7,12 @@ Only the observation, the network and the disturbance differ from the fully obse
   and stacks the last grayscale frames; the learner never sees the state, the expert does;
 * network: ``DropoutVGG`` (spatial concrete dropout in the conv blocks, a concrete-dropout
   head, split mean / log-variance output). By default (``learner = "perception"``) it is the
-  perception of a ``PerceptionControlPolicy``: it learns the state each rendered frame stack
-  shows (the faithful heteroscedastic loss), a Bayesian MLP controller learns the expert's
-  force from the state, and perception DAgger rounds refit the perception on the frames the
-  learner itself visits (``PerceptionLearnerConfig``). ``"end_to_end"`` clones the expert's
+  perception of a ``PerceptionControlPolicy``: a deep ensemble of them (``PerceptionEnsemble``)
+  learns the state each rendered frame stack shows (the faithful heteroscedastic loss), a
+  Bayesian MLP controller learns the expert's force from the state, and perception DAgger
+  rounds refit every member on the frames the learner itself visits
+  (``PerceptionLearnerConfig``); the switch compares the epistemic variance of the state
+  estimate (``PolicyConfig.uncertainty_of = "state"``). ``"end_to_end"`` clones the expert's
   force straight from the frames with the paper's heteroscedastic loss, then
   expert-relabelled DAgger rounds refit it;
 * disturbance: at ``t'`` a never-seen object (shape, size, grey level, position drawn from
@@ -1194,6 +1196,11 @@ def _report(metrics: dict, timings: dict) -> str:
         f" Wall time {timings['wall_seconds']:.0f} s with {timings['workers']} workers.",
         "",
         *([f"Weights kept: {'; '.join(kept)}.", ""] if kept else []),
+        *(
+            [f"The switch compares the {metrics['switching_uncertainty']}.", ""]
+            if "switching_uncertainty" in metrics
+            else []
+        ),
         "| sampling | AUROC (object-free twins vs after t') | AUROC (before vs after t') |"
         " decision ms (median) |",
         "|---|---|---|---|",
@@ -1337,6 +1344,7 @@ def run_cartpole_vision(config: CartPoleVisionConfig, progress: bool = True) -> 
         "episode_duration_s": config.cem.duration,
         "disturbance_time_range_s": list(config.cem.disturbance_time_range),
         "uncertainty_separation": {},
+        "switching_uncertainty": uncertainty_label(config),
     }
     timings["decision_ms"] = {}
     schemes = [config.policy.sampling] + [
