@@ -251,9 +251,10 @@ class PerceptionLearnerConfig:
     the demonstrations. The same refit, done with scratch scripts, took a composed learner (a
     plain deterministic CNN fitted to the state by squared error, then the state-based
     policy) from 3/30 to 19/30 to 28/30 alone over two rounds, with the stack 0.08 s apart
-    (``camera.frame_interval = 4``). With this config the product learner went 0.00, 0.05
-    and 0.60 on its three rounds' starts and 97/100 alone after the last refit (session 6;
-    7/100 with a novel object in view).
+    (``camera.frame_interval = 4``). With this config the product learner (5 members) went
+    0.00, 0.00 and 0.88 on its three rounds' starts and 95/100 alone after the last refit
+    (session 7; one perception, session 6: 0.00, 0.05, 0.60 and 97/100; 7/100 with a novel
+    object in view either way).
     Cloning the expert's force straight from pixels (``"end_to_end"``, stack 0.04 s apart)
     reached 16/100 (session 4) and 40/100 (session 5).
 
@@ -406,7 +407,7 @@ class CartPoleVisionConfig:
     )  # CNN epochs are costly on CPU: small batches (more steps per second), early stopping;
     # images are normalised globally; snapshots every 2 epochs for the closed-loop selection
     training_subsample: int = 2  # ticks 0.02 s apart are near duplicates: half the cost
-    learner: str = "perception"  # 97/100 alone; "end_to_end" reached 40/100 (interval 2)
+    learner: str = "perception"  # 95/100 alone; "end_to_end" reached 40/100 (interval 2)
     perception: PerceptionLearnerConfig = dataclasses.field(default_factory=PerceptionLearnerConfig)
     selection: CheckpointSelectionConfig = dataclasses.field(
         default_factory=CheckpointSelectionConfig
