@@ -138,3 +138,41 @@ def test_elite_order_prefers_reward_then_the_larger_threshold():
     thresholds = np.array([50.0, 20.0, 35.0, 90.0, 30.0])
     # The plateau at 206 is ordered by threshold, largest first; then 200, then 150.
     assert elite_order(rewards, thresholds).tolist() == [2, 4, 1, 0, 3]
+
+
+def test_traces_record_the_uncertainty_the_switch_compares():
+    import torch
+
+    from diagrams.cem import RolloutSpec, RolloutWorker
+    from diagrams.rollouts import HybridRollout
+    from systems.bayesian_policy import PolicyConfig
+    from systems.networks import BayesianMLP
+    from systems.uncertainty_switch import SwitchConfig
+
+    torch.manual_seed(0)
+    network = BayesianMLP(5, 1, hidden_sizes=(16, 16)).eval()
+    spec = RolloutSpec(
+        threshold=float("inf"),
+        seed_words=(0, 1),
+        cart_mass=None,
+        disturbance_time_range=(0.2, 0.3),
+        duration=0.5,
+        record_uncertainty=True,
+    )
+    traces = {}
+    for name in ("total", "epistemic"):
+        worker = RolloutWorker(
+            lambda name=name: HybridRollout(
+                network, PolicyConfig(num_samples=8), switch=SwitchConfig(uncertainty=name)
+            )
+        )
+        outcome = worker(spec)
+        traces[name] = np.asarray(outcome.uncertainty_trace)
+        after = (traces[name][:, 0] >= outcome.disturbance_time) & (
+            traces[name][:, 0] < outcome.disturbance_time + spec.uncertainty_window
+        )
+        assert outcome.mean_uncertainty_after == pytest.approx(traces[name][after, 1].mean())
+    # Same rollout (never handed over), same masks: the epistemic part is below the total.
+    np.testing.assert_array_equal(traces["total"][:, 0], traces["epistemic"][:, 0])
+    assert bool((traces["epistemic"][:, 1] < traces["total"][:, 1]).all())
+    assert bool((traces["epistemic"][:, 1] > 0).all())
