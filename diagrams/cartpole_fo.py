@@ -288,8 +288,9 @@ def learn_and_evaluate_threshold(
     }
 
 
-def plot_scenario(scenario: dict, path: Path, title: str) -> None:
-    """The paper's four panels for one scenario (Fig. 4 / Fig. 6 layout)."""
+def plot_scenario(scenario: dict, path: Path, title: str, unit: str = "N^2") -> None:
+    """The paper's four panels for one scenario (Fig. 4 / Fig. 6 layout); ``unit`` is the
+    thresholds' (the compared uncertainty's)."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -308,7 +309,7 @@ def plot_scenario(scenario: dict, path: Path, title: str) -> None:
     axes[0, 1].plot(steps, mus, "o-", label="mu")
     axes[0, 1].fill_between(steps, mus - sigmas, mus + sigmas, alpha=0.2, label="mu +- sigma")
     axes[0, 1].set_xlabel("CEM episode (0: data-driven start)")
-    axes[0, 1].set_ylabel("threshold [N^2]")
+    axes[0, 1].set_ylabel(f"threshold [{unit}]")
     axes[0, 1].set_title("(b) threshold per CEM episode")
     axes[0, 1].legend()
     for episode in episodes:
@@ -320,12 +321,12 @@ def plot_scenario(scenario: dict, path: Path, title: str) -> None:
     axes[1, 0].axhline(scenario["learned_threshold"], color="k", ls=":", label="learned")
     axes[1, 0].set_yscale("log")
     axes[1, 0].set_xlabel("CEM episode")
-    axes[1, 0].set_ylabel("sampled threshold [N^2]")
+    axes[1, 0].set_ylabel(f"sampled threshold [{unit}]")
     axes[1, 0].set_title("(c) success (green) / failure (red) per sampled threshold")
     axes[1, 0].legend()
     sweep = scenario["sweep"]
     axes[1, 1].semilogx(sweep["thresholds"], sweep["mean_reward"], "o-", label="mean reward")
-    axes[1, 1].set_xlabel("threshold [N^2]")
+    axes[1, 1].set_xlabel(f"threshold [{unit}]")
     axes[1, 1].set_ylabel("mean reward")
     twin = axes[1, 1].twinx()
     twin.semilogx(

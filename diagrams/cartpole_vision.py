@@ -1090,11 +1090,15 @@ def size_relation(outcomes: list[RolloutOutcome]) -> dict:
 # -- figures and report ---------------------------------------------------------------------
 
 
+def threshold_unit(config: CartPoleVisionConfig) -> str:
+    """The unit of the compared uncertainty (and so of the thresholds)."""
+    return "label std^2" if config.policy.uncertainty_of == "state" else "N^2"
+
+
 def uncertainty_label(config: CartPoleVisionConfig) -> str:
     """What the switch compares, with its unit (for figures and the report)."""
-    if config.policy.uncertainty_of == "state":
-        return f"state {config.switch.uncertainty} variance [label std^2]"
-    return f"force {config.switch.uncertainty} variance [N^2]"
+    quantity = "state" if config.policy.uncertainty_of == "state" else "force"
+    return f"{quantity} {config.switch.uncertainty} variance [{threshold_unit(config)}]"
 
 
 def _plot_size(relation: dict, path: Path, label: str) -> None:
@@ -1408,6 +1412,7 @@ def run_cartpole_vision(config: CartPoleVisionConfig, progress: bool = True) -> 
         metrics["scenario"],
         output / "cem_vision.png",
         "Partially observable cart-pole (images), novel object at t'",
+        unit=threshold_unit(config),
     )
     label = uncertainty_label(config)
     _plot_size(metrics["uncertainty_vs_object_size"], output / "uncertainty_vs_size.png", label)
