@@ -2223,7 +2223,9 @@ def mc_predict_head(
     inverted dropout — and only the dense head's dropout is sampled ``num_samples`` times, in
     one batched pass over the repeated features. The cost is one trunk pass plus ``K`` head
     passes instead of ``K`` full passes; the epistemic variance then reflects the head's
-    dropout alone (a last-layers MC-dropout approximation).
+    dropout alone (a last-layers MC-dropout approximation). With a :class:`PerceptionEnsemble`
+    inside, every member's trunk runs once and each draw goes through one member's head, so
+    the members' disagreement stays in the variance.
 
     Args:
         model: A :class:`DropoutVGG`, a :class:`NormalizedPolicy` around one, or a
