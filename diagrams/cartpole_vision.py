@@ -370,7 +370,8 @@ class CartPoleVisionConfig:
         plant: The cart-pole.
         novel_objects: Where the novel objects are drawn from.
         cem: Algorithm 2's settings (the disturbance window, T).
-        evaluation: The arms (trials, grid, sweep) as in the fully observable job.
+        evaluation: The arms (trials, grid, sweep) as in the fully observable job; the grid
+            in the switching signal's unit.
         checks: Learner alone, AUROC.
         workers: Rollout and rendering processes (results do not depend on it).
         training_threads: Torch threads for training (a config value, not ``workers``:
@@ -437,7 +438,10 @@ class CartPoleVisionConfig:
     # per threshold, not the state job's 4: with 4, CEM settled at 18.7, whose mean reward
     # over the 100 evaluation trials (189) was below expert-only's (200): the 4-environment
     # estimate of the reward was too noisy for the object's failure rate at that threshold
-    evaluation: FoEvaluationConfig = dataclasses.field(default_factory=FoEvaluationConfig)
+    evaluation: FoEvaluationConfig = dataclasses.field(
+        default_factory=lambda: FoEvaluationConfig(grid=[0.03, 0.3, 3.0])
+    )  # the state job's arms; its grid (0.3 / 3 / 30 N^2) moved to the decades of the
+    # switching signal, the state's epistemic variance (held-out quantiles: mu0 0.16)
     checks: VisionEvaluationConfig = dataclasses.field(default_factory=VisionEvaluationConfig)
     workers: int = 2  # this machine's cores
     training_threads: int = 2  # this machine's cores
