@@ -969,7 +969,7 @@ def _moments(
     )
 
 
-def _sampled_outputs(model: nn.Module, forward, x: torch.Tensor, batch: int) -> tuple:
+def _sampled_outputs(forward, x: torch.Tensor, batch: int) -> tuple:
     """``forward(x)`` as ``(mean, log_var, state)``: ``state`` is ``(mean, log_var)`` of the
     model's state estimate when ``forward`` returns four tensors, else ``None``."""
     outputs = forward(x)
@@ -1035,9 +1035,7 @@ def mc_predict(
     batch = x.shape[0]
     with _mc_mode(model, force_sampling):
         repeated = x.repeat(num_samples, *([1] * (x.ndim - 1)))
-        mean, log_var, state = _sampled_outputs(
-            model, _forward_of(model), repeated, num_samples * batch
-        )
+        mean, log_var, state = _sampled_outputs(_forward_of(model), repeated, num_samples * batch)
         return _moments(*_by_sample(num_samples, batch, mean, log_var, state, model))
 
 
@@ -1080,20 +1078,14 @@ def mc_predict_sequential(
     """
     x, num_samples = _prepare_mc_input(model, x, num_samples)
     batch = x.shape[0]
-    samples = []
     with _mc_mode(model, force_sampling):
-        for _ in range(num_samples):
-            samples.append(_sampled_outputs(model, _forward_of(model), x, batch))
-        means = torch.stack([mean for mean, _, _ in samples])
-        log_vars = torch.stack([log_var for _, log_var, _ in samples])
+        samples = [_sampled_outputs(_forward_of(model), x, batch) for _ in range(num_samples)]
+        # Joined sample-major, the layout of mc_predict's one batched pass.
+        mean, log_var = (torch.cat([sample[i] for sample in samples]) for i in (0, 1))
         state = None
         if samples[0][2] is not None:
-            state = (
-                torch.stack([s[2][0] for s in samples]),
-                torch.stack([s[2][1] for s in samples]),
-                model.state_scale,
-            )
-        return _moments(means, log_vars, state)
+            state = tuple(torch.cat([sample[2][i] for sample in samples]) for i in (0, 1))
+        return _moments(*_by_sample(num_samples, batch, mean, log_var, state, model))
 
 
 # --------------------------------------------------------------------------
@@ -2156,9 +2148,7 @@ class PerceptionControlPolicy(nn.Module):
     def head_with_state(self, features: torch.Tensor) -> tuple[torch.Tensor, ...]:
         """The perception's dense head, then the controller: raw ``(mean, log_var)`` of the
         control and ``(mean, log_var)`` of the state estimate it was computed from."""
-        state_mean, state_log_var = _split_model(self.perception)[1](features)
-        mean, log_var = self.controller(self._project(state_mean))
-        return mean, log_var, state_mean, state_log_var
+        return self._control_from_state(*_split_model(self.perception)[1](features))
 
     def head(self, features: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """Raw ``(mean, log_var)`` of the control from :meth:`features`."""
@@ -2166,7 +2156,11 @@ class PerceptionControlPolicy(nn.Module):
 
     def forward_with_state(self, x: torch.Tensor) -> tuple[torch.Tensor, ...]:
         """Raw ``(mean, log_var)`` of the control and of the state estimate, from images."""
-        state_mean, state_log_var = self.perception(x)
+        return self._control_from_state(*self.perception(x))
+
+    def _control_from_state(
+        self, state_mean: torch.Tensor, state_log_var: torch.Tensor
+    ) -> tuple[torch.Tensor, ...]:
         mean, log_var = self.controller(self._project(state_mean))
         return mean, log_var, state_mean, state_log_var
 
@@ -2257,6 +2251,6 @@ def mc_predict_head(
         if core is model and hasattr(model, "head_with_state"):
             head = model.head_with_state
         mean, log_var, state = _sampled_outputs(
-            model, head, shared.repeat(num_samples, 1), num_samples * batch
+            head, shared.repeat(num_samples, 1), num_samples * batch
         )
         return _moments(*_by_sample(num_samples, batch, mean, log_var, state, model))
