@@ -17,17 +17,17 @@ venv: $(STAMP)
 
 ## The main job: the cart-pole reproduction with its embedded default config.
 run: $(STAMP)
-	$(PY) scripts/cartpole_fo.py
+	$(VENV)/bin/safe-mpc-cartpole-state
 
 ## The partially observable (camera) cart-pole reproduction.
 vision: $(STAMP)
-	$(PY) scripts/cartpole_vision.py
+	$(VENV)/bin/safe-mpc-cartpole-vision
 
 imitation: $(STAMP)
-	$(PY) scripts/imitation.py
+	$(VENV)/bin/safe-mpc-imitation
 
 swingup: $(STAMP)
-	$(PY) scripts/swingup.py
+	$(VENV)/bin/safe-mpc-swingup
 
 ## The test suite (what CI runs).
 test: $(STAMP)
@@ -36,7 +36,7 @@ test: $(STAMP)
 	$(PY) -m pytest -q
 
 benchmark: $(STAMP)
-	$(PY) scripts/benchmark.py
+	$(VENV)/bin/safe-mpc-benchmark
 
 format: $(STAMP)
 	$(PY) -m ruff format .

@@ -1,0 +1,368 @@
+"""Builders that wire the cart-pole plant to a controller, and the helpers to run them.
+
+``MakeCartPoleDiagram`` closes the loop between a ``CartPolePlant`` and any controller system
+with an input port ``state`` and an output port ``control`` (the MPC-DDP expert, a learned
+policy, a switch...), adds loggers for the state and the applied control, and optionally the
+SceneGraph geometry and a Meshcat visualiser. The result keeps handles to every named box.
+"""
+
+import dataclasses
+import math
+
+import numpy as np
+from pydrake.geometry import Meshcat, MeshcatVisualizer, MeshcatVisualizerParams, SceneGraph
+from pydrake.systems.analysis import ResetIntegratorFromFlags, Simulator
+from pydrake.systems.framework import Diagram, DiagramBuilder, System
+from pydrake.systems.primitives import LogVectorOutput, VectorLogSink
+
+from systems.plants.cartpole import CartPoleGeometry, CartPoleParams, CartPolePlant
+
+SUCCESS_X_LIMIT = 2.4
+"""The paper's (and Gym's) success bound on ``|x_T|`` in m."""
+
+SUCCESS_THETA_LIMIT = math.radians(15.0)
+"""The paper's success bound on ``|theta_T|`` (15 degrees), on the wrapped angle."""
+
+
+def wrap_angle(theta: np.ndarray | float) -> np.ndarray | float:
+    """Wraps an angle to ``[-pi, pi)``: a pole that swung over the top is upright again."""
+    return (np.asarray(theta) + np.pi) % (2.0 * np.pi) - np.pi
+
+
+def is_success(state: np.ndarray) -> bool:
+    """The paper's terminal test: ``|x| < 2.4`` and ``|theta| < 15 deg`` (wrapped), all finite."""
+    state = np.asarray(state, dtype=float)
+    return bool(
+        np.all(np.isfinite(state))
+        and abs(state[0]) < SUCCESS_X_LIMIT
+        and abs(wrap_angle(state[2])) < SUCCESS_THETA_LIMIT
+    )
+
+
+@dataclasses.dataclass
+class SimulationConfig:
+    """How the Simulator integrates the continuous plant.
+
+    The default reproduces Gym exactly: Gym's ``CartPoleEnv.step`` is one explicit Euler step of
+    ``tau = 0.02`` s, so the plant is integrated by explicit Euler at the control period. Any
+    Drake integrator name works (e.g. ``"runge_kutta3"`` for an accurate continuous truth, in
+    which case ``max_step`` is the largest step and ``accuracy`` the error target).
+
+    Attributes:
+        integrator: Drake integrator scheme name (``GetIntegrationSchemes()``).
+        max_step: Fixed step (explicit Euler) or maximum step (error-controlled), s.
+        accuracy: Target accuracy for error-controlled integrators.
+    """
+
+    integrator: str = "explicit_euler"  # Gym's own step: x += tau * f(x, u)
+    max_step: float = 0.02  # Gym's tau, equal to the control period
+    accuracy: float = 1e-6  # only read by error-controlled integrators
+
+    def validate(self) -> None:
+        """Raises ValueError naming the bad field."""
+        if not (math.isfinite(self.max_step) and self.max_step > 0):
+            raise ValueError(f"SimulationConfig.max_step must be > 0, got {self.max_step}")
+        if not (math.isfinite(self.accuracy) and self.accuracy > 0):
+            raise ValueError(f"SimulationConfig.accuracy must be > 0, got {self.accuracy}")
+
+
+@dataclasses.dataclass
+class CartPoleDiagram:
+    """A built closed loop and handles to its parts.
+
+    Attributes:
+        diagram: The Diagram (named ``cartpole_loop``).
+        plant: The ``CartPolePlant`` (named ``plant``).
+        controller: The controller system (named ``controller``).
+        state_logger: Logs the plant state at the log period.
+        control_logger: Logs the control applied to the plant.
+        scene_graph: The SceneGraph, when geometry was requested.
+        meshcat: The Meshcat instance, when visualisation was requested.
+        visualizer: The MeshcatVisualizer, when visualisation was requested.
+    """
+
+    diagram: Diagram
+    plant: CartPolePlant
+    controller: System
+    state_logger: VectorLogSink
+    control_logger: VectorLogSink
+    scene_graph: SceneGraph | None = None
+    meshcat: Meshcat | None = None
+    visualizer: MeshcatVisualizer | None = None
+
+    def create_simulator(
+        self,
+        initial_state: np.ndarray,
+        cart_mass: float | None = None,
+        simulation: SimulationConfig | None = None,
+        initialize: bool = True,
+    ) -> Simulator:
+        """A Simulator with the plant at ``initial_state`` (and optional cart mass), initialised.
+
+        Args:
+            initial_state: ``[x, xdot, theta, thetadot]``.
+            cart_mass: Overrides the plant's cart mass in this context.
+            simulation: Integrator settings (default: Gym's explicit Euler at 0.02 s).
+            initialize: Call ``simulator.Initialize()``; pass False to set more of the
+                context first (then call it yourself, once: it publishes the loggers).
+        """
+        simulation = SimulationConfig() if simulation is None else simulation
+        simulation.validate()
+        initial_state = np.asarray(initial_state, dtype=float)
+        if initial_state.shape != (4,) or not np.all(np.isfinite(initial_state)):
+            raise ValueError(f"initial_state must be 4 finite values, got {initial_state}")
+        simulator = Simulator(self.diagram)
+        integrator = ResetIntegratorFromFlags(simulator, simulation.integrator, simulation.max_step)
+        if simulation.integrator != "explicit_euler":
+            integrator.set_target_accuracy(simulation.accuracy)
+        context = simulator.get_mutable_context()
+        plant_context = self.plant.GetMyMutableContextFromRoot(context)
+        plant_context.SetContinuousState(initial_state)
+        if cart_mass is not None:
+            self.plant.set_cart_mass(plant_context, cart_mass)
+        if initialize:
+            simulator.Initialize()
+        return simulator
+
+    def logs(self, context) -> dict[str, np.ndarray]:
+        """The logged run, aligned so that ``control[k]`` acted on ``[time[k], time[k+1])``.
+
+        Drake publishes the loggers at ``t_k`` before the discrete updates at ``t_k`` run, so
+        the raw control log at ``t_k`` holds the control of the previous period; this shifts it
+        by one sample. Returns ``time`` ``(T,)``, ``state`` ``(T, 4)`` and ``control``
+        ``(T - 1,)``.
+        """
+        state_log = self.state_logger.FindLog(context)
+        control_log = self.control_logger.FindLog(context)
+        times = state_log.sample_times().copy()
+        controls = control_log.data()[0][1:].copy()
+        return {
+            "time": times,
+            "state": state_log.data().T.copy(),
+            "control": controls[: max(times.size - 1, 0)],
+        }
+
+
+def check_ports(system: System, role: str, inputs: dict[str, int], outputs: dict[str, int]) -> None:
+    """Raises ValueError unless ``system`` has the named vector ports with the given sizes.
+
+    Args:
+        system: The box to check.
+        role: Its role in the diagram, for the message (e.g. ``"controller"``).
+        inputs: Input port name -> size.
+        outputs: Output port name -> size.
+    """
+    for kind, ports in (("input", inputs), ("output", outputs)):
+        for name, size in ports.items():
+            has = system.HasInputPort(name) if kind == "input" else system.HasOutputPort(name)
+            if not has:
+                raise ValueError(f"{role} {system.get_name()!r} has no {kind} port {name!r}")
+            port = system.GetInputPort(name) if kind == "input" else system.GetOutputPort(name)
+            if size is not None and port.size() != size:
+                raise ValueError(
+                    f"{role} {kind} port {name!r} has size {port.size()}, expected {size}"
+                )
+
+
+def MakeCartPoleDiagram(  # noqa: N802 (Drake naming)
+    controller: System,
+    plant_params: CartPoleParams | None = None,
+    log_period: float = 0.02,
+    with_geometry: bool = False,
+    meshcat: Meshcat | None = None,
+    actuator: System | None = None,
+) -> CartPoleDiagram:
+    """Closes the loop ``plant.state -> controller.state``, ``controller.control -> plant``.
+
+    Args:
+        controller: Any system with an input port named ``state`` (size 4) and an output port
+            named ``control`` (size 1); it is added as ``controller``.
+        plant_params: The true plant's parameters (default Gym's).
+        log_period: Period of the state and control loggers (s).
+        with_geometry: Registers the cart-pole geometry with a SceneGraph (needed by renderers).
+        meshcat: If given, adds a MeshcatVisualizer (implies geometry).
+        actuator: Optional box between the controller and the plant (input and output port
+            ``control``), e.g. ``DartNoise``; the control logger still logs the controller's
+            own command.
+
+    Raises:
+        ValueError: the controller lacks the ports or their sizes are wrong.
+    """
+    if not (math.isfinite(log_period) and log_period > 0):
+        raise ValueError(f"log_period must be finite and > 0, got {log_period}")
+    check_ports(controller, "controller", inputs={"state": 4}, outputs={"control": 1})
+    builder = DiagramBuilder()
+    plant = builder.AddNamedSystem("plant", CartPolePlant(plant_params))
+    builder.AddNamedSystem("controller", controller)
+    builder.Connect(plant.get_state_output_port(), controller.GetInputPort("state"))
+    if actuator is None:
+        builder.Connect(controller.GetOutputPort("control"), plant.get_control_input_port())
+    else:
+        check_ports(actuator, "actuator", inputs={"control": 1}, outputs={"control": 1})
+        builder.AddNamedSystem("actuator", actuator)
+        builder.Connect(controller.GetOutputPort("control"), actuator.GetInputPort("control"))
+        builder.Connect(actuator.GetOutputPort("control"), plant.get_control_input_port())
+    state_logger = LogVectorOutput(plant.get_state_output_port(), builder, log_period)
+    state_logger.set_name("state_logger")
+    control_logger = LogVectorOutput(controller.GetOutputPort("control"), builder, log_period)
+    control_logger.set_name("control_logger")
+    scene_graph = visualizer = None
+    if with_geometry or meshcat is not None:
+        scene_graph = builder.AddNamedSystem("scene_graph", SceneGraph())
+        CartPoleGeometry.AddToBuilder(
+            builder, plant.get_state_output_port(), scene_graph, plant_params
+        )
+        if meshcat is not None:
+            # Publish on the log period: a publish event forces an integrator step boundary, and
+            # off-period boundaries would break the Gym-exact Euler steps of the default config.
+            visualizer = MeshcatVisualizer.AddToBuilder(
+                builder, scene_graph, meshcat, MeshcatVisualizerParams(publish_period=log_period)
+            )
+    builder.ExportOutput(plant.get_state_output_port(), "plant.state")
+    builder.ExportOutput(controller.GetOutputPort("control"), "controller.control")
+    diagram = builder.Build()
+    diagram.set_name("cartpole_loop")
+    return CartPoleDiagram(
+        diagram=diagram,
+        plant=plant,
+        controller=controller,
+        state_logger=state_logger,
+        control_logger=control_logger,
+        scene_graph=scene_graph,
+        meshcat=meshcat,
+        visualizer=visualizer,
+    )
+
+
+@dataclasses.dataclass
+class HybridCartPoleDiagram(CartPoleDiagram):
+    """The full loop: plant, observation, learned policy, expert and switch.
+
+    Attributes (beyond ``CartPoleDiagram``; ``controller`` is the switch):
+        observation: The box turning the plant state into the policy's observation.
+        policy: The learner (``observation`` -> ``control``, ``uncertainty``).
+        expert: The expert (``state`` -> ``control``; ``enable`` if it has one).
+        switch: The switch (learner/expert control, uncertainty -> ``control``, ``mode``).
+        mode_logger: Logs the switch's ``mode``.
+        uncertainty_logger: Logs the policy's ``uncertainty``.
+    """
+
+    observation: System | None = None
+    policy: System | None = None
+    expert: System | None = None
+    switch: System | None = None
+    mode_logger: VectorLogSink | None = None
+    uncertainty_logger: VectorLogSink | None = None
+
+    def logs(self, context) -> dict[str, np.ndarray]:
+        """``CartPoleDiagram.logs`` plus ``mode`` and ``uncertainty`` aligned with ``control``.
+
+        ``mode[k]`` tells who produced ``control[k]``; ``uncertainty[k]`` is the policy's output
+        in force over ``[time[k], time[k+1])`` (computed from the observation at ``time[k]``).
+        """
+        logs = super().logs(context)
+        count = logs["control"].size
+        logs["mode"] = self.mode_logger.FindLog(context).data()[0][1:][:count].copy()
+        logs["uncertainty"] = self.uncertainty_logger.FindLog(context).data().T[1:][:count].copy()
+        return logs
+
+
+def MakeCartPoleHybridDiagram(  # noqa: N802 (Drake naming)
+    policy: System,
+    expert: System,
+    switch: System,
+    observation: System,
+    plant_params: CartPoleParams | None = None,
+    log_period: float = 0.02,
+    with_geometry: bool = False,
+) -> HybridCartPoleDiagram:
+    """Wires plant -> observation -> policy, plant -> expert, both -> switch -> plant.
+
+    Every box can be replaced by any system with the same ports:
+
+    * ``observation``: input ``state`` (4), output ``observation``;
+    * ``policy``: input ``observation``, outputs ``control`` (1) and ``uncertainty`` (3);
+    * ``expert``: input ``state`` (4), output ``control`` (1), optional input ``enable`` (1);
+    * ``switch``: inputs ``learner_control``, ``expert_control``, ``uncertainty``; outputs
+      ``control``, ``mode`` and optionally ``handover_request`` (wired to ``expert.enable`` so
+      the expert idles while the learner drives) and ``learner_enable`` (wired to
+      ``policy.enable`` so the policy idles once the expert drives).
+
+    Args:
+        policy: The learner.
+        expert: The expert.
+        switch: The switch.
+        observation: The observation box (e.g. ``CartPoleStateObservation``, or a camera stack).
+        plant_params: The true plant's parameters.
+        log_period: Logger period (s).
+        with_geometry: Adds SceneGraph geometry (renderers need it).
+    """
+    check_ports(observation, "observation", inputs={"state": 4}, outputs={"observation": None})
+    observation_size = observation.GetOutputPort("observation").size()
+    check_ports(
+        policy,
+        "policy",
+        inputs={"observation": observation_size},
+        outputs={"control": 1, "uncertainty": 3},
+    )
+    check_ports(expert, "expert", inputs={"state": 4}, outputs={"control": 1})
+    check_ports(
+        switch,
+        "switch",
+        inputs={"learner_control": 1, "expert_control": 1, "uncertainty": 3},
+        outputs={"control": 1, "mode": 1},
+    )
+    builder = DiagramBuilder()
+    plant = builder.AddNamedSystem("plant", CartPolePlant(plant_params))
+    for name, system in (
+        ("observation", observation),
+        ("policy", policy),
+        ("expert", expert),
+        ("switch", switch),
+    ):
+        builder.AddNamedSystem(name, system)
+    state = plant.get_state_output_port()
+    builder.Connect(state, observation.GetInputPort("state"))
+    builder.Connect(observation.GetOutputPort("observation"), policy.GetInputPort("observation"))
+    builder.Connect(state, expert.GetInputPort("state"))
+    builder.Connect(policy.GetOutputPort("control"), switch.GetInputPort("learner_control"))
+    builder.Connect(policy.GetOutputPort("uncertainty"), switch.GetInputPort("uncertainty"))
+    builder.Connect(expert.GetOutputPort("control"), switch.GetInputPort("expert_control"))
+    builder.Connect(switch.GetOutputPort("control"), plant.get_control_input_port())
+    if expert.HasInputPort("enable") and switch.HasOutputPort("handover_request"):
+        builder.Connect(switch.GetOutputPort("handover_request"), expert.GetInputPort("enable"))
+    if policy.HasInputPort("enable") and switch.HasOutputPort("learner_enable"):
+        builder.Connect(switch.GetOutputPort("learner_enable"), policy.GetInputPort("enable"))
+    loggers = {}
+    for name, port in (
+        ("state", state),
+        ("control", switch.GetOutputPort("control")),
+        ("mode", switch.GetOutputPort("mode")),
+        ("uncertainty", policy.GetOutputPort("uncertainty")),
+    ):
+        loggers[name] = LogVectorOutput(port, builder, log_period)
+        loggers[name].set_name(f"{name}_logger")
+    scene_graph = None
+    if with_geometry:
+        scene_graph = builder.AddNamedSystem("scene_graph", SceneGraph())
+        CartPoleGeometry.AddToBuilder(builder, state, scene_graph, plant_params)
+    builder.ExportOutput(state, "plant.state")
+    builder.ExportOutput(switch.GetOutputPort("control"), "switch.control")
+    builder.ExportOutput(switch.GetOutputPort("mode"), "switch.mode")
+    builder.ExportOutput(policy.GetOutputPort("uncertainty"), "policy.uncertainty")
+    diagram = builder.Build()
+    diagram.set_name("cartpole_hybrid_loop")
+    return HybridCartPoleDiagram(
+        diagram=diagram,
+        plant=plant,
+        controller=switch,
+        state_logger=loggers["state"],
+        control_logger=loggers["control"],
+        scene_graph=scene_graph,
+        observation=observation,
+        policy=policy,
+        expert=expert,
+        switch=switch,
+        mode_logger=loggers["mode"],
+        uncertainty_logger=loggers["uncertainty"],
+    )

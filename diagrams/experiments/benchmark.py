@@ -1,0 +1,335 @@
+"""Speed benchmarks, written to ``benchmark.json`` (medians, and ratios to in-process baselines).
+
+Each section adds its keys to the file (existing keys from other sections are kept):
+
+* ``mpc_update_ms``: median wall time of one ``DdpMpcController`` periodic update (the whole
+  event: read the state, shift the plan, DDP iterations, write the state) along closed-loop
+  swing-ups, keyed ``"N{horizon}_K{iterations}"``; cold-start ticks are excluded.
+* ``mpc_update_p90_ms``: the same, 90th percentile.
+* ``mpc_profile_N100_K1_ms``: where one N = 100, K = 1 iteration spends its time.
+* ``ddp_jacobian_batched_speedup``: per-knot ``ToAutoDiffXd()`` system Jacobians
+  (``SystemEulerDiscretization``) over one batched ``InitializeAutoDiff`` evaluation of the
+  whole horizon (``EulerDiscretization``), same trajectory, same process.
+* ``ddp_solve_N50_one_iteration_ms`` / ``ddp_compiled_vs_interpreted_ratio``: one warm-started
+  N = 50 iteration of the expert's solver with its numba kernels (``systems.control.ddp_compiled``)
+  and with the interpreted reference loops (``DdpOptions.compiled = False``), interleaved.
+
+* ``policy_decision_ms``: median of one ``BayesianPolicy`` decision (K = 50 MC samples in one
+  batched pass, the default 2 x 256 BayesianMLP), observation to (control, uncertainty).
+* ``mc_batched_speedup``: K = 50 sequential forward passes over one batched pass, same model,
+  same process (``mc_predict_sequential`` / ``mc_predict``).
+* ``learner_episode_realtime_factor``: simulated over wall seconds of an 8 s learner-only episode
+  of the full hybrid diagram (the expert idles).
+
+* ``vision_decision_ms``: median of one camera decision with the fast scheme: a new state
+  rendered (``RenderEngineVtk``, EGL) and stacked, then K = 32 samples with the trunk once and MC
+  over the dropout head (``PolicyConfig.sampling = "head"``).
+* ``vision_decision_full_mc_ms``: the same decision with full MC dropout (32 whole passes).
+* ``vision_head_vs_full_mc_speedup``: their ratio (same states, same process).
+* ``vision_episode_realtime_factor``: simulated over wall seconds of an 8 s learner-only episode
+  with the camera in the loop.
+* ``vision_perception_members``: the perception ensemble's size (the fast scheme runs that
+  many convolutional trunks once each; full MC deals its 32 passes among the members).
+
+The policy section times an untrained network of the experiment's architecture (the cost does
+not depend on the weights), or ``--checkpoint`` if given; the vision section uses
+``results/cartpole_vision/policy.pt`` if it exists, else an untrained learner of the
+experiment's default architecture (``vision_model`` says which).
+
+Everything runs on one core (the process is pinned to CPU 0, one torch thread).
+Run ``safe-mpc-benchmark [--output benchmark.json] [--sections mpc]``.
+"""
+
+import argparse
+import json
+import os
+import platform
+import time
+from pathlib import Path
+
+import numpy as np
+
+from diagrams.builders import MakeCartPoleDiagram
+from diagrams.study.outputs import write_json
+from systems.control.ddp import DdpSolver, EulerDiscretization, SystemEulerDiscretization
+from systems.control.mpc import DdpMpcController, MpcConfig
+from systems.plants.cartpole import CartPoleParams, CartPolePlant, cartpole_dynamics
+
+MPC_SETTINGS = ((50, 1), (100, 1), (100, 2))
+"""(horizon, iterations per tick) pairs the issue asks for."""
+
+
+def pin_to_one_core() -> None:
+    """Pins this process to one CPU and one thread for numpy/torch."""
+    if hasattr(os, "sched_setaffinity"):
+        os.sched_setaffinity(0, {sorted(os.sched_getaffinity(0))[0]})
+    try:
+        import torch
+
+        torch.set_num_threads(1)
+    except ImportError:
+        pass
+
+
+def _median_time_ms(function, repeats: int) -> float:
+    times = []
+    for _ in range(repeats):
+        start = time.perf_counter()
+        function()
+        times.append((time.perf_counter() - start) * 1e3)
+    return float(np.median(times))
+
+
+def benchmark_mpc(episodes: int = 3, duration: float = 4.0) -> dict:
+    """Closed-loop MPC update times, a profile of one iteration and the autodiff speedup."""
+    results: dict = {"mpc_update_ms": {}, "mpc_update_p90_ms": {}}
+    for horizon, iterations in MPC_SETTINGS:
+        times: list[float] = []
+        for episode in range(episodes):
+            rng = np.random.default_rng(episode)
+            x0 = np.array([rng.uniform(-0.2, 0.2), 0.0, np.pi + rng.uniform(-0.1, 0.1), 0.0])
+            mpc = DdpMpcController(MpcConfig(horizon=horizon, iterations_per_tick=iterations))
+            loop = MakeCartPoleDiagram(mpc)
+            simulator = loop.create_simulator(x0)
+            simulator.AdvanceTo(duration)
+            times.extend(mpc.statistics.update_ms[1:])  # the first tick is the cold start
+        key = f"N{horizon}_K{iterations}"
+        results["mpc_update_ms"][key] = float(np.median(times))
+        results["mpc_update_p90_ms"][key] = float(np.percentile(times, 90))
+
+    # Profile one warm-started N = 100 iteration along a converged swing-up plan.
+    config = MpcConfig(horizon=100)
+    parameters = CartPoleParams().as_vector()
+    model = EulerDiscretization(
+        lambda x, u: cartpole_dynamics(x, u[0], parameters), 4, 1, config.period
+    )
+    solver = DdpSolver(model, config.make_cost(), [-10.0], [10.0], config.ddp)
+    x0 = np.array([0.0, 0.0, np.pi, 0.0])
+    plan = solver.solve(x0, config.initial_guess(), max_iterations=200)
+    states, controls = plan.states, plan.controls
+    backward = solver._backward(states, controls, 1e-6)
+    repeats = 200
+    jacobians = _median_time_ms(lambda: model.jacobians(states[:-1], controls), repeats)
+    cost_derivatives = _median_time_ms(
+        lambda: solver.cost.running_derivatives(states[:-1], controls), repeats
+    )
+    backward_total = _median_time_ms(lambda: solver._backward(states, controls, 1e-6), repeats)
+    forward = _median_time_ms(
+        lambda: solver._forward(x0, states, controls, backward[0], backward[1], 1.0), repeats
+    )
+    rollout = _median_time_ms(lambda: solver.rollout(x0, controls), repeats)
+    results["mpc_profile_N100_K1_ms"] = {
+        "initial_rollout": rollout,
+        "autodiff_jacobians": jacobians,
+        "cost_derivatives": cost_derivatives,
+        "backward_recursion": backward_total - jacobians - cost_derivatives,
+        "forward_pass_one_step_size": forward,
+    }
+
+    # The expert's own solver: one warm-started N = 50 iteration with the compiled kernels
+    # against the interpreted reference loops, interleaved in this process.
+    expert = DdpMpcController(MpcConfig())
+    solver50 = expert.solver
+    plan50 = solver50.solve(x0, expert.config.initial_guess(), max_iterations=30)
+    shifted = np.concatenate([plan50.controls[1:], plan50.controls[-1:]])
+    solve_times: dict[bool, list[float]] = {True: [], False: []}
+    for _ in range(repeats):
+        for compiled in (False, True):
+            solver50.options.compiled = compiled
+            start = time.perf_counter()
+            solver50.solve(
+                plan50.states[1], shifted, max_iterations=1, regularization=plan50.regularization
+            )
+            solve_times[compiled].append((time.perf_counter() - start) * 1e3)
+    solver50.options.compiled = True
+    compiled_ms = float(np.median(solve_times[True]))
+    interpreted_ms = float(np.median(solve_times[False]))
+    results["ddp_solve_N50_one_iteration_ms"] = {
+        "compiled": compiled_ms,
+        "interpreted": interpreted_ms,
+    }
+    results["ddp_compiled_vs_interpreted_ratio"] = compiled_ms / interpreted_ms
+
+    plant = CartPolePlant()
+    per_knot = SystemEulerDiscretization(plant, plant.CreateDefaultContext(), config.period)
+    per_knot_ms = _median_time_ms(lambda: per_knot.jacobians(states[:-1], controls), 20)
+    results["ddp_jacobian_per_knot_system_ms"] = per_knot_ms
+    results["ddp_jacobian_batched_ms"] = jacobians
+    results["ddp_jacobian_batched_speedup"] = per_knot_ms / jacobians
+    return results
+
+
+def _policy_model(checkpoint: str | None):
+    import torch
+
+    from diagrams.experiments.imitation import NetworkConfig
+    from systems.learning import BayesianMLP, load_checkpoint
+
+    if checkpoint:
+        return load_checkpoint(checkpoint)[0]
+    torch.manual_seed(0)
+    network = BayesianMLP(5, 1, hidden_sizes=tuple(NetworkConfig().hidden_sizes))
+    return network.eval()
+
+
+def benchmark_policy(checkpoint: str | None = None, repeats: int = 300) -> dict:
+    """Policy decision latency, batched-vs-sequential MC speedup, learner episode speed."""
+    import torch
+
+    from diagrams.hybrid import HybridRollout
+    from systems.learning import mc_predict, mc_predict_sequential
+    from systems.policy import BayesianPolicy, PolicyConfig
+
+    model = _policy_model(checkpoint)
+    policy = BayesianPolicy(model, 5, PolicyConfig(num_samples=50))
+    rng = np.random.default_rng(0)
+    observations = rng.normal(size=(repeats, 5))
+    for observation in observations[:20]:  # warm-up
+        policy.predict(observation)
+    decision = []
+    for observation in observations:
+        start = time.perf_counter()
+        policy.predict(observation)
+        decision.append((time.perf_counter() - start) * 1e3)
+    batch = torch.as_tensor(observations[:1], dtype=torch.float32)
+    batched = _median_time_ms(lambda: mc_predict(model, batch, 50), repeats)
+    sequential = _median_time_ms(lambda: mc_predict_sequential(model, batch, 50), repeats // 5)
+    rollout = HybridRollout(model)
+    walls = [
+        rollout.run(np.array([0.0, 0.0, np.pi, 0.0]), 8.0, policy_seed=i).wall_s for i in range(3)
+    ]
+    return {
+        "policy_decision_ms": float(np.median(decision)),
+        "policy_decision_p90_ms": float(np.percentile(decision, 90)),
+        "mc_batched_ms": batched,
+        "mc_sequential_ms": sequential,
+        "mc_batched_speedup": sequential / batched,
+        "learner_episode_realtime_factor": float(8.0 / np.median(walls)),
+    }
+
+
+def _vision_model(checkpoint: str | None):
+    import torch
+
+    from diagrams.experiments.cartpole_vision import CartPoleVisionConfig, untrained_learner
+    from systems.learning import load_checkpoint
+
+    if checkpoint and Path(checkpoint).exists():
+        return load_checkpoint(checkpoint)[0], checkpoint
+    torch.manual_seed(0)
+    model = untrained_learner(CartPoleVisionConfig())
+    return model, f"untrained {type(model).__name__} of the vision experiment's default learner"
+
+
+def benchmark_vision(
+    checkpoint: str | None = "results/cartpole_vision/policy.pt", repeats: int = 100
+) -> dict:
+    """Camera decision latency (render + preprocess + K = 32 MC), both schemes; episode speed.
+
+    One decision: a new state on the camera box's input (so the renderer runs), the stacked
+    observation evaluated, then ``BayesianPolicy.predict`` with ``sampling`` = ``head`` (the
+    fast scheme, ``vision_decision_ms``) or ``full`` (``vision_decision_full_mc_ms``), on the
+    same states in the same process. The realtime factor is simulated over wall seconds of 8 s
+    learner-only episodes of the full hybrid diagram with the camera in the loop.
+    """
+    from diagrams.experiments.cartpole_vision import CartPoleVisionConfig
+    from diagrams.hybrid import HybridRollout
+    from diagrams.tasks.cartpole_camera import CartPoleCameraObservation
+    from systems.policy import BayesianPolicy, PolicyConfig
+
+    vision_config = CartPoleVisionConfig()
+    camera_config = vision_config.camera
+    model, source = _vision_model(checkpoint)
+    perception = getattr(model, "perception", None)
+    camera = CartPoleCameraObservation(camera_config)
+    context = camera.CreateDefaultContext()
+    state_port = camera.GetInputPort("state")
+    observation_port = camera.GetOutputPort("observation")
+    shape = camera.observation_shape
+    size = int(np.prod(shape))
+    rng = np.random.default_rng(0)
+    states = np.column_stack(
+        [
+            rng.uniform(-1.5, 1.5, repeats + 10),
+            rng.normal(size=repeats + 10),
+            rng.uniform(-np.pi, np.pi, repeats + 10),
+            rng.normal(size=repeats + 10),
+        ]
+    )
+    results: dict = {
+        "vision_model": source,
+        "vision_num_samples": 32,
+        "vision_perception_members": len(getattr(perception, "members", [perception])),
+    }
+    # The experiment's policy settings (K = 32; the state estimate's uncertainty for the
+    # perception learner), with each scheme in turn.
+    uncertainty_of = vision_config.policy.uncertainty_of if perception is not None else "control"
+    settings = {
+        scheme: PolicyConfig(num_samples=32, sampling=scheme, uncertainty_of=uncertainty_of)
+        for scheme in ("head", "full")
+    }
+    for scheme, key in (("head", "vision_decision_ms"), ("full", "vision_decision_full_mc_ms")):
+        policy = BayesianPolicy(model, size, settings[scheme], shape)
+        times = []
+        for index, state in enumerate(states):
+            start = time.perf_counter()
+            state_port.FixValue(context, state)
+            policy.predict(observation_port.Eval(context))
+            if index >= 10:  # the first calls warm the renderer and torch up
+                times.append((time.perf_counter() - start) * 1e3)
+        results[key] = float(np.median(times))
+        results[f"{key.removesuffix('_ms')}_p90_ms"] = float(np.percentile(times, 90))
+    render = []
+    for state in states[:30]:
+        start = time.perf_counter()
+        state_port.FixValue(context, state)
+        observation_port.Eval(context)
+        render.append((time.perf_counter() - start) * 1e3)
+    results["vision_render_and_stack_ms"] = float(np.median(render[10:]))
+    results["vision_head_vs_full_mc_speedup"] = (
+        results["vision_decision_full_mc_ms"] / results["vision_decision_ms"]
+    )
+    rollout = HybridRollout(
+        model,
+        settings["head"],
+        observation=CartPoleCameraObservation(camera_config),
+        observation_shape=shape,
+    )
+    walls = [
+        rollout.run(np.array([0.0, 0.0, np.pi, 0.0]), 8.0, policy_seed=i).wall_s for i in range(3)
+    ]
+    results["vision_episode_realtime_factor"] = float(8.0 / np.median(walls))
+    return results
+
+
+SECTIONS = {"mpc": benchmark_mpc, "policy": benchmark_policy, "vision": benchmark_vision}
+
+
+def run_benchmarks(output: Path, sections: list[str]) -> dict:
+    """Runs the named sections and merges their keys into ``output``."""
+    pin_to_one_core()
+    existing = json.loads(output.read_text()) if output.exists() else {}
+    for name in sections:
+        existing.update(SECTIONS[name]())
+    existing["machine"] = {
+        "processor": platform.processor() or platform.machine(),
+        "python": platform.python_version(),
+        "cores_used": 1,
+    }
+    write_json(output, existing)
+    return existing
+
+
+def main(argv: list[str] | None = None) -> None:
+    """Command-line entry point."""
+    parser = argparse.ArgumentParser(description="Runs the speed benchmarks.")
+    parser.add_argument("--output", default="benchmark.json", type=Path)
+    parser.add_argument("--sections", nargs="+", default=list(SECTIONS), choices=list(SECTIONS))
+    args = parser.parse_args(argv)
+    results = run_benchmarks(args.output, args.sections)
+    print(json.dumps(results, indent=2, sort_keys=True))
+    print(f"benchmark written to {args.output.resolve()}")
+
+
+if __name__ == "__main__":
+    main()

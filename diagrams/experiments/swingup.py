@@ -1,0 +1,193 @@
+"""The expert swing-up experiment: MPC-DDP from the hanging position under a Drake Simulator.
+
+Writes ``metrics.json`` (success, final state, time to upright, force range, MPC solve times),
+``swingup.png`` (x, theta and force against time), ``report.md`` and, if Meshcat can start, a
+standalone ``swingup_meshcat.html`` replay into its output folder.
+
+Run ``safe-mpc-swingup [--config FILE] [--output DIR]``.
+"""
+
+import argparse
+import dataclasses
+import logging
+import math
+import time
+from pathlib import Path
+
+import numpy as np
+from pydrake.common.yaml import yaml_dump_typed, yaml_load_typed
+
+from diagrams.builders import (
+    MakeCartPoleDiagram,
+    SimulationConfig,
+    is_success,
+    wrap_angle,
+)
+from diagrams.study.outputs import save_figure, write_json, write_text
+from systems.control.mpc import DdpMpcController, MpcConfig
+from systems.plants.cartpole import CartPoleParams
+
+_LOG = logging.getLogger(__name__)
+
+
+@dataclasses.dataclass
+class SwingUpConfig:
+    """The swing-up experiment.
+
+    Attributes:
+        output_dir: Where the outputs go (created).
+        duration: Simulated seconds.
+        initial_state: ``[x, xdot, theta, thetadot]`` at t = 0.
+        upright_tolerance: ``|theta|`` (rad, wrapped) that counts as "swung up".
+        mpc: The expert's settings.
+        plant: The true plant's parameters.
+        simulation: Integrator settings.
+        meshcat_html: Save a standalone Meshcat replay (skipped if Meshcat cannot start).
+    """
+
+    output_dir: str = "results/swingup"  # everything this run writes goes here
+    duration: float = 8.0  # the closed-loop test's horizon: swing-up (~2 s) plus holding
+    initial_state: list[float] = dataclasses.field(
+        default_factory=lambda: [0.0, 0.0, math.pi, 0.0]
+    )  # hanging straight down, at rest
+    upright_tolerance: float = 0.1  # rad: the DDP offline check's threshold
+    mpc: MpcConfig = dataclasses.field(default_factory=MpcConfig)
+    plant: CartPoleParams = dataclasses.field(default_factory=CartPoleParams)
+    simulation: SimulationConfig = dataclasses.field(default_factory=SimulationConfig)
+    meshcat_html: bool = True  # a replay a reader can open in any browser
+
+
+def load_config(path: str | None) -> SwingUpConfig:
+    """The default config, overridden by the YAML file at ``path`` if given."""
+    if path is None:
+        return SwingUpConfig()
+    return yaml_load_typed(schema=SwingUpConfig, filename=path, defaults=SwingUpConfig())
+
+
+def _make_meshcat():
+    try:
+        from pydrake.geometry import Meshcat
+
+        return Meshcat()
+    except Exception as error:  # Meshcat needs a free local port; the replay is optional
+        _LOG.warning("Meshcat unavailable (%s); no HTML replay", error)
+        return None
+
+
+def run_swingup(config: SwingUpConfig) -> dict:
+    """Runs the experiment and writes its outputs; returns the metrics."""
+    output = Path(config.output_dir)
+    output.mkdir(parents=True, exist_ok=True)
+    if not (math.isfinite(config.duration) and config.duration > 0):
+        raise ValueError(f"SwingUpConfig.duration must be > 0, got {config.duration}")
+    meshcat = _make_meshcat() if config.meshcat_html else None
+    controller = DdpMpcController(config.mpc, config.plant)
+    loop = MakeCartPoleDiagram(controller, config.plant, config.mpc.period, meshcat=meshcat)
+    simulator = loop.create_simulator(np.asarray(config.initial_state), None, config.simulation)
+    if loop.visualizer is not None:
+        loop.visualizer.StartRecording()
+    start = time.perf_counter()
+    simulator.AdvanceTo(config.duration)
+    wall = time.perf_counter() - start
+    logs = loop.logs(simulator.get_context())
+    states, controls, times = logs["state"], logs["control"], logs["time"]
+    wrapped = wrap_angle(states[:, 2])
+    upright = np.abs(wrapped) < config.upright_tolerance
+    # Time from which the pole stays within the tolerance until the end.
+    settled = np.flatnonzero(~upright)
+    time_to_upright = (
+        float(times[settled[-1] + 1]) if settled.size < upright.size and upright[-1] else None
+    )
+    metrics = {
+        "success": is_success(states[-1]),
+        "final_state": states[-1],
+        "final_theta_wrapped": float(wrapped[-1]),
+        "time_to_upright_s": time_to_upright,
+        "max_abs_force": float(np.max(np.abs(controls))),
+        "max_abs_x": float(np.max(np.abs(states[:, 0]))),
+        "all_finite": bool(np.all(np.isfinite(states)) and np.all(np.isfinite(controls))),
+        "simulated_s": config.duration,
+        "wall_s": wall,
+        "realtime_factor": config.duration / wall,
+        "mpc": controller.solve_statistics(),
+        "config": {"horizon": config.mpc.horizon, "period": config.mpc.period},
+    }
+    write_json(output / "metrics.json", metrics)
+    write_text(output / "config.yaml", yaml_dump_typed(config))
+    _plot(times, states, controls, config, output / "swingup.png")
+    html_note = ""
+    if loop.visualizer is not None and meshcat is not None:
+        loop.visualizer.StopRecording()
+        loop.visualizer.PublishRecording()
+        write_text(output / "swingup_meshcat.html", meshcat.StaticHtml())
+        html_note = "- `swingup_meshcat.html`: a Meshcat replay (open in a browser)\n"
+    mpc = metrics["mpc"]
+    solve_times = f"{mpc['median_ms']:.2f} / {mpc['p90_ms']:.2f} / {mpc['max_ms']:.2f}"
+    write_text(
+        output / "report.md",
+        f"""# MPC-DDP swing-up
+
+From `{np.round(config.initial_state, 3).tolist()}`, horizon {config.mpc.horizon} at
+{1 / config.mpc.period:.0f} Hz, {config.mpc.iterations_per_tick} DDP iteration(s) per tick.
+
+| metric | value |
+|---|---|
+| success (\\|x\\| < 2.4, \\|theta\\| < 15 deg at T) | {metrics["success"]} |
+| time to stay within {config.upright_tolerance} rad | {time_to_upright} s |
+| final state | {np.round(states[-1], 4).tolist()} |
+| max \\|force\\| | {metrics["max_abs_force"]:.3f} N |
+| MPC solve median / p90 / max (ms) | {solve_times} |
+| simulated / wall | {config.duration:.1f} s / {wall:.2f} s |
+
+- `swingup.png`: x, theta and force against time
+{html_note}""",
+    )
+    return metrics
+
+
+def _plot(times, states, controls, config, path) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    figure, axes = plt.subplots(3, 1, figsize=(7, 6), sharex=True)
+    axes[0].plot(times, states[:, 0])
+    axes[0].axhline(2.4, color="grey", ls=":")
+    axes[0].axhline(-2.4, color="grey", ls=":")
+    axes[0].set_ylabel("x [m]")
+    axes[1].plot(times, np.degrees(wrap_angle(states[:, 2])))
+    axes[1].axhspan(-15, 15, color="green", alpha=0.1)
+    axes[1].set_ylabel("theta (wrapped) [deg]")
+    axes[2].step(times[:-1], controls, where="post")
+    axes[2].axhline(config.mpc.force_limit, color="grey", ls=":")
+    axes[2].axhline(-config.mpc.force_limit, color="grey", ls=":")
+    axes[2].set_ylabel("force [N]")
+    axes[2].set_xlabel("time [s]")
+    axes[0].set_title(f"MPC-DDP swing-up (N = {config.mpc.horizon}, 50 Hz)")
+    save_figure(figure, path)
+
+
+def main(argv: list[str] | None = None) -> None:
+    """Command-line entry point."""
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--config", help="YAML file overriding the default SwingUpConfig")
+    parser.add_argument("--output", help="output folder (overrides the config's output_dir)")
+    parser.add_argument("--no-meshcat", action="store_true", help="skip the HTML replay")
+    args = parser.parse_args(argv)
+    logging.basicConfig(level=logging.INFO, format="%(levelname)s %(name)s: %(message)s")
+    config = load_config(args.config)
+    if args.output:
+        config.output_dir = args.output
+    if args.no_meshcat:
+        config.meshcat_html = False
+    metrics = run_swingup(config)
+    print(
+        f"swing-up success={metrics['success']} time_to_upright={metrics['time_to_upright_s']} s"
+        f" mpc median={metrics['mpc']['median_ms']:.2f} ms"
+    )
+    print(f"outputs written to {Path(config.output_dir).resolve()}")
+
+
+if __name__ == "__main__":
+    main()

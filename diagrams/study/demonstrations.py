@@ -1,0 +1,259 @@
+"""Expert demonstrations: the MPC-DDP expert run under a Simulator from randomised starts.
+
+Each episode starts either hanging (``theta = pi`` plus noise, the task's start) or anywhere
+(uniform angle and velocities: the recoveries a learner may need). During an episode the
+executed force is perturbed by DART noise (``systems.control.dart_noise.DartNoise``) while the label
+is the expert's own command, so the data shows how the expert recovers from the states a
+slightly wrong learner visits.
+
+A sample pairs the observation at ``t_k`` (``[x, xdot, sin theta, cos theta, thetadot]``) with
+the expert's command computed from ``x(t_k)``. Saved as ``.npz`` with the config (YAML) and seed.
+"""
+
+import dataclasses
+import io
+import math
+from pathlib import Path
+
+import numpy as np
+from pydrake.common.yaml import yaml_dump_typed, yaml_load_typed
+from tqdm import tqdm
+
+from diagrams.builders import MakeCartPoleDiagram, SimulationConfig
+from diagrams.study.outputs import atomic_path
+from systems.control.dart_noise import DartNoise
+from systems.control.mpc import DdpMpcController, MpcConfig
+from systems.plants.cartpole import CartPoleParams
+from systems.policy import state_to_observation
+
+
+@dataclasses.dataclass
+class DemonstrationConfig:
+    """How the demonstrations are collected.
+
+    Attributes:
+        episodes: Number of expert episodes.
+        duration: Seconds per episode.
+        hanging_fraction: Share of episodes starting near the hanging state.
+        hanging_x_range: ``|x0|`` bound (m) of hanging starts.
+        hanging_theta_range: ``|theta0 - pi|`` bound (rad) of hanging starts.
+        random_x_range: ``|x0|`` bound of the other starts.
+        random_xdot_range: ``|xdot0|`` bound of the other starts.
+        random_thetadot_range: ``|thetadot0|`` bound of the other starts (any angle).
+        noise_std_max: DART noise std (N) per episode is uniform in ``[0, noise_std_max]``.
+        seed: Seed of every draw.
+        mpc: The expert.
+        plant: The plant.
+        simulation: Integrator settings.
+    """
+
+    episodes: int = 150  # 60k samples: 100/100 learner swing-ups (100 episodes gave 89/100)
+    duration: float = 8.0  # the task's episode length: swing-up plus holding
+    hanging_fraction: float = 0.6  # most data on the task's own start distribution
+    hanging_x_range: float = 0.2  # the task's start spread
+    hanging_theta_range: float = 0.1  # the task's start spread
+    random_x_range: float = 1.0  # recoveries away from the centre
+    random_xdot_range: float = 1.0
+    random_thetadot_range: float = 8.0  # a spinning pole: the learner's typical failure
+    noise_std_max: float = 3.0  # up to 30% of the force limit: visible recoveries
+    seed: int = 0
+    mpc: MpcConfig = dataclasses.field(default_factory=MpcConfig)
+    plant: CartPoleParams = dataclasses.field(default_factory=CartPoleParams)
+    simulation: SimulationConfig = dataclasses.field(default_factory=SimulationConfig)
+
+    def validate(self) -> None:
+        """Raises ValueError naming the bad field."""
+        if self.episodes < 1:
+            raise ValueError(f"DemonstrationConfig.episodes must be >= 1, got {self.episodes}")
+        if not (math.isfinite(self.duration) and self.duration > 0):
+            raise ValueError("DemonstrationConfig.duration must be > 0")
+        if not 0 <= self.hanging_fraction <= 1:
+            raise ValueError("DemonstrationConfig.hanging_fraction must lie in [0, 1]")
+        if not (math.isfinite(self.noise_std_max) and self.noise_std_max >= 0):
+            raise ValueError("DemonstrationConfig.noise_std_max must be >= 0")
+
+
+@dataclasses.dataclass
+class Demonstrations:
+    """Observation / expert-label pairs.
+
+    Attributes:
+        observations: ``(S, 5)``.
+        controls: Expert commands ``(S, 1)`` (the labels).
+        states: Full states ``(S, 4)``.
+        times: Time of each sample within its episode ``(S,)``.
+        episodes: Episode index of each sample ``(S,)``.
+        config_yaml: The ``DemonstrationConfig`` that made them.
+    """
+
+    observations: np.ndarray
+    controls: np.ndarray
+    states: np.ndarray
+    times: np.ndarray
+    episodes: np.ndarray
+    config_yaml: str
+
+    def __len__(self) -> int:
+        return int(self.observations.shape[0])
+
+    def select(self, episode_mask: np.ndarray) -> "Demonstrations":
+        """The samples of the episodes where ``episode_mask[episode]`` is true."""
+        keep = np.asarray(episode_mask)[self.episodes]
+        return Demonstrations(
+            self.observations[keep],
+            self.controls[keep],
+            self.states[keep],
+            self.times[keep],
+            self.episodes[keep],
+            self.config_yaml,
+        )
+
+
+def draw_start(config: DemonstrationConfig, rng: np.random.Generator) -> np.ndarray:
+    """One initial state from the config's start distribution."""
+    if rng.uniform() < config.hanging_fraction:
+        return np.array(
+            [
+                rng.uniform(-config.hanging_x_range, config.hanging_x_range),
+                0.0,
+                math.pi + rng.uniform(-config.hanging_theta_range, config.hanging_theta_range),
+                0.0,
+            ]
+        )
+    return np.array(
+        [
+            rng.uniform(-config.random_x_range, config.random_x_range),
+            rng.uniform(-config.random_xdot_range, config.random_xdot_range),
+            rng.uniform(-math.pi, math.pi),
+            rng.uniform(-config.random_thetadot_range, config.random_thetadot_range),
+        ]
+    )
+
+
+class _EpisodeRunner:
+    """Runs demonstration episodes on one expert diagram (one per process)."""
+
+    def __init__(self, config_yaml: str) -> None:
+        config = demonstration_config_from_yaml(config_yaml)
+        self.config = config
+        self.noise = DartNoise(config.mpc.period, 0.0, config.mpc.force_limit)
+        expert = DdpMpcController(config.mpc, config.plant)
+        self.loop = MakeCartPoleDiagram(
+            expert, config.plant, config.mpc.period, actuator=self.noise
+        )
+
+    def __call__(self, episode: tuple[int, np.ndarray, float, int]) -> dict[str, np.ndarray]:
+        index, start, noise_std, noise_seed = episode
+        config, loop, noise = self.config, self.loop, self.noise
+        simulator = loop.create_simulator(start, None, config.simulation, initialize=False)
+        context = simulator.get_mutable_context()
+        noise.set_noise(noise.GetMyMutableContextFromRoot(context), noise_std, noise_seed)
+        simulator.Initialize()
+        simulator.AdvanceTo(config.duration)
+        logs = loop.logs(simulator.get_context())
+        count = logs["control"].size
+        states = logs["state"][:count]
+        return {
+            "observations": state_to_observation(states),
+            "controls": logs["control"][:, None],
+            "states": states,
+            "times": logs["time"][:count],
+            "episodes": np.full(count, index),
+        }
+
+
+_RUNNER: _EpisodeRunner | None = None
+
+
+def _initialize_runner(config_yaml: str) -> None:
+    global _RUNNER
+    _RUNNER = _EpisodeRunner(config_yaml)
+
+
+def _run_episode(episode) -> dict[str, np.ndarray]:
+    assert _RUNNER is not None
+    return _RUNNER(episode)
+
+
+def collect_demonstrations(
+    config: DemonstrationConfig, progress: bool = True, workers: int = 1
+) -> Demonstrations:
+    """Runs the expert episodes and returns their samples.
+
+    Every episode's start and noise are drawn up front from ``config.seed``, so the data are
+    identical for any number of ``workers`` (processes, each with its own diagram).
+    """
+    config.validate()
+    if workers < 1:
+        raise ValueError(f"workers must be >= 1, got {workers}")
+    rng = np.random.default_rng(config.seed)
+    episodes = []
+    for index in range(config.episodes):
+        start = draw_start(config, rng)
+        noise_std = float(rng.uniform(0.0, config.noise_std_max))
+        episodes.append((index, start, noise_std, int(rng.integers(2**31))))
+    config_yaml = yaml_dump_typed(config)
+    if workers == 1:
+        runner = _EpisodeRunner(config_yaml)
+        results = [runner(e) for e in tqdm(episodes, desc="demonstrations", disable=not progress)]
+    else:
+        import multiprocessing
+
+        with multiprocessing.get_context("forkserver").Pool(
+            workers, _initialize_runner, (config_yaml,)
+        ) as pool:
+            results = list(
+                tqdm(
+                    pool.imap(_run_episode, episodes),
+                    total=len(episodes),
+                    desc="demonstrations",
+                    disable=not progress,
+                )
+            )
+    arrays = {key: np.concatenate([r[key] for r in results]) for key in results[0]}
+    return Demonstrations(config_yaml=config_yaml, **arrays)
+
+
+def save_demonstrations(path: str | Path, demonstrations: Demonstrations) -> Path:
+    """Writes ``.npz`` (arrays + config YAML) atomically."""
+    buffer = io.BytesIO()
+    np.savez_compressed(
+        buffer,
+        observations=demonstrations.observations,
+        controls=demonstrations.controls,
+        states=demonstrations.states,
+        times=demonstrations.times,
+        episodes=demonstrations.episodes,
+        config_yaml=np.array(demonstrations.config_yaml),
+    )
+    with atomic_path(path) as temporary:
+        temporary.write_bytes(buffer.getvalue())
+    return Path(path)
+
+
+def load_demonstrations(path: str | Path) -> Demonstrations:
+    """Reads what ``save_demonstrations`` wrote; raises ValueError naming a missing array."""
+    with np.load(path, allow_pickle=False) as data:
+        missing = {
+            "observations",
+            "controls",
+            "states",
+            "times",
+            "episodes",
+            "config_yaml",
+        } - set(data.files)
+        if missing:
+            raise ValueError(f"{path}: not a demonstrations file, missing {sorted(missing)}")
+        return Demonstrations(
+            observations=data["observations"],
+            controls=data["controls"],
+            states=data["states"],
+            times=data["times"],
+            episodes=data["episodes"],
+            config_yaml=str(data["config_yaml"]),
+        )
+
+
+def demonstration_config_from_yaml(text: str) -> DemonstrationConfig:
+    """Parses the YAML stored with demonstrations."""
+    return yaml_load_typed(schema=DemonstrationConfig, data=text)

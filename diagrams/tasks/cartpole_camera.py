@@ -1,0 +1,227 @@
+"""The camera observation of the partially observable cart-pole, in the loop and offline.
+
+``CartPoleCameraObservation`` is the observation box of the vision experiment: a ``Diagram`` with
+input ``state`` and output ``observation`` (like ``CartPoleStateObservation``), so it drops into
+``MakeCartPoleHybridDiagram`` unchanged. Inside it the cart-pole's geometry is registered with
+its own ``SceneGraph``, a fixed ``RgbdSensor`` renders it with ``RenderEngineVtk`` (EGL,
+headless), and ``ImageStack`` turns the colour image into the stacked grayscale frames. It also
+carries the ``NovelObject`` (perception role only), configured per rollout.
+
+Offline, ``render_frames`` renders the frame of each recorded state with the same diagram (the
+frame is a function of the state alone: the poses of cart, pole and rail), and ``stack_frames``
+stacks them exactly as ``ImageStack`` does in the loop, so expert demonstrations recorded with the
+state observation become image demonstrations without running the expert again. The label image
+of every rendered frame can be checked for novel-object pixels at the same time.
+"""
+
+import dataclasses
+import multiprocessing
+
+import numpy as np
+from pydrake.geometry import SceneGraph
+from pydrake.systems.framework import Diagram, DiagramBuilder
+from pydrake.systems.primitives import PassThrough
+from tqdm import tqdm
+
+from systems.perception.camera import AddCartPoleCamera, CameraConfig, ImageStack
+from systems.perception.novel_object import NOVEL_OBJECT_LABEL, NovelObject, NovelObjectSpec
+from systems.plants.cartpole import CartPoleGeometry, CartPoleParams
+
+
+class CartPoleCameraObservation(Diagram):
+    """Input ``state`` (4) -> rendered, stacked grayscale frames on output ``observation``.
+
+    Output ports: ``observation`` (``frames * H * W``, oldest frame first; see ``ImageStack``)
+    and ``label_image`` (the sensor's render labels, for checks). The expert keeps reading the
+    full state: only the learner sees this.
+
+    Args:
+        camera: Camera and observation settings.
+        plant_params: The cart-pole's dimensions (the pole's drawn length).
+        with_novel_object: Adds the ``NovelObject`` (parked out of view until configured).
+    """
+
+    def __init__(
+        self,
+        camera: CameraConfig | None = None,
+        plant_params: CartPoleParams | None = None,
+        with_novel_object: bool = True,
+    ) -> None:
+        super().__init__()
+        self.camera_config = CameraConfig() if camera is None else camera
+        self.camera_config.validate()
+        builder = DiagramBuilder()
+        scene_graph = builder.AddNamedSystem("scene_graph", SceneGraph())
+        state = builder.AddNamedSystem("state", PassThrough(4))
+        CartPoleGeometry.AddToBuilder(
+            builder,
+            state.get_output_port(),
+            scene_graph,
+            plant_params,
+            pole_radius=self.camera_config.pole_radius,
+        )
+        self.novel_object = (
+            NovelObject.AddToBuilder(builder, scene_graph) if with_novel_object else None
+        )
+        self.sensor = AddCartPoleCamera(builder, scene_graph, self.camera_config)
+        self.image_stack = builder.AddNamedSystem("image_stack", ImageStack(self.camera_config))
+        builder.Connect(
+            self.sensor.color_image_output_port(), self.image_stack.get_color_image_input_port()
+        )
+        builder.ExportInput(state.get_input_port(), "state")
+        builder.ExportOutput(self.image_stack.GetOutputPort("observation"), "observation")
+        builder.ExportOutput(self.sensor.label_image_output_port(), "label_image")
+        builder.BuildInto(self)
+        self.set_name("camera_observation")
+
+    @property
+    def observation_shape(self) -> tuple[int, int, int]:
+        """``(frames, H, W)`` of the observation."""
+        return self.camera_config.observation_shape
+
+    def configure_novel_object(
+        self, root_context, spec: NovelObjectSpec | None, appear_time: float
+    ) -> None:
+        """Sets the rollout's novel object (``None``: none) in the root context."""
+        if self.novel_object is None:
+            if spec is None:
+                return
+            raise ValueError("this CartPoleCameraObservation was built without a novel object")
+        self.novel_object.configure(root_context, spec, appear_time)
+
+    def current_frame(self, root_context) -> np.ndarray:
+        """The frame ``(H, W)`` of the current state (what the newest stack entry holds)."""
+        return self.image_stack.current_frame(self.image_stack.GetMyContextFromRoot(root_context))
+
+    def novel_object_pixels(self, root_context) -> int:
+        """Number of pixels of the current image that show the novel object."""
+        labels = self.GetOutputPort("label_image").Eval(self.GetMyContextFromRoot(root_context))
+        return int(np.count_nonzero(labels.data == int(NOVEL_OBJECT_LABEL)))
+
+
+@dataclasses.dataclass
+class RenderedFrames:
+    """Frames rendered from recorded states.
+
+    Attributes:
+        frames: ``(S, H, W)`` float32 grayscale frames in [0, 1].
+        novel_object_pixels: ``(S,)`` novel-object pixels in each frame's label image (``-1``
+            where labels were not rendered).
+    """
+
+    frames: np.ndarray
+    novel_object_pixels: np.ndarray
+
+
+class _FrameRenderer:
+    """Renders the frame of any state on one camera-observation diagram (one per process)."""
+
+    def __init__(
+        self,
+        camera: CameraConfig,
+        plant_params: CartPoleParams | None,
+        novel_object: NovelObjectSpec | None = None,
+    ) -> None:
+        self.observation = CartPoleCameraObservation(camera, plant_params, with_novel_object=True)
+        self.context = self.observation.CreateDefaultContext()
+        self.port = self.observation.GetInputPort("state")
+        if novel_object is not None:  # visible from t = 0, the context's time
+            self.observation.configure_novel_object(self.context, novel_object, 0.0)
+
+    def __call__(self, states: np.ndarray, check_labels: bool) -> tuple[np.ndarray, np.ndarray]:
+        height, width = self.observation.camera_config.frame_shape
+        frames = np.empty((len(states), height, width), dtype=np.float32)
+        pixels = np.full(len(states), -1, dtype=np.int64)
+        for index, state in enumerate(states):
+            self.port.FixValue(self.context, state)
+            frames[index] = self.observation.current_frame(self.context)
+            if check_labels:
+                pixels[index] = self.observation.novel_object_pixels(self.context)
+        return frames, pixels
+
+
+_RENDERER: _FrameRenderer | None = None
+
+
+def _initialize_renderer(
+    camera: CameraConfig, plant_params: CartPoleParams | None, novel_object
+) -> None:
+    global _RENDERER
+    _RENDERER = _FrameRenderer(camera, plant_params, novel_object)
+
+
+def _render_chunk(job: tuple[np.ndarray, bool]) -> tuple[np.ndarray, np.ndarray]:
+    assert _RENDERER is not None
+    return _RENDERER(*job)
+
+
+def render_frames(
+    states: np.ndarray,
+    camera: CameraConfig | None = None,
+    plant_params: CartPoleParams | None = None,
+    check_labels: bool = True,
+    workers: int = 1,
+    progress: bool = True,
+    chunk: int = 500,
+    novel_object: NovelObjectSpec | None = None,
+) -> RenderedFrames:
+    """The camera frame of each state ``(S, 4)``, rendered by ``CartPoleCameraObservation``.
+
+    With ``check_labels`` the label image is rendered too and its novel-object pixels counted
+    (the object is in the scene, parked out of view, as in every rollout before ``t'``).
+    ``novel_object`` renders that object in view in every frame (for figures and tests).
+    ``workers`` processes render chunks of ``chunk`` states; the result does not depend on it.
+    """
+    camera = CameraConfig() if camera is None else camera
+    states = np.asarray(states, dtype=float)
+    if states.ndim != 2 or states.shape[1] != 4:
+        raise ValueError(f"render_frames: states must have shape (S, 4), got {states.shape}")
+    jobs = [(states[i : i + chunk], check_labels) for i in range(0, len(states), chunk)]
+    bar = dict(total=len(jobs), desc="render frames", disable=not progress)
+    if workers <= 1:
+        renderer = _FrameRenderer(camera, plant_params, novel_object)
+        results = [renderer(*job) for job in tqdm(jobs, **bar)]
+    else:
+        with multiprocessing.get_context("forkserver").Pool(
+            workers, _initialize_renderer, (camera, plant_params, novel_object)
+        ) as pool:
+            results = list(tqdm(pool.imap(_render_chunk, jobs), **bar))
+    if not results:
+        height, width = camera.frame_shape
+        return RenderedFrames(np.empty((0, height, width), np.float32), np.empty(0, np.int64))
+    return RenderedFrames(
+        np.concatenate([r[0] for r in results]), np.concatenate([r[1] for r in results])
+    )
+
+
+def stack_indices(episodes: np.ndarray, frames: int, interval: int = 1) -> np.ndarray:
+    """``(S, frames)`` indices of each sample's stack, oldest first, as ``ImageStack`` builds it.
+
+    Samples are consecutive control ticks of their episode, in order. At the ``k``-th tick of
+    an episode the stack holds ticks ``k - (frames - 1) * interval, ..., k - interval, k``,
+    where ticks before the first repeat the first one (``ImageStack`` repeats the current frame
+    before its first shift).
+    """
+    episodes = np.asarray(episodes)
+    count = len(episodes)
+    starts = np.ones(count, dtype=bool)
+    starts[1:] = episodes[1:] != episodes[:-1]
+    first = np.maximum.accumulate(np.where(starts, np.arange(count), 0))
+    offsets = np.arange(frames - 1, -1, -1) * interval
+    return np.maximum(np.arange(count)[:, None] - offsets[None, :], first[:, None])
+
+
+def stack_frames(
+    frames: np.ndarray, episodes: np.ndarray, count: int, interval: int = 1
+) -> np.ndarray:
+    """Observations ``(S, count, H, W)`` from frames ``(S, H, W)`` (see ``stack_indices``)."""
+    return frames[stack_indices(episodes, count, interval)]
+
+
+__all__ = [
+    "CartPoleCameraObservation",
+    "RenderedFrames",
+    "render_frames",
+    "stack_frames",
+    "stack_indices",
+]

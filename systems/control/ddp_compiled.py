@@ -1,0 +1,172 @@
+"""Numba-compiled inner loops of the DDP solver (``systems.control.ddp``): rollouts and the
+``m = 1`` backward recursion.
+
+The expert's time per MPC tick is a few thousand scalar operations on 4-element vectors in
+three sequential loops over the horizon (the nominal rollout, the line-search rollouts and the
+backward pass). Interpreted Python spends microseconds per operation there; these kernels run
+the same loops compiled, with the same operations in the same order as the Python paths of
+``DdpSolver`` (which stay, as the reference a test compares against and as the fallback when a
+model has no compiled dynamics). The Jacobians are not here: they still come from Drake's
+``AutoDiffXd`` (``EulerDiscretization.jacobians``).
+
+A compiled model is a ``numba.cfunc`` of ``COMPILED_DYNAMICS_SIGNATURE``,
+``dynamics(x, u, parameters, out)``, writing ``xdot = f(x, u)`` into ``out``; ``parameters`` is a
+float array the caller may change between calls (the MPC's model parameters). See
+``systems.plants.cartpole.cartpole_dynamics_compiled``. A ``cfunc`` rather than a jitted function:
+kernels that take a jitted function as an argument are compiled again in every process (the
+argument's type is tied to the object), while a ``cfunc``'s type is its signature, so the
+kernels are compiled once and cached on disk (``cache=True``) for every later process and
+worker.
+"""
+
+import math
+
+import numba
+import numpy as np
+
+_VECTOR = numba.float64[::1]
+COMPILED_DYNAMICS_SIGNATURE = numba.void(_VECTOR, _VECTOR, _VECTOR, _VECTOR)
+"""``(x (n,), u (m,), parameters (p,), out (n,)) -> None``, all contiguous float64 arrays."""
+
+
+@numba.njit(cache=True)
+def rollout(dynamics, parameters, time_step, x0, controls):
+    """Euler rollout of ``controls`` ``(N, m)`` from ``x0``: ``(N + 1, n)`` states.
+
+    A rollout that diverges (a non-finite state) is nan from the next state on.
+    """
+    horizon = controls.shape[0]
+    n = x0.size
+    states = np.empty((horizon + 1, n))
+    xdot = np.empty(n)
+    states[0] = x0
+    diverged = False
+    for t in range(horizon):
+        if diverged:
+            states[t + 1] = math.nan
+            continue
+        dynamics(states[t], controls[t], parameters, xdot)
+        for i in range(n):
+            value = states[t, i] + time_step * xdot[i]
+            states[t + 1, i] = value
+            if not math.isfinite(value):
+                diverged = True
+    return states
+
+
+@numba.njit(cache=True)
+def forward_pass(
+    dynamics,
+    parameters,
+    time_step,
+    x0,
+    nominal_states,
+    controls,
+    feedforward,
+    gains,
+    alpha,
+    lower,
+    upper,
+):
+    """Rolls out ``u = controls + alpha k + K (x - nominal)``, clamped into ``[lower, upper]``.
+
+    Returns ``(states (N + 1, n), controls (N, m), finite)``; ``finite`` is False when the
+    rollout diverged (the line search then rejects the step).
+    """
+    horizon, m = controls.shape
+    n = x0.size
+    new_states = np.empty((horizon + 1, n))
+    new_controls = np.empty((horizon, m))
+    xdot = np.empty(n)
+    new_states[0] = x0
+    for t in range(horizon):
+        for j in range(m):
+            u_j = controls[t, j] + alpha * feedforward[t, j]
+            for i in range(n):
+                u_j += gains[t, j, i] * (new_states[t, i] - nominal_states[t, i])
+            new_controls[t, j] = min(max(u_j, lower[j]), upper[j])
+        dynamics(new_states[t], new_controls[t], parameters, xdot)
+        for i in range(n):
+            value = new_states[t, i] + time_step * xdot[i]
+            if not math.isfinite(value):
+                return new_states, new_controls, False
+            new_states[t + 1, i] = value
+    return new_states, new_controls, True
+
+
+@numba.njit(cache=True)
+def backward_scalar_control(f, lz, lzz, terminal_vx, terminal_vxx, lower, upper, mu):
+    """The ``m = 1`` backward recursion of ``DdpSolver._backward_scalar_control``, compiled.
+
+    Args:
+        f: ``[A B]`` per knot ``(N, n, n + 1)``.
+        lz, lzz: Running cost gradient ``(N, n + 1)`` and Hessian ``(N, n + 1, n + 1)``
+            (times ``dt``).
+        terminal_vx, terminal_vxx: Terminal value gradient ``(n,)`` and Hessian ``(n, n)``.
+        lower, upper: Bounds on the control step ``(N, 1)``.
+        mu: Regularisation of ``Q_uu``.
+
+    Returns:
+        ``(k (N, 1), K (N, 1, n), dv_linear, dv_quadratic, positive_definite)``.
+    """
+    horizon, n, width = f.shape
+    feedforward = np.empty((horizon, 1))
+    gains = np.empty((horizon, 1, n))
+    vx = terminal_vx.copy()
+    vxx = terminal_vxx.copy()
+    qz = np.empty(width)
+    qzz = np.empty((width, width))
+    vf = np.empty((n, width))
+    dv1 = 0.0
+    dv2 = 0.0
+    for t in range(horizon - 1, -1, -1):
+        for i in range(n):  # vf = Vxx [A B]
+            for j in range(width):
+                total = 0.0
+                for k in range(n):
+                    total += vxx[i, k] * f[t, k, j]
+                vf[i, j] = total
+        for i in range(width):  # Qz = lz + [A B]' Vx, Qzz = lzz + [A B]' Vxx [A B]
+            total = 0.0
+            for k in range(n):
+                total += f[t, k, i] * vx[k]
+            qz[i] = lz[t, i] + total
+            for j in range(width):
+                total = 0.0
+                for k in range(n):
+                    total += f[t, k, i] * vf[k, j]
+                qzz[i, j] = lzz[t, i, j] + total
+        quu = qzz[n, n]
+        h = quu + mu
+        if not h > 0:
+            return feedforward, gains, 0.0, 0.0, False
+        qu = qz[n]
+        k0 = -qu / h
+        if lower[t, 0] <= k0 <= upper[t, 0]:
+            scale = -1.0 / h
+            for i in range(n):
+                gains[t, 0, i] = qzz[n, i] * scale
+            rank_one = quu / (h * h) - 2.0 / h
+            for i in range(n):
+                vx[i] = qz[i] + gains[t, 0, i] * (quu * k0 + qu) + qzz[n, i] * k0
+                for j in range(n):
+                    vxx[i, j] = qzz[i, j] + qzz[n, i] * qzz[n, j] * rank_one
+        else:
+            k0 = lower[t, 0] if k0 < lower[t, 0] else upper[t, 0]
+            for i in range(n):
+                gains[t, 0, i] = 0.0
+                vx[i] = qz[i] + qzz[n, i] * k0
+                for j in range(n):
+                    vxx[i, j] = qzz[i, j]
+        feedforward[t, 0] = k0
+        dv1 += k0 * qu
+        dv2 += 0.5 * k0 * k0 * quu
+    return feedforward, gains, dv1, dv2, True
+
+
+__all__ = [
+    "COMPILED_DYNAMICS_SIGNATURE",
+    "backward_scalar_control",
+    "forward_pass",
+    "rollout",
+]

@@ -1,0 +1,336 @@
+"""Receding-horizon DDP (MPC-DDP) as a Drake LeafSystem: the paper's expert controller.
+
+``DdpMpcController`` reads the full ``state``, and on a periodic discrete update (50 Hz by
+default, inside the paper's 40-60 Hz band) runs a few DDP iterations from the measured state,
+warm-started with the previous plan shifted by one tick, and holds the plan's first control on its
+``control`` output until the next tick. The output is a discrete state (``DeclareStateOutputPort``),
+so the controller has no direct feedthrough and closes a loop with the plant without an algebraic
+loop.
+
+Timing semantics: the update at ``t_k`` reads ``x(t_k)``; the new control is in force on
+``[t_k, t_k+1)`` (Drake applies discrete updates before integrating), which is exactly the
+zero-order hold the DDP model's explicit Euler step assumes.
+
+The internal model is a ``CartPolePlant``'s dynamics; its physical parameters are a numeric
+parameter of this system's context, so a script can set them to the true plant's (or leave them
+nominal when the plant is disturbed, as in the paper's experiments).
+
+An optional ``enable`` input lets the uncertainty switch keep the expert idle while the learner
+drives (the paper's point: the expert's compute is saved); at hand-over it solves from the
+current state.
+
+Discrete state (all in the context, so cloned contexts and parallel rollouts are independent):
+``control`` (m), ``plan`` (N m controls of the last plan), ``solver`` (``[mu, has_plan]``).
+Wall-clock solve statistics are diagnostics, not state: they accumulate on the system
+(``solve_statistics()``).
+"""
+
+import dataclasses
+import logging
+import math
+import time
+
+import numpy as np
+from pydrake.systems.framework import BasicVector, EventStatus, LeafSystem
+
+from systems.control.ddp import AngleAwareQuadraticCost, DdpOptions, DdpSolver, EulerDiscretization
+from systems.plants.cartpole import (
+    PARAMETER_NAMES,
+    CartPoleParams,
+    cartpole_dynamics,
+    cartpole_dynamics_compiled,
+    cartpole_dynamics_floats,
+)
+
+_LOG = logging.getLogger(__name__)
+
+
+@dataclasses.dataclass
+class MpcConfig:
+    """Settings of the MPC-DDP expert. Defaults swing up and hold Gym's cart-pole at 50 Hz.
+
+    Attributes:
+        period: Control period in s (also the DDP step ``dt``).
+        horizon: DDP horizon ``N`` in control steps.
+        iterations_per_tick: DDP iterations run at every tick (after the first).
+        cold_start_iterations: Iterations of the first solve, which starts from
+            ``initial_guess`` rather than a shifted plan.
+        initial_guess_amplitude: Amplitude (N) of the sinusoidal cold-start guess; an all-zero
+            guess is a stationary point of DDP at the hanging state.
+        initial_guess_cycles: Sine cycles of the cold-start guess over the horizon.
+        state_weights: Running cost weights on ``[x, xdot, theta, thetadot]`` (theta as
+            ``1 - cos``).
+        control_weight: Running cost weight on the force.
+        terminal_weights: Terminal cost weights on the state.
+        force_limit: Bound on the planned force (N); the plant's actuator limit.
+    """
+
+    period: float = 0.02  # 50 Hz: the paper's 40-60 Hz band, and Gym's tau
+    # 1 s look-ahead: plans the swing-up within a few ticks and, unlike 2 s, never prefers
+    # "one more turn" local minima when the plant differs from the Euler model (20/20 hanging
+    # starts under both Euler and RK3 integration; N = 100 needs the Gym-exact Euler plant).
+    horizon: int = 50
+    iterations_per_tick: int = 1  # real-time iteration, as the paper's MPC
+    cold_start_iterations: int = 30  # the first plan starts from a blind guess
+    initial_guess_amplitude: float = 1.0  # breaks the hanging-state symmetry
+    initial_guess_cycles: float = 2.0  # a slow pump at the pendulum's natural frequency
+    state_weights: list[float] = dataclasses.field(
+        default_factory=lambda: [0.1, 0.1, 1.0, 0.1]
+    )  # [x, xdot, theta, thetadot]: mostly the angle, a little cart position
+    control_weight: float = 0.01  # force is cheap: the box bounds it, not the cost
+    terminal_weights: list[float] = dataclasses.field(
+        default_factory=lambda: [10.0, 1.0, 100.0, 1.0]
+    )  # end upright and centred
+    force_limit: float = 10.0  # Gym force_mag
+    ddp: DdpOptions = dataclasses.field(default_factory=DdpOptions)
+
+    def validate(self) -> None:
+        """Raises ValueError naming the first out-of-range field."""
+        if not (math.isfinite(self.period) and self.period > 0):
+            raise ValueError(f"MpcConfig.period must be finite and > 0, got {self.period}")
+        if int(self.horizon) != self.horizon or self.horizon < 2:
+            raise ValueError(f"MpcConfig.horizon must be an integer >= 2, got {self.horizon}")
+        if self.iterations_per_tick < 1:
+            raise ValueError(
+                f"MpcConfig.iterations_per_tick must be >= 1, got {self.iterations_per_tick}"
+            )
+        if self.cold_start_iterations < 1:
+            raise ValueError("MpcConfig.cold_start_iterations must be >= 1")
+        if not (math.isfinite(self.force_limit) and self.force_limit > 0):
+            raise ValueError(
+                f"MpcConfig.force_limit must be finite and > 0, got {self.force_limit}"
+            )
+        for name in ("state_weights", "terminal_weights"):
+            weights = getattr(self, name)
+            if len(weights) != 4 or any(not (math.isfinite(w) and w >= 0) for w in weights):
+                raise ValueError(f"MpcConfig.{name} must be 4 finite values >= 0, got {weights}")
+        if not (math.isfinite(self.control_weight) and self.control_weight > 0):
+            raise ValueError("MpcConfig.control_weight must be finite and > 0")
+        self.ddp.validate()
+
+    def make_cost(self) -> AngleAwareQuadraticCost:
+        """The DDP cost these weights describe (theta, index 2, is an angle)."""
+        return AngleAwareQuadraticCost(
+            self.state_weights, [self.control_weight], self.terminal_weights, angle_indices=[2]
+        )
+
+    def initial_guess(self) -> np.ndarray:
+        """The cold-start control sequence ``(N, 1)``."""
+        phase = np.linspace(0.0, 2.0 * np.pi * self.initial_guess_cycles, self.horizon)
+        return (self.initial_guess_amplitude * np.sin(phase))[:, None]
+
+
+@dataclasses.dataclass
+class SolveStatistics:
+    """Wall-clock record of the controller's solves (diagnostics, not simulation state)."""
+
+    solve_ms: list[float] = dataclasses.field(default_factory=list)
+    update_ms: list[float] = dataclasses.field(default_factory=list)
+    iterations: list[int] = dataclasses.field(default_factory=list)
+    costs: list[float] = dataclasses.field(default_factory=list)
+    nonfinite_state_ticks: int = 0
+    failed_solves: int = 0
+    idle_ticks: int = 0
+
+    def summary(self) -> dict[str, float]:
+        """Counts, total, median, p90 and max of the solve times (ms)."""
+        times = np.asarray(self.solve_ms)
+        if times.size == 0:
+            return {
+                "solves": 0,
+                "total_ms": 0.0,
+                "median_ms": float("nan"),
+                "p90_ms": float("nan"),
+                "max_ms": float("nan"),
+                "nonfinite_state_ticks": self.nonfinite_state_ticks,
+                "failed_solves": self.failed_solves,
+                "idle_ticks": self.idle_ticks,
+            }
+        return {
+            "solves": int(times.size),
+            "total_ms": float(times.sum()),
+            "median_ms": float(np.median(times)),
+            "p90_ms": float(np.percentile(times, 90)),
+            "max_ms": float(times.max()),
+            "nonfinite_state_ticks": self.nonfinite_state_ticks,
+            "failed_solves": self.failed_solves,
+            "idle_ticks": self.idle_ticks,
+        }
+
+
+class DdpMpcController(LeafSystem):
+    """MPC-DDP expert: input ``state`` (4), output ``control`` (1), periodic discrete update.
+
+    Args:
+        config: Controller settings (validated here).
+        model_params: Physical parameters of the internal model (default Gym's); they become
+            the default value of this system's numeric parameter, changeable per context with
+            ``set_model_parameters``.
+    """
+
+    def __init__(
+        self, config: MpcConfig | None = None, model_params: CartPoleParams | None = None
+    ) -> None:
+        super().__init__()
+        self.config = MpcConfig() if config is None else config
+        self.config.validate()
+        model_params = CartPoleParams() if model_params is None else model_params
+        model_params.validate()
+        cfg = self.config
+        self._model_vector = model_params.as_vector()
+        model_vector = self._model_vector  # shared with the dynamics closure, refreshed per tick
+        model_floats = model_vector.tolist()  # the same parameters as Python floats
+        self._model_floats = model_floats
+        self._dynamics = EulerDiscretization(
+            lambda x, u: cartpole_dynamics(x, u[0], model_vector),
+            4,
+            1,
+            cfg.period,
+            float_dynamics=lambda x, u: cartpole_dynamics_floats(x, u[0], model_floats),
+            compiled_dynamics=cartpole_dynamics_compiled,
+            parameters=model_vector,
+        )
+        self._solver = DdpSolver(
+            self._dynamics, cfg.make_cost(), [-cfg.force_limit], [cfg.force_limit], cfg.ddp
+        )
+        self._initial_guess = cfg.initial_guess()
+        self.statistics = SolveStatistics()
+
+        self._state_port = self.DeclareVectorInputPort("state", 4)
+        self._enable_port = self.DeclareVectorInputPort("enable", 1)
+        self._parameter_index = self.DeclareNumericParameter(BasicVector(model_params.as_vector()))
+        self._control_index = self.DeclareDiscreteState(1)
+        self._plan_index = self.DeclareDiscreteState(cfg.horizon)
+        self._solver_index = self.DeclareDiscreteState(
+            np.array([cfg.ddp.regularization_initial, 0])
+        )
+        self._control_port = self.DeclareStateOutputPort("control", self._control_index)
+        self.DeclarePeriodicDiscreteUpdateEvent(cfg.period, 0.0, self._update)
+
+    # -- ports and parameters ---------------------------------------------------------------
+
+    def get_state_input_port(self):
+        """The full-state input port ``[x, xdot, theta, thetadot]``."""
+        return self._state_port
+
+    def get_enable_input_port(self):
+        """Optional: while connected and < 0.5 the expert idles (no solve, output held).
+
+        The first tick after it turns on solves from the current state with
+        ``cold_start_iterations`` (the stale plan is dropped). Unconnected means always on.
+        """
+        return self._enable_port
+
+    def get_control_output_port(self):
+        """The force output port (held between ticks)."""
+        return self._control_port
+
+    def label_states(self, states: np.ndarray) -> np.ndarray:
+        """The forces this expert commands along a given state sequence (DAgger's labels).
+
+        Row ``k`` of ``states`` is the state at control tick ``k`` of one trajectory (e.g. one
+        a learner drove). Each row runs this system's own periodic update on a fresh context,
+        so the first tick cold-starts and the later ones warm-start from the shifted plan,
+        exactly as in closed loop; the internal model is the context's default (nominal).
+
+        Returns:
+            ``(len(states),)`` forces. A non-finite state holds the last force, as in closed
+            loop.
+        """
+        states = np.asarray(states, dtype=float)
+        if states.ndim != 2 or states.shape[1] != 4:
+            raise ValueError(f"states must have shape (ticks, 4), got {states.shape}")
+        context = self.CreateDefaultContext()
+        forces = np.empty(len(states))
+        for index, state in enumerate(states):
+            self._state_port.FixValue(context, state)
+            context.SetDiscreteState(self.EvalUniquePeriodicDiscreteUpdate(context))
+            forces[index] = context.get_discrete_state(self._control_index).GetAtIndex(0)
+        return forces
+
+    def set_model_parameters(self, context, **values: float) -> None:
+        """Sets the internal model's physical parameters in ``context`` (e.g. ``cart_mass``)."""
+        vector = context.get_mutable_numeric_parameter(self._parameter_index)
+        for name, value in values.items():
+            if name not in PARAMETER_NAMES:
+                raise ValueError(f"unknown model parameter {name!r}; expected {PARAMETER_NAMES}")
+            if not (math.isfinite(float(value)) and float(value) > 0):
+                raise ValueError(f"model parameter {name} must be finite and > 0, got {value}")
+            vector.SetAtIndex(PARAMETER_NAMES.index(name), value)
+
+    def get_model_parameters(self, context) -> np.ndarray:
+        """The internal model's ``[cart_mass, pole_mass, pole_half_length, gravity]``."""
+        return context.get_numeric_parameter(self._parameter_index).value().copy()
+
+    def get_plan(self, context) -> np.ndarray:
+        """The last plan's controls ``(N, 1)`` stored in ``context``."""
+        return context.get_discrete_state(self._plan_index).value().reshape(-1, 1).copy()
+
+    def solve_statistics(self) -> dict[str, float]:
+        """Summary of all solves since construction or ``reset_statistics``."""
+        return self.statistics.summary()
+
+    @property
+    def solver(self) -> DdpSolver:
+        """The DDP solver behind the expert (``solver.options`` may be changed, e.g.
+        ``compiled``, between episodes)."""
+        return self._solver
+
+    def reset_statistics(self) -> None:
+        """Forgets the recorded solve times."""
+        self.statistics = SolveStatistics()
+
+    # -- the update -------------------------------------------------------------------------
+
+    def _update(self, context, discrete_state) -> EventStatus:
+        start = time.perf_counter()
+        status = self._solve_tick(context, discrete_state)
+        self.statistics.update_ms.append((time.perf_counter() - start) * 1e3)
+        return status
+
+    def _solve_tick(self, context, discrete_state) -> EventStatus:
+        if self._enable_port.HasValue(context) and self._enable_port.Eval(context)[0] < 0.5:
+            self.statistics.idle_ticks += 1
+            solver_state = discrete_state.get_mutable_vector(self._solver_index)
+            solver_state.SetAtIndex(1, 0.0)  # the plan goes stale while idle
+            return EventStatus.Succeeded()
+        state = self._state_port.Eval(context)
+        if not np.all(np.isfinite(state)):
+            # Hold the last finite control (the discrete state is left as it is) and report.
+            self.statistics.nonfinite_state_ticks += 1
+            if self.statistics.nonfinite_state_ticks == 1:
+                _LOG.warning(
+                    "DdpMpcController: non-finite state %s at t=%.3f; holding the last control",
+                    state,
+                    context.get_time(),
+                )
+            return EventStatus.Succeeded()
+        self._model_vector[:] = context.get_numeric_parameter(self._parameter_index).value()
+        self._model_floats[:] = self._model_vector.tolist()
+        solver_state = context.get_discrete_state(self._solver_index).value()
+        mu, has_plan = float(solver_state[0]), bool(solver_state[1] > 0.5)
+        if has_plan:
+            plan = context.get_discrete_state(self._plan_index).value()
+            guess = np.concatenate([plan[1:], plan[-1:]])[:, None]  # shift by one tick
+            iterations = self.config.iterations_per_tick
+        else:
+            guess = self._initial_guess
+            iterations = self.config.cold_start_iterations
+            mu = self.config.ddp.regularization_initial
+        start = time.perf_counter()
+        result = self._solver.solve(state, guess, max_iterations=iterations, regularization=mu)
+        elapsed_ms = (time.perf_counter() - start) * 1e3
+        stats = self.statistics
+        stats.solve_ms.append(elapsed_ms)
+        stats.iterations.append(result.iterations)
+        stats.costs.append(result.cost)
+        control = result.controls[0]
+        if not np.all(np.isfinite(result.controls)):
+            stats.failed_solves += 1
+            return EventStatus.Succeeded()  # keep the last finite control and plan
+        discrete_state.get_mutable_vector(self._control_index).SetFromVector(control)
+        discrete_state.get_mutable_vector(self._plan_index).SetFromVector(result.controls[:, 0])
+        discrete_state.get_mutable_vector(self._solver_index).SetFromVector(
+            [max(result.regularization, self.config.ddp.regularization_min), 1.0]
+        )
+        return EventStatus.Succeeded()

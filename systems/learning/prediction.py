@@ -1,0 +1,300 @@
+"""Monte-Carlo dropout prediction: one batched pass (``mc_predict``), K passes
+(``mc_predict_sequential``, the benchmark's baseline) and the fast trunk-once scheme
+(``mc_predict_head``)."""
+
+import numbers
+from collections.abc import Iterator, Sequence
+from contextlib import contextmanager
+from dataclasses import dataclass
+
+import numpy as np
+import torch
+from torch import nn
+
+from systems.learning.dropout import (
+    SpatialConcreteDropout,
+    concrete_dropout_layers,
+    dropout_sampling,
+)
+from systems.learning.models.mlp import NormalizedPolicy
+
+
+@dataclass
+class MCPrediction:
+    """Monte-Carlo dropout predictive moments, each of shape ``(batch, output_dim)``.
+
+    Args:
+        mean: Mean of the sampled means.
+        epistemic: Population variance (ddof 0) of the sampled means.
+        aleatoric: Mean of the sampled variances ``exp(log_var)``.
+        total: ``epistemic + aleatoric``.
+        state: For a two-part model with an intermediate state estimate
+            (:class:`PerceptionControlPolicy`): the same moments of that estimate, from the
+            same samples, in units of the perception's label standard deviation
+            (``state_scale``), shape ``(batch, state features)``; ``None`` otherwise.
+    """
+
+    mean: torch.Tensor
+    epistemic: torch.Tensor
+    aleatoric: torch.Tensor
+    total: torch.Tensor
+    state: "MCPrediction | None" = None
+
+    @staticmethod
+    def concatenate(parts: Sequence["MCPrediction"]) -> "MCPrediction":
+        """The predictions of consecutive batches, joined along the batch dimension."""
+        if not parts:
+            raise ValueError("MCPrediction.concatenate needs at least one part")
+        states = [part.state for part in parts]
+        if any(state is None for state in states) and not all(state is None for state in states):
+            raise ValueError("MCPrediction.concatenate: either every part has a state or none")
+        return MCPrediction(
+            mean=torch.cat([part.mean for part in parts]),
+            epistemic=torch.cat([part.epistemic for part in parts]),
+            aleatoric=torch.cat([part.aleatoric for part in parts]),
+            total=torch.cat([part.total for part in parts]),
+            state=None if states[0] is None else MCPrediction.concatenate(states),
+        )
+
+
+def _prepare_mc_input(
+    model: nn.Module, x: torch.Tensor | np.ndarray, num_samples: int
+) -> tuple[torch.Tensor, int]:
+    if (
+        isinstance(num_samples, bool)
+        or not isinstance(num_samples, numbers.Integral)
+        or num_samples < 1
+    ):
+        raise ValueError(f"num_samples must be an int >= 1, got {num_samples!r}")
+    num_samples = int(num_samples)
+    if not isinstance(x, torch.Tensor):
+        param = next(model.parameters(), None)
+        dtype = param.dtype if param is not None else torch.float32
+        device = param.device if param is not None else None
+        x = torch.as_tensor(np.asarray(x), dtype=dtype, device=device)
+    input_shape = getattr(model, "input_shape", None)
+    if input_shape is not None:
+        input_shape = tuple(input_shape)
+        if x.ndim != len(input_shape) + 1 or tuple(x.shape[1:]) != input_shape:
+            expected = ", ".join(["batch", *map(str, input_shape)])
+            raise ValueError(f"x must have shape ({expected}), got {tuple(x.shape)}")
+    elif x.ndim < 2:
+        raise ValueError(f"x must have shape (batch, ...), got {tuple(x.shape)}")
+    return x, num_samples
+
+
+def _check_model_output(mean: torch.Tensor, log_var: torch.Tensor, batch: int) -> None:
+    if mean.ndim != 2 or mean.shape[0] != batch or tuple(log_var.shape) != tuple(mean.shape):
+        raise ValueError(
+            f"model must return (mean, log_var) of shape ({batch}, output_dim), "
+            f"got {tuple(mean.shape)} and {tuple(log_var.shape)}"
+        )
+
+
+def _moments(
+    means: torch.Tensor,
+    log_vars: torch.Tensor,
+    state: tuple[torch.Tensor, torch.Tensor, torch.Tensor] | None = None,
+) -> MCPrediction:
+    """Moments over dim 0 (the samples); ``state`` is ``(means, log_vars, scale)`` of the
+    intermediate state estimate, normalised by ``scale`` before its moments are taken."""
+    mean = means.mean(dim=0)
+    epistemic = means.var(dim=0, unbiased=False)
+    aleatoric = torch.exp(log_vars).mean(dim=0)
+    state_moments = None
+    if state is not None:
+        state_means, state_log_vars, scale = state
+        state_moments = _moments(state_means / scale, state_log_vars - 2.0 * torch.log(scale))
+    return MCPrediction(
+        mean=mean,
+        epistemic=epistemic,
+        aleatoric=aleatoric,
+        total=epistemic + aleatoric,
+        state=state_moments,
+    )
+
+
+def _sampled_outputs(forward, x: torch.Tensor, batch: int) -> tuple:
+    """``forward(x)`` as ``(mean, log_var, state)``: ``state`` is ``(mean, log_var)`` of the
+    model's state estimate when ``forward`` returns four tensors, else ``None``."""
+    outputs = forward(x)
+    mean, log_var = outputs[0], outputs[1]
+    _check_model_output(mean, log_var, batch)
+    return mean, log_var, (tuple(outputs[2:4]) if len(outputs) == 4 else None)
+
+
+def _forward_of(model: nn.Module):
+    """The model's forward, with its state estimate when it has one."""
+    return getattr(model, "forward_with_state", model)
+
+
+@contextmanager
+def _mc_mode(model: nn.Module, force_sampling: bool) -> Iterator[None]:
+    was_training = model.training
+    if was_training:  # eval()/train() walk every module: skip them when already in eval mode
+        model.eval()  # e.g. batch norm uses running statistics; dropout is governed by `sample`
+    try:
+        if force_sampling:
+            with dropout_sampling(model, True), torch.inference_mode():
+                yield
+        else:
+            with torch.inference_mode():
+                yield
+    finally:
+        if was_training:
+            model.train()
+
+
+def mc_predict(
+    model: nn.Module,
+    x: torch.Tensor | np.ndarray,
+    num_samples: int,
+    *,
+    force_sampling: bool = True,
+) -> MCPrediction:
+    """Monte-Carlo dropout prediction in ONE batched forward pass.
+
+    The batch is repeated ``num_samples`` times along dim 0 (sample-major,
+    shape ``(K*B, ...)``), passed through the model once, and the outputs are
+    reshaped to ``(K, B, D)``. Runs under ``torch.inference_mode()`` with the
+    model in eval mode (restored afterwards) and, by default, dropout sampling
+    forced on in every concrete dropout layer (restored afterwards). Works for
+    any model mapping ``(batch, ...)`` to ``(mean, log_var)`` of shape ``(batch, D)``.
+
+    Args:
+        model: The network (e.g. :class:`BayesianMLP`, :class:`NormalizedPolicy`).
+        x: Inputs of shape ``(batch, ...)``; checked against ``model.input_shape``
+            if the model defines it. Arrays are converted to the model's dtype.
+        num_samples: Number of dropout samples ``K >= 1``.
+        force_sampling: If false, the layers' own ``sample`` flags are used
+            (deterministic models then give zero epistemic variance).
+
+    Returns:
+        :class:`MCPrediction`; ``epistemic`` is the population variance
+        (ddof 0) over the ``K`` sampled means, so ``K = 1`` gives zeros.
+
+    Raises:
+        ValueError: If ``num_samples < 1`` or ``x``/the outputs have wrong shapes.
+    """
+    x, num_samples = _prepare_mc_input(model, x, num_samples)
+    batch = x.shape[0]
+    with _mc_mode(model, force_sampling):
+        repeated = x.repeat(num_samples, *([1] * (x.ndim - 1)))
+        mean, log_var, state = _sampled_outputs(_forward_of(model), repeated, num_samples * batch)
+        return _moments(*_by_sample(num_samples, batch, mean, log_var, state, model))
+
+
+def _by_sample(
+    num_samples: int, batch: int, mean, log_var, state, model: nn.Module
+) -> tuple[torch.Tensor, torch.Tensor, tuple | None]:
+    """Sample-major outputs reshaped to ``(K, batch, dim)``, the state's with its scale."""
+
+    def split(tensor: torch.Tensor) -> torch.Tensor:
+        return tensor.reshape(num_samples, batch, -1)
+
+    if state is None:
+        return split(mean), split(log_var), None
+    return split(mean), split(log_var), (split(state[0]), split(state[1]), model.state_scale)
+
+
+def mc_predict_sequential(
+    model: nn.Module,
+    x: torch.Tensor | np.ndarray,
+    num_samples: int,
+    *,
+    force_sampling: bool = True,
+) -> MCPrediction:
+    """Monte-Carlo dropout prediction with ``num_samples`` separate forward passes.
+
+    Same semantics and return value as :func:`mc_predict` (it is the baseline
+    of the batched-vs-sequential benchmark); the two agree in distribution.
+
+    Args:
+        model: The network.
+        x: Inputs of shape ``(batch, ...)``.
+        num_samples: Number of dropout samples ``K >= 1``.
+        force_sampling: See :func:`mc_predict`.
+
+    Returns:
+        :class:`MCPrediction`.
+
+    Raises:
+        ValueError: If ``num_samples < 1`` or ``x``/the outputs have wrong shapes.
+    """
+    x, num_samples = _prepare_mc_input(model, x, num_samples)
+    batch = x.shape[0]
+    with _mc_mode(model, force_sampling):
+        samples = [_sampled_outputs(_forward_of(model), x, batch) for _ in range(num_samples)]
+        # Joined sample-major, the layout of mc_predict's one batched pass.
+        mean, log_var = (torch.cat([sample[i] for sample in samples]) for i in (0, 1))
+        state = None
+        if samples[0][2] is not None:
+            state = tuple(torch.cat([sample[2][i] for sample in samples]) for i in (0, 1))
+        return _moments(*_by_sample(num_samples, batch, mean, log_var, state, model))
+
+
+def _split_model(model: nn.Module):
+    """``(features, head)`` callables in raw units for a model with a trunk and a head."""
+    if isinstance(model, NormalizedPolicy):
+        core = model.core
+
+        def features(x: torch.Tensor) -> torch.Tensor:
+            return core.features((x - model.obs_mean) / model.obs_std)
+
+        def head(f: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+            mean_n, log_var_n = core.head(f)
+            return (
+                mean_n * model.target_std + model.target_mean,
+                log_var_n + 2.0 * torch.log(model.target_std),
+            )
+
+        return features, head, core
+    return model.features, model.head, model
+
+
+def mc_predict_head(
+    model: nn.Module, x: torch.Tensor | np.ndarray, num_samples: int
+) -> MCPrediction:
+    """The fast scheme: the trunk once, deterministically; MC dropout over the head only.
+
+    The convolutional trunk runs once with its (spatial) dropout off — its expectation under
+    inverted dropout — and only the dense head's dropout is sampled ``num_samples`` times, in
+    one batched pass over the repeated features. The cost is one trunk pass plus ``K`` head
+    passes instead of ``K`` full passes; the epistemic variance then reflects the head's
+    dropout alone (a last-layers MC-dropout approximation). With a :class:`PerceptionEnsemble`
+    inside, every member's trunk runs once and each draw goes through one member's head, so
+    the members' disagreement stays in the variance.
+
+    Args:
+        model: A :class:`DropoutVGG`, a :class:`NormalizedPolicy` around one, or a
+            :class:`PerceptionControlPolicy` (anything with ``features`` and ``head``; a model
+            with ``feature_dropout_layers()`` has exactly those switched off for the trunk).
+        x: Inputs ``(batch, *input_shape)``.
+        num_samples: ``K >= 1``.
+    """
+    x, num_samples = _prepare_mc_input(model, x, num_samples)
+    features, head, core = _split_model(model)
+    batch = x.shape[0]
+    if hasattr(core, "feature_dropout_layers"):  # e.g. PerceptionControlPolicy
+        trunk_layers = list(core.feature_dropout_layers())
+    else:
+        trunk_layers = [
+            layer
+            for layer in concrete_dropout_layers(core)
+            if isinstance(layer, SpatialConcreteDropout)
+        ]
+    with _mc_mode(model, force_sampling=True):
+        previous = [layer.sample for layer in trunk_layers]
+        try:
+            for layer in trunk_layers:
+                layer.sample = False
+            shared = features(x)
+        finally:
+            for layer, flag in zip(trunk_layers, previous, strict=True):
+                layer.sample = flag
+        if core is model and hasattr(model, "head_with_state"):
+            head = model.head_with_state
+        mean, log_var, state = _sampled_outputs(
+            head, shared.repeat(num_samples, 1), num_samples * batch
+        )
+        return _moments(*_by_sample(num_samples, batch, mean, log_var, state, model))

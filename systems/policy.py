@@ -1,0 +1,258 @@
+"""The learned Bayesian policy as a Drake LeafSystem.
+
+``BayesianPolicy`` wraps a torch model that maps an observation batch to ``(mean, log_var)``
+(e.g. ``networks.NormalizedPolicy`` around a ``BayesianMLP``). At the control rate a periodic
+discrete update draws ``K`` Monte-Carlo dropout samples in one batched forward pass
+(``networks.mc_predict``, dropout sampling on, ``torch.inference_mode``) and stores
+
+* ``control``: the predictive mean, clipped to the force limit;
+* ``uncertainty``: ``[total, epistemic, aleatoric]`` predictive variance of the force, or
+  (``PolicyConfig.uncertainty_of = "state"``, for a perception-control model) of the state the
+  perception reads from the images, summed over its features in units of their training
+  standard deviations.
+
+An optional ``enable`` input (the switch's ``learner_enable``) stops the sampling once the
+expert has taken over: the learner's compute is saved as the expert's is while the learner
+drives. A non-finite observation (or a non-finite network output) stores ``control = nan`` and
+``uncertainty = +inf``: the ``UncertaintySwitch`` then hands control to the expert, so the
+non-finite value never reaches the plant.
+
+Randomness: the dropout masks come from torch's generator, re-seeded from the ``seed``
+numeric parameter by an initialization event, so a rollout is reproducible from its seed.
+
+``CartPoleStateObservation`` (fully observable case) turns the plant state into the policy's
+observation ``[x, xdot, sin theta, cos theta, thetadot]``.
+"""
+
+import dataclasses
+import math
+import time
+
+import numpy as np
+import torch
+from pydrake.systems.framework import BasicVector, EventStatus, LeafSystem
+
+from systems.learning import MCPrediction, mc_predict, mc_predict_head
+
+SAMPLING_SCHEMES = {"full": mc_predict, "head": mc_predict_head}
+"""The Monte-Carlo schemes ``PolicyConfig.sampling`` selects."""
+
+UNCERTAINTY_SOURCES = ("control", "state")
+"""What ``PolicyConfig.uncertainty_of`` may name: the force, or the perception's state estimate."""
+
+
+def uncertainty_columns(prediction: MCPrediction, uncertainty_of: str = "control") -> np.ndarray:
+    """The ``(batch, 3)`` ``[total, epistemic, aleatoric]`` a :class:`BayesianPolicy` reports.
+
+    Args:
+        prediction: Monte-Carlo moments (``mc_predict`` or ``mc_predict_head``).
+        uncertainty_of: ``"control"``: the first output's variances (N^2 for the force);
+            ``"state"``: the state estimate's (``prediction.state``), summed over its features
+            in units of their training standard deviations (dimensionless).
+
+    Raises:
+        ValueError: For an unknown ``uncertainty_of``, or ``"state"`` without a state.
+    """
+    if uncertainty_of == "control":
+        moments = [prediction.total[:, 0], prediction.epistemic[:, 0], prediction.aleatoric[:, 0]]
+    elif uncertainty_of == "state":
+        if prediction.state is None:
+            raise ValueError(
+                "uncertainty_of 'state' needs a model with a state estimate "
+                "(forward_with_state, e.g. PerceptionControlPolicy)"
+            )
+        state = prediction.state
+        moments = [state.total.sum(1), state.epistemic.sum(1), state.aleatoric.sum(1)]
+    else:
+        raise ValueError(
+            f"uncertainty_of must be one of {UNCERTAINTY_SOURCES}, got {uncertainty_of!r}"
+        )
+    return torch.stack(moments, dim=1).double().numpy()
+
+
+def state_to_observation(states: np.ndarray) -> np.ndarray:
+    """``[x, xdot, theta, thetadot]`` rows to ``[x, xdot, sin theta, cos theta, thetadot]``.
+
+    Args:
+        states: ``(..., 4)``.
+    """
+    states = np.asarray(states, dtype=float)
+    return np.stack(
+        [
+            states[..., 0],
+            states[..., 1],
+            np.sin(states[..., 2]),
+            np.cos(states[..., 2]),
+            states[..., 3],
+        ],
+        axis=-1,
+    )
+
+
+class CartPoleStateObservation(LeafSystem):
+    """Input ``state`` (4) -> output ``observation`` (5): the angle as sin and cos."""
+
+    def __init__(self) -> None:
+        super().__init__()
+        self.DeclareVectorInputPort("state", 4)
+        self.DeclareVectorOutputPort(
+            "observation",
+            5,
+            lambda context, output: output.SetFromVector(
+                state_to_observation(self.get_input_port(0).Eval(context))
+            ),
+        )
+
+
+@dataclasses.dataclass
+class PolicyConfig:
+    """Settings of the Bayesian policy system.
+
+    Attributes:
+        period: Decision period (s).
+        num_samples: Monte-Carlo dropout samples ``K`` per decision.
+        force_limit: The mean is clipped to ``+-force_limit`` (N).
+        seed: Default seed of the dropout masks (a context parameter).
+        sampling: ``"full"``: MC dropout over every layer, ``K`` whole forward passes
+            (``networks.mc_predict``); ``"head"``: the convolutional trunk once,
+            deterministically, and MC over the dropout head only (``networks.mc_predict_head``,
+            for ``DropoutVGG``-like models with ``features`` and ``head``).
+        uncertainty_of: ``"control"``: the ``uncertainty`` port holds the force's variances
+            (the paper's); ``"state"``: the variances of the state estimate of a
+            perception-control model (``forward_with_state``), summed over its features in
+            units of their training standard deviations (see ``uncertainty_columns``).
+    """
+
+    period: float = 0.02  # 50 Hz, the expert's rate
+    num_samples: int = 50  # K: the epistemic variance's relative error is ~sqrt(2/K) = 20%
+    force_limit: float = 10.0  # Gym force_mag
+    seed: int = 0  # one seed per rollout makes the masks reproducible
+    sampling: str = "full"  # the paper's MC dropout; "head" is the fast scheme for images
+    uncertainty_of: str = "control"  # the force's predictive variance, as in the paper
+
+    def validate(self) -> None:
+        """Raises ValueError naming the bad field."""
+        if not (math.isfinite(self.period) and self.period > 0):
+            raise ValueError(f"PolicyConfig.period must be finite and > 0, got {self.period}")
+        if int(self.num_samples) != self.num_samples or self.num_samples < 1:
+            raise ValueError(
+                f"PolicyConfig.num_samples must be an integer >= 1, got {self.num_samples}"
+            )
+        if not (math.isfinite(self.force_limit) and self.force_limit > 0):
+            raise ValueError("PolicyConfig.force_limit must be finite and > 0")
+        if self.uncertainty_of not in UNCERTAINTY_SOURCES:
+            raise ValueError(
+                f"PolicyConfig.uncertainty_of must be one of {UNCERTAINTY_SOURCES}, "
+                f"got {self.uncertainty_of!r}"
+            )
+        if self.sampling not in SAMPLING_SCHEMES:
+            raise ValueError(
+                f"PolicyConfig.sampling must be one of {sorted(SAMPLING_SCHEMES)}, "
+                f"got {self.sampling!r}"
+            )
+
+
+def _has_trunk_and_head(model: torch.nn.Module) -> bool:
+    core = getattr(model, "core", model)
+    return hasattr(core, "features") and hasattr(core, "head")
+
+
+class BayesianPolicy(LeafSystem):
+    """MC-dropout policy: input ``observation``; outputs ``control`` (1) and ``uncertainty`` (3).
+
+    Args:
+        model: A torch module mapping ``(batch, *observation_shape)`` to ``(mean, log_var)`` of
+            shape ``(batch, 1)`` in newtons and log newtons squared.
+        observation_size: Length of the (flattened) observation vector.
+        config: Rate, sample count, force limit, default seed.
+        observation_shape: Shape the flat observation is reshaped to before the network
+            (default ``(observation_size,)``; an image stack passes e.g. ``(frames, H, W)``).
+    """
+
+    def __init__(
+        self,
+        model: torch.nn.Module,
+        observation_size: int,
+        config: PolicyConfig | None = None,
+        observation_shape: tuple[int, ...] | None = None,
+    ) -> None:
+        super().__init__()
+        self.config = PolicyConfig() if config is None else config
+        self.config.validate()
+        self.model = model
+        self.model.eval()
+        self._predict = SAMPLING_SCHEMES[self.config.sampling]
+        if self.config.sampling == "head" and not _has_trunk_and_head(model):
+            raise ValueError(
+                "PolicyConfig.sampling 'head' needs a model with a convolutional trunk and a "
+                f"dropout head (features, head), got {type(model).__name__}"
+            )
+        if self.config.uncertainty_of == "state" and not hasattr(model, "forward_with_state"):
+            raise ValueError(
+                "PolicyConfig.uncertainty_of 'state' needs a model with a state estimate "
+                f"(forward_with_state, e.g. PerceptionControlPolicy), got {type(model).__name__}"
+            )
+        self.observation_shape = (
+            (observation_size,) if observation_shape is None else tuple(observation_shape)
+        )
+        if int(np.prod(self.observation_shape)) != observation_size:
+            raise ValueError(
+                f"observation_shape {self.observation_shape} does not hold "
+                f"{observation_size} values"
+            )
+        self.decision_ms: list[float] = []
+        self._observation_port = self.DeclareVectorInputPort("observation", observation_size)
+        self._enable_port = self.DeclareVectorInputPort("enable", 1)
+        self._seed_index = self.DeclareNumericParameter(BasicVector([float(self.config.seed)]))
+        self._control_index = self.DeclareDiscreteState(1)
+        self._uncertainty_index = self.DeclareDiscreteState(3)
+        self.DeclareStateOutputPort("control", self._control_index)
+        self.DeclareStateOutputPort("uncertainty", self._uncertainty_index)
+        self.DeclarePeriodicDiscreteUpdateEvent(self.config.period, 0.0, self._update)
+        self.DeclareInitializationDiscreteUpdateEvent(self._seed_masks)
+
+    def get_observation_input_port(self):
+        """The observation input port."""
+        return self._observation_port
+
+    def set_seed(self, context, seed: int) -> None:
+        """Sets the dropout-mask seed used when the Simulator initialises ``context``."""
+        context.get_mutable_numeric_parameter(self._seed_index).SetAtIndex(0, float(seed))
+
+    def predict(self, observation: np.ndarray) -> tuple[float, np.ndarray]:
+        """One decision outside a simulation: (clipped mean force, [total, epi, alea])
+        (of the force or the state estimate: ``PolicyConfig.uncertainty_of``).
+
+        Returns ``(nan, [inf, inf, inf])`` for a non-finite observation or mean; a variance
+        that overflows is reported as ``inf``.
+        """
+        observation = np.asarray(observation, dtype=np.float32).reshape(-1)
+        if not np.all(np.isfinite(observation)):
+            return math.nan, np.full(3, math.inf)
+        batch = torch.from_numpy(observation).reshape((1,) + self.observation_shape)
+        prediction = self._predict(self.model, batch, int(self.config.num_samples))
+        mean = float(prediction.mean[0, 0])
+        uncertainty = uncertainty_columns(prediction, self.config.uncertainty_of)[0]
+        if not math.isfinite(mean):
+            return math.nan, np.full(3, math.inf)
+        uncertainty[~np.isfinite(uncertainty)] = math.inf  # an overflowing variance is huge
+        limit = self.config.force_limit
+        return min(max(mean, -limit), limit), uncertainty
+
+    def _seed_masks(self, context, discrete_state) -> EventStatus:
+        torch.manual_seed(int(context.get_numeric_parameter(self._seed_index).GetAtIndex(0)))
+        return EventStatus.Succeeded()
+
+    def get_enable_input_port(self):
+        """Optional: while connected and < 0.5 the policy idles (outputs held, no sampling)."""
+        return self._enable_port
+
+    def _update(self, context, discrete_state) -> EventStatus:
+        if self._enable_port.HasValue(context) and self._enable_port.Eval(context)[0] < 0.5:
+            return EventStatus.Succeeded()
+        start = time.perf_counter()
+        control, uncertainty = self.predict(self._observation_port.Eval(context))
+        discrete_state.get_mutable_vector(self._control_index).SetAtIndex(0, control)
+        discrete_state.get_mutable_vector(self._uncertainty_index).SetFromVector(uncertainty)
+        self.decision_ms.append((time.perf_counter() - start) * 1e3)
+        return EventStatus.Succeeded()

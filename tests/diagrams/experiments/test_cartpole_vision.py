@@ -1,0 +1,295 @@
+"""The vision pipeline: camera observation box, offline rendering, the novel-object guarantee,
+the fast sampling scheme in the policy system and the vision experiment's CLI (tiny config)."""
+
+import json
+import math
+
+import numpy as np
+import pytest
+import torch
+from pydrake.systems.analysis import Simulator
+from pydrake.systems.framework import DiagramBuilder
+from pydrake.systems.primitives import ConstantVectorSource
+
+from diagrams.hybrid import Disturbance, HybridRollout
+from diagrams.study.demonstrations import DemonstrationConfig, collect_demonstrations
+from diagrams.tasks.cartpole_camera import (
+    CartPoleCameraObservation,
+    render_frames,
+    stack_frames,
+    stack_indices,
+)
+from systems.learning import (
+    BayesianMLP,
+    BayesianMLPConfig,
+    DropoutVGG,
+    DropoutVGGConfig,
+    mc_predict_head,
+)
+from systems.perception.camera import CameraConfig
+from systems.perception.novel_object import NovelObjectSpec
+from systems.plants.cartpole import CartPolePlant
+from systems.policy import BayesianPolicy, PolicyConfig
+
+IN_VIEW = NovelObjectSpec(shape="box", size=0.5, grey=0.1, position=np.array([0.8, -0.5, 0.5]))
+
+
+def _closed_loop_observations(ticks: int, camera: CameraConfig):
+    """Plant under a constant force with the camera box; what a policy sees at each tick."""
+    builder = DiagramBuilder()
+    plant = builder.AddSystem(CartPolePlant())
+    force = builder.AddSystem(ConstantVectorSource([4.0]))
+    builder.Connect(force.get_output_port(), plant.get_control_input_port())
+    camera = builder.AddSystem(CartPoleCameraObservation(camera))
+    builder.Connect(plant.get_state_output_port(), camera.GetInputPort("state"))
+    simulator = Simulator(builder.Build())
+    context = simulator.get_mutable_context()
+    plant.GetMyMutableContextFromRoot(context).SetContinuousState([0.1, 0.0, 2.5, 2.0])
+    simulator.Initialize()
+    states, observations = [], []
+    for tick in range(ticks):
+        # Events at t_k are handled at the start of the next step, so this is what a discrete
+        # update at t_k (the policy's decision) reads.
+        simulator.AdvanceTo(tick * 0.02)
+        states.append(plant.get_state_output_port().Eval(plant.GetMyContextFromRoot(context)))
+        observations.append(
+            camera.GetOutputPort("observation").Eval(camera.GetMyContextFromRoot(context))
+        )
+    return np.array(states), np.array(observations)
+
+
+@pytest.mark.parametrize("frames, interval", [(3, 1), (4, 2)])
+def test_offline_stacks_equal_what_the_policy_sees_in_the_loop(frames, interval):
+    camera = CameraConfig(frames=frames, frame_interval=interval)
+    states, observations = _closed_loop_observations(ticks=9, camera=camera)
+    rendered = render_frames(states, camera, progress=False)
+    stacks = stack_frames(rendered.frames, np.zeros(len(states), dtype=int), frames, interval)
+    np.testing.assert_array_equal(stacks.reshape(len(states), -1), observations)
+    # The pole moves: consecutive frames differ, so the stack carries velocity.
+    assert np.abs(rendered.frames[1] - rendered.frames[0]).max() > 0.05
+
+
+def test_stack_indices_restart_at_every_episode():
+    indices = stack_indices(np.array([0, 0, 0, 0, 1, 1]), 3)
+    np.testing.assert_array_equal(
+        indices, [[0, 0, 0], [0, 0, 1], [0, 1, 2], [1, 2, 3], [4, 4, 4], [4, 4, 5]]
+    )
+    spaced = stack_indices(np.array([0, 0, 0, 0, 0, 1]), 3, interval=2)
+    np.testing.assert_array_equal(
+        spaced, [[0, 0, 0], [0, 0, 1], [0, 0, 2], [0, 1, 3], [0, 2, 4], [5, 5, 5]]
+    )
+
+
+def test_training_frames_contain_no_novel_object_pixels():
+    demonstrations = collect_demonstrations(
+        DemonstrationConfig(episodes=2, duration=1.0, seed=3), progress=False
+    )
+    rendered = render_frames(demonstrations.states, check_labels=True, progress=False)
+    assert rendered.novel_object_pixels.shape == (len(demonstrations),)
+    assert (rendered.novel_object_pixels == 0).all()
+    # The check can see the object: the same states with the object in view show its label.
+    shown = render_frames(demonstrations.states[:3], progress=False, novel_object=IN_VIEW)
+    assert (shown.novel_object_pixels > 20).all()
+    assert np.abs(shown.frames - rendered.frames[:3]).max() > 0.3
+
+
+def test_render_frames_rejects_bad_states_and_needs_no_workers_to_agree():
+    with pytest.raises(ValueError, match=r"states must have shape \(S, 4\)"):
+        render_frames(np.zeros((3, 5)), progress=False)
+    states = np.array([[0.0, 0.0, math.pi, 0.0], [0.5, 0.0, 0.3, 0.0], [-1.0, 0.0, 1.0, 0.0]])
+    one = render_frames(states, progress=False, chunk=2)
+    two = render_frames(states, progress=False, chunk=2, workers=2)
+    np.testing.assert_array_equal(one.frames, two.frames)
+
+
+def _tiny_vgg() -> DropoutVGG:
+    torch.manual_seed(0)
+    return DropoutVGG(DropoutVGGConfig(input_shape=(3, 32, 64), channels=(4, 8, 8), hidden=16))
+
+
+def test_policy_head_sampling_matches_mc_predict_head_and_validates():
+    model = _tiny_vgg()
+    shape = (3, 32, 64)
+    policy = BayesianPolicy(
+        model, int(np.prod(shape)), PolicyConfig(num_samples=8, sampling="head"), shape
+    )
+    observation = np.random.default_rng(0).uniform(size=int(np.prod(shape)))
+    torch.manual_seed(5)
+    control, uncertainty = policy.predict(observation)
+    torch.manual_seed(5)
+    expected = mc_predict_head(
+        model, torch.as_tensor(observation, dtype=torch.float32).reshape(1, *shape), 8
+    )
+    assert control == pytest.approx(min(max(float(expected.mean[0, 0]), -10.0), 10.0), rel=1e-5)
+    assert uncertainty[0] == pytest.approx(float(expected.total[0, 0]), rel=1e-5)
+    with pytest.raises(ValueError, match="PolicyConfig.sampling"):
+        PolicyConfig(sampling="fastest").validate()
+    mlp = BayesianMLP(config=BayesianMLPConfig(input_dim=5, output_dim=1, hidden_sizes=(8,)))
+    with pytest.raises(ValueError, match="'head' needs a model with a convolutional trunk"):
+        BayesianPolicy(mlp, 5, PolicyConfig(sampling="head"))
+
+
+def test_vision_loop_runs_with_a_novel_object_and_never_sends_nonfinite_force():
+    shape = CameraConfig().observation_shape
+    rollout = HybridRollout(
+        _tiny_vgg(),
+        PolicyConfig(num_samples=4, sampling="head"),
+        observation=CartPoleCameraObservation(),
+        observation_shape=shape,
+    )
+    result = rollout.run(
+        np.array([0.0, 0.0, math.pi, 0.0]),
+        0.6,
+        threshold=math.inf,
+        disturbance=Disturbance(0.3, None, IN_VIEW),
+    )
+    assert np.isfinite(result.logs["control"]).all()
+    assert np.isfinite(result.logs["uncertainty"]).all()
+    # In the same hybrid diagram the object is out of view before t' and in view after.
+    simulator = rollout.loop.create_simulator(np.array([0.0, 0.0, math.pi, 0.0]), initialize=False)
+    context = simulator.get_mutable_context()
+    camera = rollout.loop.observation
+    camera.configure_novel_object(context, IN_VIEW, 0.3)
+    simulator.Initialize()
+    simulator.AdvanceTo(0.28)
+    assert camera.novel_object_pixels(context) == 0
+    simulator.AdvanceTo(0.32)
+    assert camera.novel_object_pixels(context) > 20
+
+
+def test_a_novel_object_needs_a_camera_observation():
+    mlp = BayesianMLP(config=BayesianMLPConfig(input_dim=5, output_dim=1, hidden_sizes=(8,)))
+    with pytest.raises(ValueError, match="needs an observation box that renders one"):
+        HybridRollout(mlp).run(np.zeros(4), 0.1, disturbance=Disturbance(0.05, None, IN_VIEW))
+
+
+TINY_VISION = """
+demonstrations: {episodes: 3, duration: 2.0}
+heldout: {episodes: 1, duration: 2.0, seed: 1}
+network: {channels: [4, 8, 8], hidden: 16}
+training: {max_epochs: 2, patience: 2, batch_size: 64, observation_normalization: global}
+policy: {num_samples: 8, sampling: head}
+cem: {episodes: 2, rollouts_per_episode: 3, environments_per_episode: 1, elite_count: 2,
+      min_successes: 0, duration: 1.0, disturbance_time_range: [0.3, 0.6]}
+evaluation: {trials: 2, grid: [1.0], sweep_points: 2, sweep_trials: 1}
+checks: {learner_alone_trials: 2, learner_alone_duration: 1.0, auroc_runs: 2}
+dagger: {rounds: 1, episodes: 2, duration: 0.5,
+         training: {max_epochs: 1, patience: 1, batch_size: 64, observation_normalization: global}}
+selection: {trials: 2, duration: 0.5, first_epoch: 1}
+workers: 1
+"""
+
+# The end-to-end learner has no state estimate: its switch reads the force's total variance.
+TINY_END_TO_END = (
+    TINY_VISION.replace("sampling: head}", "sampling: head, uncertainty_of: control}")
+    + "learner: end_to_end\nswitch: {uncertainty: total}\n"
+)
+
+TINY_PERCEPTION = (
+    TINY_VISION
+    + """learner: perception
+perception: {training: {max_epochs: 1, patience: 1, batch_size: 64,
+                        observation_normalization: global},
+             controller_hidden_sizes: [16],
+             controller_training: {max_epochs: 2, patience: 2, batch_size: 64},
+             dagger_rounds: 1, ensemble_size: 2,
+             dagger_training: {max_epochs: 1, patience: 1, batch_size: 64,
+                               observation_normalization: global}}
+"""
+)
+
+
+def _run_vision_cli(tmp_path, config_text: str):
+    """Runs the vision CLI on ``config_text``; returns its output folder and metrics."""
+    from diagrams.experiments import cartpole_vision
+
+    config = tmp_path / "tiny.yaml"
+    config.write_text(config_text)
+    output = tmp_path / "out"
+    cartpole_vision.main(["--config", str(config), "--output", str(output), "--quiet"])
+    return output, json.loads((output / "metrics.json").read_text())
+
+
+def test_cartpole_vision_cli_writes_the_contracted_outputs(tmp_path):
+    output, metrics = _run_vision_cli(tmp_path, TINY_END_TO_END)
+    assert metrics["training_frames_with_object"] == 0
+    assert metrics["training_frames"] == 3 * 100 + 100
+    # One DAgger round: 2 learner episodes of 0.5 s (25 ticks each, or fewer off the rail),
+    # labelled by the expert and added to the 150 subsampled demonstration frames.
+    (dagger_round,) = metrics["dagger"]
+    assert 0 < dagger_round["states_added"] <= 2 * 25
+    assert dagger_round["training_samples"] == 150 + dagger_round["states_added"]
+    assert 0.0 <= dagger_round["learner_success_rate_before_refit"] <= 1.0
+    assert (output / "policy_dagger_0.pt").exists()
+    # Closed-loop selection: the fit's epochs (snapshots every 2, and the best NLL) compete on
+    # 2 learner-alone runs; the refit also against the network it started from (epoch 0).
+    selection = metrics["training"]["selection"]
+    epochs = [row["epoch"] for row in selection["candidates"]]
+    assert metrics["training"]["best_epoch"] in epochs and 2 in epochs
+    assert selection["chosen_epoch"] in epochs
+    assert all(0.0 <= row["learner_success_rate"] <= 1.0 for row in selection["candidates"])
+    refit = dagger_round["training"]["selection"]
+    assert 0 in [row["epoch"] for row in refit["candidates"]]
+    assert not [p for p in output.iterdir() if "candidate" in p.name]
+    assert set(metrics["uncertainty_separation"]) == {"full", "head"}
+    for values in metrics["uncertainty_separation"].values():
+        assert 0.0 <= values["auroc"] <= 1.0
+    arms = metrics["scenario"]["arms"]
+    assert {"learned", "learner_only", "expert_only", "grid", "sweep_best"} <= set(arms)
+    for name in ("learned", "learner_only", "expert_only", "sweep_best"):
+        assert 0.0 <= arms[name]["success_rate"] <= 1.0
+        assert 0.0 <= arms[name]["learner_share"] <= 1.0
+    assert arms["expert_only"]["learner_share"] == 0.0
+    size = metrics["uncertainty_vs_object_size"]
+    assert len(size["sizes_m"]) == 2
+    for name in (
+        "cem_vision.png",
+        "uncertainty_vs_size.png",
+        "uncertainty_auroc.png",
+        "frames.png",
+    ):
+        assert (output / name).stat().st_size > 5_000
+    report = (output / "report.md").read_text()
+    assert "Partially observable cart-pole" in report
+    assert "Weights kept: behaviour cloning: epoch" in report and "DAgger round 0" in report
+    timings = json.loads((output / "timings.json").read_text())
+    assert timings["decision_ms"]["head"] > 0
+    assert not [p for p in output.iterdir() if p.name.startswith(".")]
+
+
+def test_perception_learner_runs_the_whole_job(tmp_path):
+    # The default learner: a DropoutVGG perception fitted on the states of the rendered
+    # frames, a Bayesian MLP controller on the expert's force, one perception DAgger round.
+    from systems.learning import PerceptionControlPolicy, PerceptionEnsemble, load_checkpoint
+
+    output, metrics = _run_vision_cli(tmp_path, TINY_PERCEPTION)
+    assert metrics["training"]["learner"] == "perception"
+    assert metrics["training"]["perception"]["best_epoch"] == 1
+    (round_0,) = metrics["dagger"]
+    # 2 learner episodes of 0.5 s (25 ticks each, or fewer off the rail), rendered and added
+    # to the 150 subsampled demonstration frames with their states as targets.
+    assert 0 < round_0["states_added"] <= 2 * 25
+    assert round_0["training_samples"] == 150 + round_0["states_added"]
+    assert metrics["training_frames_with_object"] == 0
+    model, _ = load_checkpoint(output / "policy.pt")
+    assert isinstance(model, PerceptionControlPolicy)
+    assert isinstance(model.perception, PerceptionEnsemble) and len(model.perception) == 2
+    assert model.input_shape == (4, 32, 64) and model.output_dim == 1
+    assert metrics["training"]["ensemble_size"] == 2
+    assert len(metrics["training"]["perception"]["members"]) == 2
+    assert len(round_0["training"]["members"]) == 2
+    for name in (
+        "perception.pt",
+        "perception_member_1.pt",
+        "controller.pt",
+        "perception_round_0.pt",
+        "perception_round_0_member_1.pt",
+        "report.md",
+    ):
+        assert (output / name).exists()
+    # The switch reads the state estimate's epistemic variance: traces and the CEM start use
+    # the same signal, so every AUROC is of that signal.
+    assert metrics["initial_distribution"]["mu0"] > 0
+    assert 0.0 <= metrics["learner_alone_success_rate"] <= 1.0
+    assert set(metrics["uncertainty_separation"]) == {"full", "head"}
+    assert not [p for p in output.iterdir() if p.name.startswith(".")]

@@ -1,0 +1,73 @@
+"""The rendered camera and the frame stack (real RenderEngineVtk, headless EGL)."""
+
+import numpy as np
+import pytest
+from pydrake.geometry import SceneGraph
+from pydrake.systems.analysis import Simulator
+from pydrake.systems.framework import DiagramBuilder
+from pydrake.systems.primitives import ConstantVectorSource
+
+from systems.perception.camera import AddCartPoleCamera, CameraConfig, ImageStack, rgba_to_grey
+from systems.plants.cartpole import CartPoleGeometry, CartPolePlant
+
+
+def build(config=None, force=0.0):
+    builder = DiagramBuilder()
+    scene_graph = builder.AddSystem(SceneGraph())
+    plant = builder.AddSystem(CartPolePlant())
+    source = builder.AddSystem(ConstantVectorSource([force]))
+    builder.Connect(source.get_output_port(), plant.get_control_input_port())
+    CartPoleGeometry.AddToBuilder(builder, plant.get_state_output_port(), scene_graph)
+    camera = AddCartPoleCamera(builder, scene_graph, config)
+    stack = builder.AddSystem(ImageStack(config))
+    builder.Connect(camera.color_image_output_port(), stack.get_color_image_input_port())
+    return builder.Build(), plant, stack
+
+
+def dark_centroid_column(frame):
+    darkness = np.clip(frame.max() - frame, 0, None)
+    columns = np.arange(frame.shape[1])
+    return float((darkness.sum(axis=0) * columns).sum() / darkness.sum())
+
+
+def test_the_cart_moves_across_the_image_with_x():
+    diagram, plant, stack = build()
+    context = diagram.CreateDefaultContext()
+    plant_context = plant.GetMyMutableContextFromRoot(context)
+    columns = []
+    for x in (-1.5, 0.0, 1.5):
+        plant_context.SetContinuousState([x, 0.0, 0.0, 0.0])
+        observation = stack.GetOutputPort("observation").Eval(stack.GetMyContextFromRoot(context))
+        frame = observation.reshape(CameraConfig().observation_shape)[-1]
+        columns.append(dark_centroid_column(frame))
+    assert columns[0] < columns[1] - 5 < columns[2] - 10  # left to right, several pixels apart
+    assert 0.0 <= observation.min() and observation.max() <= 1.0
+
+
+def test_stack_repeats_the_first_frame_then_keeps_history():
+    diagram, plant, stack = build(force=10.0)  # the cart accelerates: frames differ
+    simulator = Simulator(diagram)
+    plant.GetMyMutableContextFromRoot(simulator.get_mutable_context()).SetContinuousState(
+        [0.0, 2.0, 0.0, 0.0]
+    )
+    shape = CameraConfig().observation_shape
+    stack_context = stack.GetMyContextFromRoot(simulator.get_context())
+    first = stack.GetOutputPort("observation").Eval(stack_context).reshape(shape)
+    assert np.array_equal(first[0], first[2])  # before any tick: the current frame, tiled
+    simulator.AdvanceTo(0.041)  # ticks at 0, 0.02, 0.04
+    later = stack.GetOutputPort("observation").Eval(stack_context).reshape(shape)
+    assert not np.array_equal(later[0], later[2])  # three different moments
+
+
+def test_grey_conversion_and_area_downsample():
+    rgba = np.zeros((4, 4, 4), dtype=np.uint8)
+    rgba[:2, :2, :3] = 255  # one white 2x2 block
+    grey = rgba_to_grey(rgba, 2)
+    np.testing.assert_allclose(grey, [[1.0, 0.0], [0.0, 0.0]], atol=1e-6)
+
+
+def test_bad_camera_config_raises_naming_the_field():
+    with pytest.raises(ValueError, match="downsample"):
+        ImageStack(CameraConfig(render_width=100, downsample=3))
+    with pytest.raises(ValueError, match="frames"):
+        ImageStack(CameraConfig(frames=0))
