@@ -1,13 +1,17 @@
-"""Builders that wire the cart-pole plant to a controller, and the helpers to run them.
+"""Builders that wire a task's plant to a controller, and to the whole hybrid loop.
 
-``MakeCartPoleDiagram`` closes the loop between a ``CartPolePlant`` and any controller system
+``MakeClosedLoopDiagram`` closes the loop between any task's plant and any controller system
 with an input port ``state`` and an output port ``control`` (the MPC-DDP expert, a learned
 policy, a switch...), adds loggers for the state and the applied control, and optionally the
-SceneGraph geometry and a Meshcat visualiser. The result keeps handles to every named box.
+SceneGraph geometry and a Meshcat visualiser. ``MakeHybridDiagram`` wires the paper's loop:
+plant -> observation -> policy, plant -> expert, both -> switch -> plant. The results keep
+handles to every named box. The task (``diagrams.tasks.base.Task``) supplies the plant, its
+ports, sizes and geometry; nothing here knows which plant it is.
 """
 
 import dataclasses
 import math
+from collections.abc import Mapping
 
 import numpy as np
 from pydrake.geometry import Meshcat, MeshcatVisualizer, MeshcatVisualizerParams, SceneGraph
@@ -15,28 +19,7 @@ from pydrake.systems.analysis import ResetIntegratorFromFlags, Simulator
 from pydrake.systems.framework import Diagram, DiagramBuilder, System
 from pydrake.systems.primitives import LogVectorOutput, VectorLogSink
 
-from systems.plants.cartpole import CartPoleGeometry, CartPoleParams, CartPolePlant
-
-SUCCESS_X_LIMIT = 2.4
-"""The paper's (and Gym's) success bound on ``|x_T|`` in m."""
-
-SUCCESS_THETA_LIMIT = math.radians(15.0)
-"""The paper's success bound on ``|theta_T|`` (15 degrees), on the wrapped angle."""
-
-
-def wrap_angle(theta: np.ndarray | float) -> np.ndarray | float:
-    """Wraps an angle to ``[-pi, pi)``: a pole that swung over the top is upright again."""
-    return (np.asarray(theta) + np.pi) % (2.0 * np.pi) - np.pi
-
-
-def is_success(state: np.ndarray) -> bool:
-    """The paper's terminal test: ``|x| < 2.4`` and ``|theta| < 15 deg`` (wrapped), all finite."""
-    state = np.asarray(state, dtype=float)
-    return bool(
-        np.all(np.isfinite(state))
-        and abs(state[0]) < SUCCESS_X_LIMIT
-        and abs(wrap_angle(state[2])) < SUCCESS_THETA_LIMIT
-    )
+from diagrams.tasks.base import Task
 
 
 @dataclasses.dataclass
@@ -67,12 +50,13 @@ class SimulationConfig:
 
 
 @dataclasses.dataclass
-class CartPoleDiagram:
+class ClosedLoopDiagram:
     """A built closed loop and handles to its parts.
 
     Attributes:
-        diagram: The Diagram (named ``cartpole_loop``).
-        plant: The ``CartPolePlant`` (named ``plant``).
+        task: The task whose plant it is.
+        diagram: The Diagram (named ``<task>_loop``).
+        plant: The task's plant (named ``plant``).
         controller: The controller system (named ``controller``).
         state_logger: Logs the plant state at the log period.
         control_logger: Logs the control applied to the plant.
@@ -81,8 +65,9 @@ class CartPoleDiagram:
         visualizer: The MeshcatVisualizer, when visualisation was requested.
     """
 
+    task: Task
     diagram: Diagram
-    plant: CartPolePlant
+    plant: System
     controller: System
     state_logger: VectorLogSink
     control_logger: VectorLogSink
@@ -93,15 +78,15 @@ class CartPoleDiagram:
     def create_simulator(
         self,
         initial_state: np.ndarray,
-        cart_mass: float | None = None,
+        plant_parameters: Mapping[str, float] | None = None,
         simulation: SimulationConfig | None = None,
         initialize: bool = True,
     ) -> Simulator:
-        """A Simulator with the plant at ``initial_state`` (and optional cart mass), initialised.
+        """A Simulator with the plant at ``initial_state`` (and optional parameters), initialised.
 
         Args:
-            initial_state: ``[x, xdot, theta, thetadot]``.
-            cart_mass: Overrides the plant's cart mass in this context.
+            initial_state: The plant's full state (``task.num_states`` values).
+            plant_parameters: Named plant parameters set in this context (e.g. ``cart_mass``).
             simulation: Integrator settings (default: Gym's explicit Euler at 0.02 s).
             initialize: Call ``simulator.Initialize()``; pass False to set more of the
                 context first (then call it yourself, once: it publishes the loggers).
@@ -109,8 +94,9 @@ class CartPoleDiagram:
         simulation = SimulationConfig() if simulation is None else simulation
         simulation.validate()
         initial_state = np.asarray(initial_state, dtype=float)
-        if initial_state.shape != (4,) or not np.all(np.isfinite(initial_state)):
-            raise ValueError(f"initial_state must be 4 finite values, got {initial_state}")
+        size = self.task.num_states
+        if initial_state.shape != (size,) or not np.all(np.isfinite(initial_state)):
+            raise ValueError(f"initial_state must be {size} finite values, got {initial_state}")
         simulator = Simulator(self.diagram)
         integrator = ResetIntegratorFromFlags(simulator, simulation.integrator, simulation.max_step)
         if simulation.integrator != "explicit_euler":
@@ -118,8 +104,8 @@ class CartPoleDiagram:
         context = simulator.get_mutable_context()
         plant_context = self.plant.GetMyMutableContextFromRoot(context)
         plant_context.SetContinuousState(initial_state)
-        if cart_mass is not None:
-            self.plant.set_cart_mass(plant_context, cart_mass)
+        if plant_parameters:
+            self.task.set_plant_parameters(self.plant, plant_context, plant_parameters)
         if initialize:
             simulator.Initialize()
         return simulator
@@ -129,13 +115,14 @@ class CartPoleDiagram:
 
         Drake publishes the loggers at ``t_k`` before the discrete updates at ``t_k`` run, so
         the raw control log at ``t_k`` holds the control of the previous period; this shifts it
-        by one sample. Returns ``time`` ``(T,)``, ``state`` ``(T, 4)`` and ``control``
-        ``(T - 1,)``.
+        by one sample. Returns ``time`` ``(T,)``, ``state`` ``(T, n)`` and ``control``
+        ``(T - 1,)`` (the first control; ``(T - 1, m)`` for ``m > 1``).
         """
         state_log = self.state_logger.FindLog(context)
         control_log = self.control_logger.FindLog(context)
         times = state_log.sample_times().copy()
-        controls = control_log.data()[0][1:].copy()
+        data = control_log.data()
+        controls = (data[0] if data.shape[0] == 1 else data.T)[1:].copy()
         return {
             "time": times,
             "state": state_log.data().T.copy(),
@@ -164,20 +151,21 @@ def check_ports(system: System, role: str, inputs: dict[str, int], outputs: dict
                 )
 
 
-def MakeCartPoleDiagram(  # noqa: N802 (Drake naming)
+def MakeClosedLoopDiagram(  # noqa: N802 (Drake naming)
+    task: Task,
     controller: System,
-    plant_params: CartPoleParams | None = None,
     log_period: float = 0.02,
     with_geometry: bool = False,
     meshcat: Meshcat | None = None,
     actuator: System | None = None,
-) -> CartPoleDiagram:
+) -> ClosedLoopDiagram:
     """Closes the loop ``plant.state -> controller.state``, ``controller.control -> plant``.
 
     Args:
-        controller: Any system with an input port named ``state`` (size 4) and an output port
-            named ``control`` (size 1); it is added as ``controller``.
-        plant_params: The true plant's parameters (default Gym's).
+        task: Supplies the plant (its nominal parameters), its ports and its geometry.
+        controller: Any system with an input port named ``state`` (``task.num_states``) and an
+            output port named ``control`` (``task.num_controls``); it is added as
+            ``controller``.
         log_period: Period of the state and control loggers (s).
         with_geometry: Registers the cart-pole geometry with a SceneGraph (needed by renderers).
         meshcat: If given, adds a MeshcatVisualizer (implies geometry).
@@ -190,39 +178,40 @@ def MakeCartPoleDiagram(  # noqa: N802 (Drake naming)
     """
     if not (math.isfinite(log_period) and log_period > 0):
         raise ValueError(f"log_period must be finite and > 0, got {log_period}")
-    check_ports(controller, "controller", inputs={"state": 4}, outputs={"control": 1})
+    n, m = task.num_states, task.num_controls
+    check_ports(controller, "controller", inputs={"state": n}, outputs={"control": m})
     builder = DiagramBuilder()
-    plant = builder.AddNamedSystem("plant", CartPolePlant(plant_params))
+    plant = builder.AddNamedSystem("plant", task.make_plant())
+    state, control = task.state_output(plant), task.control_input(plant)
     builder.AddNamedSystem("controller", controller)
-    builder.Connect(plant.get_state_output_port(), controller.GetInputPort("state"))
+    builder.Connect(state, controller.GetInputPort("state"))
     if actuator is None:
-        builder.Connect(controller.GetOutputPort("control"), plant.get_control_input_port())
+        builder.Connect(controller.GetOutputPort("control"), control)
     else:
-        check_ports(actuator, "actuator", inputs={"control": 1}, outputs={"control": 1})
+        check_ports(actuator, "actuator", inputs={"control": m}, outputs={"control": m})
         builder.AddNamedSystem("actuator", actuator)
         builder.Connect(controller.GetOutputPort("control"), actuator.GetInputPort("control"))
-        builder.Connect(actuator.GetOutputPort("control"), plant.get_control_input_port())
-    state_logger = LogVectorOutput(plant.get_state_output_port(), builder, log_period)
+        builder.Connect(actuator.GetOutputPort("control"), control)
+    state_logger = LogVectorOutput(state, builder, log_period)
     state_logger.set_name("state_logger")
     control_logger = LogVectorOutput(controller.GetOutputPort("control"), builder, log_period)
     control_logger.set_name("control_logger")
     scene_graph = visualizer = None
     if with_geometry or meshcat is not None:
         scene_graph = builder.AddNamedSystem("scene_graph", SceneGraph())
-        CartPoleGeometry.AddToBuilder(
-            builder, plant.get_state_output_port(), scene_graph, plant_params
-        )
+        task.add_geometry(builder, state, scene_graph)
         if meshcat is not None:
             # Publish on the log period: a publish event forces an integrator step boundary, and
             # off-period boundaries would break the Gym-exact Euler steps of the default config.
             visualizer = MeshcatVisualizer.AddToBuilder(
                 builder, scene_graph, meshcat, MeshcatVisualizerParams(publish_period=log_period)
             )
-    builder.ExportOutput(plant.get_state_output_port(), "plant.state")
+    builder.ExportOutput(state, "plant.state")
     builder.ExportOutput(controller.GetOutputPort("control"), "controller.control")
     diagram = builder.Build()
-    diagram.set_name("cartpole_loop")
-    return CartPoleDiagram(
+    diagram.set_name(f"{task.name}_loop")
+    return ClosedLoopDiagram(
+        task=task,
         diagram=diagram,
         plant=plant,
         controller=controller,
@@ -235,10 +224,10 @@ def MakeCartPoleDiagram(  # noqa: N802 (Drake naming)
 
 
 @dataclasses.dataclass
-class HybridCartPoleDiagram(CartPoleDiagram):
+class HybridDiagram(ClosedLoopDiagram):
     """The full loop: plant, observation, learned policy, expert and switch.
 
-    Attributes (beyond ``CartPoleDiagram``; ``controller`` is the switch):
+    Attributes (beyond ``ClosedLoopDiagram``; ``controller`` is the switch):
         observation: The box turning the plant state into the policy's observation.
         policy: The learner (``observation`` -> ``control``, ``uncertainty``).
         expert: The expert (``state`` -> ``control``; ``enable`` if it has one).
@@ -255,7 +244,7 @@ class HybridCartPoleDiagram(CartPoleDiagram):
     uncertainty_logger: VectorLogSink | None = None
 
     def logs(self, context) -> dict[str, np.ndarray]:
-        """``CartPoleDiagram.logs`` plus ``mode`` and ``uncertainty`` aligned with ``control``.
+        """``ClosedLoopDiagram.logs`` plus ``mode`` and ``uncertainty`` aligned with ``control``.
 
         ``mode[k]`` tells who produced ``control[k]``; ``uncertainty[k]`` is the policy's output
         in force over ``[time[k], time[k+1])`` (computed from the observation at ``time[k]``).
@@ -267,53 +256,55 @@ class HybridCartPoleDiagram(CartPoleDiagram):
         return logs
 
 
-def MakeCartPoleHybridDiagram(  # noqa: N802 (Drake naming)
+def MakeHybridDiagram(  # noqa: N802 (Drake naming)
+    task: Task,
     policy: System,
     expert: System,
     switch: System,
     observation: System,
-    plant_params: CartPoleParams | None = None,
     log_period: float = 0.02,
     with_geometry: bool = False,
-) -> HybridCartPoleDiagram:
+) -> HybridDiagram:
     """Wires plant -> observation -> policy, plant -> expert, both -> switch -> plant.
 
     Every box can be replaced by any system with the same ports:
 
-    * ``observation``: input ``state`` (4), output ``observation``;
-    * ``policy``: input ``observation``, outputs ``control`` (1) and ``uncertainty`` (3);
-    * ``expert``: input ``state`` (4), output ``control`` (1), optional input ``enable`` (1);
+    * ``observation``: input ``state`` (n), output ``observation``;
+    * ``policy``: input ``observation``, outputs ``control`` (m) and ``uncertainty`` (3);
+    * ``expert``: input ``state`` (n), output ``control`` (m), optional input ``enable`` (1);
     * ``switch``: inputs ``learner_control``, ``expert_control``, ``uncertainty``; outputs
       ``control``, ``mode`` and optionally ``handover_request`` (wired to ``expert.enable`` so
       the expert idles while the learner drives) and ``learner_enable`` (wired to
       ``policy.enable`` so the policy idles once the expert drives).
 
     Args:
+        task: Supplies the plant, its ports, sizes and geometry.
         policy: The learner.
         expert: The expert.
         switch: The switch.
-        observation: The observation box (e.g. ``CartPoleStateObservation``, or a camera stack).
-        plant_params: The true plant's parameters.
+        observation: The observation box (e.g. ``task.make_state_observation()``, or a
+            camera stack).
         log_period: Logger period (s).
         with_geometry: Adds SceneGraph geometry (renderers need it).
     """
-    check_ports(observation, "observation", inputs={"state": 4}, outputs={"observation": None})
+    n, m = task.num_states, task.num_controls
+    check_ports(observation, "observation", inputs={"state": n}, outputs={"observation": None})
     observation_size = observation.GetOutputPort("observation").size()
     check_ports(
         policy,
         "policy",
         inputs={"observation": observation_size},
-        outputs={"control": 1, "uncertainty": 3},
+        outputs={"control": m, "uncertainty": 3},
     )
-    check_ports(expert, "expert", inputs={"state": 4}, outputs={"control": 1})
+    check_ports(expert, "expert", inputs={"state": n}, outputs={"control": m})
     check_ports(
         switch,
         "switch",
-        inputs={"learner_control": 1, "expert_control": 1, "uncertainty": 3},
-        outputs={"control": 1, "mode": 1},
+        inputs={"learner_control": m, "expert_control": m, "uncertainty": 3},
+        outputs={"control": m, "mode": 1},
     )
     builder = DiagramBuilder()
-    plant = builder.AddNamedSystem("plant", CartPolePlant(plant_params))
+    plant = builder.AddNamedSystem("plant", task.make_plant())
     for name, system in (
         ("observation", observation),
         ("policy", policy),
@@ -321,14 +312,14 @@ def MakeCartPoleHybridDiagram(  # noqa: N802 (Drake naming)
         ("switch", switch),
     ):
         builder.AddNamedSystem(name, system)
-    state = plant.get_state_output_port()
+    state = task.state_output(plant)
     builder.Connect(state, observation.GetInputPort("state"))
     builder.Connect(observation.GetOutputPort("observation"), policy.GetInputPort("observation"))
     builder.Connect(state, expert.GetInputPort("state"))
     builder.Connect(policy.GetOutputPort("control"), switch.GetInputPort("learner_control"))
     builder.Connect(policy.GetOutputPort("uncertainty"), switch.GetInputPort("uncertainty"))
     builder.Connect(expert.GetOutputPort("control"), switch.GetInputPort("expert_control"))
-    builder.Connect(switch.GetOutputPort("control"), plant.get_control_input_port())
+    builder.Connect(switch.GetOutputPort("control"), task.control_input(plant))
     if expert.HasInputPort("enable") and switch.HasOutputPort("handover_request"):
         builder.Connect(switch.GetOutputPort("handover_request"), expert.GetInputPort("enable"))
     if policy.HasInputPort("enable") and switch.HasOutputPort("learner_enable"):
@@ -345,14 +336,15 @@ def MakeCartPoleHybridDiagram(  # noqa: N802 (Drake naming)
     scene_graph = None
     if with_geometry:
         scene_graph = builder.AddNamedSystem("scene_graph", SceneGraph())
-        CartPoleGeometry.AddToBuilder(builder, state, scene_graph, plant_params)
+        task.add_geometry(builder, state, scene_graph)
     builder.ExportOutput(state, "plant.state")
     builder.ExportOutput(switch.GetOutputPort("control"), "switch.control")
     builder.ExportOutput(switch.GetOutputPort("mode"), "switch.mode")
     builder.ExportOutput(policy.GetOutputPort("uncertainty"), "policy.uncertainty")
     diagram = builder.Build()
-    diagram.set_name("cartpole_hybrid_loop")
-    return HybridCartPoleDiagram(
+    diagram.set_name(f"{task.name}_hybrid_loop")
+    return HybridDiagram(
+        task=task,
         diagram=diagram,
         plant=plant,
         controller=switch,

@@ -20,8 +20,8 @@ non-finite value never reaches the plant.
 Randomness: the dropout masks come from torch's generator, re-seeded from the ``seed``
 numeric parameter by an initialization event, so a rollout is reproducible from its seed.
 
-``CartPoleStateObservation`` (fully observable case) turns the plant state into the policy's
-observation ``[x, xdot, sin theta, cos theta, thetadot]``.
+A task's state observation (``systems.observation.StateFeatureObservation``) or a camera stack
+feeds its ``observation`` input.
 """
 
 import dataclasses
@@ -68,40 +68,6 @@ def uncertainty_columns(prediction: MCPrediction, uncertainty_of: str = "control
             f"uncertainty_of must be one of {UNCERTAINTY_SOURCES}, got {uncertainty_of!r}"
         )
     return torch.stack(moments, dim=1).double().numpy()
-
-
-def state_to_observation(states: np.ndarray) -> np.ndarray:
-    """``[x, xdot, theta, thetadot]`` rows to ``[x, xdot, sin theta, cos theta, thetadot]``.
-
-    Args:
-        states: ``(..., 4)``.
-    """
-    states = np.asarray(states, dtype=float)
-    return np.stack(
-        [
-            states[..., 0],
-            states[..., 1],
-            np.sin(states[..., 2]),
-            np.cos(states[..., 2]),
-            states[..., 3],
-        ],
-        axis=-1,
-    )
-
-
-class CartPoleStateObservation(LeafSystem):
-    """Input ``state`` (4) -> output ``observation`` (5): the angle as sin and cos."""
-
-    def __init__(self) -> None:
-        super().__init__()
-        self.DeclareVectorInputPort("state", 4)
-        self.DeclareVectorOutputPort(
-            "observation",
-            5,
-            lambda context, output: output.SetFromVector(
-                state_to_observation(self.get_input_port(0).Eval(context))
-            ),
-        )
 
 
 @dataclasses.dataclass

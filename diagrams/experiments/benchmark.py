@@ -49,11 +49,12 @@ from pathlib import Path
 
 import numpy as np
 
-from diagrams.builders import MakeCartPoleDiagram
+from diagrams.builders import MakeClosedLoopDiagram
 from diagrams.study.outputs import write_json
+from diagrams.tasks.cartpole import CartPoleTask
 from systems.control.ddp import DdpSolver, EulerDiscretization, SystemEulerDiscretization
 from systems.control.mpc import DdpMpcController, MpcConfig
-from systems.plants.cartpole import CartPoleParams, CartPolePlant, cartpole_dynamics
+from systems.plants.cartpole import CartPoleModel, CartPoleParams, CartPolePlant, cartpole_dynamics
 
 MPC_SETTINGS = ((50, 1), (100, 1), (100, 2))
 """(horizon, iterations per tick) pairs the issue asks for."""
@@ -88,8 +89,10 @@ def benchmark_mpc(episodes: int = 3, duration: float = 4.0) -> dict:
         for episode in range(episodes):
             rng = np.random.default_rng(episode)
             x0 = np.array([rng.uniform(-0.2, 0.2), 0.0, np.pi + rng.uniform(-0.1, 0.1), 0.0])
-            mpc = DdpMpcController(MpcConfig(horizon=horizon, iterations_per_tick=iterations))
-            loop = MakeCartPoleDiagram(mpc)
+            mpc = DdpMpcController(
+                CartPoleModel(), MpcConfig(horizon=horizon, iterations_per_tick=iterations)
+            )
+            loop = MakeClosedLoopDiagram(CartPoleTask(), mpc)
             simulator = loop.create_simulator(x0)
             simulator.AdvanceTo(duration)
             times.extend(mpc.statistics.update_ms[1:])  # the first tick is the cold start
@@ -128,7 +131,7 @@ def benchmark_mpc(episodes: int = 3, duration: float = 4.0) -> dict:
 
     # The expert's own solver: one warm-started N = 50 iteration with the compiled kernels
     # against the interpreted reference loops, interleaved in this process.
-    expert = DdpMpcController(MpcConfig())
+    expert = DdpMpcController(CartPoleModel(), MpcConfig())
     solver50 = expert.solver
     plan50 = solver50.solve(x0, expert.config.initial_guess(), max_iterations=30)
     shifted = np.concatenate([plan50.controls[1:], plan50.controls[-1:]])
@@ -162,7 +165,7 @@ def benchmark_mpc(episodes: int = 3, duration: float = 4.0) -> dict:
 def _policy_model(checkpoint: str | None):
     import torch
 
-    from diagrams.experiments.imitation import NetworkConfig
+    from diagrams.study.cloning import NetworkConfig
     from systems.learning import BayesianMLP, load_checkpoint
 
     if checkpoint:
@@ -176,7 +179,7 @@ def benchmark_policy(checkpoint: str | None = None, repeats: int = 300) -> dict:
     """Policy decision latency, batched-vs-sequential MC speedup, learner episode speed."""
     import torch
 
-    from diagrams.hybrid import HybridRollout
+    from diagrams.hybrid import MakeHybridRollout
     from systems.learning import mc_predict, mc_predict_sequential
     from systems.policy import BayesianPolicy, PolicyConfig
 
@@ -194,7 +197,7 @@ def benchmark_policy(checkpoint: str | None = None, repeats: int = 300) -> dict:
     batch = torch.as_tensor(observations[:1], dtype=torch.float32)
     batched = _median_time_ms(lambda: mc_predict(model, batch, 50), repeats)
     sequential = _median_time_ms(lambda: mc_predict_sequential(model, batch, 50), repeats // 5)
-    rollout = HybridRollout(model)
+    rollout = MakeHybridRollout(CartPoleTask(), model)
     walls = [
         rollout.run(np.array([0.0, 0.0, np.pi, 0.0]), 8.0, policy_seed=i).wall_s for i in range(3)
     ]
@@ -233,7 +236,7 @@ def benchmark_vision(
     learner-only episodes of the full hybrid diagram with the camera in the loop.
     """
     from diagrams.experiments.cartpole_vision import CartPoleVisionConfig
-    from diagrams.hybrid import HybridRollout
+    from diagrams.hybrid import MakeHybridRollout
     from diagrams.tasks.cartpole_camera import CartPoleCameraObservation
     from systems.policy import BayesianPolicy, PolicyConfig
 
@@ -289,7 +292,8 @@ def benchmark_vision(
     results["vision_head_vs_full_mc_speedup"] = (
         results["vision_decision_full_mc_ms"] / results["vision_decision_ms"]
     )
-    rollout = HybridRollout(
+    rollout = MakeHybridRollout(
+        CartPoleTask(),
         model,
         settings["head"],
         observation=CartPoleCameraObservation(camera_config),

@@ -47,30 +47,30 @@ import torch
 from pydrake.common.yaml import yaml_dump_typed, yaml_load_typed
 
 from diagrams.builders import SimulationConfig
-from diagrams.experiments.cartpole_state import (
-    ThresholdEvaluationConfig,
-    experiment_cli,
-    learn_and_evaluate_threshold,
-    plot_scenario,
-)
-from diagrams.experiments.imitation import (
+from diagrams.disturbances import NovelObjectFamily
+from diagrams.hybrid import MakeHybridRollout
+from diagrams.study.cem import CemConfig
+from diagrams.study.cli import experiment_cli
+from diagrams.study.cloning import (
     demonstrations_stage,
     predict_in_chunks,
     prediction_metrics,
     training_summary,
 )
-from diagrams.study.cem import (
-    CemConfig,
-    RolloutOutcome,
-    RolloutPool,
-    RolloutSpec,
-    evaluate_thresholds,
-    initial_distribution,
-    rollout_draws,
-)
 from diagrams.study.demonstrations import DemonstrationConfig
 from diagrams.study.outputs import atomic_path, save_figure, write_json, write_text
+from diagrams.study.pool import RolloutOutcome, RolloutPool, RolloutSpec, rollout_draws
 from diagrams.study.statistics import auroc
+from diagrams.study.threshold import (
+    Scenario,
+    ThresholdEvaluationConfig,
+    evaluate_thresholds,
+    plot_scenario,
+    start_and_sweep,
+    study_scenario,
+    success_count,
+)
+from diagrams.tasks.cartpole import CartPoleTask, state_to_observation
 from diagrams.tasks.cartpole_camera import render_frames, stack_frames
 from systems.control.mpc import MpcConfig
 from systems.learning import (
@@ -89,12 +89,7 @@ from systems.learning import (
 from systems.perception.camera import CameraConfig
 from systems.perception.novel_object import NovelObjectConfig
 from systems.plants.cartpole import CartPoleParams
-from systems.policy import (
-    SAMPLING_SCHEMES,
-    PolicyConfig,
-    state_to_observation,
-    uncertainty_columns,
-)
+from systems.policy import SAMPLING_SCHEMES, PolicyConfig, uncertainty_columns
 from systems.switch import UNCERTAINTY_NAMES, SwitchConfig
 
 _LOG = logging.getLogger(__name__)
@@ -448,15 +443,6 @@ class CartPoleVisionConfig:
     reuse: bool = True
 
 
-def load_vision_config(path: str | None) -> CartPoleVisionConfig:
-    """The default config, overridden by the YAML file at ``path`` if given."""
-    if path is None:
-        return CartPoleVisionConfig()
-    return yaml_load_typed(
-        schema=CartPoleVisionConfig, filename=path, defaults=CartPoleVisionConfig()
-    )
-
-
 def vgg_config(
     config: CartPoleVisionConfig,
     output_dim: int = 1,
@@ -518,7 +504,6 @@ def build_vision_rollout(checkpoint: str, config_yaml: str, sampling: str | None
 
     ``sampling`` overrides ``policy.sampling`` (to run full MC beside the fast scheme).
     """
-    from diagrams.hybrid import HybridRollout
     from diagrams.tasks.cartpole_camera import CartPoleCameraObservation
 
     config = yaml_load_typed(schema=CartPoleVisionConfig, data=config_yaml)
@@ -527,15 +512,15 @@ def build_vision_rollout(checkpoint: str, config_yaml: str, sampling: str | None
         policy = dataclasses.replace(policy, sampling=sampling)
     model, _ = load_checkpoint(checkpoint)
     observation = CartPoleCameraObservation(config.camera, config.plant, with_novel_object=True)
-    return HybridRollout(
+    return MakeHybridRollout(
+        CartPoleTask(config.plant),
         model,
         policy,
         config.mpc,
         switch=config.switch,
-        plant=config.plant,
-        simulation=config.simulation,
         observation=observation,
         observation_shape=observation.observation_shape,
+        simulation=config.simulation,
     )
 
 
@@ -588,7 +573,7 @@ def _learner_alone_success(
     try:
         factory = functools.partial(build_vision_rollout, str(path), yaml_dump_typed(config))
         with RolloutPool(factory, config.workers) as pool:
-            result = evaluate_thresholds(
+            (result,), _ = evaluate_thresholds(
                 pool,
                 [math.inf],
                 selection.trials,
@@ -596,7 +581,7 @@ def _learner_alone_success(
                 config.cem.disturbance_time_range,
                 selection.duration,
                 selection.seed,
-            )[0]
+            )
     finally:
         path.unlink(missing_ok=True)
     return result["success_rate"]
@@ -736,21 +721,22 @@ def _learner_visits(
         RolloutSpec(
             threshold=math.inf,
             seed_words=(dagger.seed, round_index, episode),
-            cart_mass=None,
+            disturbance=None,
             disturbance_time_range=tuple(config.cem.disturbance_time_range),
             duration=dagger.duration,
-            relabel=True,
+            probes=("relabel",),
         )
         for episode in range(dagger.episodes)
     ]
     factory = functools.partial(build_vision_rollout, str(checkpoint), yaml_dump_typed(config))
     with RolloutPool(factory, config.workers) as pool:
         outcomes = pool.map(specs)
+    visits = [o.probes["relabel"] for o in outcomes]
     data = {
-        "states": np.concatenate([o.states for o in outcomes]),
-        "labels": np.concatenate([o.expert_labels for o in outcomes]),
+        "states": np.concatenate([v["states"] for v in visits]),
+        "labels": np.concatenate([v["labels"] for v in visits]),
         "episodes": np.concatenate(
-            [np.full(len(o.states), index) for index, o in enumerate(outcomes)]
+            [np.full(len(v["states"]), index) for index, v in enumerate(visits)]
         ),
         "success": np.array([o.success for o in outcomes]),
     }
@@ -1016,12 +1002,11 @@ def _traces_specs(config: CartPoleVisionConfig, with_objects: bool) -> list[Roll
         RolloutSpec(
             threshold=math.inf,
             seed_words=(checks.seed, 31, run),  # object and twin share start, t' and masks
-            cart_mass=None,
+            disturbance=NovelObjectFamily(config.novel_objects) if with_objects else None,
             disturbance_time_range=tuple(config.cem.disturbance_time_range),
             duration=config.cem.duration,
-            novel_objects=config.novel_objects if with_objects else None,
             uncertainty_window=checks.uncertainty_window,
-            record_uncertainty=True,
+            probes=("uncertainty_trace",),
         )
         for run in range(checks.auroc_runs)
     ]
@@ -1148,7 +1133,8 @@ def _plot_frames(config: CartPoleVisionConfig, states: np.ndarray, path: Path) -
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    _, _, _, novel_object = rollout_draws(_traces_specs(config, True)[0])
+    _, appears, _ = rollout_draws(CartPoleTask(config.plant), _traces_specs(config, True)[0])
+    novel_object = appears.spec
     frames = config.camera.frames
     stacks = [
         render_frames(states, config.camera, config.plant, False, progress=False, **extra).frames
@@ -1328,11 +1314,7 @@ def run_cartpole_vision(config: CartPoleVisionConfig, progress: bool = True) -> 
     switch_index = UNCERTAINTY_NAMES.index(config.switch.uncertainty)
     uncertainty = uncertainty_columns(prediction, config.policy.uncertainty_of)[:, switch_index]
     del heldout_observations
-    mu0, sigma0 = initial_distribution(uncertainty, config.cem.initial_quantiles)
-    low, high = np.quantile(uncertainty, config.evaluation.sweep_quantiles)
-    sweep = np.geomspace(
-        max(low, 1e-6), high * config.evaluation.sweep_upper_factor, config.evaluation.sweep_points
-    )
+    mu0, sigma0, sweep = start_and_sweep(uncertainty, config.cem, config.evaluation)
     torch.set_num_threads(1)
     config_yaml = yaml_dump_typed(config)
     metrics: dict = {
@@ -1375,7 +1357,7 @@ def run_cartpole_vision(config: CartPoleVisionConfig, progress: bool = True) -> 
                 continue
             object_runs = runs
             checks = config.checks
-            nominal = evaluate_thresholds(
+            (nominal,), _ = evaluate_thresholds(
                 pool,
                 [math.inf],
                 checks.learner_alone_trials,
@@ -1383,25 +1365,19 @@ def run_cartpole_vision(config: CartPoleVisionConfig, progress: bool = True) -> 
                 config.cem.disturbance_time_range,
                 checks.learner_alone_duration,
                 checks.seed,
-            )[0]
-            metrics["learner_alone"] = (
-                f"{round(nominal['success_rate'] * nominal['trials'])}/{nominal['trials']}"
             )
+            metrics["learner_alone"] = success_count(nominal)
             metrics["learner_alone_success_rate"] = nominal["success_rate"]
             _LOG.info("learner alone without objects: %s", metrics["learner_alone"])
-            outcomes: dict = {}
-            timings["scenario"], scenario = learn_and_evaluate_threshold(
-                pool,
-                config.cem,
-                config.evaluation,
-                mu0,
-                sigma0,
-                sweep,
-                output / "cem_vision.json",
-                progress,
+            scenario = Scenario(
                 label="vision",
-                novel_objects=config.novel_objects,
-                outcomes_out=outcomes,
+                disturbance=NovelObjectFamily(config.novel_objects),
+                stream=0,
+                checkpoint=output / "cem_vision.json",
+                description={"cart_mass": None},
+            )
+            timings["scenario"], scenario, outcomes = study_scenario(
+                pool, config.cem, config.evaluation, (mu0, sigma0), sweep, scenario, progress
             )
             metrics["scenario"] = scenario | {
                 "novel_objects": dataclasses.asdict(config.novel_objects)
@@ -1434,7 +1410,7 @@ def run_cartpole_vision(config: CartPoleVisionConfig, progress: bool = True) -> 
 
 def main(argv: list[str] | None = None) -> None:
     """Command-line entry point."""
-    config, progress = experiment_cli(argv, __doc__.splitlines()[0], load_vision_config)
+    config, progress = experiment_cli(argv, __doc__.splitlines()[0], CartPoleVisionConfig)
     metrics = run_cartpole_vision(config, progress=progress)
     arms = metrics["scenario"]["arms"]
     separation = metrics["uncertainty_separation"]

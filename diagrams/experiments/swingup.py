@@ -17,13 +17,9 @@ from pathlib import Path
 import numpy as np
 from pydrake.common.yaml import yaml_dump_typed, yaml_load_typed
 
-from diagrams.builders import (
-    MakeCartPoleDiagram,
-    SimulationConfig,
-    is_success,
-    wrap_angle,
-)
+from diagrams.builders import MakeClosedLoopDiagram, SimulationConfig
 from diagrams.study.outputs import save_figure, write_json, write_text
+from diagrams.tasks.cartpole import CartPoleTask, is_success, wrap_angle
 from systems.control.mpc import DdpMpcController, MpcConfig
 from systems.plants.cartpole import CartPoleParams
 
@@ -81,8 +77,9 @@ def run_swingup(config: SwingUpConfig) -> dict:
     if not (math.isfinite(config.duration) and config.duration > 0):
         raise ValueError(f"SwingUpConfig.duration must be > 0, got {config.duration}")
     meshcat = _make_meshcat() if config.meshcat_html else None
-    controller = DdpMpcController(config.mpc, config.plant)
-    loop = MakeCartPoleDiagram(controller, config.plant, config.mpc.period, meshcat=meshcat)
+    task = CartPoleTask(config.plant)
+    controller = DdpMpcController(task.expert_model(), config.mpc)
+    loop = MakeClosedLoopDiagram(task, controller, config.mpc.period, meshcat=meshcat)
     simulator = loop.create_simulator(np.asarray(config.initial_state), None, config.simulation)
     if loop.visualizer is not None:
         loop.visualizer.StartRecording()

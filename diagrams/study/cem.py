@@ -1,11 +1,12 @@
 """Algorithm 2: the Cross-Entropy Method learns the uncertainty threshold from Simulator rollouts.
 
-Per CEM episode ``i``: draw ``n_ro`` thresholds from ``N(mu, sigma^2)``; run each threshold's
-rollouts of the hybrid diagram (the learner drives from the start; the cart mass changes at
-``t'`` drawn per rollout; the switch is armed from ``t'``); score each rollout with the paper's
-reward (+1 per control step on the learner after ``t'``, plus ``T`` — the number of steps — if the
-task succeeded at the end, whoever drove); refit ``mu, sigma^2`` to the ``b_max`` thresholds with
-the best mean reward; redo the episode (fresh draws) if fewer than ``b_min`` rollouts succeeded.
+A pure optimizer: ``run_cem`` takes a score function (thresholds and environments in, one
+outcome per pair out) and returns a resumable history; it knows nothing of rollouts. Per CEM
+episode ``i``: draw ``n_ro`` thresholds from ``N(mu, sigma^2)``; score each threshold in the
+episode's environments (``diagrams.study.threshold`` scores them with Simulator rollouts of the
+hybrid diagram and the paper's reward); refit ``mu, sigma^2`` to the ``b_max`` thresholds with
+the best mean reward; redo the episode (fresh draws) if fewer than ``b_min`` outcomes
+succeeded.
 
 Common random numbers: Algorithm 2 resets the environment once per episode, and so does this:
 each episode draws ``environments_per_episode`` environments (start state, ``t'``, mask seed)
@@ -16,21 +17,16 @@ per rollout the reward differences between thresholds drown in the differences b
 Positivity: a threshold is a variance, so negative draws are meaningless; they are redrawn
 (rejection sampling, i.e. ``N(mu, sigma^2)`` truncated to ``(0, inf)``).
 
-Determinism: every random number of a rollout (its start, ``t'``, the policy's dropout masks)
-comes from ``SeedSequence([seed, episode, attempt, rollout])``, and every threshold draw from
-``SeedSequence([seed, episode, attempt])``, so the result is identical for any number of worker
-processes and after a resume from the per-episode checkpoint.
+Determinism: environment ``e`` of attempt ``a`` of episode ``i`` is named by the seed words
+``(seed, stream, i, a, e)`` (a rollout draws every random number from them), and every
+threshold draw comes from ``SeedSequence([seed, stream, i, a])``, so the result is identical for
+any number of worker processes and after a resume from the per-episode checkpoint.
 
-Parallelism: rollouts run in a ``multiprocessing`` pool whose workers each build their own
-diagram (``RolloutWorker``); ``workers=1`` runs in-process. A cluster engine would replace the
-pool's ``map`` only (see the README).
+Parallelism: rollouts run in a ``diagrams.study.pool.RolloutPool``.
 """
 
 import dataclasses
 import json
-import math
-import multiprocessing
-import os
 from collections.abc import Callable, Sequence
 from pathlib import Path
 
@@ -38,188 +34,6 @@ import numpy as np
 from tqdm import tqdm
 
 from diagrams.study.outputs import write_json
-from diagrams.study.statistics import draw_hanging_start
-from systems.perception.novel_object import NovelObjectConfig, NovelObjectSpec
-
-# -- rollout specification and workers ------------------------------------------------------
-
-
-@dataclasses.dataclass(frozen=True)
-class RolloutSpec:
-    """Everything that defines one rollout; picklable, so it can cross to a worker."""
-
-    threshold: float
-    seed_words: tuple[int, ...]  # SeedSequence entropy of this rollout
-    cart_mass: float | None  # the cart mass from t' on (None: unchanged)
-    disturbance_time_range: tuple[float, float]
-    duration: float
-    armed_from_start: bool = False  # arm the switch at t = 0 instead of t' (expert-only arm)
-    novel_objects: NovelObjectConfig | None = None  # draw an object appearing at t' from this
-    uncertainty_window: float = 1.0  # mean_uncertainty_after averages over [t', t' + this)
-    record_uncertainty: bool = False  # return the (time, total uncertainty) trace
-    relabel: bool = False  # return the visited states and the expert's labels (DAgger)
-
-
-@dataclasses.dataclass(frozen=True)
-class RolloutOutcome:
-    """What CEM and the evaluation keep of a rollout."""
-
-    threshold: float
-    reward: float
-    success: bool
-    learner_share: float
-    disturbance_time: float
-    handover_delay: float  # handover time - t' (nan if no hand-over)
-    expert_solve_ms: float
-    object_size: float = math.nan  # the novel object's size (nan: none)
-    mean_uncertainty_after: float = math.nan  # mean switching uncertainty in the window after t'
-    max_uncertainty_before: float = math.nan  # largest switching uncertainty before t'
-    median_decision_ms: float = math.nan  # the policy's median decision time in this rollout
-    uncertainty_trace: list | None = None  # [[time, switching uncertainty], ...] if asked for
-    states: np.ndarray | None = None  # (ticks, 4) states at the control ticks (``relabel``)
-    expert_labels: np.ndarray | None = None  # (ticks,) the expert's force at each (``relabel``)
-
-    def to_dict(self) -> dict:
-        """Plain-dict form for JSON, without the wall-clock fields (``TIMING_FIELDS``): what
-        is written into histories and metrics must not depend on the machine's load. The
-        DAgger arrays are left out too."""
-        data = dataclasses.asdict(self)
-        for name in TIMING_FIELDS + ("states", "expert_labels"):
-            data.pop(name)
-        return data
-
-
-TIMING_FIELDS = ("expert_solve_ms", "median_decision_ms")
-"""``RolloutOutcome`` fields that measure wall-clock time."""
-
-
-def rollout_draws(spec: RolloutSpec) -> tuple[np.ndarray, float, int, NovelObjectSpec | None]:
-    """The start, the disturbance time, the policy seed and the novel object of a rollout.
-
-    All come from the rollout's own seed; the object is drawn last, so adding objects leaves
-    the other draws unchanged.
-    """
-    rng = np.random.default_rng(np.random.SeedSequence(list(spec.seed_words)))
-    start = draw_hanging_start(rng)
-    low, high = spec.disturbance_time_range
-    disturbance_time = float(rng.uniform(low, high))
-    policy_seed = int(rng.integers(2**31 - 1))
-    novel_object = None
-    if spec.novel_objects is not None:
-        novel_object = NovelObjectSpec.draw(spec.novel_objects, rng)
-    return start, disturbance_time, policy_seed, novel_object
-
-
-class RolloutWorker:
-    """Runs ``RolloutSpec``s on a ``HybridRollout`` built by ``factory`` (once per process)."""
-
-    def __init__(self, factory: Callable[[], object]) -> None:
-        self.rollout = factory()
-
-    def __call__(self, spec: RolloutSpec) -> RolloutOutcome:
-        from diagrams.hybrid import Disturbance
-
-        start, disturbance_time, policy_seed, novel_object = rollout_draws(spec)
-        decisions_before = len(self.rollout.policy.decision_ms)
-        result = self.rollout.run(
-            start,
-            spec.duration,
-            threshold=spec.threshold,
-            disturbance=Disturbance(disturbance_time, spec.cart_mass, novel_object),
-            arm_time=0.0 if spec.armed_from_start else None,
-            policy_seed=policy_seed,
-        )
-        logs = result.logs
-        times = logs["time"][: logs["uncertainty"].shape[0]]
-        # The entry the switch compares (SwitchConfig.uncertainty: total by default).
-        total = logs["uncertainty"][:, self.rollout.switch.uncertainty_index]
-        after = (times >= disturbance_time) & (times < disturbance_time + spec.uncertainty_window)
-        before = times < disturbance_time
-        decisions = self.rollout.policy.decision_ms[decisions_before:]
-        del self.rollout.policy.decision_ms[:]  # bounded memory over thousands of rollouts
-        trace = None
-        if spec.record_uncertainty:
-            trace = np.stack([times, total], axis=1).tolist()
-        states = labels = None
-        if spec.relabel:
-            # The state each control tick decided from, and what the expert would have done.
-            states = logs["state"][: logs["control"].shape[0]]
-            labels = self.rollout.expert.label_states(states)
-        return RolloutOutcome(
-            threshold=spec.threshold,
-            reward=result.reward,
-            success=bool(result.success),
-            learner_share=result.learner_share,
-            disturbance_time=disturbance_time,
-            handover_delay=result.handover_time - disturbance_time,
-            expert_solve_ms=result.expert_solve_ms,
-            object_size=math.nan if novel_object is None else float(novel_object.size),
-            mean_uncertainty_after=float(np.mean(total[after])) if after.any() else math.nan,
-            max_uncertainty_before=float(np.max(total[before])) if before.any() else math.nan,
-            median_decision_ms=float(np.median(decisions)) if decisions else math.nan,
-            uncertainty_trace=trace,
-            states=states,
-            expert_labels=labels,
-        )
-
-
-_WORKER: RolloutWorker | None = None
-
-
-def _initialize_worker(factory) -> None:
-    global _WORKER
-    import torch
-
-    torch.set_num_threads(1)
-    _WORKER = RolloutWorker(factory)
-
-
-def _run_in_worker(spec: RolloutSpec) -> RolloutOutcome:
-    assert _WORKER is not None
-    return _WORKER(spec)
-
-
-class RolloutPool:
-    """Maps rollout specs to outcomes, in order, over ``workers`` processes (1: in-process).
-
-    Args:
-        factory: A picklable callable building the ``HybridRollout`` (e.g. a
-            ``functools.partial``); each worker calls it once.
-        workers: Number of processes.
-    """
-
-    def __init__(self, factory: Callable[[], object], workers: int = 1) -> None:
-        if workers < 1:
-            raise ValueError(f"workers must be >= 1, got {workers}")
-        self.workers = workers
-        self._factory = factory
-        self._local: RolloutWorker | None = None
-        self._pool = None
-        if workers > 1:
-            context = multiprocessing.get_context("forkserver" if os.name != "nt" else "spawn")
-            self._pool = context.Pool(workers, _initialize_worker, (factory,))
-
-    def map(self, specs: Sequence[RolloutSpec]) -> list[RolloutOutcome]:
-        """Outcomes of ``specs``, in their order."""
-        if self._pool is not None:
-            return self._pool.map(_run_in_worker, specs, chunksize=1)
-        if self._local is None:
-            self._local = RolloutWorker(self._factory)
-        return [self._local(spec) for spec in specs]
-
-    def close(self) -> None:
-        """Stops the worker processes."""
-        if self._pool is not None:
-            self._pool.close()
-            self._pool.join()
-            self._pool = None
-
-    def __enter__(self) -> "RolloutPool":
-        return self
-
-    def __exit__(self, *exc) -> None:
-        self.close()
-
 
 # -- CEM ------------------------------------------------------------------------------------
 
@@ -337,113 +151,129 @@ def elite_order(rewards: np.ndarray, thresholds: np.ndarray) -> np.ndarray:
     return np.lexsort((-np.asarray(thresholds), -np.asarray(rewards)))
 
 
-def run_cem(
-    pool: RolloutPool,
-    config: CemConfig,
-    cart_mass: float | None,
-    mu0: float,
-    sigma0: float,
-    checkpoint: Path | None = None,
-    progress: bool = True,
-    label: str = "",
-    novel_objects: NovelObjectConfig | None = None,
-    stream: int = 0,
-) -> dict:
-    """Runs Algorithm 2; returns the whole history. Resumes from ``checkpoint`` if present.
+ScoreFunction = Callable[[Sequence[float], Sequence[tuple[int, ...]]], list[dict]]
+"""``score(thresholds, environments)``: one outcome dict (at least ``threshold``, ``reward``,
+``success``, ``learner_share``) per (threshold, environment) pair, threshold-major."""
 
-    ``stream`` selects an independent random stream under ``config.seed`` (thresholds and
-    environments): scenarios of one job pass different streams so that their CEM runs do not
-    share draws.
 
-    The scenario is the disturbance at ``t'``: the cart mass becomes ``cart_mass`` (``None``:
-    unchanged) and/or an object drawn from ``novel_objects`` appears in the camera's view.
+def _episode_attempts(score: ScoreFunction, config: CemConfig, mu, sigma, stream, episode):
+    """Draws and scores an episode's thresholds, redrawing while too few succeed."""
+    attempts = []
+    for attempt in range(config.max_attempts):
+        rng = np.random.default_rng(np.random.SeedSequence([config.seed, stream, episode, attempt]))
+        thresholds = draw_thresholds(mu, sigma, config.rollouts_per_episode, rng)
+        environments = [
+            (config.seed, stream, episode, attempt, environment)
+            for environment in range(config.environments_per_episode)
+        ]
+        outcomes = score([float(threshold) for threshold in thresholds], environments)
+        attempts.append(outcomes)
+        if sum(o["success"] for o in outcomes) >= config.min_successes:
+            break
+    return attempts
 
-    Returns:
-        ``{"mu", "sigma", "learned_threshold", "episodes": [{"episode", "attempts",
-        "thresholds", "rewards", "successes", "mu", "sigma", "total_reward"}...],
-        "converged_episode", "sigma_shrink"}``.
-    """
-    config.validate()
-    stamp = {
-        "config": dataclasses.asdict(config),
-        "cart_mass": cart_mass,
-        "novel_objects": None if novel_objects is None else dataclasses.asdict(novel_objects),
-        "mu0": mu0,
-        "sigma0": sigma0,
-        "stream": stream,
+
+def refit(config: CemConfig, mu: float, sigma: float, sigma0: float, rewards, thresholds):
+    """The smoothed refit of ``(mu, sigma)`` to the elite (``elite_order``'s first
+    ``elite_count``), with ``sigma`` floored at ``sigma_floor_fraction * sigma0``."""
+    elite = thresholds[elite_order(rewards, thresholds)[: config.elite_count]]
+    a = config.smoothing
+    b = a if config.sigma_smoothing is None else config.sigma_smoothing
+    mu = float(a * np.mean(elite) + (1.0 - a) * mu)
+    sigma = float(
+        max(b * np.std(elite) + (1.0 - b) * sigma, config.sigma_floor_fraction * sigma0, 1e-12)
+    )
+    return mu, sigma
+
+
+def _episode_record(config: CemConfig, episode: int, attempts: list, mu: float, sigma: float):
+    """The history entry of an episode (its last attempt's outcomes, per threshold)."""
+    final = attempts[-1]
+    shape = (config.rollouts_per_episode, config.environments_per_episode)
+    per_threshold = np.array([o["reward"] for o in final]).reshape(shape)
+    successes = np.array([o["success"] for o in final]).reshape(shape)
+    shares = np.array([o["learner_share"] for o in final]).reshape(shape)
+    thresholds = np.array([o["threshold"] for o in final]).reshape(shape)[:, 0]
+    return {
+        "episode": episode,
+        "attempts": len(attempts),
+        "redrawn": attempts[:-1],
+        "thresholds": thresholds.tolist(),
+        "rewards": per_threshold.mean(axis=1).tolist(),
+        "rollout_rewards": per_threshold.tolist(),
+        "successes": [bool(s) for s in successes.all(axis=1)],
+        "success_counts": successes.sum(axis=1).tolist(),
+        "learner_shares": shares.mean(axis=1).tolist(),
+        "total_reward": float(per_threshold.sum()),
+        "mu": mu,
+        "sigma": sigma,
     }
+
+
+def _load_state(checkpoint: Path | None, stamp: dict, mu0: float, sigma0: float) -> dict:
+    """The saved history if ``checkpoint`` holds one with the same stamp, else a fresh one."""
     state = {"stamp": stamp, "mu": mu0, "sigma": sigma0, "episodes": []}
     if checkpoint is not None and checkpoint.exists():
         saved = json.loads(checkpoint.read_text())
         if saved.get("stamp") == json.loads(json.dumps(stamp)):
             state = saved
+    return state
+
+
+def run_cem(
+    score: ScoreFunction,
+    config: CemConfig,
+    mu0: float,
+    sigma0: float,
+    checkpoint: Path | None = None,
+    progress: bool = True,
+    label: str = "",
+    stream: int = 0,
+    stamp: dict | None = None,
+) -> dict:
+    """Runs Algorithm 2 on ``score``; returns the whole history. Resumes from ``checkpoint``.
+
+    Args:
+        score: Scores thresholds in environments (``ScoreFunction``).
+        config: CEM settings (validated here).
+        mu0, sigma0: The initial distribution.
+        checkpoint: JSON file rewritten after every episode; a run with the same stamp resumes.
+        progress: Show a progress bar.
+        label: The bar's label.
+        stream: An independent random stream under ``config.seed`` (thresholds and
+            environments): scenarios of one job pass different streams.
+        stamp: What else the score depends on (e.g. the disturbance), for the resume check.
+
+    Returns:
+        ``{"mu0", "sigma0", "mu", "sigma", "learned_threshold", "episodes": [{"episode",
+        "attempts", "redrawn", "thresholds", "rewards", "successes", "mu", "sigma",
+        "total_reward", ...}...], "converged_episode", "sigma_shrink"}``.
+    """
+    config.validate()
+    full_stamp = {"config": dataclasses.asdict(config), "mu0": mu0, "sigma0": sigma0}
+    full_stamp |= {"stream": stream, "score": stamp or {}}
+    state = _load_state(checkpoint, full_stamp, mu0, sigma0)
     mu, sigma = state["mu"], state["sigma"]
-    bar = tqdm(
-        range(config.episodes),
-        desc=f"CEM {label}".strip(),
-        disable=not progress,
-        initial=len(state["episodes"]),
-    )
-    for episode in range(len(state["episodes"]), config.episodes):
-        attempts = []
-        for attempt in range(config.max_attempts):
-            rng = np.random.default_rng(
-                np.random.SeedSequence([config.seed, stream, episode, attempt])
-            )
-            thresholds = draw_thresholds(mu, sigma, config.rollouts_per_episode, rng)
-            environments = config.environments_per_episode
-            specs = [
-                RolloutSpec(
-                    threshold=float(threshold),
-                    seed_words=(config.seed, stream, episode, attempt, environment),
-                    cart_mass=cart_mass,
-                    disturbance_time_range=tuple(config.disturbance_time_range),
-                    duration=config.duration,
-                    novel_objects=novel_objects,
-                )
-                for threshold in thresholds
-                for environment in range(environments)
-            ]
-            outcomes = pool.map(specs)
-            attempts.append([o.to_dict() for o in outcomes])
-            if sum(o.success for o in outcomes) >= config.min_successes:
-                break
-        final = attempts[-1]
-        count = config.rollouts_per_episode
-        per_threshold = np.array([o["reward"] for o in final]).reshape(count, environments)
-        successes = np.array([o["success"] for o in final]).reshape(count, environments)
-        shares = np.array([o["learner_share"] for o in final]).reshape(count, environments)
-        rewards = per_threshold.mean(axis=1)
-        thresholds = np.array([o["threshold"] for o in final]).reshape(count, environments)[:, 0]
-        elite = thresholds[elite_order(rewards, thresholds)[: config.elite_count]]
-        a = config.smoothing
-        b = a if config.sigma_smoothing is None else config.sigma_smoothing
-        mu = float(a * np.mean(elite) + (1.0 - a) * mu)
-        sigma = float(
-            max(b * np.std(elite) + (1.0 - b) * sigma, config.sigma_floor_fraction * sigma0, 1e-12)
-        )
-        state["episodes"].append(
-            {
-                "episode": episode,
-                "attempts": len(attempts),
-                "redrawn": attempts[:-1],
-                "thresholds": thresholds.tolist(),
-                "rewards": rewards.tolist(),
-                "rollout_rewards": per_threshold.tolist(),
-                "successes": [bool(s) for s in successes.all(axis=1)],
-                "success_counts": successes.sum(axis=1).tolist(),
-                "learner_shares": shares.mean(axis=1).tolist(),
-                "total_reward": float(per_threshold.sum()),
-                "mu": mu,
-                "sigma": sigma,
-            }
-        )
+    done = len(state["episodes"])
+    bar = tqdm(range(config.episodes), desc=f"CEM {label}".strip(), disable=not progress)
+    bar.update(done)
+    for episode in range(done, config.episodes):
+        attempts = _episode_attempts(score, config, mu, sigma, stream, episode)
+        record = _episode_record(config, episode, attempts, mu, sigma)
+        rewards, thresholds = np.array(record["rewards"]), np.array(record["thresholds"])
+        mu, sigma = refit(config, mu, sigma, sigma0, rewards, thresholds)
+        record["mu"], record["sigma"] = mu, sigma
+        state["episodes"].append(record)
         state["mu"], state["sigma"] = mu, sigma
         if checkpoint is not None:
             write_json(checkpoint, state)
         bar.update(1)
         bar.set_postfix(mu=f"{mu:.3g}", sigma=f"{sigma:.2g}")
     bar.close()
+    return _summary(state, mu0, sigma0)
+
+
+def _summary(state: dict, mu0: float, sigma0: float) -> dict:
     sigmas = [sigma0] + [e["sigma"] for e in state["episodes"]]
     converged = next(
         (e["episode"] + 1 for e in state["episodes"] if e["sigma"] <= sigma0 / 5.0), None
@@ -458,62 +288,3 @@ def run_cem(
         "converged_episode": converged,
         "sigma_shrink": float(sigmas[0] / sigmas[-1]),
     }
-
-
-def evaluate_thresholds(
-    pool: RolloutPool,
-    thresholds: Sequence[float],
-    trials: int,
-    cart_mass: float | None,
-    disturbance_time_range: Sequence[float],
-    duration: float,
-    seed: int,
-    armed_from_start: Sequence[bool] | None = None,
-    novel_objects: NovelObjectConfig | None = None,
-    outcomes_out: list | None = None,
-) -> list[dict]:
-    """Each threshold on the same ``trials`` seeded rollouts (common random numbers).
-
-    The disturbance is as in ``run_cem``. If ``outcomes_out`` is a list, every rollout's
-    ``RolloutOutcome`` is appended to it (threshold-major order).
-
-    ``armed_from_start[i]`` arms threshold ``i``'s switch at t = 0 rather than at ``t'``
-    (with threshold 0: the expert drives the whole episode).
-
-    Returns per threshold: success rate, mean learner share after ``t'``, mean reward, median
-    hand-over delay after ``t'`` (over rollouts that handed over), expert solve time.
-    """
-    armed = [False] * len(thresholds) if armed_from_start is None else list(armed_from_start)
-    specs = [
-        RolloutSpec(
-            threshold=float(threshold),
-            seed_words=(seed, 7919, trial),  # 7919: a tag keeping these apart from CEM's seeds
-            cart_mass=cart_mass,
-            disturbance_time_range=tuple(disturbance_time_range),
-            duration=duration,
-            armed_from_start=armed_here,
-            novel_objects=novel_objects,
-        )
-        for threshold, armed_here in zip(thresholds, armed, strict=True)
-        for trial in range(trials)
-    ]
-    outcomes = pool.map(specs)
-    if outcomes_out is not None:
-        outcomes_out.extend(outcomes)
-    results = []
-    for index, threshold in enumerate(thresholds):
-        block = outcomes[index * trials : (index + 1) * trials]
-        delays = [o.handover_delay for o in block if not math.isnan(o.handover_delay)]
-        results.append(
-            {
-                "threshold": float(threshold),
-                "trials": trials,
-                "success_rate": float(np.mean([o.success for o in block])),
-                "learner_share": float(np.mean([o.learner_share for o in block])),
-                "mean_reward": float(np.mean([o.reward for o in block])),
-                "handover_fraction": len(delays) / trials,
-                "median_handover_delay_s": float(np.median(delays)) if delays else None,
-                "mean_expert_solve_ms": float(np.mean([o.expert_solve_ms for o in block])),
-            }
-        )
-    return results

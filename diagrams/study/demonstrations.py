@@ -19,12 +19,12 @@ import numpy as np
 from pydrake.common.yaml import yaml_dump_typed, yaml_load_typed
 from tqdm import tqdm
 
-from diagrams.builders import MakeCartPoleDiagram, SimulationConfig
+from diagrams.builders import MakeClosedLoopDiagram, SimulationConfig
 from diagrams.study.outputs import atomic_path
+from diagrams.tasks.cartpole import CartPoleTask, state_to_observation
 from systems.control.dart_noise import DartNoise
 from systems.control.mpc import DdpMpcController, MpcConfig
 from systems.plants.cartpole import CartPoleParams
-from systems.policy import state_to_observation
 
 
 @dataclasses.dataclass
@@ -137,10 +137,9 @@ class _EpisodeRunner:
         config = demonstration_config_from_yaml(config_yaml)
         self.config = config
         self.noise = DartNoise(config.mpc.period, 0.0, config.mpc.force_limit)
-        expert = DdpMpcController(config.mpc, config.plant)
-        self.loop = MakeCartPoleDiagram(
-            expert, config.plant, config.mpc.period, actuator=self.noise
-        )
+        task = CartPoleTask(config.plant)
+        expert = DdpMpcController(task.expert_model(), config.mpc)
+        self.loop = MakeClosedLoopDiagram(task, expert, config.mpc.period, actuator=self.noise)
 
     def __call__(self, episode: tuple[int, np.ndarray, float, int]) -> dict[str, np.ndarray]:
         index, start, noise_std, noise_seed = episode

@@ -1,7 +1,5 @@
 """Small, exact statistics used by the experiments: AUROC, interval coverage, start draws."""
 
-import math
-
 import numpy as np
 
 
@@ -39,12 +37,3 @@ def interval_coverage(mean: np.ndarray, variance: np.ndarray, target: np.ndarray
     """Share of ``target`` inside the central 95% Gaussian interval ``mean +- 1.96 sigma``."""
     mean, variance, target = (np.asarray(a, dtype=float).ravel() for a in (mean, variance, target))
     return float(np.mean(np.abs(target - mean) <= 1.959963984540054 * np.sqrt(variance)))
-
-
-def draw_hanging_start(
-    rng: np.random.Generator, x_range: float = 0.2, theta_range: float = 0.1
-) -> np.ndarray:
-    """The task's start: at rest, ``x`` in ``+-x_range``, ``theta`` in ``pi +- theta_range``."""
-    return np.array(
-        [rng.uniform(-x_range, x_range), 0.0, math.pi + rng.uniform(-theta_range, theta_range), 0.0]
-    )

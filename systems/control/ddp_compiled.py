@@ -9,7 +9,8 @@ the same loops compiled, with the same operations in the same order as the Pytho
 model has no compiled dynamics). The Jacobians are not here: they still come from Drake's
 ``AutoDiffXd`` (``EulerDiscretization.jacobians``).
 
-A compiled model is a ``numba.cfunc`` of ``COMPILED_DYNAMICS_SIGNATURE``,
+A compiled model is a ``numba.cfunc`` of ``COMPILED_DYNAMICS_SIGNATURE``
+(``systems.plants.model``),
 ``dynamics(x, u, parameters, out)``, writing ``xdot = f(x, u)`` into ``out``; ``parameters`` is a
 float array the caller may change between calls (the MPC's model parameters). See
 ``systems.plants.cartpole.cartpole_dynamics_compiled``. A ``cfunc`` rather than a jitted function:
@@ -24,9 +25,9 @@ import math
 import numba
 import numpy as np
 
-_VECTOR = numba.float64[::1]
-COMPILED_DYNAMICS_SIGNATURE = numba.void(_VECTOR, _VECTOR, _VECTOR, _VECTOR)
-"""``(x (n,), u (m,), parameters (p,), out (n,)) -> None``, all contiguous float64 arrays."""
+from systems.plants.model import COMPILED_DYNAMICS_SIGNATURE
+
+__all__ = ["COMPILED_DYNAMICS_SIGNATURE", "backward_scalar_control", "forward_pass", "rollout"]
 
 
 @numba.njit(cache=True)

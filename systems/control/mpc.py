@@ -11,7 +11,8 @@ Timing semantics: the update at ``t_k`` reads ``x(t_k)``; the new control is in 
 ``[t_k, t_k+1)`` (Drake applies discrete updates before integrating), which is exactly the
 zero-order hold the DDP model's explicit Euler step assumes.
 
-The internal model is a ``CartPolePlant``'s dynamics; its physical parameters are a numeric
+The internal model is any ``systems.plants.model.DynamicsModel`` (e.g. ``CartPoleModel``): its
+sizes set the ports, the plan and the cost's weights; its physical parameters are a numeric
 parameter of this system's context, so a script can set them to the true plant's (or leave them
 nominal when the plant is disturbed, as in the paper's experiments).
 
@@ -34,13 +35,7 @@ import numpy as np
 from pydrake.systems.framework import BasicVector, EventStatus, LeafSystem
 
 from systems.control.ddp import AngleAwareQuadraticCost, DdpOptions, DdpSolver, EulerDiscretization
-from systems.plants.cartpole import (
-    PARAMETER_NAMES,
-    CartPoleParams,
-    cartpole_dynamics,
-    cartpole_dynamics_compiled,
-    cartpole_dynamics_floats,
-)
+from systems.plants.model import DynamicsModel
 
 _LOG = logging.getLogger(__name__)
 
@@ -58,11 +53,13 @@ class MpcConfig:
         initial_guess_amplitude: Amplitude (N) of the sinusoidal cold-start guess; an all-zero
             guess is a stationary point of DDP at the hanging state.
         initial_guess_cycles: Sine cycles of the cold-start guess over the horizon.
-        state_weights: Running cost weights on ``[x, xdot, theta, thetadot]`` (theta as
-            ``1 - cos``).
-        control_weight: Running cost weight on the force.
-        terminal_weights: Terminal cost weights on the state.
-        force_limit: Bound on the planned force (N); the plant's actuator limit.
+        state_weights: Running cost weights, one per state coordinate (angles as
+            ``1 - cos``); the defaults are the cart-pole's ``[x, xdot, theta, thetadot]``.
+        control_weight: Running cost weight on each control.
+        terminal_weights: Terminal cost weights, one per state coordinate.
+        force_limit: Bound on each planned control (the plant's actuator limit).
+        target_state: The state the cost pulls towards (``None``: zeros, the cart-pole's
+            upright).
     """
 
     period: float = 0.02  # 50 Hz: the paper's 40-60 Hz band, and Gym's tau
@@ -82,10 +79,11 @@ class MpcConfig:
         default_factory=lambda: [10.0, 1.0, 100.0, 1.0]
     )  # end upright and centred
     force_limit: float = 10.0  # Gym force_mag
+    target_state: list[float] | None = None  # zeros: the cart-pole upright and centred
     ddp: DdpOptions = dataclasses.field(default_factory=DdpOptions)
 
-    def validate(self) -> None:
-        """Raises ValueError naming the first out-of-range field."""
+    def validate(self, num_states: int = 4) -> None:
+        """Raises ValueError naming the first out-of-range field (weights sized ``num_states``)."""
         if not (math.isfinite(self.period) and self.period > 0):
             raise ValueError(f"MpcConfig.period must be finite and > 0, got {self.period}")
         if int(self.horizon) != self.horizon or self.horizon < 2:
@@ -102,22 +100,37 @@ class MpcConfig:
             )
         for name in ("state_weights", "terminal_weights"):
             weights = getattr(self, name)
-            if len(weights) != 4 or any(not (math.isfinite(w) and w >= 0) for w in weights):
-                raise ValueError(f"MpcConfig.{name} must be 4 finite values >= 0, got {weights}")
+            if len(weights) != num_states or any(
+                not (math.isfinite(w) and w >= 0) for w in weights
+            ):
+                raise ValueError(
+                    f"MpcConfig.{name} must be {num_states} finite values >= 0, got {weights}"
+                )
+        target = self.target_state
+        if target is not None and (
+            len(target) != num_states or not all(math.isfinite(v) for v in target)
+        ):
+            raise ValueError(f"MpcConfig.target_state must be {num_states} finite values or null")
         if not (math.isfinite(self.control_weight) and self.control_weight > 0):
             raise ValueError("MpcConfig.control_weight must be finite and > 0")
         self.ddp.validate()
 
-    def make_cost(self) -> AngleAwareQuadraticCost:
-        """The DDP cost these weights describe (theta, index 2, is an angle)."""
+    def make_cost(
+        self, angle_indices: tuple[int, ...] = (2,), num_controls: int = 1
+    ) -> AngleAwareQuadraticCost:
+        """The DDP cost these weights describe (default: the cart-pole's theta is the angle)."""
         return AngleAwareQuadraticCost(
-            self.state_weights, [self.control_weight], self.terminal_weights, angle_indices=[2]
+            self.state_weights,
+            [self.control_weight] * num_controls,
+            self.terminal_weights,
+            angle_indices=list(angle_indices),
+            target_state=self.target_state,
         )
 
-    def initial_guess(self) -> np.ndarray:
-        """The cold-start control sequence ``(N, 1)``."""
+    def initial_guess(self, num_controls: int = 1) -> np.ndarray:
+        """The cold-start control sequence ``(N, m)`` (the same sine on every control)."""
         phase = np.linspace(0.0, 2.0 * np.pi * self.initial_guess_cycles, self.horizon)
-        return (self.initial_guess_amplitude * np.sin(phase))[:, None]
+        return np.repeat((self.initial_guess_amplitude * np.sin(phase))[:, None], num_controls, 1)
 
 
 @dataclasses.dataclass
@@ -159,48 +172,66 @@ class SolveStatistics:
 
 
 class DdpMpcController(LeafSystem):
-    """MPC-DDP expert: input ``state`` (4), output ``control`` (1), periodic discrete update.
+    """MPC-DDP expert: input ``state`` (n), output ``control`` (m), periodic discrete update.
 
     Args:
-        config: Controller settings (validated here).
-        model_params: Physical parameters of the internal model (default Gym's); they become
-            the default value of this system's numeric parameter, changeable per context with
-            ``set_model_parameters``.
+        model: The internal model (``DynamicsModel``: sizes, parameters, dynamics).
+        config: Controller settings (validated here against the model's sizes).
+        model_parameters: The internal model's parameter vector (default the model's nominal
+            one); it becomes the default value of this system's numeric parameter, changeable
+            per context with ``set_model_parameters``.
     """
 
     def __init__(
-        self, config: MpcConfig | None = None, model_params: CartPoleParams | None = None
+        self,
+        model: DynamicsModel,
+        config: MpcConfig | None = None,
+        model_parameters: np.ndarray | None = None,
     ) -> None:
         super().__init__()
+        if not isinstance(model, DynamicsModel):
+            raise TypeError(
+                f"DdpMpcController.model must be a DynamicsModel, got {type(model).__name__}"
+            )
+        self.model = model
         self.config = MpcConfig() if config is None else config
-        self.config.validate()
-        model_params = CartPoleParams() if model_params is None else model_params
-        model_params.validate()
+        n, m = model.num_states, model.num_controls
+        self.config.validate(n)
         cfg = self.config
-        self._model_vector = model_params.as_vector()
-        model_vector = self._model_vector  # shared with the dynamics closure, refreshed per tick
+        if model_parameters is None:
+            model_parameters = model.default_parameters()
+        model_vector = np.array(model_parameters, dtype=float)
+        model.check_parameters(dict(zip(model.parameter_names, model_vector, strict=True)))
+        self._model_vector = model_vector  # shared with the dynamics closures, refreshed per tick
         model_floats = model_vector.tolist()  # the same parameters as Python floats
         self._model_floats = model_floats
+        float_dynamics = None
+        if model.float_dynamics is not None:
+            float_dynamics = lambda x, u: model.float_dynamics(x, u, model_floats)  # noqa: E731
         self._dynamics = EulerDiscretization(
-            lambda x, u: cartpole_dynamics(x, u[0], model_vector),
-            4,
-            1,
+            lambda x, u: model.dynamics(x, u, model_vector),
+            n,
+            m,
             cfg.period,
-            float_dynamics=lambda x, u: cartpole_dynamics_floats(x, u[0], model_floats),
-            compiled_dynamics=cartpole_dynamics_compiled,
+            float_dynamics=float_dynamics,
+            compiled_dynamics=model.compiled_dynamics,
             parameters=model_vector,
         )
         self._solver = DdpSolver(
-            self._dynamics, cfg.make_cost(), [-cfg.force_limit], [cfg.force_limit], cfg.ddp
+            self._dynamics,
+            cfg.make_cost(model.angle_indices, m),
+            [-cfg.force_limit] * m,
+            [cfg.force_limit] * m,
+            cfg.ddp,
         )
-        self._initial_guess = cfg.initial_guess()
+        self._initial_guess = cfg.initial_guess(m)
         self.statistics = SolveStatistics()
 
-        self._state_port = self.DeclareVectorInputPort("state", 4)
+        self._state_port = self.DeclareVectorInputPort("state", n)
         self._enable_port = self.DeclareVectorInputPort("enable", 1)
-        self._parameter_index = self.DeclareNumericParameter(BasicVector(model_params.as_vector()))
-        self._control_index = self.DeclareDiscreteState(1)
-        self._plan_index = self.DeclareDiscreteState(cfg.horizon)
+        self._parameter_index = self.DeclareNumericParameter(BasicVector(model_vector))
+        self._control_index = self.DeclareDiscreteState(m)
+        self._plan_index = self.DeclareDiscreteState(cfg.horizon * m)
         self._solver_index = self.DeclareDiscreteState(
             np.array([cfg.ddp.regularization_initial, 0])
         )
@@ -210,7 +241,7 @@ class DdpMpcController(LeafSystem):
     # -- ports and parameters ---------------------------------------------------------------
 
     def get_state_input_port(self):
-        """The full-state input port ``[x, xdot, theta, thetadot]``."""
+        """The full-state input port (the model's ``num_states``)."""
         return self._state_port
 
     def get_enable_input_port(self):
@@ -222,7 +253,7 @@ class DdpMpcController(LeafSystem):
         return self._enable_port
 
     def get_control_output_port(self):
-        """The force output port (held between ticks)."""
+        """The control output port (the model's ``num_controls``, held between ticks)."""
         return self._control_port
 
     def label_states(self, states: np.ndarray) -> np.ndarray:
@@ -234,37 +265,38 @@ class DdpMpcController(LeafSystem):
         exactly as in closed loop; the internal model is the context's default (nominal).
 
         Returns:
-            ``(len(states),)`` forces. A non-finite state holds the last force, as in closed
-            loop.
+            ``(len(states),)`` forces (``(len(states), m)`` controls for a model with ``m > 1``).
+            A non-finite state holds the last control, as in closed loop.
         """
         states = np.asarray(states, dtype=float)
-        if states.ndim != 2 or states.shape[1] != 4:
-            raise ValueError(f"states must have shape (ticks, 4), got {states.shape}")
+        n, m = self.model.num_states, self.model.num_controls
+        if states.ndim != 2 or states.shape[1] != n:
+            raise ValueError(f"states must have shape (ticks, {n}), got {states.shape}")
         context = self.CreateDefaultContext()
-        forces = np.empty(len(states))
+        controls = np.empty((len(states), m))
         for index, state in enumerate(states):
             self._state_port.FixValue(context, state)
             context.SetDiscreteState(self.EvalUniquePeriodicDiscreteUpdate(context))
-            forces[index] = context.get_discrete_state(self._control_index).GetAtIndex(0)
-        return forces
+            controls[index] = context.get_discrete_state(self._control_index).value()
+        return controls[:, 0] if m == 1 else controls
 
     def set_model_parameters(self, context, **values: float) -> None:
-        """Sets the internal model's physical parameters in ``context`` (e.g. ``cart_mass``)."""
+        """Sets the internal model's named physical parameters in ``context`` (e.g.
+        ``cart_mass``); the model checks the names and values."""
+        self.model.check_parameters(values)
         vector = context.get_mutable_numeric_parameter(self._parameter_index)
+        names = self.model.parameter_names
         for name, value in values.items():
-            if name not in PARAMETER_NAMES:
-                raise ValueError(f"unknown model parameter {name!r}; expected {PARAMETER_NAMES}")
-            if not (math.isfinite(float(value)) and float(value) > 0):
-                raise ValueError(f"model parameter {name} must be finite and > 0, got {value}")
-            vector.SetAtIndex(PARAMETER_NAMES.index(name), value)
+            vector.SetAtIndex(names.index(name), value)
 
     def get_model_parameters(self, context) -> np.ndarray:
-        """The internal model's ``[cart_mass, pole_mass, pole_half_length, gravity]``."""
+        """The internal model's parameter vector (in ``model.parameter_names`` order)."""
         return context.get_numeric_parameter(self._parameter_index).value().copy()
 
     def get_plan(self, context) -> np.ndarray:
-        """The last plan's controls ``(N, 1)`` stored in ``context``."""
-        return context.get_discrete_state(self._plan_index).value().reshape(-1, 1).copy()
+        """The last plan's controls ``(N, m)`` stored in ``context``."""
+        m = self.model.num_controls
+        return context.get_discrete_state(self._plan_index).value().reshape(-1, m).copy()
 
     def solve_statistics(self) -> dict[str, float]:
         """Summary of all solves since construction or ``reset_statistics``."""
@@ -310,8 +342,8 @@ class DdpMpcController(LeafSystem):
         solver_state = context.get_discrete_state(self._solver_index).value()
         mu, has_plan = float(solver_state[0]), bool(solver_state[1] > 0.5)
         if has_plan:
-            plan = context.get_discrete_state(self._plan_index).value()
-            guess = np.concatenate([plan[1:], plan[-1:]])[:, None]  # shift by one tick
+            plan = self.get_plan(context)
+            guess = np.concatenate([plan[1:], plan[-1:]])  # shift by one tick
             iterations = self.config.iterations_per_tick
         else:
             guess = self._initial_guess
@@ -329,7 +361,9 @@ class DdpMpcController(LeafSystem):
             stats.failed_solves += 1
             return EventStatus.Succeeded()  # keep the last finite control and plan
         discrete_state.get_mutable_vector(self._control_index).SetFromVector(control)
-        discrete_state.get_mutable_vector(self._plan_index).SetFromVector(result.controls[:, 0])
+        discrete_state.get_mutable_vector(self._plan_index).SetFromVector(
+            result.controls.reshape(-1)
+        )
         discrete_state.get_mutable_vector(self._solver_index).SetFromVector(
             [max(result.regularization, self.config.ddp.regularization_min), 1.0]
         )

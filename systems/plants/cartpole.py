@@ -40,7 +40,7 @@ from pydrake.math import min as drake_min
 from pydrake.systems.framework import BasicVector_, DiagramBuilder, LeafSystem, LeafSystem_
 from pydrake.systems.scalar_conversion import TemplateSystem
 
-from systems.control.ddp_compiled import COMPILED_DYNAMICS_SIGNATURE
+from systems.plants.model import COMPILED_DYNAMICS_SIGNATURE, check_named_values
 
 STATE_NAMES = ("x", "xdot", "theta", "thetadot")
 """Names of the four state coordinates, in order."""
@@ -152,7 +152,7 @@ def cartpole_dynamics_compiled(
     state: np.ndarray, control: np.ndarray, parameters: np.ndarray, out: np.ndarray
 ) -> None:
     """``cartpole_dynamics`` for one state, compiled (the DDP kernels' model): a
-    ``numba.cfunc`` of ``systems.control.ddp_compiled.COMPILED_DYNAMICS_SIGNATURE``.
+    ``numba.cfunc`` of ``systems.plants.model.COMPILED_DYNAMICS_SIGNATURE``.
 
     Writes ``[xdot, xddot, thetadot, thetaddot]`` into ``out`` (shape ``(4,)``) from ``state``
     ``(4,)``, ``control`` ``(1,)`` (the force) and ``parameters`` ``(4,)``. The formula is
@@ -166,6 +166,45 @@ def cartpole_dynamics_compiled(
     out[1] = x_acc
     out[2] = state[3]
     out[3] = theta_acc
+
+
+class CartPoleModel:
+    """The cart-pole as the DDP expert's model (``systems.plants.model.DynamicsModel``).
+
+    Gym's equations (``cartpole_dynamics``) for any scalar type, plus the same formula on Python
+    floats and compiled (``cartpole_dynamics_compiled``) for the solver's fast rollouts.
+
+    Args:
+        params: The nominal physical parameters (default Gym's).
+    """
+
+    num_states = 4
+    num_controls = 1
+    parameter_names = PARAMETER_NAMES
+    angle_indices = (2,)
+
+    def __init__(self, params: CartPoleParams | None = None) -> None:
+        self.params = CartPoleParams() if params is None else dataclasses.replace(params)
+        self.params.validate()
+        self.compiled_dynamics = cartpole_dynamics_compiled
+
+    def default_parameters(self) -> np.ndarray:
+        """``[cart_mass, pole_mass, pole_half_length, gravity]`` of ``params``."""
+        return self.params.as_vector()
+
+    def check_parameters(self, values) -> None:
+        """Raises ValueError for an unknown name or a value that is not finite and > 0."""
+        check_named_values("cart-pole model", PARAMETER_NAMES, values, positive=PARAMETER_NAMES)
+
+    @staticmethod
+    def dynamics(state: Any, control: Any, parameters: Any) -> np.ndarray:
+        """``cartpole_dynamics`` with the control vector's first entry as the force."""
+        return cartpole_dynamics(state, control[0], parameters)
+
+    @staticmethod
+    def float_dynamics(state: list[float], control: list[float], parameters: list[float]):
+        """``cartpole_dynamics_floats`` with the control list's first entry as the force."""
+        return cartpole_dynamics_floats(state, control[0], parameters)
 
 
 def _saturate(value: Any, limit: float) -> Any:
@@ -225,14 +264,9 @@ def CartPolePlant_(T):  # noqa: N802 (Drake's template naming)
             Raises:
                 ValueError: an unknown name, or a value that is not finite and positive.
             """
+            check_named_values("cart-pole", PARAMETER_NAMES, values, positive=PARAMETER_NAMES)
             vector = context.get_mutable_numeric_parameter(self._parameter_index)
             for name, value in values.items():
-                if name not in PARAMETER_NAMES:
-                    raise ValueError(
-                        f"unknown cart-pole parameter {name!r}; expected one of {PARAMETER_NAMES}"
-                    )
-                if not (math.isfinite(float(value)) and float(value) > 0):
-                    raise ValueError(f"cart-pole parameter {name} must be finite and > 0")
                 vector.SetAtIndex(PARAMETER_NAMES.index(name), value)
 
         def set_cart_mass(self, context, cart_mass: float) -> None:

@@ -8,13 +8,11 @@ import torch
 from pydrake.systems.analysis import Simulator
 from pydrake.systems.framework import DiagramBuilder, LeafSystem
 
-from diagrams.hybrid import Disturbance, HybridRollout
+from diagrams.disturbances import PlantParameterChange
+from diagrams.hybrid import MakeHybridRollout
+from diagrams.tasks.cartpole import CartPoleTask, state_to_observation
 from systems.learning import BayesianMLP, mc_predict, mc_predict_head
-from systems.policy import (
-    BayesianPolicy,
-    PolicyConfig,
-    state_to_observation,
-)
+from systems.policy import BayesianPolicy, PolicyConfig
 
 
 @pytest.fixture(scope="module")
@@ -155,7 +153,7 @@ class NanAfter(LeafSystem):
 
 
 def test_expert_idles_while_the_learner_drives(model):
-    rollout = HybridRollout(model)
+    rollout = MakeHybridRollout(CartPoleTask(), model)
     result = rollout.run(np.array([0.0, 0.0, 0.1, 0.0]), 1.0)  # threshold inf: learner only
     assert result.expert_solves == 0
     assert rollout.expert.statistics.idle_ticks == 50
@@ -163,7 +161,7 @@ def test_expert_idles_while_the_learner_drives(model):
 
 
 def test_hand_over_at_a_set_time_gives_a_fresh_expert_control(model):
-    rollout = HybridRollout(model)
+    rollout = MakeHybridRollout(CartPoleTask(), model)
     result = rollout.run(np.array([0.0, 0.0, 0.1, 0.0]), 2.0, threshold=0.0, arm_time=1.0)
     assert result.handover_time == pytest.approx(1.0)
     assert rollout.expert.statistics.idle_ticks == 50  # ticks 0 .. 0.98
@@ -176,7 +174,7 @@ def test_hand_over_at_a_set_time_gives_a_fresh_expert_control(model):
 
 
 def test_nan_sensor_hands_over_and_never_reaches_the_plant(model):
-    rollout = HybridRollout(model, observation=NanAfter(0.5))
+    rollout = MakeHybridRollout(CartPoleTask(), model, observation=NanAfter(0.5))
     result = rollout.run(np.array([0.0, 0.0, 0.05, 0.0]), 2.0, threshold=math.inf, arm_time=100.0)
     assert result.handover_time == pytest.approx(0.52)  # the tick after the first nan decision
     assert np.all(np.isfinite(result.logs["control"]))
@@ -184,12 +182,12 @@ def test_nan_sensor_hands_over_and_never_reaches_the_plant(model):
 
 
 def test_reward_counts_learner_steps_after_the_disturbance(model):
-    rollout = HybridRollout(model)
+    rollout = MakeHybridRollout(CartPoleTask(), model)
     result = rollout.run(
         np.array([0.0, 0.0, 0.05, 0.0]),
         2.0,
         threshold=0.0,
-        disturbance=Disturbance(time=1.0, cart_mass=0.5),
+        disturbance=PlantParameterChange(time=1.0, values={"cart_mass": 0.5}),
     )
     assert result.steps_after_disturbance == 50
     assert result.learner_steps_after_disturbance == 0  # armed at t' with threshold 0
@@ -200,11 +198,13 @@ def test_reward_counts_learner_steps_after_the_disturbance(model):
 
 
 def test_episode_ends_as_a_failure_when_the_cart_leaves_the_rail(model):
-    rollout = HybridRollout(model)
+    rollout = MakeHybridRollout(CartPoleTask(), model)
     # Start beyond the rail's end: the monitor stops the simulation at once.
     result = rollout.run(np.array([2.5, 3.0, 0.0, 0.0]), 2.0)
     assert not result.success
     assert result.logs["time"][-1] < 0.1
     assert result.reward == result.learner_steps_after_disturbance  # no success bonus
-    kept = HybridRollout(model, terminate_off_rail=False).run(np.array([2.5, 3.0, 0.0, 0.0]), 0.5)
+    kept = MakeHybridRollout(CartPoleTask(), model, terminate_early=False).run(
+        np.array([2.5, 3.0, 0.0, 0.0]), 0.5
+    )
     assert kept.logs["time"][-1] == pytest.approx(0.5)

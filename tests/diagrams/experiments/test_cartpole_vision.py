@@ -11,8 +11,10 @@ from pydrake.systems.analysis import Simulator
 from pydrake.systems.framework import DiagramBuilder
 from pydrake.systems.primitives import ConstantVectorSource
 
-from diagrams.hybrid import Disturbance, HybridRollout
+from diagrams.disturbances import NovelObjectAppears
+from diagrams.hybrid import MakeHybridRollout
 from diagrams.study.demonstrations import DemonstrationConfig, collect_demonstrations
+from diagrams.tasks.cartpole import CartPoleTask
 from diagrams.tasks.cartpole_camera import (
     CartPoleCameraObservation,
     render_frames,
@@ -131,7 +133,8 @@ def test_policy_head_sampling_matches_mc_predict_head_and_validates():
 
 def test_vision_loop_runs_with_a_novel_object_and_never_sends_nonfinite_force():
     shape = CameraConfig().observation_shape
-    rollout = HybridRollout(
+    rollout = MakeHybridRollout(
+        CartPoleTask(),
         _tiny_vgg(),
         PolicyConfig(num_samples=4, sampling="head"),
         observation=CartPoleCameraObservation(),
@@ -141,7 +144,7 @@ def test_vision_loop_runs_with_a_novel_object_and_never_sends_nonfinite_force():
         np.array([0.0, 0.0, math.pi, 0.0]),
         0.6,
         threshold=math.inf,
-        disturbance=Disturbance(0.3, None, IN_VIEW),
+        disturbance=NovelObjectAppears(0.3, IN_VIEW),
     )
     assert np.isfinite(result.logs["control"]).all()
     assert np.isfinite(result.logs["uncertainty"]).all()
@@ -160,7 +163,9 @@ def test_vision_loop_runs_with_a_novel_object_and_never_sends_nonfinite_force():
 def test_a_novel_object_needs_a_camera_observation():
     mlp = BayesianMLP(config=BayesianMLPConfig(input_dim=5, output_dim=1, hidden_sizes=(8,)))
     with pytest.raises(ValueError, match="needs an observation box that renders one"):
-        HybridRollout(mlp).run(np.zeros(4), 0.1, disturbance=Disturbance(0.05, None, IN_VIEW))
+        MakeHybridRollout(CartPoleTask(), mlp).run(
+            np.zeros(4), 0.1, disturbance=NovelObjectAppears(0.05, IN_VIEW)
+        )
 
 
 TINY_VISION = """

@@ -8,17 +8,19 @@ import pytest
 from pydrake.common.yaml import yaml_dump_typed
 
 from diagrams.experiments.cartpole_state import CartPoleStateConfig, build_rollout
-from diagrams.study.cem import (
-    CemConfig,
-    RolloutPool,
-    draw_thresholds,
-    evaluate_thresholds,
-    initial_distribution,
-    run_cem,
-)
+from diagrams.study.cem import CemConfig, draw_thresholds, initial_distribution, run_cem
 from diagrams.study.demonstrations import DemonstrationConfig, collect_demonstrations
+from diagrams.study.pool import RolloutPool
+from diagrams.study.threshold import evaluate_thresholds, rollout_score
+from diagrams.tasks.cartpole import cart_mass_change
 from systems.learning import BayesianMLPConfig, TrainingConfig, save_checkpoint
 from systems.learning import train_bayesian_policy as train
+
+
+def mass_score(pool, cart_mass):
+    """CEM's score: rollouts in ``pool`` with the cart mass changing at t' (TINY_CEM's times)."""
+    return rollout_score(pool, cart_mass_change(cart_mass, True), [0.2, 0.6], 1.5)
+
 
 TINY_CEM = CemConfig(
     episodes=2,
@@ -68,14 +70,14 @@ def test_initial_distribution_spans_the_quantiles():
 
 def test_bad_cem_config_raises_naming_the_field():
     with pytest.raises(ValueError, match="elite_count"):
-        run_cem(None, CemConfig(elite_count=1), 0.1, 1.0, 1.0)
+        run_cem(None, CemConfig(elite_count=1), 1.0, 1.0)
 
 
 def test_same_seed_same_history_for_one_and_two_workers(factory):
     with RolloutPool(factory, 1) as pool:
-        serial = run_cem(pool, TINY_CEM, 0.1, 5.0, 3.0, progress=False)
+        serial = run_cem(mass_score(pool, 0.1), TINY_CEM, 5.0, 3.0, progress=False)
     with RolloutPool(factory, 2) as pool:
-        parallel = run_cem(pool, TINY_CEM, 0.1, 5.0, 3.0, progress=False)
+        parallel = run_cem(mass_score(pool, 0.1), TINY_CEM, 5.0, 3.0, progress=False)
     assert json.dumps(serial, sort_keys=True) == json.dumps(parallel, sort_keys=True)
     first = serial["episodes"][0]
     assert len(first["thresholds"]) == 4 and all(t > 0 for t in first["thresholds"])
@@ -106,22 +108,31 @@ class InterruptingPool:
 
 def test_interrupted_run_resumes_to_the_same_result(factory, tmp_path):
     with RolloutPool(factory, 1) as pool:
-        reference = run_cem(pool, TINY_CEM, 0.2, 5.0, 3.0, progress=False)
+        reference = run_cem(mass_score(pool, 0.2), TINY_CEM, 5.0, 3.0, progress=False)
         checkpoint = tmp_path / "cem.json"
         with pytest.raises(KeyboardInterrupt):
-            run_cem(InterruptingPool(pool, 2), TINY_CEM, 0.2, 5.0, 3.0, checkpoint, False)
+            run_cem(
+                mass_score(InterruptingPool(pool, 2), 0.2), TINY_CEM, 5.0, 3.0, checkpoint, False
+            )
         saved = json.loads(checkpoint.read_text())
         assert len(saved["episodes"]) == 1  # episode 0 was checkpointed before the kill
         resumed_pool = InterruptingPool(pool, after=-1)
-        resumed = run_cem(resumed_pool, TINY_CEM, 0.2, 5.0, 3.0, checkpoint, False)
+        resumed = run_cem(mass_score(resumed_pool, 0.2), TINY_CEM, 5.0, 3.0, checkpoint, False)
         assert resumed_pool.calls == 1  # only the missing episode ran
     assert json.dumps(resumed, sort_keys=True) == json.dumps(reference, sort_keys=True)
 
 
 def test_evaluation_uses_common_random_numbers(factory):
     with RolloutPool(factory, 1) as pool:
-        results = evaluate_thresholds(
-            pool, [float("inf"), 0.0, 0.0], 2, 0.1, [0.2, 0.6], 1.5, 3, [False, False, True]
+        results, _ = evaluate_thresholds(
+            pool,
+            [float("inf"), 0.0, 0.0],
+            2,
+            cart_mass_change(0.1, True),
+            [0.2, 0.6],
+            1.5,
+            3,
+            [False, False, True],
         )
     learner_only, handover_at_disturbance, expert_only = results
     assert learner_only["learner_share"] == 1.0 and learner_only["handover_fraction"] == 0.0
@@ -143,8 +154,9 @@ def test_elite_order_prefers_reward_then_the_larger_threshold():
 def test_traces_record_the_uncertainty_the_switch_compares():
     import torch
 
-    from diagrams.hybrid import HybridRollout
-    from diagrams.study.cem import RolloutSpec, RolloutWorker
+    from diagrams.hybrid import MakeHybridRollout
+    from diagrams.study.pool import RolloutSpec, RolloutWorker
+    from diagrams.tasks.cartpole import CartPoleTask
     from systems.learning import BayesianMLP
     from systems.policy import PolicyConfig
     from systems.switch import SwitchConfig
@@ -154,16 +166,19 @@ def test_traces_record_the_uncertainty_the_switch_compares():
     spec = RolloutSpec(
         threshold=float("inf"),
         seed_words=(0, 1),
-        cart_mass=None,
+        disturbance=None,
         disturbance_time_range=(0.2, 0.3),
         duration=0.5,
-        record_uncertainty=True,
+        probes=("uncertainty_trace",),
     )
     traces = {}
     for name in ("total", "epistemic"):
         worker = RolloutWorker(
-            lambda name=name: HybridRollout(
-                network, PolicyConfig(num_samples=8), switch=SwitchConfig(uncertainty=name)
+            lambda name=name: MakeHybridRollout(
+                CartPoleTask(),
+                network,
+                PolicyConfig(num_samples=8),
+                switch=SwitchConfig(uncertainty=name),
             )
         )
         outcome = worker(spec)

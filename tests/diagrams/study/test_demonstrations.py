@@ -13,8 +13,8 @@ from diagrams.study.demonstrations import (
     load_demonstrations,
     save_demonstrations,
 )
+from diagrams.tasks.cartpole import state_to_observation
 from systems.control.dart_noise import DartNoise
-from systems.policy import state_to_observation
 
 SMALL = DemonstrationConfig(episodes=2, duration=2.0, noise_std_max=3.0, seed=5)
 

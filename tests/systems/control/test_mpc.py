@@ -6,9 +6,10 @@ from pydrake.systems.analysis import Simulator
 from pydrake.systems.framework import DiagramBuilder, LeafSystem
 from pydrake.systems.primitives import ConstantVectorSource
 
-from diagrams.builders import MakeCartPoleDiagram, is_success, wrap_angle
+from diagrams.builders import MakeClosedLoopDiagram
+from diagrams.tasks.cartpole import CartPoleTask, is_success, wrap_angle
 from systems.control.mpc import DdpMpcController, MpcConfig
-from systems.plants.cartpole import CartPoleParams
+from systems.plants.cartpole import CartPoleModel
 
 
 def hanging_start(seed):
@@ -17,18 +18,18 @@ def hanging_start(seed):
 
 
 def test_ports_and_no_direct_feedthrough():
-    mpc = DdpMpcController(MpcConfig(horizon=20))
+    mpc = DdpMpcController(CartPoleModel(), MpcConfig(horizon=20))
     assert mpc.get_state_input_port().get_name() == "state"
     assert mpc.get_control_output_port().get_name() == "control"
     assert not mpc.HasAnyDirectFeedthrough()
-    loop = MakeCartPoleDiagram(mpc)
+    loop = MakeClosedLoopDiagram(CartPoleTask(), mpc)
     assert loop.diagram.GetSystems()  # builds without an algebraic loop
 
 
 def test_update_at_tk_reads_x_tk_and_its_control_acts_on_the_same_interval():
     config = MpcConfig(horizon=30)
-    mpc = DdpMpcController(config)
-    loop = MakeCartPoleDiagram(mpc)
+    mpc = DdpMpcController(CartPoleModel(), config)
+    loop = MakeClosedLoopDiagram(CartPoleTask(), mpc)
     x0 = np.array([0.0, 0.0, 0.3, 0.0])
     simulator = loop.create_simulator(x0)
     simulator.AdvanceTo(0.02)
@@ -55,8 +56,8 @@ def test_update_at_tk_reads_x_tk_and_its_control_acts_on_the_same_interval():
 def test_closed_loop_swings_up_and_holds_from_20_hanging_starts():
     successes = 0
     for seed in range(20):
-        mpc = DdpMpcController(MpcConfig())
-        loop = MakeCartPoleDiagram(mpc)
+        mpc = DdpMpcController(CartPoleModel(), MpcConfig())
+        loop = MakeClosedLoopDiagram(CartPoleTask(), mpc)
         simulator = loop.create_simulator(hanging_start(seed))
         simulator.AdvanceTo(8.0)
         logs = loop.logs(simulator.get_context())
@@ -88,7 +89,7 @@ def test_non_finite_state_holds_last_finite_control_and_is_reported():
     builder = DiagramBuilder()
     source = builder.AddSystem(ConstantVectorSource([0.0, 0.0, 0.2, 0.0]))
     injector = builder.AddSystem(NanInjector(0.05, 0.11))
-    mpc = builder.AddSystem(DdpMpcController(MpcConfig(horizon=20)))
+    mpc = builder.AddSystem(DdpMpcController(CartPoleModel(), MpcConfig(horizon=20)))
     builder.Connect(source.get_output_port(), injector.get_input_port(0))
     builder.Connect(injector.get_output_port(0), mpc.get_state_input_port())
     diagram = builder.Build()
@@ -116,13 +117,13 @@ def test_non_finite_state_holds_last_finite_control_and_is_reported():
 )
 def test_out_of_range_config_raises_naming_the_field(kwargs, field):
     with pytest.raises(ValueError, match=field):
-        DdpMpcController(MpcConfig(**kwargs))
+        DdpMpcController(CartPoleModel(), MpcConfig(**kwargs))
 
 
 def test_negative_model_mass_raises_naming_the_field():
     with pytest.raises(ValueError, match="cart_mass"):
-        DdpMpcController(MpcConfig(), CartPoleParams(cart_mass=-1.0))
-    mpc = DdpMpcController(MpcConfig(horizon=10))
+        DdpMpcController(CartPoleModel(), MpcConfig(), np.array([-1.0, 0.1, 0.5, 9.8]))
+    mpc = DdpMpcController(CartPoleModel(), MpcConfig(horizon=10))
     with pytest.raises(ValueError, match="cart_mass"):
         mpc.set_model_parameters(mpc.CreateDefaultContext(), cart_mass=-0.5)
 
@@ -140,11 +141,11 @@ class WrongSizeController(LeafSystem):
 )
 def test_builder_rejects_wrong_port_sizes(sizes, message):
     with pytest.raises(ValueError, match=message):
-        MakeCartPoleDiagram(WrongSizeController(*sizes))
+        MakeClosedLoopDiagram(CartPoleTask(), WrongSizeController(*sizes))
 
 
 def test_wrong_size_state_fixed_on_the_port_raises():
-    mpc = DdpMpcController(MpcConfig(horizon=10))
+    mpc = DdpMpcController(CartPoleModel(), MpcConfig(horizon=10))
     context = mpc.CreateDefaultContext()
     with pytest.raises(RuntimeError, match="size"):
         mpc.get_state_input_port().FixValue(context, np.zeros(3))
@@ -154,12 +155,12 @@ def test_label_states_replays_the_closed_loop_commands_and_validates():
     # DAgger's relabelling: along the expert's own closed-loop trajectory, label_states
     # (a fresh context, cold start, then warm starts) commands what the loop commanded.
     config = MpcConfig(horizon=30)
-    loop = MakeCartPoleDiagram(DdpMpcController(config))
+    loop = MakeClosedLoopDiagram(CartPoleTask(), DdpMpcController(CartPoleModel(), config))
     simulator = loop.create_simulator(hanging_start(3))
     simulator.AdvanceTo(1.0)
     logs = loop.logs(simulator.get_context())
     states = logs["state"][: logs["control"].size]
-    labels = DdpMpcController(config).label_states(states)
+    labels = DdpMpcController(CartPoleModel(), config).label_states(states)
     np.testing.assert_allclose(labels, logs["control"], rtol=0, atol=1e-9)
     with pytest.raises(ValueError, match=r"states must have shape \(ticks, 4\)"):
-        DdpMpcController(config).label_states(np.zeros((5, 3)))
+        DdpMpcController(CartPoleModel(), config).label_states(np.zeros((5, 3)))

@@ -1,0 +1,230 @@
+"""Rollouts as data: a ``RolloutSpec`` in, a ``RolloutOutcome`` out, over a pool of workers.
+
+A spec holds everything that defines one rollout (threshold, seed, disturbance family, times),
+so it is picklable and its outcome does not depend on which process runs it. Every random number
+of a rollout (its start, ``t'``, the policy's dropout masks, the disturbance) comes from
+``SeedSequence(seed_words)``, drawn in that order, so adding a kind of draw at the end leaves the
+others unchanged.
+
+The outcome is the core every consumer needs (reward, success, learner share, hand-over delay,
+summaries of the switching signal around ``t'``); a caller that needs more asks for probes by
+name (``PROBES``): ``"uncertainty_trace"`` (the switching signal over time) and ``"relabel"``
+(the visited states and the expert's labels, for DAgger).
+
+``RolloutPool`` runs specs over ``multiprocessing`` workers that each build their own diagram
+once from a picklable factory (``RolloutWorker``); ``workers=1`` runs in-process. Results come
+back in the specs' order.
+"""
+
+import dataclasses
+import math
+import multiprocessing
+import os
+from collections.abc import Callable, Sequence
+
+import numpy as np
+
+from diagrams.disturbances import DisturbanceFamily, NoDisturbance, NovelObjectAppears
+
+
+@dataclasses.dataclass(frozen=True)
+class RolloutSpec:
+    """Everything that defines one rollout; picklable, so it can cross to a worker.
+
+    Attributes:
+        threshold: The switch's threshold.
+        seed_words: ``SeedSequence`` entropy of this rollout.
+        disturbance: What happens at ``t'`` (``None``: nothing changes; ``t'`` still arms the
+            switch and starts the reward).
+        disturbance_time_range: ``t'`` is uniform in this window (s).
+        duration: ``T`` (s).
+        armed_from_start: Arm the switch at t = 0 instead of ``t'`` (the expert-only arm).
+        uncertainty_window: ``mean_uncertainty_after`` averages over ``[t', t' + this)``.
+        probes: Names of the extra measurements to return (keys of ``PROBES``).
+    """
+
+    threshold: float
+    seed_words: tuple[int, ...]
+    disturbance: DisturbanceFamily | None
+    disturbance_time_range: tuple[float, float]
+    duration: float
+    armed_from_start: bool = False
+    uncertainty_window: float = 1.0
+    probes: tuple[str, ...] = ()
+
+
+@dataclasses.dataclass(frozen=True)
+class RolloutOutcome:
+    """What the studies keep of a rollout."""
+
+    threshold: float
+    reward: float
+    success: bool
+    learner_share: float
+    disturbance_time: float
+    handover_delay: float  # handover time - t' (nan if no hand-over)
+    expert_solve_ms: float
+    object_size: float = math.nan  # the novel object's size (nan: none)
+    mean_uncertainty_after: float = math.nan  # mean switching uncertainty in the window after t'
+    max_uncertainty_before: float = math.nan  # largest switching uncertainty before t'
+    median_decision_ms: float = math.nan  # the policy's median decision time in this rollout
+    probes: dict = dataclasses.field(default_factory=dict)  # name -> value, as asked for
+
+    @property
+    def uncertainty_trace(self) -> list | None:
+        """``[[time, switching uncertainty], ...]`` if the ``uncertainty_trace`` probe ran."""
+        return self.probes.get("uncertainty_trace")
+
+    def to_dict(self) -> dict:
+        """Plain-dict form for JSON, without the wall-clock fields (``TIMING_FIELDS``): what
+        is written into histories and metrics must not depend on the machine's load. Of the
+        probes only the uncertainty trace is kept (``None`` if not asked for)."""
+        data = dataclasses.asdict(self)
+        for name in TIMING_FIELDS + ("probes",):
+            data.pop(name)
+        data["uncertainty_trace"] = self.uncertainty_trace
+        return data
+
+
+TIMING_FIELDS = ("expert_solve_ms", "median_decision_ms")
+"""``RolloutOutcome`` fields that measure wall-clock time."""
+
+
+def rollout_draws(task, spec: RolloutSpec):
+    """The start, the disturbance and the policy seed of a rollout, from its own seed.
+
+    Drawn in the order start, ``t'``, policy seed, disturbance.
+    """
+    rng = np.random.default_rng(np.random.SeedSequence(list(spec.seed_words)))
+    start = task.draw_start(rng)
+    low, high = spec.disturbance_time_range
+    disturbance_time = float(rng.uniform(low, high))
+    policy_seed = int(rng.integers(2**31 - 1))
+    if spec.disturbance is None:
+        disturbance = NoDisturbance(disturbance_time)
+    else:
+        disturbance = spec.disturbance.draw(disturbance_time, rng)
+    return start, disturbance, policy_seed
+
+
+def _uncertainty_trace(rollout, result, times: np.ndarray, signal: np.ndarray) -> list:
+    return np.stack([times, signal], axis=1).tolist()
+
+
+def _relabel(rollout, result, times: np.ndarray, signal: np.ndarray) -> dict:
+    # The state each control tick decided from, and what the expert would have done.
+    logs = result.logs
+    states = logs["state"][: logs["control"].shape[0]]
+    return {"states": states, "labels": rollout.expert.label_states(states)}
+
+
+PROBES: dict[str, Callable] = {"uncertainty_trace": _uncertainty_trace, "relabel": _relabel}
+"""Optional measurements a ``RolloutSpec`` may ask for: ``(rollout, result, times, signal)``."""
+
+
+class RolloutWorker:
+    """Runs ``RolloutSpec``s on a ``HybridRollout`` built by ``factory`` (once per process)."""
+
+    def __init__(self, factory: Callable[[], object]) -> None:
+        self.rollout = factory()
+
+    def __call__(self, spec: RolloutSpec) -> RolloutOutcome:
+        unknown = set(spec.probes) - set(PROBES)
+        if unknown:
+            raise ValueError(
+                f"RolloutSpec.probes: unknown {sorted(unknown)}; known {sorted(PROBES)}"
+            )
+        start, disturbance, policy_seed = rollout_draws(self.rollout.task, spec)
+        decisions_before = len(self.rollout.policy.decision_ms)
+        result = self.rollout.run(
+            start,
+            spec.duration,
+            threshold=spec.threshold,
+            disturbance=disturbance,
+            arm_time=0.0 if spec.armed_from_start else None,
+            policy_seed=policy_seed,
+        )
+        logs = result.logs
+        times = logs["time"][: logs["uncertainty"].shape[0]]
+        # The entry the switch compares (SwitchConfig.uncertainty: total by default).
+        signal = logs["uncertainty"][:, self.rollout.switch.uncertainty_index]
+        start_time = disturbance.time
+        after = (times >= start_time) & (times < start_time + spec.uncertainty_window)
+        before = times < start_time
+        decisions = self.rollout.policy.decision_ms[decisions_before:]
+        del self.rollout.policy.decision_ms[:]  # bounded memory over thousands of rollouts
+        shown = disturbance.spec if isinstance(disturbance, NovelObjectAppears) else None
+        return RolloutOutcome(
+            threshold=spec.threshold,
+            reward=result.reward,
+            success=bool(result.success),
+            learner_share=result.learner_share,
+            disturbance_time=start_time,
+            handover_delay=result.handover_time - start_time,
+            expert_solve_ms=result.expert_solve_ms,
+            object_size=math.nan if shown is None else float(shown.size),
+            mean_uncertainty_after=float(np.mean(signal[after])) if after.any() else math.nan,
+            max_uncertainty_before=float(np.max(signal[before])) if before.any() else math.nan,
+            median_decision_ms=float(np.median(decisions)) if decisions else math.nan,
+            probes={
+                name: PROBES[name](self.rollout, result, times, signal) for name in spec.probes
+            },
+        )
+
+
+_WORKER: RolloutWorker | None = None
+
+
+def _initialize_worker(factory) -> None:
+    global _WORKER
+    import torch
+
+    torch.set_num_threads(1)
+    _WORKER = RolloutWorker(factory)
+
+
+def _run_in_worker(spec: RolloutSpec) -> RolloutOutcome:
+    assert _WORKER is not None
+    return _WORKER(spec)
+
+
+class RolloutPool:
+    """Maps rollout specs to outcomes, in order, over ``workers`` processes (1: in-process).
+
+    Args:
+        factory: A picklable callable building the ``HybridRollout`` (e.g. a
+            ``functools.partial``); each worker calls it once.
+        workers: Number of processes.
+    """
+
+    def __init__(self, factory: Callable[[], object], workers: int = 1) -> None:
+        if workers < 1:
+            raise ValueError(f"workers must be >= 1, got {workers}")
+        self.workers = workers
+        self._factory = factory
+        self._local: RolloutWorker | None = None
+        self._pool = None
+        if workers > 1:
+            context = multiprocessing.get_context("forkserver" if os.name != "nt" else "spawn")
+            self._pool = context.Pool(workers, _initialize_worker, (factory,))
+
+    def map(self, specs: Sequence[RolloutSpec]) -> list[RolloutOutcome]:
+        """Outcomes of ``specs``, in their order."""
+        if self._pool is not None:
+            return self._pool.map(_run_in_worker, specs, chunksize=1)
+        if self._local is None:
+            self._local = RolloutWorker(self._factory)
+        return [self._local(spec) for spec in specs]
+
+    def close(self) -> None:
+        """Stops the worker processes."""
+        if self._pool is not None:
+            self._pool.close()
+            self._pool.join()
+            self._pool = None
+
+    def __enter__(self) -> "RolloutPool":
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()

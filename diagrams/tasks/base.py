@@ -1,0 +1,76 @@
+"""What a task supplies to the generic builders, the rollout and the studies: ``Task``.
+
+A task is everything that is specific to one control problem: the plant (and how to reach its
+ports and parameters), its SceneGraph geometry, the expert's model, the learner's state
+observation, the start distribution, the success test at ``T`` and the early termination. The
+builders (``diagrams.builders``), the hybrid rollout (``diagrams.hybrid``) and the studies
+(``diagrams.study``) are written against this protocol only, so a new task is a plant, a module
+in ``diagrams/tasks`` and a config.
+"""
+
+from collections.abc import Mapping
+from typing import Protocol, runtime_checkable
+
+import numpy as np
+from pydrake.geometry import SceneGraph
+from pydrake.systems.framework import DiagramBuilder, InputPort, OutputPort, System
+
+from systems.plants.model import DynamicsModel
+
+
+@runtime_checkable
+class Task(Protocol):
+    """One control problem.
+
+    Attributes:
+        name: Short name (diagram names, reports).
+        num_states: Size of the plant's state output.
+        num_controls: Size of the plant's control input.
+        parameter_names: The plant parameters a disturbance may change.
+    """
+
+    name: str
+    num_states: int
+    num_controls: int
+    parameter_names: tuple[str, ...]
+
+    def make_plant(self) -> System:
+        """A fresh plant system (its nominal parameters in its default context)."""
+        ...
+
+    def state_output(self, plant: System) -> OutputPort:
+        """The plant's full-state output port."""
+        ...
+
+    def control_input(self, plant: System) -> InputPort:
+        """The plant's control input port."""
+        ...
+
+    def set_plant_parameters(self, plant: System, context, values: Mapping[str, float]) -> None:
+        """Sets named physical parameters in the plant's ``context``."""
+        ...
+
+    def add_geometry(self, builder: DiagramBuilder, state: OutputPort, scene: SceneGraph) -> None:
+        """Registers the plant's geometry with ``scene``, posed from ``state``."""
+        ...
+
+    def expert_model(self) -> DynamicsModel:
+        """The nominal model the DDP expert plans with."""
+        ...
+
+    def make_state_observation(self) -> System:
+        """The learner's observation box when it sees the state (input ``state``, output
+        ``observation``)."""
+        ...
+
+    def draw_start(self, rng: np.random.Generator) -> np.ndarray:
+        """One initial state of an evaluation episode."""
+        ...
+
+    def is_success(self, state: np.ndarray) -> bool:
+        """The terminal test at ``T``."""
+        ...
+
+    def termination(self, state: np.ndarray) -> str | None:
+        """Why an episode ends now as a failure (``None``: it goes on)."""
+        ...

@@ -1,0 +1,129 @@
+"""The cart-pole swing-up task: Gym's cart-pole, hanging starts, the paper's success test.
+
+``CartPoleTask`` implements ``diagrams.tasks.base.Task`` for ``CartPolePlant``: the episode
+starts at rest near the hanging state, succeeds when ``|x_T| < 2.4`` m and the wrapped
+``|theta_T| < 15`` degrees, and ends early, as a failure, once the cart leaves the rail
+(``|x| >= 2.4``, Gym's termination). The learner sees ``[x, xdot, sin theta, cos theta,
+thetadot]`` (``state_to_observation``) or, in the camera job, rendered frames
+(``diagrams.tasks.cartpole_camera``).
+"""
+
+import math
+from collections.abc import Mapping
+
+import numpy as np
+
+from diagrams.disturbances import ParameterChangeFamily
+from systems.observation import StateFeatureObservation, angle_features
+from systems.plants.cartpole import (
+    PARAMETER_NAMES,
+    CartPoleGeometry,
+    CartPoleModel,
+    CartPoleParams,
+    CartPolePlant,
+)
+
+SUCCESS_X_LIMIT = 2.4
+"""The paper's (and Gym's) success bound on ``|x_T|`` in m."""
+
+SUCCESS_THETA_LIMIT = math.radians(15.0)
+"""The paper's success bound on ``|theta_T|`` (15 degrees), on the wrapped angle."""
+
+ANGLE_INDICES = (2,)
+"""``theta`` is the cart-pole's one angle."""
+
+
+def wrap_angle(theta: np.ndarray | float) -> np.ndarray | float:
+    """Wraps an angle to ``[-pi, pi)``: a pole that swung over the top is upright again."""
+    return (np.asarray(theta) + np.pi) % (2.0 * np.pi) - np.pi
+
+
+def is_success(state: np.ndarray) -> bool:
+    """The paper's terminal test: ``|x| < 2.4`` and ``|theta| < 15 deg`` (wrapped), all finite."""
+    state = np.asarray(state, dtype=float)
+    return bool(
+        np.all(np.isfinite(state))
+        and abs(state[0]) < SUCCESS_X_LIMIT
+        and abs(wrap_angle(state[2])) < SUCCESS_THETA_LIMIT
+    )
+
+
+def draw_hanging_start(
+    rng: np.random.Generator, x_range: float = 0.2, theta_range: float = 0.1
+) -> np.ndarray:
+    """The task's start: at rest, ``x`` in ``+-x_range``, ``theta`` in ``pi +- theta_range``."""
+    return np.array(
+        [rng.uniform(-x_range, x_range), 0.0, math.pi + rng.uniform(-theta_range, theta_range), 0.0]
+    )
+
+
+def state_to_observation(states: np.ndarray) -> np.ndarray:
+    """``[x, xdot, theta, thetadot]`` rows to ``[x, xdot, sin theta, cos theta, thetadot]``."""
+    return angle_features(states, ANGLE_INDICES)
+
+
+class CartPoleTask:
+    """The cart-pole swing-up as a ``Task``.
+
+    Args:
+        params: The true plant's nominal parameters (default Gym's); the expert's model starts
+            from the same values.
+    """
+
+    name = "cartpole"
+    num_states = 4
+    num_controls = 1
+    parameter_names = PARAMETER_NAMES
+
+    def __init__(self, params: CartPoleParams | None = None) -> None:
+        self.params = CartPoleParams() if params is None else params
+        self.params.validate()
+
+    def make_plant(self) -> CartPolePlant:
+        """A ``CartPolePlant`` with ``params``."""
+        return CartPolePlant(self.params)
+
+    def state_output(self, plant):
+        """The plant's ``state`` port."""
+        return plant.get_state_output_port()
+
+    def control_input(self, plant):
+        """The plant's ``control`` (force) port."""
+        return plant.get_control_input_port()
+
+    def set_plant_parameters(self, plant, context, values: Mapping[str, float]) -> None:
+        """``CartPolePlant.set_parameters`` (e.g. ``cart_mass``)."""
+        plant.set_parameters(context, **values)
+
+    def add_geometry(self, builder, state, scene) -> None:
+        """The cart, pole and rail (``CartPoleGeometry``)."""
+        CartPoleGeometry.AddToBuilder(builder, state, scene, self.params)
+
+    def expert_model(self) -> CartPoleModel:
+        """Gym's equations with ``params``."""
+        return CartPoleModel(self.params)
+
+    def make_state_observation(self) -> StateFeatureObservation:
+        """``[x, xdot, sin theta, cos theta, thetadot]``."""
+        return StateFeatureObservation(4, ANGLE_INDICES)
+
+    def draw_start(self, rng: np.random.Generator) -> np.ndarray:
+        """``draw_hanging_start``."""
+        return draw_hanging_start(rng)
+
+    def is_success(self, state: np.ndarray) -> bool:
+        """``is_success``."""
+        return is_success(state)
+
+    def termination(self, state: np.ndarray) -> str | None:
+        """The cart left the rail (``|x| >= 2.4``, or a non-finite position)."""
+        if not abs(state[0]) < SUCCESS_X_LIMIT:  # also catches nan
+            return "the cart left the rail"
+        return None
+
+
+def cart_mass_change(cart_mass: float | None, expert_knows: bool) -> ParameterChangeFamily | None:
+    """The paper's disturbance: the cart mass becomes ``cart_mass`` (``None``: no change)."""
+    if cart_mass is None:
+        return None
+    return ParameterChangeFamily((("cart_mass", float(cart_mass)),), expert_knows)
