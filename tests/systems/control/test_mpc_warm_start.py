@@ -1,0 +1,129 @@
+"""DdpMpcController's warm start: each tick's guess is the previous plan shifted by one tick.
+
+The controller's own DdpSolver is wrapped by a recorder that forwards to the real ``solve``, so
+every tick runs the real DDP and the recorder sees exactly what the controller passed in.
+"""
+
+import inspect
+
+import numpy as np
+import pytest
+
+from systems.control.mpc import DdpMpcController, MpcConfig
+
+HORIZON = 12
+COLD, WARM = 7, 2  # both differ from the defaults (30, 1)
+
+
+def recording_controller(config):
+    mpc = DdpMpcController(config)
+    solver = mpc.solver
+    original = solver.solve
+    signature = inspect.signature(original)
+    calls = []
+
+    def recording_solve(*args, **kwargs):
+        bound = signature.bind(*args, **kwargs)
+        bound.apply_defaults()
+        calls.append(
+            {
+                "x0": np.array(bound.arguments["x0"], dtype=float, copy=True),
+                "guess": np.array(bound.arguments["initial_controls"], copy=True),
+                "max_iterations": bound.arguments["max_iterations"],
+                "regularization": bound.arguments["regularization"],
+            }
+        )
+        return original(*args, **kwargs)
+
+    solver.solve = recording_solve
+    assert mpc.solver is solver  # the controller solves through this instance
+    return mpc, calls
+
+
+def tick(mpc, context, time, state):
+    context.SetTime(time)
+    mpc.get_state_input_port().FixValue(context, np.asarray(state, dtype=float))
+    context.SetDiscreteState(mpc.EvalUniquePeriodicDiscreteUpdate(context))
+
+
+def config():
+    return MpcConfig(horizon=HORIZON, cold_start_iterations=COLD, iterations_per_tick=WARM)
+
+
+def test_first_tick_cold_starts_and_later_ticks_warm_start_from_the_shifted_plan():
+    cfg = config()
+    mpc, calls = recording_controller(cfg)
+    context = mpc.CreateDefaultContext()
+    rng = np.random.default_rng(7)
+    states = [np.array([0.0, 0.0, 0.4, 0.0])]
+    states += [states[0] + rng.normal(scale=0.02, size=4) for _ in range(3)]
+
+    tick(mpc, context, 0.0, states[0])
+    assert len(calls) == 1
+    first = calls[0]
+    np.testing.assert_array_equal(first["x0"], states[0])
+    np.testing.assert_array_equal(first["guess"], cfg.initial_guess())
+    assert first["guess"].shape == (HORIZON, 1)
+    assert first["max_iterations"] == COLD
+    assert first["regularization"] == cfg.ddp.regularization_initial
+
+    for k in range(1, len(states)):
+        plan = mpc.get_plan(context)
+        assert plan.shape == (HORIZON, 1)
+        # A plan whose shift is distinguishable from itself and from the cold-start guess.
+        assert not np.array_equal(plan[1:], plan[:-1])
+        expected = np.concatenate([plan[1:], plan[-1:]])
+        assert not np.array_equal(expected, cfg.initial_guess())
+
+        tick(mpc, context, 0.02 * k, states[k])
+        assert len(calls) == k + 1
+        call = calls[k]
+        np.testing.assert_array_equal(call["x0"], states[k])
+        np.testing.assert_array_equal(call["guess"], expected)
+        assert call["guess"].shape == (HORIZON, 1)
+        assert call["max_iterations"] == WARM
+        # The held control is the new plan's first entry.
+        assert mpc.get_control_output_port().Eval(context)[0] == mpc.get_plan(context)[0, 0]
+
+
+def test_idle_ticks_drop_the_plan_and_the_next_solve_cold_starts():
+    cfg = config()
+    mpc, calls = recording_controller(cfg)
+    context = mpc.CreateDefaultContext()
+    state = np.array([0.0, 0.0, 0.4, 0.0])
+    enable = mpc.get_enable_input_port()
+
+    enable.FixValue(context, [1.0])
+    tick(mpc, context, 0.00, state)
+    tick(mpc, context, 0.02, state)
+    assert [c["max_iterations"] for c in calls] == [COLD, WARM]
+
+    enable.FixValue(context, [0.0])
+    held = mpc.get_control_output_port().Eval(context)[0]
+    tick(mpc, context, 0.04, state)
+    assert len(calls) == 2  # idle: no solve
+    assert mpc.get_control_output_port().Eval(context)[0] == held
+
+    enable.FixValue(context, [1.0])
+    tick(mpc, context, 0.06, state)
+    assert len(calls) == 3
+    np.testing.assert_array_equal(calls[2]["guess"], cfg.initial_guess())
+    assert calls[2]["max_iterations"] == COLD
+    assert calls[2]["regularization"] == cfg.ddp.regularization_initial
+
+
+@pytest.mark.parametrize("seed", [0, 1])
+def test_two_contexts_warm_start_independently(seed):
+    # The plan lives in each context's discrete state, not on the system.
+    cfg = config()
+    mpc, calls = recording_controller(cfg)
+    rng = np.random.default_rng(seed)
+    a, b = mpc.CreateDefaultContext(), mpc.CreateDefaultContext()
+    xa = np.array([0.0, 0.0, 0.3, 0.0]) + rng.normal(scale=0.05, size=4)
+    xb = np.array([0.1, 0.0, -0.3, 0.0]) + rng.normal(scale=0.05, size=4)
+    tick(mpc, a, 0.0, xa)
+    tick(mpc, b, 0.0, xb)
+    plan_a = mpc.get_plan(a)
+    tick(mpc, a, 0.02, xa)
+    np.testing.assert_array_equal(calls[2]["guess"], np.concatenate([plan_a[1:], plan_a[-1:]]))
+    assert calls[2]["max_iterations"] == WARM
