@@ -10,13 +10,14 @@ import numpy as np
 import pytest
 
 from systems.control.mpc import DdpMpcController, MpcConfig
+from systems.plants.cartpole import CartPoleModel
 
 HORIZON = 12
 COLD, WARM = 7, 2  # both differ from the defaults (30, 1)
 
 
 def recording_controller(config):
-    mpc = DdpMpcController(config)
+    mpc = DdpMpcController(CartPoleModel(), config)
     solver = mpc.solver
     original = solver.solve
     signature = inspect.signature(original)
