@@ -58,7 +58,13 @@ from diagrams.study.cloning import (
     training_summary,
 )
 from diagrams.study.demonstrations import DemonstrationConfig
-from diagrams.study.outputs import atomic_path, save_figure, write_json, write_text
+from diagrams.study.outputs import (
+    atomic_path,
+    save_figure,
+    without_keys,
+    write_json,
+    write_text,
+)
 from diagrams.study.pool import RolloutOutcome, RolloutPool, RolloutSpec, rollout_draws
 from diagrams.study.statistics import auroc
 from diagrams.study.threshold import (
@@ -1321,16 +1327,9 @@ def run_cartpole_vision(config: CartPoleVisionConfig, progress: bool = True) -> 
         "training_frames_with_object": frames_with_object + heldout_with_object,
         "training_frames": int(len(demonstrations) + len(heldout)),
         "heldout": held,
-        "training": {k: v for k, v in training.items() if k != "train_seconds"},
-        "dagger": [
-            round_summary
-            | {
-                "training": {
-                    k: v for k, v in round_summary["training"].items() if k != "train_seconds"
-                }
-            }
-            for round_summary in dagger_rounds
-        ],
+        # Wall-clock fit times go to timings.json only, at every depth (ensemble members too).
+        "training": without_keys(training, ("train_seconds",)),
+        "dagger": without_keys(dagger_rounds, ("train_seconds",)),
         "initial_distribution": {"mu0": mu0, "sigma0": sigma0},
         "episode_duration_s": config.cem.duration,
         "disturbance_time_range_s": list(config.cem.disturbance_time_range),

@@ -63,6 +63,16 @@ def to_jsonable(value: Any) -> Any:
     return value
 
 
+def without_keys(value: Any, names: tuple[str, ...]) -> Any:
+    """``value`` with every dict entry named in ``names`` removed, at any depth (e.g. the
+    wall-clock ``train_seconds`` that must stay out of ``metrics.json``)."""
+    if isinstance(value, dict):
+        return {k: without_keys(v, names) for k, v in value.items() if k not in names}
+    if isinstance(value, list | tuple):
+        return [without_keys(v, names) for v in value]
+    return value
+
+
 def write_json(path: str | os.PathLike, data: Any) -> Path:
     """Atomically writes ``data`` as indented, key-sorted, strict JSON."""
     text = json.dumps(to_jsonable(data), indent=2, sort_keys=True, allow_nan=False)
