@@ -256,6 +256,43 @@ class HybridDiagram(ClosedLoopDiagram):
         return logs
 
 
+def _check_hybrid_ports(task: Task, policy, expert, switch, observation) -> None:
+    """Raises ValueError unless every box has the ports ``MakeHybridDiagram`` wires."""
+    n, m = task.num_states, task.num_controls
+    check_ports(observation, "observation", inputs={"state": n}, outputs={"observation": None})
+    observation_size = observation.GetOutputPort("observation").size()
+    check_ports(
+        policy,
+        "policy",
+        inputs={"observation": observation_size},
+        outputs={"control": m, "uncertainty": 3},
+    )
+    check_ports(expert, "expert", inputs={"state": n}, outputs={"control": m})
+    check_ports(
+        switch,
+        "switch",
+        inputs={"learner_control": m, "expert_control": m, "uncertainty": 3},
+        outputs={"control": m, "mode": 1},
+    )
+
+
+def _connect_hybrid(builder, state, control, policy, expert, switch, observation) -> None:
+    """plant -> observation -> policy, plant -> expert, both -> switch -> plant; the optional
+    idling wires (``handover_request`` -> ``expert.enable``, ``learner_enable`` ->
+    ``policy.enable``) where both ends exist."""
+    builder.Connect(state, observation.GetInputPort("state"))
+    builder.Connect(observation.GetOutputPort("observation"), policy.GetInputPort("observation"))
+    builder.Connect(state, expert.GetInputPort("state"))
+    builder.Connect(policy.GetOutputPort("control"), switch.GetInputPort("learner_control"))
+    builder.Connect(policy.GetOutputPort("uncertainty"), switch.GetInputPort("uncertainty"))
+    builder.Connect(expert.GetOutputPort("control"), switch.GetInputPort("expert_control"))
+    builder.Connect(switch.GetOutputPort("control"), control)
+    if expert.HasInputPort("enable") and switch.HasOutputPort("handover_request"):
+        builder.Connect(switch.GetOutputPort("handover_request"), expert.GetInputPort("enable"))
+    if policy.HasInputPort("enable") and switch.HasOutputPort("learner_enable"):
+        builder.Connect(switch.GetOutputPort("learner_enable"), policy.GetInputPort("enable"))
+
+
 def MakeHybridDiagram(  # noqa: N802 (Drake naming)
     task: Task,
     policy: System,
@@ -287,22 +324,7 @@ def MakeHybridDiagram(  # noqa: N802 (Drake naming)
         log_period: Logger period (s).
         with_geometry: Adds SceneGraph geometry (renderers need it).
     """
-    n, m = task.num_states, task.num_controls
-    check_ports(observation, "observation", inputs={"state": n}, outputs={"observation": None})
-    observation_size = observation.GetOutputPort("observation").size()
-    check_ports(
-        policy,
-        "policy",
-        inputs={"observation": observation_size},
-        outputs={"control": m, "uncertainty": 3},
-    )
-    check_ports(expert, "expert", inputs={"state": n}, outputs={"control": m})
-    check_ports(
-        switch,
-        "switch",
-        inputs={"learner_control": m, "expert_control": m, "uncertainty": 3},
-        outputs={"control": m, "mode": 1},
-    )
+    _check_hybrid_ports(task, policy, expert, switch, observation)
     builder = DiagramBuilder()
     plant = builder.AddNamedSystem("plant", task.make_plant())
     for name, system in (
@@ -313,17 +335,7 @@ def MakeHybridDiagram(  # noqa: N802 (Drake naming)
     ):
         builder.AddNamedSystem(name, system)
     state = task.state_output(plant)
-    builder.Connect(state, observation.GetInputPort("state"))
-    builder.Connect(observation.GetOutputPort("observation"), policy.GetInputPort("observation"))
-    builder.Connect(state, expert.GetInputPort("state"))
-    builder.Connect(policy.GetOutputPort("control"), switch.GetInputPort("learner_control"))
-    builder.Connect(policy.GetOutputPort("uncertainty"), switch.GetInputPort("uncertainty"))
-    builder.Connect(expert.GetOutputPort("control"), switch.GetInputPort("expert_control"))
-    builder.Connect(switch.GetOutputPort("control"), task.control_input(plant))
-    if expert.HasInputPort("enable") and switch.HasOutputPort("handover_request"):
-        builder.Connect(switch.GetOutputPort("handover_request"), expert.GetInputPort("enable"))
-    if policy.HasInputPort("enable") and switch.HasOutputPort("learner_enable"):
-        builder.Connect(switch.GetOutputPort("learner_enable"), policy.GetInputPort("enable"))
+    _connect_hybrid(builder, state, task.control_input(plant), policy, expert, switch, observation)
     loggers = {}
     for name, port in (
         ("state", state),

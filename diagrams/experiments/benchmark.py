@@ -52,7 +52,8 @@ import numpy as np
 from diagrams.builders import MakeClosedLoopDiagram
 from diagrams.study.outputs import write_json
 from diagrams.tasks.cartpole import CartPoleTask
-from systems.control.ddp import DdpSolver, EulerDiscretization, SystemEulerDiscretization
+from systems.control.ddp import DdpSolver
+from systems.control.discretization import EulerDiscretization, SystemEulerDiscretization
 from systems.control.mpc import DdpMpcController, MpcConfig
 from systems.plants.cartpole import CartPoleModel, CartPoleParams, CartPolePlant, cartpole_dynamics
 
@@ -214,7 +215,8 @@ def benchmark_policy(checkpoint: str | None = None, repeats: int = 300) -> dict:
 def _vision_model(checkpoint: str | None):
     import torch
 
-    from diagrams.experiments.cartpole_vision import CartPoleVisionConfig, untrained_learner
+    from diagrams.study.vision_config import CartPoleVisionConfig
+    from diagrams.study.vision_learners import untrained_learner
     from systems.learning import load_checkpoint
 
     if checkpoint and Path(checkpoint).exists():
@@ -235,8 +237,8 @@ def benchmark_vision(
     same states in the same process. The realtime factor is simulated over wall seconds of 8 s
     learner-only episodes of the full hybrid diagram with the camera in the loop.
     """
-    from diagrams.experiments.cartpole_vision import CartPoleVisionConfig
     from diagrams.hybrid import MakeHybridRollout
+    from diagrams.study.vision_config import CartPoleVisionConfig
     from diagrams.tasks.cartpole_camera import CartPoleCameraObservation
     from systems.policy import BayesianPolicy, PolicyConfig
 

@@ -6,7 +6,7 @@ rolling the nonlinear dynamics out under the new controls), plus what a working 
 the paper leaves out:
 
 * **Discretisation**: the paper's explicit Euler at the control period,
-  ``x[t+1] = x[t] + dt * f(x[t], u[t])`` (``EulerDiscretization``).
+  ``x[t+1] = x[t] + dt * f(x[t], u[t])`` (``systems.control.discretization``).
 * **Derivatives**: ``A = dx[t+1]/dx[t]`` and ``B = dx[t+1]/du[t]`` come from Drake's
   ``AutoDiffXd``: the whole horizon is seeded with ``InitializeAutoDiff`` in one call, the
   continuous dynamics are evaluated once on the seeded ``(n + m, N)`` array, and
@@ -38,288 +38,12 @@ Array conventions: a horizon of ``N`` has ``N`` controls ``u[0..N-1]`` (shape ``
 import dataclasses
 import math
 from collections.abc import Callable, Sequence
-from typing import Protocol
 
 import numpy as np
-from pydrake.autodiffutils import ExtractGradient, InitializeAutoDiff
 
 from systems.control import ddp_compiled
-
-ContinuousDynamics = Callable[[np.ndarray, np.ndarray], np.ndarray]
-"""``f(x, u) -> xdot`` for ``x`` of shape ``(n, ...)`` and ``u`` of shape ``(m, ...)``, written
-generically over the scalar type (float and ``AutoDiffXd`` object arrays)."""
-
-
-class DiscreteDynamics(Protocol):
-    """What the solver needs of a discretised model."""
-
-    num_states: int
-    num_controls: int
-    time_step: float
-
-    def step(self, x: np.ndarray, u: np.ndarray) -> np.ndarray:
-        """``x[t+1]`` for ``x`` of shape ``(n, ...)`` and ``u`` of shape ``(m, ...)``."""
-        ...
-
-    def jacobians(self, states: np.ndarray, controls: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """``A`` of shape ``(N, n, n)`` and ``B`` of shape ``(N, n, m)`` along a trajectory."""
-        ...
-
-
-class EulerDiscretization:
-    """Explicit Euler ``x + dt f(x, u)`` of a vectorised continuous model, with autodiff Jacobians.
-
-    Args:
-        dynamics: The continuous model ``f(x, u)``; it must accept ``(n, ...)`` / ``(m, ...)``
-            arrays of floats or of ``AutoDiffXd`` (e.g.
-            ``systems.plants.cartpole.cartpole_dynamics`` with the parameters bound).
-        num_states: ``n``.
-        num_controls: ``m``.
-        time_step: ``dt`` in seconds.
-        float_dynamics: Optional: the same model for one state on Python floats,
-            ``(x: list[n], u: list[m]) -> n floats`` (e.g. ``cartpole_dynamics_floats``). With
-            it the solver's rollouts run on floats (``step_floats``), several times cheaper than
-            numpy's per-call overhead on 4-element arrays; without it they use ``step``. The
-            Jacobians always come from ``dynamics`` through autodiff.
-        compiled_dynamics: Optional: the same model as a ``numba.njit`` function
-            ``(x, u, parameters, out) -> None`` writing ``xdot`` into ``out`` (e.g.
-            ``cartpole_dynamics_compiled``). With it (and ``DdpOptions.compiled``) the solver's
-            rollouts and its ``m = 1`` backward pass run compiled
-            (``systems.control.ddp_compiled``).
-        parameters: The float array passed to ``compiled_dynamics`` (read at every call, so
-            changing it in place changes the model).
-    """
-
-    def __init__(
-        self,
-        dynamics: ContinuousDynamics,
-        num_states: int,
-        num_controls: int,
-        time_step: float,
-        float_dynamics: Callable[[list[float], list[float]], Sequence[float]] | None = None,
-        compiled_dynamics: Callable[..., None] | None = None,
-        parameters: np.ndarray | None = None,
-    ) -> None:
-        if not (time_step > 0 and math.isfinite(time_step)):
-            raise ValueError(f"time_step must be finite and > 0, got {time_step}")
-        self.dynamics = dynamics
-        self.float_dynamics = float_dynamics
-        if compiled_dynamics is not None and parameters is None:
-            raise ValueError("EulerDiscretization.compiled_dynamics needs its parameters array")
-        self.compiled_dynamics = compiled_dynamics
-        self.parameters = None if parameters is None else np.asarray(parameters, dtype=float)
-        if self.parameters is not None and self.parameters is not parameters:
-            raise ValueError(
-                "EulerDiscretization.parameters must be a float64 numpy array (it is shared, "
-                f"not copied), got {type(parameters).__name__}"
-            )
-        self.num_states = num_states
-        self.num_controls = num_controls
-        self.time_step = float(time_step)
-        self._seed_cache: dict[int, np.ndarray] = {}
-
-    def step(self, x: np.ndarray, u: np.ndarray) -> np.ndarray:
-        """One Euler step; vectorised over trailing axes."""
-        return x + self.time_step * self.dynamics(x, u)
-
-    def step_floats(self, x: list[float], u: list[float]) -> list[float]:
-        """One Euler step of one state on Python floats (needs ``float_dynamics``).
-
-        The same IEEE operations as ``step``, so the result is bit-identical to it.
-        """
-        dt = self.time_step
-        return [xi + dt * di for xi, di in zip(x, self.float_dynamics(x, u), strict=True)]
-
-    def jacobians(self, states: np.ndarray, controls: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """Autodiff ``A = I + dt df/dx``, ``B = dt df/du`` at each of the ``N`` knots.
-
-        Args:
-            states: Shape ``(N, n)`` (the last state of a trajectory is not needed).
-            controls: Shape ``(N, m)``.
-        """
-        n, m = self.num_states, self.num_controls
-        count = states.shape[0]
-        values = np.concatenate([states.T, controls.T], axis=0)  # (n + m, N)
-        seed = self._seed_cache.get(count)
-        if seed is None:
-            # Row i * N + k of the flattened values is variable i of knot k: derivative index i.
-            seed = np.repeat(np.eye(n + m), count, axis=0)
-            self._seed_cache[count] = seed
-        z = InitializeAutoDiff(values.reshape(-1, 1), seed).reshape(n + m, count)
-        xdot = np.asarray(self.dynamics(z[:n], z[n:]))
-        gradient = ExtractGradient(xdot.reshape(-1, 1)).reshape(n, count, n + m)
-        gradient = np.transpose(gradient, (1, 0, 2)) * self.time_step  # (N, n, n + m)
-        a = gradient[:, :, :n] + np.eye(n)
-        b = gradient[:, :, n:]
-        return a, b
-
-
-class SystemEulerDiscretization:
-    """Explicit Euler of any continuous Drake ``System`` with ports (input 0, output-free state).
-
-    Jacobians come from the system's ``ToAutoDiffXd()`` conversion: one context, one
-    ``EvalTimeDerivatives`` and one ``ExtractGradient`` per knot. Slower than
-    ``EulerDiscretization`` (no batching) but needs nothing but a scalar-convertible system.
-
-    Args:
-        system: A ``LeafSystem_[float]`` with continuous state ``n`` and vector input port 0 of
-            size ``m``.
-        context: Its context; the numeric parameters are read from it (and copied into the
-            autodiff context) at construction.
-        time_step: ``dt`` in seconds.
-    """
-
-    def __init__(self, system, context, time_step: float) -> None:
-        self._system = system
-        self._context = context.Clone()
-        self._input = system.get_input_port(0)
-        self._ad_system = system.ToAutoDiffXd()
-        self._ad_context = self._ad_system.CreateDefaultContext()
-        self._ad_context.SetTimeStateAndParametersFrom(context)
-        self._ad_input = self._ad_system.get_input_port(0)
-        self.num_states = context.num_continuous_states()
-        self.num_controls = self._input.size()
-        self.time_step = float(time_step)
-
-    def _xdot(self, x: np.ndarray, u: np.ndarray) -> np.ndarray:
-        self._context.SetContinuousState(x)
-        self._input.FixValue(self._context, u)
-        return self._system.EvalTimeDerivatives(self._context).CopyToVector()
-
-    def step(self, x: np.ndarray, u: np.ndarray) -> np.ndarray:
-        """One Euler step; vectorised over trailing axes by looping."""
-        x = np.asarray(x, dtype=float)
-        u = np.asarray(u, dtype=float)
-        if x.ndim == 1:
-            return x + self.time_step * self._xdot(x, u)
-        flat_x = x.reshape(self.num_states, -1)
-        flat_u = np.broadcast_to(u, (self.num_controls,) + x.shape[1:]).reshape(
-            self.num_controls, -1
-        )
-        out = np.stack(
-            [self._xdot(flat_x[:, j], flat_u[:, j]) for j in range(flat_x.shape[1])], axis=1
-        )
-        return x + self.time_step * out.reshape(x.shape)
-
-    def jacobians(self, states: np.ndarray, controls: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """Autodiff ``A``, ``B`` per knot through the system's AutoDiffXd conversion."""
-        n, m = self.num_states, self.num_controls
-        a = np.empty((states.shape[0], n, n))
-        b = np.empty((states.shape[0], n, m))
-        for k, (x, u) in enumerate(zip(states, controls, strict=True)):
-            z = InitializeAutoDiff(np.concatenate([x, u]))
-            self._ad_context.SetContinuousState(z[:n, 0])
-            self._ad_input.FixValue(self._ad_context, z[n:, 0])
-            derivative = self._ad_system.EvalTimeDerivatives(self._ad_context).CopyToVector()
-            gradient = ExtractGradient(derivative) * self.time_step
-            a[k] = np.eye(n) + gradient[:, :n]
-            b[k] = gradient[:, n:]
-        return a, b
-
-
-class AngleAwareQuadraticCost:
-    """Quadratic cost on features of the state error, with angles as ``(sin, 1 - cos)``.
-
-    ``l(x, u) = 0.5 * phi(x)' W phi(x) + 0.5 * (u - u_ref)' R (u - u_ref)`` (running, per second)
-    and ``phi_T(x) = 0.5 * phi(x)' W_T phi(x)`` (terminal), where ``phi`` holds ``x_i - x_ref_i``
-    for ordinary coordinates and ``(sin e_i, 1 - cos e_i)`` with ``e_i = x_i - x_ref_i`` for the
-    angle coordinates; each angle's weight applies to both of its features, so an angle's term is
-    ``w_i (1 - cos e_i)``: zero at the target, largest half a turn away, smooth everywhere.
-
-    The solver uses the Gauss-Newton Hessian ``J' W J`` (``J = dphi/dx``), which is positive
-    semi-definite even where the exact Hessian of ``1 - cos`` is not (near the hanging state).
-
-    Args:
-        state_weights: ``W`` diagonal, one weight per state coordinate.
-        control_weights: ``R`` diagonal, one weight per control.
-        terminal_weights: ``W_T`` diagonal, one per state coordinate.
-        angle_indices: Which state coordinates are angles.
-        target_state: ``x_ref`` (default zeros).
-        target_control: ``u_ref`` (default zeros).
-    """
-
-    def __init__(
-        self,
-        state_weights: Sequence[float],
-        control_weights: Sequence[float],
-        terminal_weights: Sequence[float],
-        angle_indices: Sequence[int] = (),
-        target_state: Sequence[float] | None = None,
-        target_control: Sequence[float] | None = None,
-    ) -> None:
-        self.state_weights = np.asarray(state_weights, dtype=float)
-        self.control_weights = np.asarray(control_weights, dtype=float)
-        self.terminal_weights = np.asarray(terminal_weights, dtype=float)
-        n, m = self.state_weights.size, self.control_weights.size
-        for name, weights, size in (
-            ("state_weights", self.state_weights, n),
-            ("terminal_weights", self.terminal_weights, n),
-            ("control_weights", self.control_weights, m),
-        ):
-            if weights.shape != (size,) or not np.all(np.isfinite(weights)) or np.any(weights < 0):
-                raise ValueError(f"{name} must be {size} finite values >= 0, got {weights}")
-        self.angle_indices = tuple(int(i) for i in angle_indices)
-        if any(not 0 <= i < n for i in self.angle_indices):
-            raise ValueError(f"angle_indices must lie in [0, {n}), got {self.angle_indices}")
-        self.target_state = np.zeros(n) if target_state is None else np.asarray(target_state, float)
-        self.target_control = (
-            np.zeros(m) if target_control is None else np.asarray(target_control, float)
-        )
-        self._is_angle = np.zeros(n, dtype=bool)
-        self._is_angle[list(self.angle_indices)] = True
-
-    @property
-    def num_states(self) -> int:
-        """``n``."""
-        return self.state_weights.size
-
-    @property
-    def num_controls(self) -> int:
-        """``m``."""
-        return self.control_weights.size
-
-    def _state_terms(self, states: np.ndarray, weights: np.ndarray):
-        """Value, gradient and Gauss-Newton Hessian diagonal of the state part, per row."""
-        error = states - self.target_state
-        sin_e, cos_e = np.sin(error), np.cos(error)
-        value_terms = np.where(self._is_angle, 1.0 - cos_e, 0.5 * error * error)
-        gradient = np.where(self._is_angle, sin_e, error) * weights
-        # Gauss-Newton: features (sin e, 1 - cos e) have Jacobian (cos e, sin e); J'J = 1.
-        hessian_diag = np.broadcast_to(weights, states.shape)
-        return value_terms @ weights, gradient, hessian_diag
-
-    def running(self, states: np.ndarray, controls: np.ndarray) -> np.ndarray:
-        """``l`` per knot for ``states`` ``(..., n)`` and ``controls`` ``(..., m)``."""
-        value, _, _ = self._state_terms(states, self.state_weights)
-        du = controls - self.target_control
-        return value + 0.5 * (du * du) @ self.control_weights
-
-    def terminal(self, state: np.ndarray) -> np.ndarray:
-        """``phi_T`` for ``state`` ``(..., n)``."""
-        value, _, _ = self._state_terms(state, self.terminal_weights)
-        return value
-
-    def running_derivatives(self, states: np.ndarray, controls: np.ndarray):
-        """``l_x (N, n)``, ``l_u (N, m)``, ``l_xx (N, n, n)``, ``l_uu (N, m, m)`` (``l_ux = 0``)."""
-        _, lx, hess = self._state_terms(states, self.state_weights)
-        lu = (controls - self.target_control) * self.control_weights
-        count = states.shape[0]
-        lxx = np.zeros((count, self.num_states, self.num_states))
-        idx = np.arange(self.num_states)
-        lxx[:, idx, idx] = hess
-        luu = np.broadcast_to(np.diag(self.control_weights), (count,) + (self.num_controls,) * 2)
-        return lx, lu, lxx, luu
-
-    def terminal_derivatives(self, state: np.ndarray):
-        """``phi_x (n,)`` and Gauss-Newton ``phi_xx (n, n)``."""
-        _, gradient, hess = self._state_terms(state, self.terminal_weights)
-        return gradient, np.diag(hess)
-
-    def total(self, states: np.ndarray, controls: np.ndarray, time_step: float) -> np.ndarray:
-        """``sum_t dt l(x_t, u_t) + phi_T(x_N)``; ``states`` ``(N+1, ..., n)``."""
-        return time_step * self.running(states[:-1], controls).sum(axis=0) + self.terminal(
-            states[-1]
-        )
+from systems.control.cost import AngleAwareQuadraticCost
+from systems.control.discretization import DiscreteDynamics
 
 
 @dataclasses.dataclass
@@ -712,6 +436,53 @@ class DdpSolver:
 
     # -- main loop --------------------------------------------------------------------------
 
+    def _checked_inputs(self, x0, initial_controls) -> tuple[np.ndarray, np.ndarray]:
+        """``x0`` ``(n,)`` and the guess ``(N, m)`` clamped into the bounds; raises on bad ones."""
+        x0 = np.asarray(x0, dtype=float).reshape(-1)
+        n, m = self.dynamics.num_states, self.dynamics.num_controls
+        controls = np.asarray(initial_controls, dtype=float)
+        if controls.ndim == 1 and m == 1:
+            controls = controls[:, None]
+        if x0.shape != (n,) or not np.all(np.isfinite(x0)):
+            raise ValueError(f"x0 must be {n} finite values, got {x0}")
+        if controls.ndim != 2 or controls.shape[1] != m or controls.shape[0] < 1:
+            raise ValueError(f"initial_controls must have shape (N, {m}), got {controls.shape}")
+        if not np.all(np.isfinite(controls)):
+            raise ValueError("initial_controls must be finite")
+        return x0, np.clip(controls, self.control_lower, self.control_upper)
+
+    def _increase_regularization(self, mu: float, delta: float) -> tuple[float, float]:
+        """Tassa 2012's growth of ``mu`` after a failed backward pass or line search."""
+        opts = self.options
+        delta = max(opts.regularization_factor, delta * opts.regularization_factor)
+        return max(opts.regularization_min, mu * delta), delta
+
+    def _regularized_backward(self, states, controls, mu: float, delta: float):
+        """The backward pass, raising ``mu`` until ``Q_uu`` is positive definite; returns
+        ``(backward or None if mu passed its maximum, mu, delta)``."""
+        while True:
+            backward = self._backward(states, controls, mu)
+            if backward is not None:
+                return backward, mu, delta
+            mu, delta = self._increase_regularization(mu, delta)
+            if mu > self.options.regularization_max:
+                return None, mu, delta
+
+    def _line_search(self, x0, states, controls, cost: float, backward):
+        """Backtracking on the feed-forward term: ``("converged", None)`` when the model
+        predicts too little decrease, ``("accepted", (states, controls, cost))`` at the first
+        step with enough actual decrease, else ``("rejected", None)``."""
+        opts = self.options
+        feedforward, gains, dv1, dv2 = backward
+        for alpha in self._alphas:
+            expected = -(alpha * dv1 + alpha * alpha * dv2)  # decrease the model predicts
+            if alpha == self._alphas[0] and expected < opts.tolerance * max(abs(cost), 1e-12):
+                return "converged", None
+            trial = self._forward(x0, states, controls, feedforward, gains, alpha)
+            if math.isfinite(trial[2]) and cost - trial[2] >= opts.armijo * expected:
+                return "accepted", trial
+        return "rejected", None
+
     def solve(
         self,
         x0: Sequence[float],
@@ -732,18 +503,7 @@ class DdpSolver:
             The optimised plan with its gains and cost history.
         """
         opts = self.options
-        x0 = np.asarray(x0, dtype=float).reshape(-1)
-        n, m = self.dynamics.num_states, self.dynamics.num_controls
-        controls = np.asarray(initial_controls, dtype=float)
-        if controls.ndim == 1 and m == 1:
-            controls = controls[:, None]
-        if x0.shape != (n,) or not np.all(np.isfinite(x0)):
-            raise ValueError(f"x0 must be {n} finite values, got {x0}")
-        if controls.ndim != 2 or controls.shape[1] != m or controls.shape[0] < 1:
-            raise ValueError(f"initial_controls must have shape (N, {m}), got {controls.shape}")
-        if not np.all(np.isfinite(controls)):
-            raise ValueError("initial_controls must be finite")
-        controls = np.clip(controls, self.control_lower, self.control_upper)
+        x0, controls = self._checked_inputs(x0, initial_controls)
         iterations = opts.max_iterations if max_iterations is None else int(max_iterations)
         mu = opts.regularization_initial if regularization is None else float(regularization)
         delta = 1.0
@@ -751,54 +511,34 @@ class DdpSolver:
         cost = float(self.cost.total(states, controls, self.dynamics.time_step))
         history = [cost]
         feedforward = np.zeros_like(controls)
-        gains = np.zeros((controls.shape[0], m, n))
+        gains = np.zeros((controls.shape[0], self.dynamics.num_controls, x0.size))
         converged = False
         done = 0
         for _ in range(iterations):
             done += 1
-            backward = None
-            while backward is None:
-                backward = self._backward(states, controls, mu)
-                if backward is None:
-                    delta = max(opts.regularization_factor, delta * opts.regularization_factor)
-                    mu = max(opts.regularization_min, mu * delta)
-                    if mu > opts.regularization_max:
-                        break
+            backward, mu, delta = self._regularized_backward(states, controls, mu, delta)
             if backward is None:
                 break
             feedforward, gains, dv1, dv2 = backward
-            accepted = False
-            for alpha in self._alphas:
-                expected = -(alpha * dv1 + alpha * alpha * dv2)  # decrease the model predicts
-                if alpha == self._alphas[0] and expected < opts.tolerance * max(abs(cost), 1e-12):
-                    converged = True
-                    break
-                new_states, new_controls, new_cost = self._forward(
-                    x0, states, controls, feedforward, gains, alpha
-                )
-                if math.isfinite(new_cost) and cost - new_cost >= opts.armijo * expected:
-                    accepted = True
-                    break
-            if converged:
-                history.append(cost)
+            status, trial = self._line_search(x0, states, controls, cost, backward)
+            history.append(trial[2] if status == "accepted" else cost)
+            if status == "converged":
+                converged = True
                 break
-            if accepted:
-                improvement = cost - new_cost
-                states, controls, cost = new_states, new_controls, new_cost
-                history.append(cost)
-                delta = min(1.0 / opts.regularization_factor, delta / opts.regularization_factor)
-                mu *= delta
-                if mu < opts.regularization_min:
-                    mu = 0.0
-                if improvement < opts.tolerance * max(abs(cost), 1e-12):
-                    converged = True
-                    break
-            else:
-                history.append(cost)
-                delta = max(opts.regularization_factor, delta * opts.regularization_factor)
-                mu = max(opts.regularization_min, mu * delta)
+            if status == "rejected":
+                mu, delta = self._increase_regularization(mu, delta)
                 if mu > opts.regularization_max:
                     break
+                continue
+            improvement = cost - trial[2]
+            states, controls, cost = trial
+            delta = min(1.0 / opts.regularization_factor, delta / opts.regularization_factor)
+            mu *= delta
+            if mu < opts.regularization_min:
+                mu = 0.0
+            if improvement < opts.tolerance * max(abs(cost), 1e-12):
+                converged = True
+                break
         return DdpResult(
             controls=controls,
             states=states,

@@ -34,7 +34,9 @@ import time
 import numpy as np
 from pydrake.systems.framework import BasicVector, EventStatus, LeafSystem
 
-from systems.control.ddp import AngleAwareQuadraticCost, DdpOptions, DdpSolver, EulerDiscretization
+from systems.control.cost import AngleAwareQuadraticCost
+from systems.control.ddp import DdpOptions, DdpSolver
+from systems.control.discretization import EulerDiscretization
 from systems.plants.model import DynamicsModel
 
 _LOG = logging.getLogger(__name__)

@@ -15,7 +15,7 @@ import numpy as np
 from pydrake.planning import DirectTranscription
 from pydrake.solvers import IpoptSolver, SolverOptions
 
-from systems.control.ddp import AngleAwareQuadraticCost
+from systems.control.cost import AngleAwareQuadraticCost
 
 
 @dataclasses.dataclass

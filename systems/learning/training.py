@@ -287,6 +287,46 @@ def train_bayesian_policy(
             whose output does not match the targets.
         FloatingPointError: If the training loss or validation NLL becomes non-finite.
     """
+    obs_np, tgt_np = _checked_data(observations, targets)
+    config.validate()
+    n_total = obs_np.shape[0]
+    n_val = int(round(config.validation_fraction * n_total))
+    n_train = n_total - n_val
+    if n_val < 1 or n_train < 2:
+        raise ValueError(f"need at least 2 training and 1 validation sample, got {n_total} samples")
+    rng = np.random.default_rng(seed)
+    perm = rng.permutation(n_total)
+    train_idx, val_idx = perm[:n_train], perm[n_train:]
+    model, scaling = _scaling(model, obs_np, tgt_np, train_idx, config)
+    with torch.random.fork_rng(devices=[]):
+        torch.manual_seed(seed)
+        core = _build_core(model, config.length_scale**2 / n_train, 2.0 / n_train)
+        trainer = Trainer(core, scaling, config, seed)
+        trainer.set_data(obs_np, tgt_np, train_idx, val_idx)
+        trainer.fit(progress)
+    if trainer.best_state is not None:
+        core.load_state_dict(trainer.best_state)
+    core.eval()
+    trainer.policy.eval()
+    return TrainingResult(
+        model=trainer.policy,
+        history=trainer.history,
+        best_epoch=trainer.best_epoch,
+        epochs_run=trainer.epoch,
+        stopped_early=trainer.stopped_early,
+        dropout_probabilities=trainer.policy.dropout_probabilities(),
+        val_nll=trainer.best_nll,
+        num_train=n_train,
+        num_val=n_val,
+        train_indices=train_idx,
+        val_indices=val_idx,
+        snapshots=trainer.snapshots,
+    )
+
+
+def _checked_data(observations, targets) -> tuple[np.ndarray, np.ndarray]:
+    """The training arrays (float32 images stay float32; the rest float64); raises on bad
+    shapes or non-finite values."""
     obs_np = np.asarray(observations)
     if obs_np.dtype != np.float32:  # float32 (images) stays float32: it bounds the memory
         obs_np = obs_np.astype(np.float64)
@@ -301,60 +341,73 @@ def train_bayesian_policy(
         )
     if not (np.isfinite(obs_np).all() and np.isfinite(tgt_np).all()):
         raise ValueError("observations and targets must be finite")
-    n_total = obs_np.shape[0]
-    config.validate()
-    n_val = int(round(config.validation_fraction * n_total))
-    n_train = n_total - n_val
-    if n_val < 1 or n_train < 2:
-        raise ValueError(f"need at least 2 training and 1 validation sample, got {n_total} samples")
+    return obs_np, tgt_np
 
-    rng = np.random.default_rng(seed)
-    perm = rng.permutation(n_total)
-    train_idx, val_idx = perm[:n_train], perm[n_train:]
-    obs_train = obs_np[train_idx]
-    fine_tune = isinstance(model, NormalizedPolicy)
-    if fine_tune:
+
+def _scaling(model, obs_np: np.ndarray, tgt_np: np.ndarray, train_idx, config: TrainingConfig):
+    """``(model or its core, (obs_mean, obs_std, target_mean, target_std))``: a policy being
+    fine-tuned keeps its own scaling; otherwise the training split's statistics."""
+    if isinstance(model, NormalizedPolicy):
         if tuple(model.input_shape) != tuple(obs_np.shape[1:]):
             raise ValueError(
                 f"observations have shape {obs_np.shape[1:]} per sample, the policy to "
                 f"fine-tune expects {tuple(model.input_shape)}"
             )
-        obs_mean = model.obs_mean.detach().cpu().numpy().astype(np.float64)
-        obs_std = model.obs_std.detach().cpu().numpy().astype(np.float64)
-        tgt_mean = model.target_mean.detach().cpu().numpy().astype(np.float64)
-        tgt_std = model.target_std.detach().cpu().numpy().astype(np.float64)
-        model = model.core
-    elif config.observation_normalization == "global":
+        buffers = (model.obs_mean, model.obs_std, model.target_mean, model.target_std)
+        return model.core, tuple(b.detach().cpu().numpy().astype(np.float64) for b in buffers)
+    obs_train = obs_np[train_idx]
+    if config.observation_normalization == "global":
         obs_mean = np.full(obs_np.shape[1:], obs_train.mean(dtype=np.float64))
         obs_std = np.full(obs_np.shape[1:], float(_std_floor(obs_train.std(dtype=np.float64))))
     else:
         obs_mean = obs_train.mean(axis=0, dtype=np.float64)
         obs_std = _std_floor(obs_train.std(axis=0, dtype=np.float64))
-    if not fine_tune:
-        tgt_mean = tgt_np[train_idx].mean(axis=0)
-        tgt_std = _std_floor(tgt_np[train_idx].std(axis=0))
+    tgt_mean = tgt_np[train_idx].mean(axis=0)
+    tgt_std = _std_floor(tgt_np[train_idx].std(axis=0))
+    return model, (obs_mean, obs_std, tgt_mean, tgt_std)
 
-    weight_reg = config.length_scale**2 / n_train
-    dropout_reg = 2.0 / n_train
 
-    with torch.random.fork_rng(devices=[]):
-        torch.manual_seed(seed)
-        core = _build_core(model, weight_reg, dropout_reg)
+class Trainer:
+    """Adam on the heteroscedastic loss plus the dropout regularisers, in normalised units,
+    with early stopping on the validation NLL in raw units (dropout off).
+
+    Args:
+        core: The network in normalised units (its regularisers already set).
+        scaling: ``(obs_mean, obs_std, target_mean, target_std)`` of the wrapping policy.
+        config: Training hyper-parameters.
+        seed: Seed of the shuffling (the masks come from torch's global generator, which the
+            caller seeds).
+    """
+
+    def __init__(self, core: nn.Module, scaling, config: TrainingConfig, seed: int) -> None:
+        self.core, self.config, self.seed = core, config, seed
         param = next(core.parameters())
-        device, dtype = param.device, param.dtype
-        policy = NormalizedPolicy(core, obs_mean, obs_std, tgt_mean, tgt_std).to(device)
+        self.device, self.dtype = param.device, param.dtype
+        self.policy = NormalizedPolicy(core, *scaling).to(self.device)
+        self.scaling = scaling
+        self.history = TrainingHistory()
+        self.best_nll = math.inf
+        self.best_state: dict[str, torch.Tensor] | None = None
+        self.snapshots: dict[int, dict[str, torch.Tensor]] = {}
+        self.best_epoch = 0
+        self.stopped_early = False
+        self.epoch = 0
 
-        def as_t(a: np.ndarray) -> torch.Tensor:
-            return torch.as_tensor(a, dtype=dtype, device=device)
+    def _tensor(self, array: np.ndarray) -> torch.Tensor:
+        return torch.as_tensor(array, dtype=self.dtype, device=self.device)
 
-        x_train = as_t((obs_train - obs_mean.astype(obs_np.dtype)) / obs_std.astype(obs_np.dtype))
+    def set_data(self, obs_np, tgt_np, train_idx, val_idx) -> None:
+        """Normalised training tensors and raw validation tensors; checks the output shape."""
+        obs_mean, obs_std, tgt_mean, tgt_std = self.scaling
+        obs_train = obs_np[train_idx]
+        kind = obs_np.dtype
+        self.x_train = self._tensor((obs_train - obs_mean.astype(kind)) / obs_std.astype(kind))
         del obs_train
-        y_train = as_t((tgt_np[train_idx] - tgt_mean) / tgt_std)
-        x_val_raw = as_t(obs_np[val_idx])
-        y_val_raw = as_t(tgt_np[val_idx])
-
+        self.y_train = self._tensor((tgt_np[train_idx] - tgt_mean) / tgt_std)
+        self.x_val = self._tensor(obs_np[val_idx])
+        self.y_val = self._tensor(tgt_np[val_idx])
         with torch.no_grad():
-            probe_mean, probe_log_var = core(x_train[:1])
+            probe_mean, probe_log_var = self.core(self.x_train[:1])
         if (
             tuple(probe_mean.shape) != (1, tgt_np.shape[1])
             or probe_log_var.shape != probe_mean.shape
@@ -364,89 +417,85 @@ def train_bayesian_policy(
                 f"targets have shape ({tgt_np.shape[1]},)"
             )
 
-        generator = torch.Generator(device="cpu").manual_seed(seed)
-        optimizer = torch.optim.Adam(core.parameters(), lr=config.learning_rate)
+    def _optimizer(self):
+        config = self.config
+        optimizer = torch.optim.Adam(self.core.parameters(), lr=config.learning_rate)
+        total_steps = config.max_epochs * -(-self.x_train.shape[0] // config.batch_size)
         scheduler = None
-        total_steps = config.max_epochs * -(-n_train // config.batch_size)
         if config.learning_rate_schedule == "cosine":
             scheduler = torch.optim.lr_scheduler.CosineAnnealingLR(optimizer, T_max=total_steps)
         elif config.learning_rate_schedule == "one_cycle":
             scheduler = torch.optim.lr_scheduler.OneCycleLR(
                 optimizer, max_lr=config.learning_rate, total_steps=total_steps
             )
-        history = TrainingHistory()
-        best_nll = math.inf
-        best_state: dict[str, torch.Tensor] | None = None
-        snapshots: dict[int, dict[str, torch.Tensor]] = {}
-        best_epoch = 0
-        stopped_early = False
-        epoch = 0
+        return optimizer, scheduler
 
-        core.train()
-        set_dropout_sampling(core, True)
+    def loss(self, mean: torch.Tensor, log_var: torch.Tensor, target: torch.Tensor):
+        """The configured heteroscedastic loss (faithful, beta-NLL or the plain one)."""
+        if self.config.loss == "faithful":
+            return faithful_heteroscedastic_loss(mean, log_var, target)
+        if self.config.nll_beta > 0:
+            return beta_heteroscedastic_loss(mean, log_var, target, self.config.nll_beta)
+        return heteroscedastic_loss(mean, log_var, target)
+
+    def fit(self, progress: bool) -> None:
+        """Epochs until ``max_epochs`` or ``patience`` epochs without a better validation NLL."""
+        config = self.config
+        generator = torch.Generator(device="cpu").manual_seed(self.seed)
+        optimizer, scheduler = self._optimizer()
+        self.core.train()
+        set_dropout_sampling(self.core, True)
         bar = tqdm(range(1, config.max_epochs + 1), disable=not progress, desc="train policy")
         for epoch in bar:
-            order = torch.randperm(n_train, generator=generator).to(device)
-            loss_sum = nll_sum = 0.0
-            n_batches = 0
-            for start in range(0, n_train, config.batch_size):
-                idx = order[start : start + config.batch_size]
-                mean, log_var = core(x_train[idx])
-                if config.loss == "faithful":
-                    nll = faithful_heteroscedastic_loss(mean, log_var, y_train[idx])
-                elif config.nll_beta > 0:
-                    nll = beta_heteroscedastic_loss(mean, log_var, y_train[idx], config.nll_beta)
-                else:
-                    nll = heteroscedastic_loss(mean, log_var, y_train[idx])
-                loss = nll + total_regularization(core).to(nll.device)
-                if not torch.isfinite(loss):
-                    raise FloatingPointError(f"non-finite training loss at epoch {epoch}")
-                optimizer.zero_grad(set_to_none=True)
-                loss.backward()
-                optimizer.step()
-                if scheduler is not None:
-                    scheduler.step()
-                loss_sum += float(loss.detach())
-                nll_sum += float(nll.detach())
-                n_batches += 1
-            val_nll = _evaluate_nll(policy, x_val_raw, y_val_raw, config.eval_batch_size)
-            if not math.isfinite(val_nll):
-                raise FloatingPointError(f"non-finite validation NLL at epoch {epoch}")
-            set_dropout_sampling(core, True)
-            history.epoch.append(epoch)
-            history.train_loss.append(loss_sum / n_batches)
-            history.train_nll.append(nll_sum / n_batches)
-            history.val_nll.append(val_nll)
-            history.dropout_probabilities.append(
-                [layer.dropout_probability for layer in concrete_dropout_layers(core)]
-            )
-            history.learning_rate.append(float(optimizer.param_groups[0]["lr"]))
-            if config.snapshot_interval and epoch % config.snapshot_interval == 0:
-                snapshots[epoch] = {k: v.detach().clone() for k, v in core.state_dict().items()}
-            if val_nll < best_nll:
-                best_nll, best_epoch = val_nll, epoch
-                best_state = {k: v.detach().clone() for k, v in core.state_dict().items()}
-            bar.set_postfix(val_nll=f"{val_nll:.4f}", best=best_epoch)
-            if epoch - best_epoch >= config.patience:
-                stopped_early = epoch < config.max_epochs
+            self.epoch = epoch
+            order = torch.randperm(self.x_train.shape[0], generator=generator).to(self.device)
+            loss, nll = self._epoch(order, optimizer, scheduler)
+            self._record(epoch, loss, nll, optimizer)
+            bar.set_postfix(val_nll=f"{self.history.val_nll[-1]:.4f}", best=self.best_epoch)
+            if epoch - self.best_epoch >= config.patience:
+                self.stopped_early = epoch < config.max_epochs
                 break
         bar.close()
 
-    if best_state is not None:
-        core.load_state_dict(best_state)
-    core.eval()
-    policy.eval()
-    return TrainingResult(
-        model=policy,
-        history=history,
-        best_epoch=best_epoch,
-        epochs_run=epoch,
-        stopped_early=stopped_early,
-        dropout_probabilities=policy.dropout_probabilities(),
-        val_nll=best_nll,
-        num_train=n_train,
-        num_val=n_val,
-        train_indices=train_idx,
-        val_indices=val_idx,
-        snapshots=snapshots,
-    )
+    def _epoch(self, order, optimizer, scheduler) -> tuple[float, float]:
+        """One pass over the shuffled training set; the mean loss and NLL per batch."""
+        loss_sum = nll_sum = 0.0
+        batches = 0
+        core, size = self.core, self.config.batch_size
+        for start in range(0, self.x_train.shape[0], size):
+            idx = order[start : start + size]
+            mean, log_var = core(self.x_train[idx])
+            nll = self.loss(mean, log_var, self.y_train[idx])
+            loss = nll + total_regularization(core).to(nll.device)
+            if not torch.isfinite(loss):
+                raise FloatingPointError(f"non-finite training loss at epoch {self.epoch}")
+            optimizer.zero_grad(set_to_none=True)
+            loss.backward()
+            optimizer.step()
+            if scheduler is not None:
+                scheduler.step()
+            loss_sum += float(loss.detach())
+            nll_sum += float(nll.detach())
+            batches += 1
+        return loss_sum / batches, nll_sum / batches
+
+    def _record(self, epoch: int, loss: float, nll: float, optimizer) -> None:
+        """Validation NLL, history, snapshots and the best weights after an epoch."""
+        val_nll = _evaluate_nll(self.policy, self.x_val, self.y_val, self.config.eval_batch_size)
+        if not math.isfinite(val_nll):
+            raise FloatingPointError(f"non-finite validation NLL at epoch {epoch}")
+        core, history = self.core, self.history
+        set_dropout_sampling(core, True)
+        history.epoch.append(epoch)
+        history.train_loss.append(loss)
+        history.train_nll.append(nll)
+        history.val_nll.append(val_nll)
+        history.dropout_probabilities.append(
+            [layer.dropout_probability for layer in concrete_dropout_layers(core)]
+        )
+        history.learning_rate.append(float(optimizer.param_groups[0]["lr"]))
+        if self.config.snapshot_interval and epoch % self.config.snapshot_interval == 0:
+            self.snapshots[epoch] = {k: v.detach().clone() for k, v in core.state_dict().items()}
+        if val_nll < self.best_nll:
+            self.best_nll, self.best_epoch = val_nll, epoch
+            self.best_state = {k: v.detach().clone() for k, v in core.state_dict().items()}

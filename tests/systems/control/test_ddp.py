@@ -4,14 +4,9 @@ import numpy as np
 import pytest
 
 from systems.control import ddp_compiled
-from systems.control.ddp import (
-    AngleAwareQuadraticCost,
-    DdpOptions,
-    DdpSolver,
-    EulerDiscretization,
-    SystemEulerDiscretization,
-    _box_qp,
-)
+from systems.control.cost import AngleAwareQuadraticCost
+from systems.control.ddp import DdpOptions, DdpSolver, _box_qp
+from systems.control.discretization import EulerDiscretization, SystemEulerDiscretization
 from systems.control.mpc import MpcConfig
 from systems.control.trajopt import solve_direct_transcription
 from systems.plants.cartpole import (

@@ -1,0 +1,372 @@
+"""The camera job's settings: the learner variants, DAgger, checkpoint selection, the checks,
+and the whole job's typed config (``CartPoleVisionConfig``)."""
+
+import dataclasses
+import logging
+import math
+
+from diagrams.builders import SimulationConfig
+from diagrams.study.cem import CemConfig
+from diagrams.study.demonstrations import DemonstrationConfig
+from diagrams.study.threshold import (
+    ThresholdEvaluationConfig,
+)
+from systems.control.mpc import MpcConfig
+from systems.learning import (
+    TrainingConfig,
+)
+from systems.perception.camera import CameraConfig
+from systems.perception.novel_object import NovelObjectConfig
+from systems.plants.cartpole import CartPoleParams
+from systems.policy import PolicyConfig
+from systems.switch import SwitchConfig
+
+_LOG = logging.getLogger(__name__)
+
+
+@dataclasses.dataclass
+class VisionNetworkConfig:
+    """The DropoutVGG of the vision learner (see ``systems.learning.DropoutVGGConfig``).
+
+    Attributes:
+        channels: Output channels of each VGG block (each block halves the image).
+        convs_per_block: 3x3 convolutions per block.
+        hidden: Width of the dense head layer.
+        init_dropout_p: Initial drop probability of every concrete-dropout layer.
+        input_dropout: Spatial dropout on the input frames too (``DropoutVGGConfig``).
+        faithful_variance: The log-variance read through a stop-gradient
+            (``DropoutVGGConfig.faithful_variance``).
+    """
+
+    channels: list[int] = dataclasses.field(
+        default_factory=lambda: [16, 32, 32]
+    )  # three blocks: 32x64 -> 4x8; small enough to train on 2 CPU cores in minutes
+    convs_per_block: int = 1  # one conv per block keeps the trunk ~2 MMAC per frame stack
+    hidden: int = 128  # the head MC samples are cheap at this width
+    init_dropout_p: float = 0.1  # concrete dropout learns the rates from here
+    input_dropout: bool = True  # Gal's layout (the end-to-end learner's measured figures,
+    # taken with camera.frame_interval: 2; set it to reproduce them)
+    faithful_variance: bool = False  # the paper's jointly trained split output layer
+
+
+@dataclasses.dataclass
+class VisionEvaluationConfig:
+    """Checks specific to the vision learner.
+
+    Attributes:
+        learner_alone_trials: Seeded hanging starts for the learner alone, without objects.
+        learner_alone_duration: Their length (s): swing-up plus holding.
+        auroc_runs: Runs with an object (and their object-free twins) for the AUROC.
+        uncertainty_window: Seconds after ``t'`` that count as "after the object appears".
+        seed: Seed of these checks (disjoint from CEM's and the arms').
+    """
+
+    learner_alone_trials: int = 100  # the issue's 100 seeded trials
+    learner_alone_duration: float = 8.0  # as the state-based learner-alone check
+    auroc_runs: int = 24  # x 200 ticks on each side: thousands of samples per AUROC
+    uncertainty_window: float = 1.0  # the object stays; the first second is the hand-over's
+    seed: int = 777
+
+
+@dataclasses.dataclass
+class DaggerConfig:
+    """DAgger rounds after behaviour cloning (Ross, Gordon & Bagnell 2011).
+
+    Each round the current learner drives alone from the task's hanging starts; the expert
+    labels every state it visited (``DdpMpcController.label_states``: the same warm-started
+    receding-horizon solves as in closed loop); the frames of those states are rendered and
+    stacked as in the loop; the network is refit on all data so far, starting from the last
+    round's weights and scaling. A cloned learner drifts into states the demonstrations never
+    show; this shows it what the expert does there.
+
+    Attributes:
+        rounds: Rounds (0: behaviour cloning only).
+        episodes: Learner episodes per round.
+        duration: Their length (s).
+        training: The refit of each round (from the previous weights, so few epochs).
+        seed: Seed of the rounds' starts and masks (disjoint from the checks' and CEM's).
+    """
+
+    rounds: int = 1  # one round of 40 episodes: about 9 minutes with its selection on 2 cores
+    episodes: int = 40  # x 400 ticks: 16k visited states per round
+    duration: float = 8.0  # the learner-alone check's length: swing-up plus holding
+    training: TrainingConfig = dataclasses.field(
+        default_factory=lambda: TrainingConfig(
+            batch_size=64,
+            max_epochs=8,
+            learning_rate=5e-4,
+            patience=3,
+            observation_normalization="global",
+            snapshot_interval=2,
+        )
+    )  # fine-tuning: the weights start from the last round
+    seed: int = 31337
+
+    def validate(self) -> None:
+        """Raises ValueError naming the bad field."""
+        if int(self.rounds) != self.rounds or self.rounds < 0:
+            raise ValueError(f"DaggerConfig.rounds must be an integer >= 0, got {self.rounds}")
+        if int(self.episodes) != self.episodes or self.episodes < 1:
+            raise ValueError(f"DaggerConfig.episodes must be an integer >= 1, got {self.episodes}")
+        if not (math.isfinite(self.duration) and self.duration > 0):
+            raise ValueError(f"DaggerConfig.duration must be finite and > 0, got {self.duration}")
+
+
+@dataclasses.dataclass
+class CheckpointSelectionConfig:
+    """How a fit picks its weights among the epochs it went through.
+
+    ``"validation_nll"`` keeps the epoch with the lowest held-out NLL. ``"closed_loop"``
+    rolls every candidate out alone (no objects) from ``trials`` seeded hanging starts of
+    its own and keeps the one that succeeds most often. Ties go to the lower NLL. The
+    candidates are the fit's snapshots from ``first_epoch`` on (every
+    ``TrainingConfig.snapshot_interval`` epochs), its best-NLL epoch and, for a DAgger refit,
+    the network it started from. The held-out NLL of the vision network is a poor guide to
+    whether it balances (measured: NLL 2.083 succeeded in 1 of 40 runs, 2.076 in 6 of 40).
+
+    Attributes:
+        method: ``"closed_loop"`` or ``"validation_nll"``.
+        first_epoch: Earlier snapshots are not candidates (they are far from converged).
+        trials: Learner-alone runs per candidate.
+        duration: Their length (s).
+        seed: Seed of their starts and masks (disjoint from the checks', DAgger's and CEM's).
+    """
+
+    method: str = "closed_loop"
+    first_epoch: int = 6
+    trials: int = 20  # x 400 ticks: about 25 s per candidate with 2 workers
+    duration: float = 8.0  # the learner-alone check's length
+    seed: int = 2718
+
+    def validate(self) -> None:
+        """Raises ValueError naming the bad field."""
+        if self.method not in ("closed_loop", "validation_nll"):
+            raise ValueError(
+                "CheckpointSelectionConfig.method must be 'closed_loop' or 'validation_nll', "
+                f"got {self.method!r}"
+            )
+        for name in ("first_epoch", "trials"):
+            value = getattr(self, name)
+            if int(value) != value or value < 1:
+                raise ValueError(f"CheckpointSelectionConfig.{name} must be an integer >= 1")
+        if not (math.isfinite(self.duration) and self.duration > 0):
+            raise ValueError("CheckpointSelectionConfig.duration must be finite and > 0")
+
+
+LEARNERS = ("perception", "end_to_end")
+"""``CartPoleVisionConfig.learner`` values."""
+
+
+@dataclasses.dataclass
+class PerceptionLearnerConfig:
+    """The default camera learner: ``PerceptionControlPolicy`` with perception DAgger.
+
+    A ``DropoutVGG`` perception learns the state from the frame stack. Its targets are the
+    simulator's states, ``[x, xdot, sin theta, cos theta, thetadot]``, fitted with the
+    faithful heteroscedastic loss (below). A Bayesian MLP controller learns the expert's
+    control from the state, fitted on the demonstrations. Then each of ``dagger_rounds``
+    rounds does three things: the composed learner drives alone (``DaggerConfig.episodes`` runs of
+    ``DaggerConfig.duration`` from ``DaggerConfig.seed``); the frames of the states it visited
+    are rendered; the perception is refit on all frames so far.
+
+    The refit needs no expert. Every rendered frame has its state, so the learner's own visits
+    are labelled for free. Its perception errors are worst there: measured with a plain CNN,
+    theta and thetadot errors on the learner's near-upright states were 7x and 10x those on
+    the demonstrations. The same refit, done with scratch scripts, took a composed learner (a
+    plain deterministic CNN fitted to the state by squared error, then the state-based
+    policy) from 3/30 to 19/30 to 28/30 alone over two rounds, with the stack 0.08 s apart
+    (``camera.frame_interval = 4``). With this config the product learner (5 members) went
+    0.00, 0.00 and 0.88 on its three rounds' starts and 95/100 alone after the last refit
+    (session 7; one perception, session 6: 0.00, 0.05, 0.60 and 97/100; 7/100 with a novel
+    object in view either way).
+    Cloning the expert's force straight from pixels (``"end_to_end"``, stack 0.04 s apart)
+    reached 16/100 (session 4) and 40/100 (session 5).
+
+    The perception is trained with the faithful heteroscedastic loss (Stirn et al. 2023:
+    ``TrainingConfig.loss = "faithful"`` with ``DropoutVGGConfig.faithful_variance``): the
+    mean gets a squared error's gradient and the variance is fitted on the same features
+    through a stop-gradient. With the paper's joint loss the same ``DropoutVGG`` read thetadot
+    on held-out demonstration frames with R^2 0.63 (0.66 with beta-NLL), with the faithful
+    loss 0.84, a squared error alone 0.86: the variance's gradient reshaped the features and
+    the rate was read worse (session 6, one-off probes, 6 epochs, interval 4). One-cycle
+    beats cosine annealing on the near-upright rate (R^2 0.73 vs 0.50 with a squared error).
+
+    Attributes:
+        network: The perception's ``DropoutVGG`` (its output is the 5 state features).
+        training: The perception's fit on the demonstration frames.
+        controller_hidden_sizes: Hidden layers of the controller ``BayesianMLP``.
+        controller_training: The controller's fit (demonstration states -> expert force).
+        dagger_rounds: Perception refits on the learner's visits.
+        dagger_training: Each refit (from the last weights and scaling, so few epochs).
+        ensemble_size: Perceptions trained from different seeds on the same frames, and
+            each refit in every round: with more than one the perception is a
+            ``PerceptionEnsemble`` (a Monte-Carlo draw is a member and its dropout masks).
+    """
+
+    network: VisionNetworkConfig = dataclasses.field(
+        default_factory=lambda: VisionNetworkConfig(
+            convs_per_block=1, input_dropout=False, faithful_variance=True
+        )
+    )  # no dropout on the input frames (it hides their motion); with the joint loss (session
+    # 5) two convs per block read thetadot no better than one (R^2 0.74 vs 0.75) at twice the
+    # first block's cost
+    training: TrainingConfig = dataclasses.field(
+        default_factory=lambda: TrainingConfig(
+            batch_size=64,
+            max_epochs=6,
+            learning_rate=3e-3,
+            patience=6,
+            observation_normalization="global",
+            learning_rate_schedule="one_cycle",
+            loss="faithful",
+        )
+    )  # 6 one-cycle epochs: about 2 minutes on 2 cores; validation NLL still falls at the end
+    controller_hidden_sizes: list[int] = dataclasses.field(default_factory=lambda: [256, 256])
+    controller_training: TrainingConfig = dataclasses.field(
+        default_factory=lambda: TrainingConfig(
+            batch_size=256,
+            max_epochs=120,
+            learning_rate=2e-3,
+            patience=25,
+            observation_normalization="per_feature",
+        )
+    )  # the state-based job's recipe, shorter: about 1 s per epoch
+    dagger_rounds: int = 3
+    dagger_training: TrainingConfig = dataclasses.field(
+        default_factory=lambda: TrainingConfig(
+            batch_size=64,
+            max_epochs=3,
+            learning_rate=1.5e-3,
+            patience=3,
+            observation_normalization="global",
+            learning_rate_schedule="one_cycle",
+            loss="faithful",
+        )
+    )  # the epochs, peak rate and schedule of the plain-CNN scratch refits (3/30 -> 28/30)
+    ensemble_size: int = 5  # one perception's MC dropout variance barely saw the object
+    # (before vs after t' AUROC 0.45); the disagreement of 4 / 5 members did (0.97 / 0.98;
+    # full MC over members and masks 0.956 / 0.963 with the refits' drop rates, session 7)
+
+    def validate(self) -> None:
+        """Raises ValueError naming the bad field."""
+        if int(self.ensemble_size) != self.ensemble_size or self.ensemble_size < 1:
+            raise ValueError(
+                "PerceptionLearnerConfig.ensemble_size must be an integer >= 1, "
+                f"got {self.ensemble_size}"
+            )
+        if int(self.dagger_rounds) != self.dagger_rounds or self.dagger_rounds < 0:
+            raise ValueError(
+                "PerceptionLearnerConfig.dagger_rounds must be an integer >= 0, "
+                f"got {self.dagger_rounds}"
+            )
+        if not self.controller_hidden_sizes or min(self.controller_hidden_sizes) < 1:
+            raise ValueError("PerceptionLearnerConfig.controller_hidden_sizes must be widths >= 1")
+
+
+@dataclasses.dataclass
+class CartPoleVisionConfig:
+    """The whole vision reproduction. Defaults are the experiment's embedded config.
+
+    Attributes:
+        output_dir: Where everything is written.
+        demonstrations: Expert DART demonstrations (states; rendered afterwards).
+        heldout: Held-out demonstrations (another seed) for RMSE, coverage and the CEM start.
+        camera: The camera and the frame stack.
+        network: The DropoutVGG.
+        training: Training hyper-parameters.
+        training_subsample: Train on every n-th demonstration tick.
+        learner: ``"perception"`` (default: ``PerceptionLearnerConfig``, a DropoutVGG
+            perception of the state and a Bayesian MLP controller, perception DAgger) or
+            ``"end_to_end"`` (the DropoutVGG clones the expert's force from the frames, then
+            expert-relabelled DAgger rounds with closed-loop checkpoint selection).
+        perception: The perception learner's settings.
+        selection: How the end-to-end fit and each of its DAgger refits pick their weights.
+        dagger: DAgger rounds: their rollouts serve both learners; ``rounds`` and
+            ``training`` are the end-to-end learner's.
+        training_seed: Seed of initialisation, split, shuffling and masks.
+        policy: The learner system; ``sampling`` picks full MC or the fast head-only scheme,
+            ``uncertainty_of`` the force's or the state estimate's variance (``"state"``
+            needs ``learner = "perception"``).
+        switch: Which of the policy's variances the threshold is compared with (the
+            threshold and arming time are set per rollout).
+        mpc: The expert.
+        simulation: Integrator settings.
+        plant: The cart-pole.
+        novel_objects: Where the novel objects are drawn from.
+        cem: Algorithm 2's settings (the disturbance window, T).
+        evaluation: The arms (trials, grid, sweep) as in the fully observable job; the grid
+            in the switching signal's unit.
+        checks: Learner alone, AUROC.
+        workers: Rollout and rendering processes (results do not depend on it).
+        training_threads: Torch threads for training (a config value, not ``workers``:
+            floating-point reductions depend on the thread count, results must not).
+        reuse: Reuse the demonstrations and the trained network when their configs match.
+    """
+
+    output_dir: str = "results/cartpole_vision"
+    demonstrations: DemonstrationConfig = dataclasses.field(
+        default_factory=DemonstrationConfig
+    )  # the state-based job's DART runs: 150 episodes, 60k frames
+    heldout: DemonstrationConfig = dataclasses.field(
+        default_factory=lambda: DemonstrationConfig(episodes=15, seed=1)
+    )  # 6k held-out frames from another seed
+    camera: CameraConfig = dataclasses.field(
+        default_factory=lambda: CameraConfig(
+            frames=4, frame_interval=4, pole_radius=0.08, height=0.1, fov_y_degrees=34.0
+        )
+    )  # 4 frames 0.08 s apart: the stack spans 0.24 s, so sub-pixel motion adds up (a plain
+    # CNN read thetadot near upright with R^2 0.75 from it, 0.64 with 0.04 s spacing). Level
+    # with the pivot, +-2.75 m of rail (the track's +-2.4 m and the cart) fill the 64 px, and
+    # the pole is drawn 0.16 m thick (~2 px): held-out NLL 2.09 after 14 epochs against 2.15
+    # with the default view and a 0.08 m pole
+    network: VisionNetworkConfig = dataclasses.field(default_factory=VisionNetworkConfig)
+    training: TrainingConfig = dataclasses.field(
+        default_factory=lambda: TrainingConfig(
+            batch_size=64,
+            max_epochs=30,
+            learning_rate=1e-3,
+            patience=6,
+            observation_normalization="global",
+            snapshot_interval=2,
+        )
+    )  # CNN epochs are costly on CPU: small batches (more steps per second), early stopping;
+    # images are normalised globally; snapshots every 2 epochs for the closed-loop selection
+    training_subsample: int = 2  # ticks 0.02 s apart are near duplicates: half the cost
+    learner: str = "perception"  # 95/100 alone; "end_to_end" reached 40/100 (interval 2)
+    perception: PerceptionLearnerConfig = dataclasses.field(default_factory=PerceptionLearnerConfig)
+    selection: CheckpointSelectionConfig = dataclasses.field(
+        default_factory=CheckpointSelectionConfig
+    )
+    dagger: DaggerConfig = dataclasses.field(default_factory=DaggerConfig)
+    training_seed: int = 0
+    policy: PolicyConfig = dataclasses.field(
+        default_factory=lambda: PolicyConfig(
+            num_samples=32, sampling="head", uncertainty_of="state"
+        )
+    )  # the issue's K = 32 with the fast scheme; full MC is measured beside it. The switch
+    # reads the perception's uncertainty about the state: a novel object is a perception
+    # failure, and the force's variance is dominated by the swing-up's (aleatoric) spread
+    switch: SwitchConfig = dataclasses.field(
+        default_factory=lambda: SwitchConfig(uncertainty="epistemic")
+    )  # the state's epistemic variance: the object is novel input, not label noise (the
+    # perception's aleatoric variance is largest in the swing-up, before any object)
+    mpc: MpcConfig = dataclasses.field(default_factory=MpcConfig)
+    simulation: SimulationConfig = dataclasses.field(default_factory=SimulationConfig)
+    plant: CartPoleParams = dataclasses.field(default_factory=CartPoleParams)
+    novel_objects: NovelObjectConfig = dataclasses.field(default_factory=NovelObjectConfig)
+    cem: CemConfig = dataclasses.field(
+        default_factory=lambda: CemConfig(
+            disturbance_time_range=[0.5, 2.0], environments_per_episode=8
+        )
+    )  # the object may appear during the swing-up or once balancing. 8 shared environments
+    # per threshold, not the state job's 4: with 4, CEM settled at 18.7, whose mean reward
+    # over the 100 evaluation trials (189) was below expert-only's (200): the 4-environment
+    # estimate of the reward was too noisy for the object's failure rate at that threshold
+    evaluation: ThresholdEvaluationConfig = dataclasses.field(
+        default_factory=lambda: ThresholdEvaluationConfig(grid=[0.03, 0.3, 3.0])
+    )  # the state job's arms; its grid (0.3 / 3 / 30 N^2) moved to the decades of the
+    # switching signal, the state's epistemic variance (held-out quantiles: mu0 0.16)
+    checks: VisionEvaluationConfig = dataclasses.field(default_factory=VisionEvaluationConfig)
+    workers: int = 2  # this machine's cores
+    training_threads: int = 2  # this machine's cores
+    reuse: bool = True

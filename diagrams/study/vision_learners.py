@@ -1,0 +1,525 @@
+"""The camera learners: the end-to-end DropoutVGG (behaviour cloning, closed-loop checkpoint
+selection, expert-relabelled DAgger) and the perception learner (a perception ensemble on the
+rendered frames' states, a Bayesian controller, perception DAgger rounds), with the stamps that let
+a re-run reuse each fit."""
+
+import copy
+import dataclasses
+import functools
+import logging
+import math
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+from pydrake.common.yaml import yaml_dump_typed, yaml_load_typed
+
+from diagrams.hybrid import MakeHybridRollout
+from diagrams.study.cloning import (
+    training_summary,
+)
+from diagrams.study.dagger import render_visits, run_rounds
+from diagrams.study.pool import RolloutPool
+from diagrams.study.threshold import (
+    evaluate_thresholds,
+)
+from diagrams.study.vision_config import CartPoleVisionConfig, VisionNetworkConfig
+from diagrams.tasks.cartpole import CartPoleTask, state_to_observation
+from diagrams.tasks.cartpole_camera import render_frames, stack_frames
+from systems.learning import (
+    BayesianMLP,
+    BayesianMLPConfig,
+    DropoutVGG,
+    DropoutVGGConfig,
+    NormalizedPolicy,
+    PerceptionControlPolicy,
+    PerceptionEnsemble,
+    load_checkpoint,
+    save_checkpoint,
+    train_bayesian_policy,
+)
+
+_LOG = logging.getLogger(__name__)
+
+
+def vgg_config(
+    config: CartPoleVisionConfig,
+    output_dim: int = 1,
+    network: VisionNetworkConfig | None = None,
+    **regularizers: float,
+) -> DropoutVGGConfig:
+    """The ``DropoutVGGConfig`` of ``network`` (default ``config.network``; input shape from
+    the camera)."""
+    network = config.network if network is None else network
+    return DropoutVGGConfig(
+        input_shape=config.camera.observation_shape,
+        output_dim=output_dim,
+        channels=tuple(network.channels),
+        convs_per_block=network.convs_per_block,
+        hidden=network.hidden,
+        init_dropout_p=network.init_dropout_p,
+        input_dropout=network.input_dropout,
+        faithful_variance=network.faithful_variance,
+        **regularizers,
+    )
+
+
+def untrained_learner(config: CartPoleVisionConfig) -> torch.nn.Module:
+    """A randomly initialised network of ``config``'s learner architecture (for timing: the
+    cost of a decision does not depend on the weights)."""
+    if config.learner == "end_to_end":
+        return DropoutVGG(vgg_config(config)).eval()
+    shape = config.camera.observation_shape
+    features = 5  # state_to_observation: x, xdot, sin, cos, thetadot
+    members = [
+        NormalizedPolicy(
+            DropoutVGG(vgg_config(config, output_dim=features, network=config.perception.network)),
+            torch.zeros(shape),
+            torch.ones(shape),
+            torch.zeros(features),
+            torch.ones(features),
+        )
+        for _ in range(int(config.perception.ensemble_size))
+    ]
+    perception = _as_perception(members)
+    controller = NormalizedPolicy(
+        BayesianMLP(
+            config=BayesianMLPConfig(
+                input_dim=features,
+                output_dim=1,
+                hidden_sizes=tuple(config.perception.controller_hidden_sizes),
+            )
+        ),
+        torch.zeros(features),
+        torch.ones(features),
+        torch.zeros(1),
+        torch.ones(1),
+    )
+    return PerceptionControlPolicy(perception, controller).eval()
+
+
+def build_vision_rollout(checkpoint: str, config_yaml: str, sampling: str | None = None):
+    """Worker-side factory: the hybrid loop with the camera observation (picklable args).
+
+    ``sampling`` overrides ``policy.sampling`` (to run full MC beside the fast scheme).
+    """
+    from diagrams.tasks.cartpole_camera import CartPoleCameraObservation
+
+    config = yaml_load_typed(schema=CartPoleVisionConfig, data=config_yaml)
+    policy = config.policy
+    if sampling is not None:
+        policy = dataclasses.replace(policy, sampling=sampling)
+    model, _ = load_checkpoint(checkpoint)
+    observation = CartPoleCameraObservation(config.camera, config.plant, with_novel_object=True)
+    return MakeHybridRollout(
+        CartPoleTask(config.plant),
+        model,
+        policy,
+        config.mpc,
+        switch=config.switch,
+        observation=observation,
+        observation_shape=observation.observation_shape,
+        simulation=config.simulation,
+    )
+
+
+def image_observations(demonstrations, config: CartPoleVisionConfig, progress: bool):
+    """Renders every demonstration state; returns ``(observations, frames_with_object)``.
+
+    Raises RuntimeError if any frame's label image shows the novel object: the learner must
+    never have seen it.
+    """
+    rendered = render_frames(
+        demonstrations.states,
+        config.camera,
+        config.plant,
+        check_labels=True,
+        workers=config.workers,
+        progress=progress,
+    )
+    camera = config.camera
+    observations = stack_frames(
+        rendered.frames, demonstrations.episodes, camera.frames, camera.frame_interval
+    )
+    with_object = int(np.count_nonzero(rendered.novel_object_pixels != 0))
+    if with_object:
+        raise RuntimeError(f"{with_object} demonstration frames show the novel object")
+    return observations, with_object
+
+
+def _training_stamp(config: CartPoleVisionConfig, demonstrations) -> str:
+    """What the behaviour-cloning fit depends on (a checkpoint is reused only if it matches)."""
+    stamp = yaml_dump_typed(config.network) + yaml_dump_typed(config.training)
+    stamp += yaml_dump_typed(config.camera) + demonstrations.config_yaml
+    stamp += f"seed: {config.training_seed}\nsubsample: {config.training_subsample}\n"
+    stamp += f"training_threads: {config.training_threads}\n"
+    stamp += yaml_dump_typed(config.selection)
+    return stamp
+
+
+def _learner_alone_success(
+    config: CartPoleVisionConfig, model: torch.nn.Module, path: Path
+) -> float:
+    """Success rate of ``model`` driving alone on the selection's seeded starts (no objects).
+
+    The model is written to ``path`` for the worker processes and removed afterwards.
+    """
+    selection = config.selection
+    save_checkpoint(path, model, {})
+    try:
+        factory = functools.partial(build_vision_rollout, str(path), yaml_dump_typed(config))
+        with RolloutPool(factory, config.workers) as pool:
+            (result,), _ = evaluate_thresholds(
+                pool,
+                [math.inf],
+                selection.trials,
+                None,
+                config.cem.disturbance_time_range,
+                selection.duration,
+                selection.seed,
+            )
+    finally:
+        path.unlink(missing_ok=True)
+    return result["success_rate"]
+
+
+def select_weights(
+    config: CartPoleVisionConfig,
+    result,
+    path: Path,
+    first_epoch: int,
+    starting_model: torch.nn.Module | None = None,
+) -> tuple[torch.nn.Module, dict]:
+    """Picks a fit's weights by ``config.selection`` (see ``CheckpointSelectionConfig``).
+
+    Args:
+        config: The experiment (its selection, workers, camera and expert).
+        result: The fit's ``TrainingResult`` (with snapshots for the closed-loop method).
+        path: The checkpoint being made; candidates are written beside it while evaluated.
+        first_epoch: Snapshots before this epoch are not candidates.
+        starting_model: For a refit, the network it started from (a candidate too, listed as
+            epoch 0; it wins only if it succeeds strictly more often).
+
+    Returns:
+        ``(model, summary)``; the summary lists every candidate's epoch, validation NLL and
+        learner-alone success rate, and the chosen epoch.
+    """
+    selection = config.selection
+    selection.validate()
+    if selection.method == "validation_nll":
+        return result.model, {"method": selection.method, "chosen_epoch": result.best_epoch}
+    history = result.history.val_nll
+    candidates = [(result.best_epoch, result.model, float(result.val_nll))]
+    candidates += [
+        (epoch, result.policy_at(epoch), float(history[epoch - 1]))
+        for epoch in sorted(result.snapshots)
+        if epoch >= first_epoch and epoch != result.best_epoch
+    ]
+    if len(candidates) == 1 and starting_model is None:
+        _LOG.warning(
+            "closed-loop selection has one candidate: no snapshots from epoch %d on", first_epoch
+        )
+    if starting_model is not None:
+        candidates.append((0, starting_model, math.inf))
+    rows = []
+    for epoch, model, nll in candidates:
+        success = _learner_alone_success(
+            config, model, path.with_name(f"{path.stem}.candidate_{epoch}.pt")
+        )
+        _LOG.info("selection: epoch %d, NLL %.4f, learner alone %.2f", epoch, nll, success)
+        rows.append({"epoch": epoch, "validation_nll": nll, "learner_success_rate": success})
+    # Most successes first, then the lower NLL (the starting network's is inf: it loses ties).
+    best = min(
+        range(len(rows)),
+        key=lambda i: (-rows[i]["learner_success_rate"], rows[i]["validation_nll"]),
+    )
+    summary = {
+        "method": selection.method,
+        "trials": selection.trials,
+        "candidates": rows,
+        "chosen_epoch": rows[best]["epoch"],
+    }
+    return candidates[best][1], summary
+
+
+def _fit_or_reuse(
+    path: Path, stamp: str, reuse: bool, fit, select=None
+) -> tuple[torch.nn.Module, dict]:
+    """Loads ``path`` if its stamp matches (and ``reuse``), else runs ``fit()`` and saves it.
+
+    ``select(result) -> (model, selection summary)`` picks the weights to keep (default: the
+    fit's best validation NLL).
+    """
+    if reuse and path.exists():
+        model, extra = load_checkpoint(path)
+        if extra.get("stamp") == stamp:
+            return model, extra["summary"]
+    start = time.perf_counter()
+    result = fit()
+    model, selection = (result.model, None) if select is None else select(result)
+    summary = training_summary(result, time.perf_counter() - start) | {
+        "val_nll_history": [float(v) for v in result.history.val_nll],
+    }
+    if selection is not None:
+        summary["selection"] = selection
+    save_checkpoint(path, model, {"stamp": stamp, "summary": summary})
+    return model, summary
+
+
+def train_vision_policy(
+    config: CartPoleVisionConfig, observations: np.ndarray, demonstrations, path: Path, progress
+):
+    """Trains (or reuses) the DropoutVGG on every ``training_subsample``-th demonstration tick.
+
+    Returns ``(model, training summary)``.
+    """
+
+    def factory(weight_regularizer: float, dropout_regularizer: float) -> DropoutVGG:
+        return DropoutVGG(
+            vgg_config(
+                config,
+                weight_regularizer=weight_regularizer,
+                dropout_regularizer=dropout_regularizer,
+            )
+        )
+
+    keep = slice(None, None, config.training_subsample)
+    return _fit_or_reuse(
+        path,
+        _training_stamp(config, demonstrations),
+        config.reuse,
+        lambda: train_bayesian_policy(
+            factory,
+            observations[keep],
+            demonstrations.controls[keep],
+            config.training,
+            seed=config.training_seed,
+            progress=progress,
+        ),
+        lambda result: select_weights(config, result, path, config.selection.first_epoch),
+    )
+
+
+def dagger_stage(
+    config: CartPoleVisionConfig,
+    model: torch.nn.Module,
+    checkpoint: Path,
+    observations: np.ndarray,
+    demonstrations,
+    progress: bool,
+) -> tuple[torch.nn.Module, Path, list[dict]]:
+    """``config.dagger.rounds`` expert-relabelled DAgger rounds after the behaviour-cloning fit.
+
+    Returns the final model, its checkpoint and one summary per round (``run_rounds``).
+    """
+    dagger = config.dagger
+    dagger.validate()
+    keep = slice(None, None, config.training_subsample)
+    observation_parts = [observations[keep]]
+    label_parts = [np.asarray(demonstrations.controls[keep], dtype=float)]
+    output = Path(config.output_dir)
+
+    def refit(round_index: int, visits: dict, stamp: str):
+        observation_parts.append(render_visits(config, visits, progress))
+        label_parts.append(visits["labels"][:, None])
+        network = model_box[0]  # fine-tuned in place, with its observation and force scaling
+        starting_network = copy.deepcopy(network)  # a selection candidate the refit leaves
+        path = output / f"policy_dagger_{round_index}.pt"
+        refitted, summary = _fit_or_reuse(
+            path,
+            stamp,
+            config.reuse,
+            # Called only when no matching checkpoint exists: the 2 GB concatenation with it.
+            lambda: train_bayesian_policy(
+                network,
+                np.concatenate(observation_parts),
+                np.concatenate(label_parts),
+                dagger.training,
+                seed=config.training_seed + 1 + round_index,
+                progress=progress,
+            ),
+            # The refit may be worse than the network it started from: that one competes too.
+            lambda result: select_weights(config, result, path, 1, starting_model=starting_network),
+        )
+        model_box[0] = refitted
+        return refitted, path, summary, sum(len(part) for part in label_parts)
+
+    model_box = [model]
+    stamp = _training_stamp(config, demonstrations) + yaml_dump_typed(dagger)
+    return run_rounds(
+        config, build_vision_rollout, dagger.rounds, (model, checkpoint), stamp, "round", refit
+    )
+
+
+def _member_path(output: Path, stem: str, member: int) -> Path:
+    """``stem.pt`` for member 0 (a single perception's file), ``stem_member_M.pt`` after."""
+    return output / (f"{stem}.pt" if member == 0 else f"{stem}_member_{member}.pt")
+
+
+def _as_perception(members: list[torch.nn.Module]) -> torch.nn.Module:
+    return members[0] if len(members) == 1 else PerceptionEnsemble(members)
+
+
+def _ensemble_summary(summaries: list[dict]) -> dict:
+    """Member 0's fit summary, with every member's beside it and their summed seconds."""
+    if len(summaries) == 1:
+        return summaries[0]
+    return summaries[0] | {
+        "train_seconds": float(sum(summary["train_seconds"] for summary in summaries)),
+        "members": summaries,
+    }
+
+
+def _perception_factory(config: CartPoleVisionConfig, output_dim: int):
+    """``(weight_regularizer, dropout_regularizer) -> DropoutVGG`` of the perception's network."""
+    settings = config.perception
+
+    def factory(weight_regularizer: float, dropout_regularizer: float) -> DropoutVGG:
+        return DropoutVGG(
+            vgg_config(
+                config,
+                output_dim=output_dim,
+                network=settings.network,
+                weight_regularizer=weight_regularizer,
+                dropout_regularizer=dropout_regularizer,
+            )
+        )
+
+    return factory
+
+
+def _fit_members(config, stem: str, stamp: str, fits) -> tuple[list, list]:
+    """Fits (or reuses) each ensemble member: ``fits[m]()`` trains member ``m``."""
+    members, summaries = [], []
+    output = Path(config.output_dir)
+    for member, fit in enumerate(fits):
+        network, summary = _fit_or_reuse(
+            _member_path(output, stem, member),
+            stamp + (f"ensemble member: {member}\n" if member else ""),
+            config.reuse,
+            fit,
+        )
+        members.append(network)
+        summaries.append(summary)
+    return members, summaries
+
+
+def _fit_controller(config: CartPoleVisionConfig, demonstrations, stamp: str, progress: bool):
+    """The Bayesian MLP controller: the expert's force from the state observation."""
+    settings = config.perception
+    inputs = state_to_observation(demonstrations.states)
+    return _fit_or_reuse(
+        Path(config.output_dir) / "controller.pt",
+        stamp,
+        config.reuse,
+        lambda: train_bayesian_policy(
+            BayesianMLPConfig(
+                input_dim=inputs.shape[1],
+                output_dim=1,
+                hidden_sizes=tuple(settings.controller_hidden_sizes),
+                init_dropout_p=config.network.init_dropout_p,
+            ),
+            inputs,
+            demonstrations.controls,
+            settings.controller_training,
+            seed=config.training_seed,
+            progress=progress,
+        ),
+    )
+
+
+def _perception_stamp(config: CartPoleVisionConfig, demonstrations) -> str:
+    """The fits' stamp: member 0 and the controller keep a single perception's, so growing an
+    ensemble reuses them (the ensemble size is left out of the settings)."""
+    settings = dataclasses.replace(config.perception, ensemble_size=1)
+    settings_text = yaml_dump_typed(settings).replace("ensemble_size: 1\n", "")
+    return _training_stamp(config, demonstrations) + settings_text
+
+
+def perception_stage(
+    config: CartPoleVisionConfig,
+    observations: np.ndarray,
+    demonstrations,
+    progress: bool,
+) -> tuple[torch.nn.Module, Path, dict, list[dict]]:
+    """Trains (or reuses) the perception learner (``PerceptionLearnerConfig``).
+
+    With ``ensemble_size`` M > 1, M perceptions are fitted from seeds ``training_seed +
+    100 m`` and each is refit in every round; the learner that drives the rounds uses the
+    ``PerceptionEnsemble``. The rounds' stamps include M.
+
+    Returns the composed policy, its checkpoint (``policy.pt``), the summaries of the
+    perception's and the controller's fits, and one summary per perception DAgger round.
+    """
+    settings = config.perception
+    settings.validate()
+    config.dagger.validate()
+    keep = slice(None, None, config.training_subsample)
+    frames = [observations[keep]]
+    states = [state_to_observation(demonstrations.states[keep])]
+    size = int(settings.ensemble_size)
+    stamp = _perception_stamp(config, demonstrations)
+    factory = _perception_factory(config, states[0].shape[1])
+    fits = [
+        functools.partial(
+            train_bayesian_policy,
+            factory,
+            frames[0],
+            states[0],
+            settings.training,
+            seed=config.training_seed + 100 * member,
+            progress=progress,
+        )
+        for member in range(size)
+    ]
+    members, summaries = _fit_members(config, "perception", stamp, fits)
+    perception_summary = _ensemble_summary(summaries)
+    controller, controller_summary = _fit_controller(config, demonstrations, stamp, progress)
+    checkpoint = Path(config.output_dir) / "policy.pt"
+    if size > 1:
+        stamp += f"ensemble size: {size}\n"
+    model = PerceptionControlPolicy(_as_perception(members), controller)
+    save_checkpoint(checkpoint, model, {"stamp": stamp})
+
+    def refit(round_index: int, visits: dict, round_stamp: str):
+        frames.append(render_visits(config, visits, progress))
+        states.append(state_to_observation(visits["states"]))
+        round_frames, round_states = np.concatenate(frames), np.concatenate(states)
+        seed = config.training_seed + 1 + round_index
+        refits = [  # each member fine-tuned in place (its image and state scaling are kept)
+            functools.partial(
+                train_bayesian_policy,
+                members[member],
+                round_frames,
+                round_states,
+                settings.dagger_training,
+                seed=seed + 100 * member,
+                progress=progress,
+            )
+            for member in range(size)
+        ]
+        stem = f"perception_round_{round_index}"
+        members[:], round_summaries = _fit_members(config, stem, round_stamp, refits)
+        composed = PerceptionControlPolicy(_as_perception(members), controller)
+        save_checkpoint(checkpoint, composed, {"stamp": round_stamp})
+        samples = sum(len(part) for part in states)
+        return composed, checkpoint, _ensemble_summary(round_summaries), samples
+
+    model, checkpoint, rounds = run_rounds(
+        config,
+        build_vision_rollout,
+        settings.dagger_rounds,
+        (model, checkpoint),
+        stamp,
+        "perception round",
+        refit,
+    )
+    training = {
+        "learner": "perception",
+        "ensemble_size": size,
+        "perception": perception_summary,
+        "controller": controller_summary,
+        "train_seconds": perception_summary["train_seconds"] + controller_summary["train_seconds"],
+    }
+    return model, checkpoint, training, rounds

@@ -1,0 +1,110 @@
+"""The DDP expert's cost: quadratic in features of the state error, with angles periodic."""
+
+from collections.abc import Sequence
+
+import numpy as np
+
+
+class AngleAwareQuadraticCost:
+    """Quadratic cost on features of the state error, with angles as ``(sin, 1 - cos)``.
+
+    ``l(x, u) = 0.5 * phi(x)' W phi(x) + 0.5 * (u - u_ref)' R (u - u_ref)`` (running, per second)
+    and ``phi_T(x) = 0.5 * phi(x)' W_T phi(x)`` (terminal), where ``phi`` holds ``x_i - x_ref_i``
+    for ordinary coordinates and ``(sin e_i, 1 - cos e_i)`` with ``e_i = x_i - x_ref_i`` for the
+    angle coordinates; each angle's weight applies to both of its features, so an angle's term is
+    ``w_i (1 - cos e_i)``: zero at the target, largest half a turn away, smooth everywhere.
+
+    The solver uses the Gauss-Newton Hessian ``J' W J`` (``J = dphi/dx``), which is positive
+    semi-definite even where the exact Hessian of ``1 - cos`` is not (near the hanging state).
+
+    Args:
+        state_weights: ``W`` diagonal, one weight per state coordinate.
+        control_weights: ``R`` diagonal, one weight per control.
+        terminal_weights: ``W_T`` diagonal, one per state coordinate.
+        angle_indices: Which state coordinates are angles.
+        target_state: ``x_ref`` (default zeros).
+        target_control: ``u_ref`` (default zeros).
+    """
+
+    def __init__(
+        self,
+        state_weights: Sequence[float],
+        control_weights: Sequence[float],
+        terminal_weights: Sequence[float],
+        angle_indices: Sequence[int] = (),
+        target_state: Sequence[float] | None = None,
+        target_control: Sequence[float] | None = None,
+    ) -> None:
+        self.state_weights = np.asarray(state_weights, dtype=float)
+        self.control_weights = np.asarray(control_weights, dtype=float)
+        self.terminal_weights = np.asarray(terminal_weights, dtype=float)
+        n, m = self.state_weights.size, self.control_weights.size
+        for name, weights, size in (
+            ("state_weights", self.state_weights, n),
+            ("terminal_weights", self.terminal_weights, n),
+            ("control_weights", self.control_weights, m),
+        ):
+            if weights.shape != (size,) or not np.all(np.isfinite(weights)) or np.any(weights < 0):
+                raise ValueError(f"{name} must be {size} finite values >= 0, got {weights}")
+        self.angle_indices = tuple(int(i) for i in angle_indices)
+        if any(not 0 <= i < n for i in self.angle_indices):
+            raise ValueError(f"angle_indices must lie in [0, {n}), got {self.angle_indices}")
+        self.target_state = np.zeros(n) if target_state is None else np.asarray(target_state, float)
+        self.target_control = (
+            np.zeros(m) if target_control is None else np.asarray(target_control, float)
+        )
+        self._is_angle = np.zeros(n, dtype=bool)
+        self._is_angle[list(self.angle_indices)] = True
+
+    @property
+    def num_states(self) -> int:
+        """``n``."""
+        return self.state_weights.size
+
+    @property
+    def num_controls(self) -> int:
+        """``m``."""
+        return self.control_weights.size
+
+    def _state_terms(self, states: np.ndarray, weights: np.ndarray):
+        """Value, gradient and Gauss-Newton Hessian diagonal of the state part, per row."""
+        error = states - self.target_state
+        sin_e, cos_e = np.sin(error), np.cos(error)
+        value_terms = np.where(self._is_angle, 1.0 - cos_e, 0.5 * error * error)
+        gradient = np.where(self._is_angle, sin_e, error) * weights
+        # Gauss-Newton: features (sin e, 1 - cos e) have Jacobian (cos e, sin e); J'J = 1.
+        hessian_diag = np.broadcast_to(weights, states.shape)
+        return value_terms @ weights, gradient, hessian_diag
+
+    def running(self, states: np.ndarray, controls: np.ndarray) -> np.ndarray:
+        """``l`` per knot for ``states`` ``(..., n)`` and ``controls`` ``(..., m)``."""
+        value, _, _ = self._state_terms(states, self.state_weights)
+        du = controls - self.target_control
+        return value + 0.5 * (du * du) @ self.control_weights
+
+    def terminal(self, state: np.ndarray) -> np.ndarray:
+        """``phi_T`` for ``state`` ``(..., n)``."""
+        value, _, _ = self._state_terms(state, self.terminal_weights)
+        return value
+
+    def running_derivatives(self, states: np.ndarray, controls: np.ndarray):
+        """``l_x (N, n)``, ``l_u (N, m)``, ``l_xx (N, n, n)``, ``l_uu (N, m, m)`` (``l_ux = 0``)."""
+        _, lx, hess = self._state_terms(states, self.state_weights)
+        lu = (controls - self.target_control) * self.control_weights
+        count = states.shape[0]
+        lxx = np.zeros((count, self.num_states, self.num_states))
+        idx = np.arange(self.num_states)
+        lxx[:, idx, idx] = hess
+        luu = np.broadcast_to(np.diag(self.control_weights), (count,) + (self.num_controls,) * 2)
+        return lx, lu, lxx, luu
+
+    def terminal_derivatives(self, state: np.ndarray):
+        """``phi_x (n,)`` and Gauss-Newton ``phi_xx (n, n)``."""
+        _, gradient, hess = self._state_terms(state, self.terminal_weights)
+        return gradient, np.diag(hess)
+
+    def total(self, states: np.ndarray, controls: np.ndarray, time_step: float) -> np.ndarray:
+        """``sum_t dt l(x_t, u_t) + phi_T(x_N)``; ``states`` ``(N+1, ..., n)``."""
+        return time_step * self.running(states[:-1], controls).sum(axis=0) + self.terminal(
+            states[-1]
+        )
