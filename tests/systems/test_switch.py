@@ -119,9 +119,14 @@ def test_selected_uncertainty_is_the_compared_one():
 
 
 def test_output_control_is_clipped_to_the_force_limit():
-    diagram, switch, control_log, _ = build(lambda t: 50.0, lambda t: 0.0)
+    # The learner asks for +50 N before 0.05 s and -50 N from then on.
+    diagram, switch, control_log, _ = build(lambda t: 50.0 if t < 0.05 else -50.0, lambda t: 0.0)
     simulator, _ = run(diagram, switch, threshold=1.0, arm_time=0.0, until=0.1)
-    assert np.max(control_log.FindLog(simulator.get_context()).data()[0]) == 10.0
+    log = control_log.FindLog(simulator.get_context())
+    controls, times = log.data()[0], log.sample_times()
+    assert times.size == 11  # samples at 0, 0.01, ..., 0.1
+    np.testing.assert_array_equal(controls[times < 0.05 - 1e-9], 10.0)  # the upper limit
+    np.testing.assert_array_equal(controls[times > 0.05 + 1e-9], -10.0)  # the lower limit
 
 
 @pytest.mark.parametrize(

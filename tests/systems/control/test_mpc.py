@@ -23,7 +23,23 @@ def test_ports_and_no_direct_feedthrough():
     assert mpc.get_control_output_port().get_name() == "control"
     assert not mpc.HasAnyDirectFeedthrough()
     loop = MakeClosedLoopDiagram(CartPoleTask(), mpc)
-    assert loop.diagram.GetSystems()  # builds without an algebraic loop
+    names = {system.get_name() for system in loop.diagram.GetSystems()}
+    assert names == {"plant", "controller", "state_logger", "control_logger"}
+    assert loop.controller is mpc
+    wiring = {
+        (sink.get_name(), sink.get_input_port(i).get_name()): (
+            source.get_name(),
+            source.get_output_port(o).get_name(),
+        )
+        for (sink, i), (source, o) in loop.diagram.connection_map().items()
+    }
+    # The loop is closed through the MPC alone (its optional enable input is left free).
+    assert wiring == {
+        ("controller", "state"): ("plant", "state"),
+        ("plant", "control"): ("controller", "control"),
+        ("state_logger", "data"): ("plant", "state"),
+        ("control_logger", "data"): ("controller", "control"),
+    }
 
 
 def test_update_at_tk_reads_x_tk_and_its_control_acts_on_the_same_interval():

@@ -6,6 +6,7 @@ import numpy as np
 import pytest
 from pydrake.autodiffutils import AutoDiffXd
 from pydrake.geometry import SceneGraph
+from pydrake.symbolic import Expression, Variable
 from pydrake.systems.framework import DiagramBuilder
 
 from systems.plants.cartpole import CartPoleGeometry, CartPoleParams, CartPolePlant
@@ -54,19 +55,63 @@ def test_force_saturates_at_the_limit():
     np.testing.assert_array_equal(at_limit, beyond)
 
 
+def float_derivatives(plant, context, state, force):
+    """The float plant's time derivatives at ``state`` under ``force`` (in ``context``)."""
+    context.SetContinuousState(state)
+    plant.get_control_input_port().FixValue(context, [force])
+    return plant.EvalTimeDerivatives(context).CopyToVector()
+
+
 def test_scalar_conversion_keeps_parameters_and_gives_gradients():
     plant = CartPolePlant()
     context = plant.CreateDefaultContext()
     plant.set_cart_mass(context, 0.3)
+    state, force = np.array([0.1, -0.4, 0.2, 0.7]), 1.0
     ad_plant = plant.ToAutoDiffXd()
     ad_context = ad_plant.CreateDefaultContext()
     ad_context.SetTimeStateAndParametersFrom(context)
-    ad_context.SetContinuousState([AutoDiffXd(0.0), AutoDiffXd(0.0), AutoDiffXd(0.2, [1.0]), 0.0])
-    ad_plant.get_control_input_port().FixValue(ad_context, [AutoDiffXd(1.0)])
-    xddot = ad_plant.EvalTimeDerivatives(ad_context).CopyToVector()[1]
+    # d/d theta of the derivatives: the autodiff gradient against a central difference.
+    ad_state = [AutoDiffXd(value, [1.0 if i == 2 else 0.0]) for i, value in enumerate(state)]
+    ad_context.SetContinuousState(ad_state)
+    ad_plant.get_control_input_port().FixValue(ad_context, [AutoDiffXd(force, [0.0])])
+    ad_derivatives = ad_plant.EvalTimeDerivatives(ad_context).CopyToVector()
     assert ad_plant.get_parameters(ad_context)[0].value() == pytest.approx(0.3)
-    assert xddot.derivatives().shape == (1,)
-    assert plant.ToSymbolic() is not None
+    values = np.array([d.value() for d in ad_derivatives])
+    gradient = np.array([d.derivatives()[0] for d in ad_derivatives])
+    np.testing.assert_allclose(values, float_derivatives(plant, context, state, force), atol=1e-14)
+    h = 1e-6
+    step = np.array([0.0, 0.0, h, 0.0])
+    central = (
+        float_derivatives(plant, context, state + step, force)
+        - float_derivatives(plant, context, state - step, force)
+    ) / (2 * h)
+    np.testing.assert_allclose(gradient, central, rtol=1e-7, atol=1e-8)
+    assert abs(gradient[1]) > 0.1 and abs(gradient[3]) > 1.0  # the angle matters to both
+
+
+# numpy's object-dtype sin and cos on a symbolic Expression report "invalid value" under pytest
+# (a floating-point status flag, not a value: the expressions are checked numerically below).
+@pytest.mark.filterwarnings("ignore:invalid value encountered in (sin|cos):RuntimeWarning")
+def test_symbolic_conversion_evaluates_to_the_float_derivatives():
+    plant = CartPolePlant()
+    context = plant.CreateDefaultContext()
+    plant.set_cart_mass(context, 0.3)
+    symbolic_plant = plant.ToSymbolic()
+    symbolic_context = symbolic_plant.CreateDefaultContext()
+    symbolic_context.SetTimeStateAndParametersFrom(context)
+    variables = [Variable(name) for name in ("x", "xdot", "theta", "thetadot")]
+    force = Variable("force")
+    symbolic_context.SetContinuousState([Expression(v) for v in variables])
+    symbolic_plant.get_control_input_port().FixValue(symbolic_context, [Expression(force)])
+    expressions = symbolic_plant.EvalTimeDerivatives(symbolic_context).CopyToVector()
+    rng = np.random.default_rng(1)
+    # Forces inside and beyond the 10 N limit: the saturation is part of the expression.
+    for value in (3.0, -25.0, 40.0):
+        state = rng.uniform([-2.0, -2.0, -np.pi, -5.0], [2.0, 2.0, np.pi, 5.0])
+        environment = dict(zip(variables, state, strict=True)) | {force: value}
+        evaluated = [expression.Evaluate(environment) for expression in expressions]
+        expected = float_derivatives(plant, context, state, value)
+        np.testing.assert_allclose(evaluated, expected, rtol=1e-12, atol=1e-12)
 
 
 def test_cart_mass_is_a_context_parameter_that_changes_the_dynamics():
