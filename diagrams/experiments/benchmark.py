@@ -215,8 +215,8 @@ def benchmark_policy(checkpoint: str | None = None, repeats: int = 300) -> dict:
 def _vision_model(checkpoint: str | None):
     import torch
 
-    from diagrams.study.vision_config import CartPoleVisionConfig
-    from diagrams.study.vision_learners import untrained_learner
+    from diagrams.vision.config import CartPoleVisionConfig
+    from diagrams.vision.learners import untrained_learner
     from systems.learning import load_checkpoint
 
     if checkpoint and Path(checkpoint).exists():
@@ -238,8 +238,8 @@ def benchmark_vision(
     learner-only episodes of the full hybrid diagram with the camera in the loop.
     """
     from diagrams.hybrid import MakeHybridRollout
-    from diagrams.study.vision_config import CartPoleVisionConfig
     from diagrams.tasks.cartpole_camera import CartPoleCameraObservation
+    from diagrams.vision.config import CartPoleVisionConfig
     from systems.policy import BayesianPolicy, PolicyConfig
 
     vision_config = CartPoleVisionConfig()

@@ -65,7 +65,7 @@ from diagrams.study.threshold import (
     study_scenario,
     success_count,
 )
-from diagrams.study.vision_checks import (
+from diagrams.vision.checks import (
     plot_auroc,
     plot_frames,
     plot_size,
@@ -74,8 +74,8 @@ from diagrams.study.vision_checks import (
     uncertainty_label,
     uncertainty_separation,
 )
-from diagrams.study.vision_config import LEARNERS, CartPoleVisionConfig
-from diagrams.study.vision_learners import (
+from diagrams.vision.config import CartPoleVisionConfig
+from diagrams.vision.learners import (
     build_vision_rollout,
     dagger_stage,
     image_observations,
@@ -185,66 +185,32 @@ def _report(metrics: dict, timings: dict) -> str:
 # -- the job --------------------------------------------------------------------------------
 
 
-def run_cartpole_vision(config: CartPoleVisionConfig, progress: bool = True) -> dict:
-    """The whole vision reproduction; writes the outputs and returns the metrics."""
-    if int(config.training_subsample) != config.training_subsample or config.training_subsample < 1:
-        raise ValueError(
-            "CartPoleVisionConfig.training_subsample must be an integer >= 1, "
-            f"got {config.training_subsample}"
-        )
-    if config.learner not in LEARNERS:
-        raise ValueError(
-            f"CartPoleVisionConfig.learner must be one of {LEARNERS}, got {config.learner!r}"
-        )
-    config.policy.validate()
-    config.switch.validate()
-    if config.policy.uncertainty_of == "state" and config.learner != "perception":
-        raise ValueError(
-            "CartPoleVisionConfig.policy.uncertainty_of 'state' needs learner 'perception' "
-            f"(the {config.learner!r} learner has no state estimate): use 'control'"
-        )
-    config.camera.validate()
-    config.selection.validate()
-    started = time.perf_counter()
-    output = Path(config.output_dir)
-    output.mkdir(parents=True, exist_ok=True)
-    torch.set_num_threads(max(1, config.training_threads))
-    timings: dict = {"workers": config.workers}
-    demonstrations = demonstrations_stage(
-        config.demonstrations, output / "demonstrations.npz", config.reuse, progress, config.workers
-    )
-    heldout = demonstrations_stage(
-        config.heldout,
-        output / "heldout_demonstrations.npz",
-        config.reuse,
-        progress,
-        config.workers,
-    )
+def _train(config: CartPoleVisionConfig, observations, demonstrations, timings, progress):
+    """The configured learner with its DAgger rounds: ``(model, checkpoint, training, rounds)``."""
     stage = time.perf_counter()
-    observations, frames_with_object = image_observations(demonstrations, config, progress)
-    heldout_observations, heldout_with_object = image_observations(heldout, config, progress)
-    timings["render_seconds"] = time.perf_counter() - stage
     if config.learner == "perception":
-        stage = time.perf_counter()
-        model, checkpoint, training, dagger_rounds = perception_stage(
+        model, checkpoint, training, rounds = perception_stage(
             config, observations, demonstrations, progress
         )
         timings["training_seconds"] = training["train_seconds"]
-        timings["dagger_seconds"] = sum(r["training"]["train_seconds"] for r in dagger_rounds)
+        timings["dagger_seconds"] = sum(r["training"]["train_seconds"] for r in rounds)
         timings["perception_stage_seconds"] = time.perf_counter() - stage
-    else:
-        checkpoint = output / "policy.pt"
-        model, training = train_vision_policy(
-            config, observations, demonstrations, checkpoint, progress
-        )
-        timings["training_seconds"] = training["train_seconds"]
-        stage = time.perf_counter()
-        model, checkpoint, dagger_rounds = dagger_stage(
-            config, model, checkpoint, observations, demonstrations, progress
-        )
-        timings["dagger_seconds"] = time.perf_counter() - stage
-    del observations
-    # One MC pass over the held-out frames gives both the calibration and the CEM start.
+        return model, checkpoint, training, rounds
+    checkpoint = Path(config.output_dir) / "policy.pt"
+    model, training = train_vision_policy(
+        config, observations, demonstrations, checkpoint, progress
+    )
+    timings["training_seconds"] = training["train_seconds"]
+    stage = time.perf_counter()
+    model, checkpoint, rounds = dagger_stage(
+        config, model, checkpoint, observations, demonstrations, progress
+    )
+    timings["dagger_seconds"] = time.perf_counter() - stage
+    return model, checkpoint, training, rounds
+
+
+def _calibration(config: CartPoleVisionConfig, model, heldout_observations, heldout):
+    """One MC pass over the held-out frames: the calibration and the switching uncertainty."""
     prediction = predict_in_chunks(
         model,
         heldout_observations,
@@ -256,27 +222,45 @@ def run_cartpole_vision(config: CartPoleVisionConfig, progress: bool = True) -> 
     _LOG.info("held-out RMSE %.2f N, coverage %.3f", held["rmse"], held["coverage_95"])
     switch_index = UNCERTAINTY_NAMES.index(config.switch.uncertainty)
     uncertainty = uncertainty_columns(prediction, config.policy.uncertainty_of)[:, switch_index]
-    del heldout_observations
-    mu0, sigma0, sweep = start_and_sweep(uncertainty, config.cem, config.evaluation)
-    torch.set_num_threads(1)
+    return held, uncertainty
+
+
+def _threshold_study(pool, config: CartPoleVisionConfig, start, sweep, metrics, timings, progress):
+    """Learner alone without objects, then CEM and the arms with a novel object at ``t'``."""
+    checks = config.checks
+    (nominal,), _ = evaluate_thresholds(
+        pool,
+        [math.inf],
+        checks.learner_alone_trials,
+        None,
+        config.cem.disturbance_time_range,
+        checks.learner_alone_duration,
+        checks.seed,
+    )
+    metrics["learner_alone"] = success_count(nominal)
+    metrics["learner_alone_success_rate"] = nominal["success_rate"]
+    _LOG.info("learner alone without objects: %s", metrics["learner_alone"])
+    scenario = Scenario(
+        label="vision",
+        disturbance=NovelObjectFamily(config.novel_objects),
+        stream=0,
+        checkpoint=Path(config.output_dir) / "cem_vision.json",
+        description={"cart_mass": None},
+    )
+    timings["scenario"], result, outcomes = study_scenario(
+        pool, config.cem, config.evaluation, start, sweep, scenario, progress
+    )
+    metrics["scenario"] = result | {"novel_objects": dataclasses.asdict(config.novel_objects)}
+    metrics["uncertainty_vs_object_size"] = size_relation(outcomes["learner_only"])
+
+
+def _closed_loop(config, checkpoint, start, sweep, metrics, timings, progress):
+    """The AUROC under each sampling scheme; the threshold study under the configured one.
+    Returns the configured scheme's runs with an object (for the figure)."""
     config_yaml = yaml_dump_typed(config)
-    metrics: dict = {
-        "training_frames_with_object": frames_with_object + heldout_with_object,
-        "training_frames": int(len(demonstrations) + len(heldout)),
-        "heldout": held,
-        # Wall-clock fit times go to timings.json only, at every depth (ensemble members too).
-        "training": without_keys(training, ("train_seconds",)),
-        "dagger": without_keys(dagger_rounds, ("train_seconds",)),
-        "initial_distribution": {"mu0": mu0, "sigma0": sigma0},
-        "episode_duration_s": config.cem.duration,
-        "disturbance_time_range_s": list(config.cem.disturbance_time_range),
-        "uncertainty_separation": {},
-        "switching_uncertainty": uncertainty_label(config),
-    }
     timings["decision_ms"] = {}
-    schemes = [config.policy.sampling] + [
-        s for s in SAMPLING_SCHEMES if s != config.policy.sampling
-    ]
+    schemes = [config.policy.sampling]
+    schemes += [s for s in SAMPLING_SCHEMES if s != config.policy.sampling]
     object_runs = None
     for scheme in schemes:
         factory = functools.partial(build_vision_rollout, str(checkpoint), config_yaml, scheme)
@@ -285,45 +269,22 @@ def run_cartpole_vision(config: CartPoleVisionConfig, progress: bool = True) -> 
             separation, runs, twins = uncertainty_separation(pool, config, scheme)
             metrics["uncertainty_separation"][scheme] = separation
             _LOG.info("%s sampling: AUROC %.3f", scheme, separation["auroc"])
-            timings["decision_ms"][scheme] = float(
-                np.median([r.median_decision_ms for r in runs + twins])
-            )
+            decisions = [r.median_decision_ms for r in runs + twins]
+            timings["decision_ms"][scheme] = float(np.median(decisions))
             timings[f"auroc_seconds_{scheme}"] = time.perf_counter() - stage
             if scheme != config.policy.sampling:
                 continue
             object_runs = runs
-            checks = config.checks
-            (nominal,), _ = evaluate_thresholds(
-                pool,
-                [math.inf],
-                checks.learner_alone_trials,
-                None,
-                config.cem.disturbance_time_range,
-                checks.learner_alone_duration,
-                checks.seed,
-            )
-            metrics["learner_alone"] = success_count(nominal)
-            metrics["learner_alone_success_rate"] = nominal["success_rate"]
-            _LOG.info("learner alone without objects: %s", metrics["learner_alone"])
-            scenario = Scenario(
-                label="vision",
-                disturbance=NovelObjectFamily(config.novel_objects),
-                stream=0,
-                checkpoint=output / "cem_vision.json",
-                description={"cart_mass": None},
-            )
-            timings["scenario"], scenario, outcomes = study_scenario(
-                pool, config.cem, config.evaluation, (mu0, sigma0), sweep, scenario, progress
-            )
-            metrics["scenario"] = scenario | {
-                "novel_objects": dataclasses.asdict(config.novel_objects)
-            }
-            metrics["uncertainty_vs_object_size"] = size_relation(outcomes["learner_only"])
-            write_json(output / "metrics.json", metrics)  # partial results survive a crash
+            _threshold_study(pool, config, start, sweep, metrics, timings, progress)
+            write_json(Path(config.output_dir) / "metrics.json", metrics)  # survives a crash
     separation = metrics["uncertainty_separation"]
-    metrics["fast_scheme_auroc_gap"] = abs(
-        separation["full"]["auroc"] - separation["head"]["auroc"]
-    )
+    gap = abs(separation["full"]["auroc"] - separation["head"]["auroc"])
+    metrics["fast_scheme_auroc_gap"] = gap
+    return object_runs
+
+
+def _figures(config: CartPoleVisionConfig, metrics: dict, object_runs, heldout) -> None:
+    output = Path(config.output_dir)
     plot_scenario(
         metrics["scenario"],
         output / "cem_vision.png",
@@ -336,10 +297,67 @@ def run_cartpole_vision(config: CartPoleVisionConfig, progress: bool = True) -> 
     interval = config.camera.frame_interval
     stack_states = heldout.states[50 : 51 + (config.camera.frames - 1) * interval : interval]
     plot_frames(config, stack_states, output / "frames.png")
+
+
+def _data(config: CartPoleVisionConfig, timings: dict, progress: bool):
+    """Demonstrations and held-out episodes, and their rendered, stacked frames."""
+    output = Path(config.output_dir)
+    demonstrations, heldout = (
+        demonstrations_stage(part, output / name, config.reuse, progress, config.workers)
+        for part, name in (
+            (config.demonstrations, "demonstrations.npz"),
+            (config.heldout, "heldout_demonstrations.npz"),
+        )
+    )
+    stage = time.perf_counter()
+    frames = image_observations(demonstrations, config, progress)
+    heldout_frames = image_observations(heldout, config, progress)
+    timings["render_seconds"] = time.perf_counter() - stage
+    return demonstrations, heldout, frames, heldout_frames
+
+
+def run_cartpole_vision(config: CartPoleVisionConfig, progress: bool = True) -> dict:
+    """The whole vision reproduction; writes the outputs and returns the metrics."""
+    config.validate()
+    started = time.perf_counter()
+    output = Path(config.output_dir)
+    output.mkdir(parents=True, exist_ok=True)
+    torch.set_num_threads(max(1, config.training_threads))
+    timings: dict = {"workers": config.workers}
+    demonstrations, heldout, frames, heldout_frames = _data(config, timings, progress)
+    (observations, with_object), (heldout_observations, heldout_with_object) = (
+        frames,
+        heldout_frames,
+    )
+    del frames, heldout_frames
+    model, checkpoint, training, rounds = _train(
+        config, observations, demonstrations, timings, progress
+    )
+    del observations
+    held, uncertainty = _calibration(config, model, heldout_observations, heldout)
+    del heldout_observations
+    mu0, sigma0, sweep = start_and_sweep(uncertainty, config.cem, config.evaluation)
+    torch.set_num_threads(1)
+    metrics: dict = {
+        "training_frames_with_object": with_object + heldout_with_object,
+        "training_frames": int(len(demonstrations) + len(heldout)),
+        "heldout": held,
+        # Wall-clock fit times go to timings.json only, at every depth (ensemble members too).
+        "training": without_keys(training, ("train_seconds",)),
+        "dagger": without_keys(rounds, ("train_seconds",)),
+        "initial_distribution": {"mu0": mu0, "sigma0": sigma0},
+        "episode_duration_s": config.cem.duration,
+        "disturbance_time_range_s": list(config.cem.disturbance_time_range),
+        "uncertainty_separation": {},
+        "switching_uncertainty": uncertainty_label(config),
+    }
+    start = (mu0, sigma0)
+    object_runs = _closed_loop(config, checkpoint, start, sweep, metrics, timings, progress)
+    _figures(config, metrics, object_runs, heldout)
     timings["wall_seconds"] = time.perf_counter() - started
     write_json(output / "metrics.json", metrics)
     write_json(output / "timings.json", timings)
-    write_text(output / "config.yaml", config_yaml)
+    write_text(output / "config.yaml", yaml_dump_typed(config))
     write_text(output / "report.md", _report(metrics, timings))
     return metrics | {"timings": timings}
 

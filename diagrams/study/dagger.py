@@ -1,12 +1,13 @@
-"""DAgger rounds (Ross, Gordon & Bagnell 2011) for the camera learners: one loop for both.
+"""DAgger rounds (Ross, Gordon & Bagnell 2011): one loop for every learner.
 
 Each round the current learner drives alone from the round's seeded starts (threshold ``inf``,
-no object); the rollout pool's ``relabel`` probe returns the states it visited and the expert's
-labels for them; the visited states are rendered and stacked like the training frames (no frame
-may show the novel object); the learner-specific ``refit`` adds them to its data and refits.
-A round's visits are saved with the round's stamp, so a re-run reuses them.
+no disturbance); the rollout pool's ``relabel`` probe returns the states it visited and the
+expert's labels for them; the learner-specific ``refit`` turns them into training data (the
+camera learners render them first) and refits. A round's visits are saved with the round's
+stamp, so a re-run reuses them.
 """
 
+import dataclasses
 import functools
 import io
 import logging
@@ -15,12 +16,9 @@ from collections.abc import Callable
 from pathlib import Path
 
 import numpy as np
-from pydrake.common.yaml import yaml_dump_typed
 
 from diagrams.study.outputs import atomic_path
 from diagrams.study.pool import RolloutPool, RolloutSpec
-from diagrams.study.vision_config import CartPoleVisionConfig
-from diagrams.tasks.cartpole_camera import render_frames, stack_frames
 
 _LOG = logging.getLogger(__name__)
 
@@ -28,44 +26,65 @@ Refit = Callable[[int, dict, str], tuple]
 """``refit(round_index, visits, stamp) -> (model, checkpoint, summary, training_samples)``."""
 
 
+@dataclasses.dataclass(frozen=True)
+class Rounds:
+    """Where and how the rounds' learner drives.
+
+    Attributes:
+        output_dir: The rounds' visits are saved here.
+        seed: Seed of the rounds' starts (disjoint from the evaluation's).
+        episodes: Learner episodes per round.
+        duration: Their length (s).
+        disturbance_time_range: ``t'`` window of the specs (nothing happens at ``t'``).
+        workers: Rollout processes.
+        reuse: Reuse a round's saved visits when its stamp matches.
+    """
+
+    output_dir: Path
+    seed: int
+    episodes: int
+    duration: float
+    disturbance_time_range: tuple[float, float]
+    workers: int
+    reuse: bool = True
+
+
 def learner_visits(
-    config: CartPoleVisionConfig,
-    rollout_factory,
+    rounds: Rounds,
+    factory: Callable[[str], object],
     checkpoint: Path,
-    round_index: int,
+    index: int,
     path: Path,
     stamp: str,
 ) -> dict[str, np.ndarray]:
     """One round's data: the learner drives alone, the expert labels what it visited.
 
     Saved to ``path`` (``states``, ``labels``, ``episodes``, ``success``) and reused when its
-    stamp matches. ``rollout_factory(checkpoint, config_yaml)`` builds the worker's rollout.
+    stamp matches. ``factory(checkpoint)`` builds a worker's rollout (picklable).
     """
-    if config.reuse and path.exists():
+    if rounds.reuse and path.exists():
         with np.load(path, allow_pickle=False) as data:
             if str(data["stamp"]) == stamp:
                 return {key: data[key] for key in ("states", "labels", "episodes", "success")}
-    dagger = config.dagger
     specs = [
         RolloutSpec(
             threshold=math.inf,
-            seed_words=(dagger.seed, round_index, episode),
+            seed_words=(rounds.seed, index, episode),
             disturbance=None,
-            disturbance_time_range=tuple(config.cem.disturbance_time_range),
-            duration=dagger.duration,
+            disturbance_time_range=tuple(rounds.disturbance_time_range),
+            duration=rounds.duration,
             probes=("relabel",),
         )
-        for episode in range(dagger.episodes)
+        for episode in range(rounds.episodes)
     ]
-    factory = functools.partial(rollout_factory, str(checkpoint), yaml_dump_typed(config))
-    with RolloutPool(factory, config.workers) as pool:
+    with RolloutPool(functools.partial(factory, str(checkpoint)), rounds.workers) as pool:
         outcomes = pool.map(specs)
     visits = [o.probes["relabel"] for o in outcomes]
     data = {
         "states": np.concatenate([v["states"] for v in visits]),
         "labels": np.concatenate([v["labels"] for v in visits]),
         "episodes": np.concatenate(
-            [np.full(len(v["states"]), index) for index, v in enumerate(visits)]
+            [np.full(len(v["states"]), episode) for episode, v in enumerate(visits)]
         ),
         "success": np.array([o.success for o in outcomes]),
     }
@@ -76,37 +95,21 @@ def learner_visits(
     return data
 
 
-def render_visits(config: CartPoleVisionConfig, visits: dict, progress: bool) -> np.ndarray:
-    """The stacked observations of a round's visited states (no frame may show the object)."""
-    camera = config.camera
-    rendered = render_frames(
-        visits["states"],
-        camera,
-        config.plant,
-        check_labels=True,
-        workers=config.workers,
-        progress=progress,
-    )
-    if np.count_nonzero(rendered.novel_object_pixels != 0):
-        raise RuntimeError("a DAgger frame shows the novel object")
-    return stack_frames(rendered.frames, visits["episodes"], camera.frames, camera.frame_interval)
-
-
 def run_rounds(
-    config: CartPoleVisionConfig,
-    rollout_factory,
-    rounds: int,
+    rounds: "Rounds",
+    factory: Callable[[str], object],
+    count: int,
     start: tuple,
     stamp: str,
     tag: str,
     refit: Refit,
 ) -> tuple:
-    """``rounds`` DAgger rounds from ``start = (model, checkpoint)``.
+    """``count`` DAgger rounds from ``start = (model, checkpoint)``.
 
     Args:
-        config: The job's config (DAgger settings, output folder, workers).
-        rollout_factory: Builds a worker's rollout from ``(checkpoint, config_yaml)``.
-        rounds: How many.
+        rounds: Where and how the learner drives.
+        factory: Builds a worker's rollout from a checkpoint path (picklable).
+        count: How many rounds.
         start: The learner and its checkpoint before the first round.
         stamp: What the learner so far depends on; each round appends ``"<tag>: <index>"``.
         tag: The rounds' name in stamps and files (``round`` files are ``dagger_round_i``).
@@ -118,13 +121,12 @@ def run_rounds(
         refit's summary).
     """
     model, checkpoint = start
-    output = Path(config.output_dir)
     stem = "dagger_round" if tag == "round" else tag.replace(" ", "_")
     summaries = []
-    for round_index in range(rounds):
+    for round_index in range(count):
         stamp += f"{tag}: {round_index}\n"
-        path = output / f"{stem}_{round_index}.npz"
-        visits = learner_visits(config, rollout_factory, checkpoint, round_index, path, stamp)
+        path = Path(rounds.output_dir) / f"{stem}_{round_index}.npz"
+        visits = learner_visits(rounds, factory, checkpoint, round_index, path, stamp)
         success = float(np.mean(visits["success"]))
         _LOG.info(
             "%s %d: learner alone %.2f on its starts, %d states added",

@@ -14,9 +14,9 @@ from diagrams.study.outputs import (
 )
 from diagrams.study.pool import RolloutOutcome, RolloutPool, RolloutSpec, rollout_draws
 from diagrams.study.statistics import auroc
-from diagrams.study.vision_config import CartPoleVisionConfig
 from diagrams.tasks.cartpole import CartPoleTask
 from diagrams.tasks.cartpole_camera import render_frames
+from diagrams.vision.config import CartPoleVisionConfig
 
 _LOG = logging.getLogger(__name__)
 

@@ -19,14 +19,14 @@ from diagrams.hybrid import MakeHybridRollout
 from diagrams.study.cloning import (
     training_summary,
 )
-from diagrams.study.dagger import render_visits, run_rounds
+from diagrams.study.dagger import Rounds, run_rounds
 from diagrams.study.pool import RolloutPool
 from diagrams.study.threshold import (
     evaluate_thresholds,
 )
-from diagrams.study.vision_config import CartPoleVisionConfig, VisionNetworkConfig
 from diagrams.tasks.cartpole import CartPoleTask, state_to_observation
 from diagrams.tasks.cartpole_camera import render_frames, stack_frames
+from diagrams.vision.config import CartPoleVisionConfig, VisionNetworkConfig
 from systems.learning import (
     BayesianMLP,
     BayesianMLPConfig,
@@ -301,6 +301,45 @@ def train_vision_policy(
     )
 
 
+def render_visits(config: CartPoleVisionConfig, visits: dict, progress: bool) -> np.ndarray:
+    """The stacked observations of a round's visited states (no frame may show the object)."""
+    camera = config.camera
+    rendered = render_frames(
+        visits["states"],
+        camera,
+        config.plant,
+        check_labels=True,
+        workers=config.workers,
+        progress=progress,
+    )
+    if np.count_nonzero(rendered.novel_object_pixels != 0):
+        raise RuntimeError("a DAgger frame shows the novel object")
+    return stack_frames(rendered.frames, visits["episodes"], camera.frames, camera.frame_interval)
+
+
+def _rounds(config: CartPoleVisionConfig) -> Rounds:
+    """The DAgger settings of ``config`` for ``run_rounds``."""
+    dagger = config.dagger
+    return Rounds(
+        output_dir=Path(config.output_dir),
+        seed=dagger.seed,
+        episodes=dagger.episodes,
+        duration=dagger.duration,
+        disturbance_time_range=tuple(config.cem.disturbance_time_range),
+        workers=config.workers,
+        reuse=config.reuse,
+    )
+
+
+def _rollout_factory(config: CartPoleVisionConfig):
+    """``checkpoint -> rollout`` for the rounds' workers (picklable)."""
+    return functools.partial(_rollout_of, yaml_dump_typed(config))
+
+
+def _rollout_of(config_yaml: str, checkpoint: str):
+    return build_vision_rollout(checkpoint, config_yaml)
+
+
 def dagger_stage(
     config: CartPoleVisionConfig,
     model: torch.nn.Module,
@@ -348,7 +387,13 @@ def dagger_stage(
     model_box = [model]
     stamp = _training_stamp(config, demonstrations) + yaml_dump_typed(dagger)
     return run_rounds(
-        config, build_vision_rollout, dagger.rounds, (model, checkpoint), stamp, "round", refit
+        _rounds(config),
+        _rollout_factory(config),
+        dagger.rounds,
+        (model, checkpoint),
+        stamp,
+        "round",
+        refit,
     )
 
 
@@ -437,6 +482,40 @@ def _perception_stamp(config: CartPoleVisionConfig, demonstrations) -> str:
     return _training_stamp(config, demonstrations) + settings_text
 
 
+def _perception_refit(config: CartPoleVisionConfig, frames, states, members, controller, progress):
+    """The perception rounds' refit: the round's rendered visits are added to ``frames`` and
+    their states to ``states``, every member is fine-tuned in place (its image and state
+    scaling kept) and the composed policy is saved to ``policy.pt``."""
+    settings = config.perception
+    checkpoint = Path(config.output_dir) / "policy.pt"
+
+    def refit(round_index: int, visits: dict, round_stamp: str):
+        frames.append(render_visits(config, visits, progress))
+        states.append(state_to_observation(visits["states"]))
+        round_frames, round_states = np.concatenate(frames), np.concatenate(states)
+        seed = config.training_seed + 1 + round_index
+        refits = [
+            functools.partial(
+                train_bayesian_policy,
+                member,
+                round_frames,
+                round_states,
+                settings.dagger_training,
+                seed=seed + 100 * index,
+                progress=progress,
+            )
+            for index, member in enumerate(members)
+        ]
+        stem = f"perception_round_{round_index}"
+        members[:], round_summaries = _fit_members(config, stem, round_stamp, refits)
+        composed = PerceptionControlPolicy(_as_perception(members), controller)
+        save_checkpoint(checkpoint, composed, {"stamp": round_stamp})
+        samples = sum(len(part) for part in states)
+        return composed, checkpoint, _ensemble_summary(round_summaries), samples
+
+    return refit
+
+
 def perception_stage(
     config: CartPoleVisionConfig,
     observations: np.ndarray,
@@ -482,33 +561,10 @@ def perception_stage(
     model = PerceptionControlPolicy(_as_perception(members), controller)
     save_checkpoint(checkpoint, model, {"stamp": stamp})
 
-    def refit(round_index: int, visits: dict, round_stamp: str):
-        frames.append(render_visits(config, visits, progress))
-        states.append(state_to_observation(visits["states"]))
-        round_frames, round_states = np.concatenate(frames), np.concatenate(states)
-        seed = config.training_seed + 1 + round_index
-        refits = [  # each member fine-tuned in place (its image and state scaling are kept)
-            functools.partial(
-                train_bayesian_policy,
-                members[member],
-                round_frames,
-                round_states,
-                settings.dagger_training,
-                seed=seed + 100 * member,
-                progress=progress,
-            )
-            for member in range(size)
-        ]
-        stem = f"perception_round_{round_index}"
-        members[:], round_summaries = _fit_members(config, stem, round_stamp, refits)
-        composed = PerceptionControlPolicy(_as_perception(members), controller)
-        save_checkpoint(checkpoint, composed, {"stamp": round_stamp})
-        samples = sum(len(part) for part in states)
-        return composed, checkpoint, _ensemble_summary(round_summaries), samples
-
+    refit = _perception_refit(config, frames, states, members, controller, progress)
     model, checkpoint, rounds = run_rounds(
-        config,
-        build_vision_rollout,
+        _rounds(config),
+        _rollout_factory(config),
         settings.dagger_rounds,
         (model, checkpoint),
         stamp,

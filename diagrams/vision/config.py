@@ -370,3 +370,24 @@ class CartPoleVisionConfig:
     workers: int = 2  # this machine's cores
     training_threads: int = 2  # this machine's cores
     reuse: bool = True
+
+    def validate(self) -> None:
+        """Raises ValueError naming the first bad field (this config's and its parts')."""
+        subsample = self.training_subsample
+        if int(subsample) != subsample or subsample < 1:
+            raise ValueError(
+                f"CartPoleVisionConfig.training_subsample must be an integer >= 1, got {subsample}"
+            )
+        if self.learner not in LEARNERS:
+            raise ValueError(
+                f"CartPoleVisionConfig.learner must be one of {LEARNERS}, got {self.learner!r}"
+            )
+        self.policy.validate()
+        self.switch.validate()
+        if self.policy.uncertainty_of == "state" and self.learner != "perception":
+            raise ValueError(
+                "CartPoleVisionConfig.policy.uncertainty_of 'state' needs learner 'perception' "
+                f"(the {self.learner!r} learner has no state estimate): use 'control'"
+            )
+        self.camera.validate()
+        self.selection.validate()
