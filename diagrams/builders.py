@@ -15,38 +15,29 @@ from collections.abc import Mapping
 
 import numpy as np
 from pydrake.geometry import Meshcat, MeshcatVisualizer, MeshcatVisualizerParams, SceneGraph
-from pydrake.systems.analysis import ResetIntegratorFromFlags, Simulator
+from pydrake.systems.analysis import (
+    ApplySimulatorConfig,
+    GetIntegrationSchemes,
+    Simulator,
+    SimulatorConfig,
+)
 from pydrake.systems.framework import Diagram, DiagramBuilder, System
 from pydrake.systems.primitives import LogVectorOutput, VectorLogSink
 
 from diagrams.tasks.base import Task
 
 
-@dataclasses.dataclass
-class SimulationConfig:
-    """How the Simulator integrates the continuous plant.
-
-    The default reproduces Gym exactly: Gym's ``CartPoleEnv.step`` is one explicit Euler step of
-    ``tau = 0.02`` s, so the plant is integrated by explicit Euler at the control period. Any
-    Drake integrator name works (e.g. ``"runge_kutta3"`` for an accurate continuous truth, in
-    which case ``max_step`` is the largest step and ``accuracy`` the error target).
-
-    Attributes:
-        integrator: Drake integrator scheme name (``GetIntegrationSchemes()``).
-        max_step: Fixed step (explicit Euler) or maximum step (error-controlled), s.
-        accuracy: Target accuracy for error-controlled integrators.
-    """
-
-    integrator: str = "explicit_euler"  # Gym's own step: x += tau * f(x, u)
-    max_step: float = 0.02  # Gym's tau, equal to the control period
-    accuracy: float = 1e-6  # only read by error-controlled integrators
-
-    def validate(self) -> None:
-        """Raises ValueError naming the bad field."""
-        if not (math.isfinite(self.max_step) and self.max_step > 0):
-            raise ValueError(f"SimulationConfig.max_step must be > 0, got {self.max_step}")
-        if not (math.isfinite(self.accuracy) and self.accuracy > 0):
-            raise ValueError(f"SimulationConfig.accuracy must be > 0, got {self.accuracy}")
+def check_simulator_config(config: SimulatorConfig) -> None:
+    """Raises ValueError naming the bad field of Drake's ``SimulatorConfig``."""
+    if config.integration_scheme not in GetIntegrationSchemes():
+        raise ValueError(
+            f"SimulatorConfig.integration_scheme must be one of {GetIntegrationSchemes()}, "
+            f"got {config.integration_scheme!r}"
+        )
+    for name in ("max_step_size", "accuracy"):
+        value = getattr(config, name)
+        if not (math.isfinite(value) and value > 0):
+            raise ValueError(f"SimulatorConfig.{name} must be finite and > 0, got {value}")
 
 
 @dataclasses.dataclass
@@ -79,7 +70,7 @@ class ClosedLoopDiagram:
         self,
         initial_state: np.ndarray,
         plant_parameters: Mapping[str, float] | None = None,
-        simulation: SimulationConfig | None = None,
+        simulator_config: SimulatorConfig | None = None,
         initialize: bool = True,
     ) -> Simulator:
         """A Simulator with the plant at ``initial_state`` (and optional parameters), initialised.
@@ -87,20 +78,20 @@ class ClosedLoopDiagram:
         Args:
             initial_state: The plant's full state (``task.num_states`` values).
             plant_parameters: Named plant parameters set in this context (e.g. ``cart_mass``).
-            simulation: Integrator settings (default: Gym's explicit Euler at 0.02 s).
+            simulator_config: Drake's integrator settings (default: the task's,
+                ``task.simulator_config()``).
             initialize: Call ``simulator.Initialize()``; pass False to set more of the
                 context first (then call it yourself, once: it publishes the loggers).
         """
-        simulation = SimulationConfig() if simulation is None else simulation
-        simulation.validate()
+        if simulator_config is None:
+            simulator_config = self.task.simulator_config()
+        check_simulator_config(simulator_config)
         initial_state = np.asarray(initial_state, dtype=float)
         size = self.task.num_states
         if initial_state.shape != (size,) or not np.all(np.isfinite(initial_state)):
             raise ValueError(f"initial_state must be {size} finite values, got {initial_state}")
         simulator = Simulator(self.diagram)
-        integrator = ResetIntegratorFromFlags(simulator, simulation.integrator, simulation.max_step)
-        if simulation.integrator != "explicit_euler":
-            integrator.set_target_accuracy(simulation.accuracy)
+        ApplySimulatorConfig(simulator_config, simulator)
         context = simulator.get_mutable_context()
         plant_context = self.plant.GetMyMutableContextFromRoot(context)
         plant_context.SetContinuousState(initial_state)

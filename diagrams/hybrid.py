@@ -24,9 +24,10 @@ from typing import Protocol, runtime_checkable
 
 import numpy as np
 import torch
+from pydrake.systems.analysis import SimulatorConfig
 from pydrake.systems.framework import EventStatus, System
 
-from diagrams.builders import MakeHybridDiagram, SimulationConfig
+from diagrams.builders import MakeHybridDiagram
 from diagrams.disturbances import (
     Disturbance,
     NoDisturbance,
@@ -120,7 +121,7 @@ class HybridRollout:
             ``set_threshold``, ``set_arm_time`` and ``handover_time``).
         observation: The observation box (input ``state``, output ``observation``).
         period: The control period (s): the loggers' period and the reward's step.
-        simulation: Integrator settings.
+        simulator_config: Drake's integrator settings (default: the task's).
         with_geometry: Registers the geometry (renderers need it).
         terminate_early: End an episode when ``task.termination`` says so: it is a failure and
             no later step earns reward. Without it a cart-pole learner that throws the cart off
@@ -137,13 +138,13 @@ class HybridRollout:
         switch: System,
         observation: System,
         period: float,
-        simulation: SimulationConfig | None = None,
+        simulator_config: SimulatorConfig | None = None,
         with_geometry: bool = False,
         terminate_early: bool = True,
         reward: Reward = paper_reward,
     ) -> None:
         self.task = task
-        self.simulation = SimulationConfig() if simulation is None else simulation
+        self.simulator_config = simulator_config
         self.policy, self.expert, self.switch = policy, expert, switch
         self.loop = MakeHybridDiagram(
             task, policy, expert, switch, observation, period, with_geometry=with_geometry
@@ -203,7 +204,9 @@ class HybridRollout:
     def _prepare(self, initial_state, threshold, disturbance, arm_time, policy_seed):
         """A Simulator with the episode's values in its context, not yet initialised."""
         loop = self.loop
-        simulator = loop.create_simulator(initial_state, None, self.simulation, initialize=False)
+        simulator = loop.create_simulator(
+            initial_state, None, self.simulator_config, initialize=False
+        )
         if self.terminate_early:
             simulator.set_monitor(self._termination_monitor)
         context = simulator.get_mutable_context()
@@ -266,7 +269,7 @@ def MakeHybridRollout(  # noqa: N802 (Drake naming)
         switch: Switch settings (its threshold and arming time are set per run).
         observation: The observation box (default the task's state observation).
         observation_shape: Shape the policy reshapes its observation to (images).
-        **rollout_options: ``HybridRollout``'s ``simulation``, ``with_geometry``,
+        **rollout_options: ``HybridRollout``'s ``simulator_config``, ``with_geometry``,
             ``terminate_early`` and ``reward``.
     """
     observation = task.make_state_observation() if observation is None else observation

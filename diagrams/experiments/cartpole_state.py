@@ -88,7 +88,7 @@ def build_rollout(checkpoint: str, config_yaml: str):
         model,
         imitation.policy,
         imitation.mpc,
-        simulation=imitation.simulation,
+        simulator_config=imitation.simulator,
     )
 
 

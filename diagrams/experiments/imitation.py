@@ -139,7 +139,7 @@ def expert_compute(rollout: HybridRollout, config: ImitationConfig, progress: bo
         hybrid_success += hybrid.success
         handovers.append(hybrid.handover_time)
         expert.reset_statistics()
-        simulator = expert_loop.create_simulator(start, None, config.simulation)
+        simulator = expert_loop.create_simulator(start, None, config.simulator)
         simulator.AdvanceTo(evaluation.duration)
         expert_ms.append(float(np.sum(expert.statistics.solve_ms)))
         expert_success += is_success(expert_loop.logs(simulator.get_context())["state"][-1])
@@ -234,7 +234,7 @@ def run_imitation(config: ImitationConfig, progress: bool = True) -> dict:
         model,
         config.policy,
         config.mpc,
-        simulation=config.simulation,
+        simulator_config=config.simulator,
         terminate_early=False,  # the checks judge the state at T
     )
     start = time.perf_counter()

@@ -16,10 +16,11 @@ from pathlib import Path
 
 import numpy as np
 from pydrake.common.yaml import yaml_dump_typed, yaml_load_typed
+from pydrake.systems.analysis import SimulatorConfig
 
-from diagrams.builders import MakeClosedLoopDiagram, SimulationConfig
+from diagrams.builders import MakeClosedLoopDiagram
 from diagrams.study.outputs import save_figure, write_json, write_text
-from diagrams.tasks.cartpole import CartPoleTask, is_success, wrap_angle
+from diagrams.tasks.cartpole import CartPoleTask, gym_simulator_config, is_success, wrap_angle
 from systems.control.mpc import DdpMpcController, MpcConfig
 from systems.plants.cartpole import CartPoleParams
 
@@ -37,7 +38,7 @@ class SwingUpConfig:
         upright_tolerance: ``|theta|`` (rad, wrapped) that counts as "swung up".
         mpc: The expert's settings.
         plant: The true plant's parameters.
-        simulation: Integrator settings.
+        simulator: Drake's integrator settings (Gym's explicit Euler at 0.02 s).
         meshcat_html: Save a standalone Meshcat replay (skipped if Meshcat cannot start).
     """
 
@@ -49,7 +50,7 @@ class SwingUpConfig:
     upright_tolerance: float = 0.1  # rad: the DDP offline check's threshold
     mpc: MpcConfig = dataclasses.field(default_factory=MpcConfig)
     plant: CartPoleParams = dataclasses.field(default_factory=CartPoleParams)
-    simulation: SimulationConfig = dataclasses.field(default_factory=SimulationConfig)
+    simulator: SimulatorConfig = dataclasses.field(default_factory=gym_simulator_config)
     meshcat_html: bool = True  # a replay a reader can open in any browser
 
 
@@ -80,7 +81,7 @@ def run_swingup(config: SwingUpConfig) -> dict:
     task = CartPoleTask(config.plant)
     controller = DdpMpcController(task.expert_model(), config.mpc)
     loop = MakeClosedLoopDiagram(task, controller, config.mpc.period, meshcat=meshcat)
-    simulator = loop.create_simulator(np.asarray(config.initial_state), None, config.simulation)
+    simulator = loop.create_simulator(np.asarray(config.initial_state), None, config.simulator)
     if loop.visualizer is not None:
         loop.visualizer.StartRecording()
     start = time.perf_counter()

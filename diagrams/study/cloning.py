@@ -13,8 +13,8 @@ from pathlib import Path
 import numpy as np
 import torch
 from pydrake.common.yaml import yaml_dump_typed
+from pydrake.systems.analysis import SimulatorConfig
 
-from diagrams.builders import SimulationConfig
 from diagrams.study.demonstrations import (
     DemonstrationConfig,
     collect_demonstrations,
@@ -22,6 +22,7 @@ from diagrams.study.demonstrations import (
     save_demonstrations,
 )
 from diagrams.study.statistics import interval_coverage
+from diagrams.tasks.cartpole import gym_simulator_config
 from systems.control.mpc import MpcConfig
 from systems.learning import (
     BayesianMLPConfig,
@@ -96,7 +97,7 @@ class ImitationConfig:
         training_seed: Seed of initialisation, split, shuffling and masks.
         policy: The policy system (K, rate).
         mpc: The run-time expert.
-        simulation: Integrator settings.
+        simulator: Drake's integrator settings (Gym's explicit Euler at 0.02 s).
         evaluation: The checks.
         reuse: Reuse ``demonstrations.npz`` / ``policy.pt`` found in ``output_dir`` when they
             were made with the same config.
@@ -118,7 +119,7 @@ class ImitationConfig:
     training_seed: int = 0
     policy: PolicyConfig = dataclasses.field(default_factory=PolicyConfig)
     mpc: MpcConfig = dataclasses.field(default_factory=MpcConfig)
-    simulation: SimulationConfig = dataclasses.field(default_factory=SimulationConfig)
+    simulator: SimulatorConfig = dataclasses.field(default_factory=gym_simulator_config)
     evaluation: ImitationEvaluationConfig = dataclasses.field(
         default_factory=ImitationEvaluationConfig
     )

@@ -17,11 +17,12 @@ from pathlib import Path
 
 import numpy as np
 from pydrake.common.yaml import yaml_dump_typed, yaml_load_typed
+from pydrake.systems.analysis import SimulatorConfig
 from tqdm import tqdm
 
-from diagrams.builders import MakeClosedLoopDiagram, SimulationConfig
+from diagrams.builders import MakeClosedLoopDiagram
 from diagrams.study.outputs import atomic_path
-from diagrams.tasks.cartpole import CartPoleTask, state_to_observation
+from diagrams.tasks.cartpole import CartPoleTask, gym_simulator_config, state_to_observation
 from systems.control.dart_noise import DartNoise
 from systems.control.mpc import DdpMpcController, MpcConfig
 from systems.plants.cartpole import CartPoleParams
@@ -44,7 +45,7 @@ class DemonstrationConfig:
         seed: Seed of every draw.
         mpc: The expert.
         plant: The plant.
-        simulation: Integrator settings.
+        simulator: Drake's integrator settings (Gym's explicit Euler at 0.02 s).
     """
 
     episodes: int = 150  # 60k samples: 100/100 learner swing-ups (100 episodes gave 89/100)
@@ -59,7 +60,7 @@ class DemonstrationConfig:
     seed: int = 0
     mpc: MpcConfig = dataclasses.field(default_factory=MpcConfig)
     plant: CartPoleParams = dataclasses.field(default_factory=CartPoleParams)
-    simulation: SimulationConfig = dataclasses.field(default_factory=SimulationConfig)
+    simulator: SimulatorConfig = dataclasses.field(default_factory=gym_simulator_config)
 
     def validate(self) -> None:
         """Raises ValueError naming the bad field."""
@@ -144,7 +145,7 @@ class _EpisodeRunner:
     def __call__(self, episode: tuple[int, np.ndarray, float, int]) -> dict[str, np.ndarray]:
         index, start, noise_std, noise_seed = episode
         config, loop, noise = self.config, self.loop, self.noise
-        simulator = loop.create_simulator(start, None, config.simulation, initialize=False)
+        simulator = loop.create_simulator(start, None, config.simulator, initialize=False)
         context = simulator.get_mutable_context()
         noise.set_noise(noise.GetMyMutableContextFromRoot(context), noise_std, noise_seed)
         simulator.Initialize()

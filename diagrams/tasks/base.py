@@ -13,6 +13,7 @@ from typing import Protocol, runtime_checkable
 
 import numpy as np
 from pydrake.geometry import SceneGraph
+from pydrake.systems.analysis import SimulatorConfig
 from pydrake.systems.framework import DiagramBuilder, InputPort, OutputPort, System
 
 from systems.plants.model import DynamicsModel
@@ -56,6 +57,10 @@ class Task(Protocol):
 
     def expert_model(self) -> DynamicsModel:
         """The nominal model the DDP expert plans with."""
+        ...
+
+    def simulator_config(self) -> SimulatorConfig:
+        """Drake's integrator settings the task is judged with (the true plant's)."""
         ...
 
     def make_state_observation(self) -> System:

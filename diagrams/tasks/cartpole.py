@@ -12,6 +12,7 @@ import math
 from collections.abc import Mapping
 
 import numpy as np
+from pydrake.systems.analysis import SimulatorConfig
 
 from diagrams.disturbances import ParameterChangeFamily
 from systems.observation import StateFeatureObservation, angle_features
@@ -45,6 +46,17 @@ def is_success(state: np.ndarray) -> bool:
         np.all(np.isfinite(state))
         and abs(state[0]) < SUCCESS_X_LIMIT
         and abs(wrap_angle(state[2])) < SUCCESS_THETA_LIMIT
+    )
+
+
+def gym_simulator_config() -> SimulatorConfig:
+    """Gym's own integration: ``CartPoleEnv.step`` is one explicit Euler step of
+    ``tau = 0.02`` s, so the plant is integrated by explicit Euler at the control period."""
+    return SimulatorConfig(
+        integration_scheme="explicit_euler",  # Gym's x += tau * f(x, u)
+        max_step_size=0.02,  # Gym's tau, equal to the control period
+        accuracy=1e-6,  # read only by error-controlled schemes
+        use_error_control=False,  # fixed steps, as Gym
     )
 
 
@@ -102,6 +114,10 @@ class CartPoleTask:
     def expert_model(self) -> CartPoleModel:
         """Gym's equations with ``params``."""
         return CartPoleModel(self.params)
+
+    def simulator_config(self) -> SimulatorConfig:
+        """``gym_simulator_config``."""
+        return gym_simulator_config()
 
     def make_state_observation(self) -> StateFeatureObservation:
         """``[x, xdot, sin theta, cos theta, thetadot]``."""

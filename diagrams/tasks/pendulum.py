@@ -24,6 +24,7 @@ from collections.abc import Mapping
 
 import numpy as np
 from pydrake.examples import PendulumGeometry, PendulumPlant
+from pydrake.systems.analysis import SimulatorConfig
 
 from systems.control.mpc import MpcConfig
 from systems.observation import StateFeatureObservation
@@ -142,6 +143,15 @@ class PendulumTask:
     def expert_model(self) -> PendulumModel:
         """``PendulumModel`` with the nominal ``PendulumParams()``."""
         return PendulumModel()
+
+    def simulator_config(self) -> SimulatorConfig:
+        """Explicit Euler at the 50 Hz control period (the step the expert's model takes)."""
+        return SimulatorConfig(
+            integration_scheme="explicit_euler",
+            max_step_size=0.02,
+            accuracy=1e-6,
+            use_error_control=False,
+        )
 
     def make_state_observation(self) -> StateFeatureObservation:
         """``[sin theta, cos theta, thetadot]``."""

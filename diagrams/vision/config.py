@@ -5,12 +5,14 @@ import dataclasses
 import logging
 import math
 
-from diagrams.builders import SimulationConfig
+from pydrake.systems.analysis import SimulatorConfig
+
 from diagrams.study.cem import CemConfig
 from diagrams.study.demonstrations import DemonstrationConfig
 from diagrams.study.threshold import (
     ThresholdEvaluationConfig,
 )
+from diagrams.tasks.cartpole import gym_simulator_config
 from systems.control.mpc import MpcConfig
 from systems.learning import (
     TrainingConfig,
@@ -290,7 +292,7 @@ class CartPoleVisionConfig:
         switch: Which of the policy's variances the threshold is compared with (the
             threshold and arming time are set per rollout).
         mpc: The expert.
-        simulation: Integrator settings.
+        simulator: Drake's integrator settings (Gym's explicit Euler at 0.02 s).
         plant: The cart-pole.
         novel_objects: Where the novel objects are drawn from.
         cem: Algorithm 2's settings (the disturbance window, T).
@@ -351,7 +353,7 @@ class CartPoleVisionConfig:
     )  # the state's epistemic variance: the object is novel input, not label noise (the
     # perception's aleatoric variance is largest in the swing-up, before any object)
     mpc: MpcConfig = dataclasses.field(default_factory=MpcConfig)
-    simulation: SimulationConfig = dataclasses.field(default_factory=SimulationConfig)
+    simulator: SimulatorConfig = dataclasses.field(default_factory=gym_simulator_config)
     plant: CartPoleParams = dataclasses.field(default_factory=CartPoleParams)
     novel_objects: NovelObjectConfig = dataclasses.field(default_factory=NovelObjectConfig)
     cem: CemConfig = dataclasses.field(

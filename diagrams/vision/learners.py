@@ -120,7 +120,7 @@ def build_vision_rollout(checkpoint: str, config_yaml: str, sampling: str | None
         switch=config.switch,
         observation=observation,
         observation_shape=observation.observation_shape,
-        simulation=config.simulation,
+        simulator_config=config.simulator,
     )
 
 
