@@ -23,7 +23,7 @@ from pydrake.systems.framework import Diagram, DiagramBuilder
 from pydrake.systems.primitives import PassThrough
 from tqdm import tqdm
 
-from systems.perception.camera import AddCartPoleCamera, CameraConfig, ImageStack
+from systems.perception.camera import AddCartPoleCamera, CameraObservationConfig, ImageStack
 from systems.perception.novel_object import NOVEL_OBJECT_LABEL, NovelObject, NovelObjectSpec
 from systems.plants.cartpole import CartPoleGeometry, CartPoleParams
 
@@ -43,12 +43,12 @@ class CartPoleCameraObservation(Diagram):
 
     def __init__(
         self,
-        camera: CameraConfig | None = None,
+        camera: CameraObservationConfig | None = None,
         plant_params: CartPoleParams | None = None,
         with_novel_object: bool = True,
     ) -> None:
         super().__init__()
-        self.camera_config = CameraConfig() if camera is None else camera
+        self.camera_config = CameraObservationConfig() if camera is None else camera
         self.camera_config.validate()
         builder = DiagramBuilder()
         scene_graph = builder.AddNamedSystem("scene_graph", SceneGraph())
@@ -118,7 +118,7 @@ class _FrameRenderer:
 
     def __init__(
         self,
-        camera: CameraConfig,
+        camera: CameraObservationConfig,
         plant_params: CartPoleParams | None,
         novel_object: NovelObjectSpec | None = None,
     ) -> None:
@@ -144,7 +144,7 @@ _RENDERER: _FrameRenderer | None = None
 
 
 def _initialize_renderer(
-    camera: CameraConfig, plant_params: CartPoleParams | None, novel_object
+    camera: CameraObservationConfig, plant_params: CartPoleParams | None, novel_object
 ) -> None:
     global _RENDERER
     _RENDERER = _FrameRenderer(camera, plant_params, novel_object)
@@ -157,7 +157,7 @@ def _render_chunk(job: tuple[np.ndarray, bool]) -> tuple[np.ndarray, np.ndarray]
 
 def render_frames(
     states: np.ndarray,
-    camera: CameraConfig | None = None,
+    camera: CameraObservationConfig | None = None,
     plant_params: CartPoleParams | None = None,
     check_labels: bool = True,
     workers: int = 1,
@@ -172,7 +172,7 @@ def render_frames(
     ``novel_object`` renders that object in view in every frame (for figures and tests).
     ``workers`` processes render chunks of ``chunk`` states; the result does not depend on it.
     """
-    camera = CameraConfig() if camera is None else camera
+    camera = CameraObservationConfig() if camera is None else camera
     states = np.asarray(states, dtype=float)
     if states.ndim != 2 or states.shape[1] != 4:
         raise ValueError(f"render_frames: states must have shape (S, 4), got {states.shape}")

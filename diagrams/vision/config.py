@@ -17,7 +17,7 @@ from systems.control.mpc import MpcConfig
 from systems.learning import (
     TrainingConfig,
 )
-from systems.perception.camera import CameraConfig
+from systems.perception.camera import CameraObservationConfig
 from systems.perception.novel_object import NovelObjectConfig
 from systems.plants.cartpole import CartPoleParams
 from systems.policy import PolicyConfig
@@ -312,8 +312,8 @@ class CartPoleVisionConfig:
     heldout: DemonstrationConfig = dataclasses.field(
         default_factory=lambda: DemonstrationConfig(episodes=15, seed=1)
     )  # 6k held-out frames from another seed
-    camera: CameraConfig = dataclasses.field(
-        default_factory=lambda: CameraConfig(
+    camera: CameraObservationConfig = dataclasses.field(
+        default_factory=lambda: CameraObservationConfig(
             frames=4, frame_interval=4, pole_radius=0.08, height=0.1, fov_y_degrees=34.0
         )
     )  # 4 frames 0.08 s apart: the stack spans 0.24 s, so sub-pixel motion adds up (a plain

@@ -36,7 +36,7 @@ RENDERER_NAME = "cartpole_vtk"
 
 
 @dataclasses.dataclass
-class CameraConfig:
+class CameraObservationConfig:
     """The third-person camera and the observation it makes.
 
     Attributes:
@@ -74,15 +74,17 @@ class CameraConfig:
         """Raises ValueError naming the bad field."""
         for name in ("render_width", "render_height", "downsample", "frames", "frame_interval"):
             if int(getattr(self, name)) != getattr(self, name) or getattr(self, name) < 1:
-                raise ValueError(f"CameraConfig.{name} must be a positive integer")
+                raise ValueError(f"CameraObservationConfig.{name} must be a positive integer")
         if self.render_width % self.downsample or self.render_height % self.downsample:
-            raise ValueError("CameraConfig.downsample must divide render_width and render_height")
+            raise ValueError(
+                "CameraObservationConfig.downsample must divide render_width and render_height"
+            )
         if not 1.0 < self.fov_y_degrees < 170.0:
-            raise ValueError("CameraConfig.fov_y_degrees must lie in (1, 170)")
+            raise ValueError("CameraObservationConfig.fov_y_degrees must lie in (1, 170)")
         if not (math.isfinite(self.period) and self.period > 0):
-            raise ValueError("CameraConfig.period must be finite and > 0")
+            raise ValueError("CameraObservationConfig.period must be finite and > 0")
         if not (math.isfinite(self.pole_radius) and 0 < self.pole_radius < 0.5):
-            raise ValueError("CameraConfig.pole_radius must lie in (0, 0.5) m")
+            raise ValueError("CameraObservationConfig.pole_radius must lie in (0, 0.5) m")
 
     @property
     def frame_shape(self) -> tuple[int, int]:
@@ -95,7 +97,7 @@ class CameraConfig:
         return (self.frames, *self.frame_shape)
 
 
-def camera_pose(config: CameraConfig) -> RigidTransform:
+def camera_pose(config: CameraObservationConfig) -> RigidTransform:
     """World pose of the camera body: at ``(0, -distance, height)``, looking along +y.
 
     Drake's camera frame looks along its +z with +x right and +y down.
@@ -105,13 +107,13 @@ def camera_pose(config: CameraConfig) -> RigidTransform:
 
 
 def AddCartPoleCamera(  # noqa: N802 (Drake naming)
-    builder: DiagramBuilder, scene_graph: SceneGraph, config: CameraConfig | None = None
+    builder: DiagramBuilder, scene_graph: SceneGraph, config: CameraObservationConfig | None = None
 ) -> RgbdSensor:
     """Adds the renderer (if missing) and the sensor; connects the sensor to the SceneGraph.
 
     Returns the ``RgbdSensor`` (named ``camera``; ports ``color_image``, ``label_image``).
     """
-    config = CameraConfig() if config is None else config
+    config = CameraObservationConfig() if config is None else config
     config.validate()
     if not scene_graph.HasRenderer(RENDERER_NAME):
         grey = config.background_grey
@@ -153,9 +155,9 @@ class ImageStack(LeafSystem):
     t = 0). The discrete state keeps the last ``(frames - 1) * frame_interval`` frames.
     """
 
-    def __init__(self, config: CameraConfig | None = None) -> None:
+    def __init__(self, config: CameraObservationConfig | None = None) -> None:
         super().__init__()
-        self.config = CameraConfig() if config is None else config
+        self.config = CameraObservationConfig() if config is None else config
         self.config.validate()
         height, width = self.config.frame_shape
         self._frame_size = height * width
@@ -222,7 +224,7 @@ class ImageStack(LeafSystem):
 
 __all__ = [
     "AddCartPoleCamera",
-    "CameraConfig",
+    "CameraObservationConfig",
     "ImageStack",
     "RENDERER_NAME",
     "camera_pose",

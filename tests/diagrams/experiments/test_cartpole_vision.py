@@ -28,7 +28,7 @@ from systems.learning import (
     DropoutVGGConfig,
     mc_predict_head,
 )
-from systems.perception.camera import CameraConfig
+from systems.perception.camera import CameraObservationConfig
 from systems.perception.novel_object import NovelObjectSpec
 from systems.plants.cartpole import CartPolePlant
 from systems.policy import BayesianPolicy, PolicyConfig
@@ -36,7 +36,7 @@ from systems.policy import BayesianPolicy, PolicyConfig
 IN_VIEW = NovelObjectSpec(shape="box", size=0.5, grey=0.1, position=np.array([0.8, -0.5, 0.5]))
 
 
-def _closed_loop_observations(ticks: int, camera: CameraConfig):
+def _closed_loop_observations(ticks: int, camera: CameraObservationConfig):
     """Plant under a constant force with the camera box; what a policy sees at each tick."""
     builder = DiagramBuilder()
     plant = builder.AddSystem(CartPolePlant())
@@ -62,7 +62,7 @@ def _closed_loop_observations(ticks: int, camera: CameraConfig):
 
 @pytest.mark.parametrize("frames, interval", [(3, 1), (4, 2)])
 def test_offline_stacks_equal_what_the_policy_sees_in_the_loop(frames, interval):
-    camera = CameraConfig(frames=frames, frame_interval=interval)
+    camera = CameraObservationConfig(frames=frames, frame_interval=interval)
     states, observations = _closed_loop_observations(ticks=9, camera=camera)
     rendered = render_frames(states, camera, progress=False)
     stacks = stack_frames(rendered.frames, np.zeros(len(states), dtype=int), frames, interval)
@@ -132,7 +132,7 @@ def test_policy_head_sampling_matches_mc_predict_head_and_validates():
 
 
 def test_vision_loop_runs_with_a_novel_object_and_never_sends_nonfinite_force():
-    shape = CameraConfig().observation_shape
+    shape = CameraObservationConfig().observation_shape
     rollout = MakeHybridRollout(
         CartPoleTask(),
         _tiny_vgg(),

@@ -7,7 +7,12 @@ from pydrake.systems.analysis import Simulator
 from pydrake.systems.framework import DiagramBuilder
 from pydrake.systems.primitives import ConstantVectorSource
 
-from systems.perception.camera import AddCartPoleCamera, CameraConfig, ImageStack, rgba_to_grey
+from systems.perception.camera import (
+    AddCartPoleCamera,
+    CameraObservationConfig,
+    ImageStack,
+    rgba_to_grey,
+)
 from systems.plants.cartpole import CartPoleGeometry, CartPolePlant
 
 
@@ -38,7 +43,7 @@ def test_the_cart_moves_across_the_image_with_x():
     for x in (-1.5, 0.0, 1.5):
         plant_context.SetContinuousState([x, 0.0, 0.0, 0.0])
         observation = stack.GetOutputPort("observation").Eval(stack.GetMyContextFromRoot(context))
-        frame = observation.reshape(CameraConfig().observation_shape)[-1]
+        frame = observation.reshape(CameraObservationConfig().observation_shape)[-1]
         columns.append(dark_centroid_column(frame))
     assert columns[0] < columns[1] - 5 < columns[2] - 10  # left to right, several pixels apart
     assert 0.0 <= observation.min() and observation.max() <= 1.0
@@ -50,7 +55,7 @@ def test_stack_repeats_the_first_frame_then_keeps_history():
     plant.GetMyMutableContextFromRoot(simulator.get_mutable_context()).SetContinuousState(
         [0.0, 2.0, 0.0, 0.0]
     )
-    shape = CameraConfig().observation_shape
+    shape = CameraObservationConfig().observation_shape
     stack_context = stack.GetMyContextFromRoot(simulator.get_context())
     first = stack.GetOutputPort("observation").Eval(stack_context).reshape(shape)
     assert np.array_equal(first[0], first[2])  # before any tick: the current frame, tiled
@@ -68,6 +73,6 @@ def test_grey_conversion_and_area_downsample():
 
 def test_bad_camera_config_raises_naming_the_field():
     with pytest.raises(ValueError, match="downsample"):
-        ImageStack(CameraConfig(render_width=100, downsample=3))
+        ImageStack(CameraObservationConfig(render_width=100, downsample=3))
     with pytest.raises(ValueError, match="frames"):
-        ImageStack(CameraConfig(frames=0))
+        ImageStack(CameraObservationConfig(frames=0))
