@@ -219,7 +219,9 @@ def run_cartpole_state(config: CartPoleStateConfig, progress: bool = True) -> di
 
 def main(argv: list[str] | None = None) -> None:
     """Command-line entry point."""
-    config, progress = experiment_cli(argv, __doc__.splitlines()[0], CartPoleStateConfig)
+    config, progress = experiment_cli(
+        argv, __doc__.splitlines()[0], CartPoleStateConfig, "cartpole_state"
+    )
     metrics = run_cartpole_state(config, progress=progress)
     for mass, scenario in metrics["scenarios"].items():
         arms = scenario["arms"]

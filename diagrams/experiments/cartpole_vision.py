@@ -364,7 +364,9 @@ def run_cartpole_vision(config: CartPoleVisionConfig, progress: bool = True) -> 
 
 def main(argv: list[str] | None = None) -> None:
     """Command-line entry point."""
-    config, progress = experiment_cli(argv, __doc__.splitlines()[0], CartPoleVisionConfig)
+    config, progress = experiment_cli(
+        argv, __doc__.splitlines()[0], CartPoleVisionConfig, "cartpole_vision"
+    )
     metrics = run_cartpole_vision(config, progress=progress)
     arms = metrics["scenario"]["arms"]
     separation = metrics["uncertainty_separation"]

@@ -306,7 +306,9 @@ and without the disturbance).
 
 def main(argv: list[str] | None = None) -> None:
     """Command-line entry point."""
-    config, _ = experiment_cli(argv, "Bayesian imitation of the MPC-DDP expert.", ImitationConfig)
+    config, _ = experiment_cli(
+        argv, "Bayesian imitation of the MPC-DDP expert.", ImitationConfig, "imitation"
+    )
     metrics = run_imitation(config)
     print(
         f"learner alone {metrics['learner_alone']['successes']}/"

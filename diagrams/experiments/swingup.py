@@ -4,10 +4,9 @@ Writes ``metrics.json`` (success, final state, time to upright, force range, MPC
 ``swingup.png`` (x, theta and force against time), ``report.md`` and, if Meshcat can start, a
 standalone ``swingup_meshcat.html`` replay into its output folder.
 
-Run ``safe-mpc-swingup [--config FILE] [--output DIR]``.
+Run ``safe-mpc-swingup [--config_name tiny] [--config_text YAML] [--output DIR]``.
 """
 
-import argparse
 import dataclasses
 import logging
 import math
@@ -15,10 +14,11 @@ import time
 from pathlib import Path
 
 import numpy as np
-from pydrake.common.yaml import yaml_dump_typed, yaml_load_typed
+from pydrake.common.yaml import yaml_dump_typed
 from pydrake.systems.analysis import SimulatorConfig
 
 from diagrams.builders import MakeClosedLoopDiagram
+from diagrams.study.cli import experiment_cli
 from diagrams.study.outputs import save_figure, write_json, write_text
 from diagrams.tasks.cartpole import CartPoleTask, gym_simulator_config, is_success, wrap_angle
 from systems.control.mpc import DdpMpcController, MpcConfig
@@ -52,13 +52,6 @@ class SwingUpConfig:
     plant: CartPoleParams = dataclasses.field(default_factory=CartPoleParams)
     simulator: SimulatorConfig = dataclasses.field(default_factory=gym_simulator_config)
     meshcat_html: bool = True  # a replay a reader can open in any browser
-
-
-def load_config(path: str | None) -> SwingUpConfig:
-    """The default config, overridden by the YAML file at ``path`` if given."""
-    if path is None:
-        return SwingUpConfig()
-    return yaml_load_typed(schema=SwingUpConfig, filename=path, defaults=SwingUpConfig())
 
 
 def _make_meshcat():
@@ -168,17 +161,7 @@ def _plot(times, states, controls, config, path) -> None:
 
 def main(argv: list[str] | None = None) -> None:
     """Command-line entry point."""
-    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--config", help="YAML file overriding the default SwingUpConfig")
-    parser.add_argument("--output", help="output folder (overrides the config's output_dir)")
-    parser.add_argument("--no-meshcat", action="store_true", help="skip the HTML replay")
-    args = parser.parse_args(argv)
-    logging.basicConfig(level=logging.INFO, format="%(levelname)s %(name)s: %(message)s")
-    config = load_config(args.config)
-    if args.output:
-        config.output_dir = args.output
-    if args.no_meshcat:
-        config.meshcat_html = False
+    config, _ = experiment_cli(argv, __doc__.splitlines()[0], SwingUpConfig, "swingup")
     metrics = run_swingup(config)
     print(
         f"swing-up success={metrics['success']} time_to_upright={metrics['time_to_upright_s']} s"

@@ -1,47 +1,74 @@
 """The jobs' shared command line, in the style of Drake's ``hardware_sim``.
 
-A job's typed config starts from its defaults, then a YAML file (``--config``), then inline
-YAML (``--config_text``), each loaded with ``yaml_load_typed`` so an unknown key or a value of
-the wrong type is an error that names it. ``--output``, ``--workers`` and ``--quiet`` are the
-everyday overrides.
+A job's typed config starts from its defaults, then a YAML file (``--config``; with
+``--config_name`` one named entry of it, by default of the job's shipped scenarios in
+``scripts/scenarios/<job>.yaml``), then inline YAML (``--config_text``), each loaded with
+``yaml_load_typed``, so an unknown key or a value of the wrong type is an error that names it.
+``--output``, ``--workers`` and ``--quiet`` are the everyday overrides.
 """
 
 import argparse
 import logging
+from pathlib import Path
 from typing import TypeVar
 
 from pydrake.common.yaml import yaml_load_typed
 
 Config = TypeVar("Config")
 
+SCENARIOS = Path(__file__).resolve().parents[2] / "scripts" / "scenarios"
+"""The shipped named configs, one YAML file per job."""
 
-def load_config(schema: type[Config], path: str | None = None, text: str | None = None) -> Config:
-    """``schema``'s defaults overridden by the YAML file ``path``, then by the YAML ``text``."""
+
+def scenarios_file(job: str) -> Path:
+    """The shipped named configs of ``job`` (e.g. ``cartpole_state``)."""
+    return SCENARIOS / f"{job}.yaml"
+
+
+def load_config(
+    schema: type[Config],
+    path: str | Path | None = None,
+    name: str | None = None,
+    text: str | None = None,
+) -> Config:
+    """``schema``'s defaults, overridden by the YAML file ``path`` (its entry ``name`` if
+    given), then by the YAML ``text``."""
     config = schema()
     if path is not None:
-        config = yaml_load_typed(schema=schema, filename=path, defaults=config)
+        config = yaml_load_typed(
+            schema=schema, filename=str(path), child_name=name, defaults=config
+        )
     if text:
         config = yaml_load_typed(schema=schema, data=text, defaults=config)
     return config
 
 
-def experiment_cli(argv: list[str] | None, description: str, schema: type[Config]):
+def experiment_cli(argv: list[str] | None, description: str, schema: type[Config], job: str):
     """Parses the shared options; returns ``(config, progress)`` and sets up logging.
 
     Args:
         argv: The arguments (default ``sys.argv[1:]``).
         description: The job's one-line description.
         schema: The job's config dataclass (with ``output_dir`` and ``workers`` fields).
+        job: The job's name: its shipped scenarios are ``scripts/scenarios/<job>.yaml``.
     """
     parser = argparse.ArgumentParser(description=description)
-    parser.add_argument("--config", help="YAML file overriding the default config")
-    parser.add_argument("--config_text", help="inline YAML applied after --config")
+    parser.add_argument(
+        "--config", help="YAML file of overrides (of named configs with --config_name)"
+    )
+    parser.add_argument(
+        "--config_name", help=f"a named config of --config (default file: {scenarios_file(job)})"
+    )
+    parser.add_argument("--config_text", help="inline YAML applied last")
     parser.add_argument("--output", help="output folder (overrides output_dir)")
     parser.add_argument("--workers", type=int, help="rollout processes (default: config)")
     parser.add_argument("--quiet", action="store_true", help="no progress bars")
     args = parser.parse_args(argv)
     logging.basicConfig(level=logging.INFO, format="%(levelname)s %(name)s: %(message)s")
-    config = load_config(schema, args.config, args.config_text)
+    path = args.config
+    if path is None and args.config_name is not None:
+        path = scenarios_file(job)
+    config = load_config(schema, path, args.config_name, args.config_text)
     if args.output:
         config.output_dir = args.output
     if args.workers:

@@ -168,55 +168,17 @@ def test_a_novel_object_needs_a_camera_observation():
         )
 
 
-TINY_VISION = """
-demonstrations: {episodes: 3, duration: 2.0}
-heldout: {episodes: 1, duration: 2.0, seed: 1}
-network: {channels: [4, 8, 8], hidden: 16}
-training: {max_epochs: 2, patience: 2, batch_size: 64, observation_normalization: global}
-policy: {num_samples: 8, sampling: head}
-cem: {episodes: 2, rollouts_per_episode: 3, environments_per_episode: 1, elite_count: 2,
-      min_successes: 0, duration: 1.0, disturbance_time_range: [0.3, 0.6]}
-evaluation: {trials: 2, grid: [1.0], sweep_points: 2, sweep_trials: 1}
-checks: {learner_alone_trials: 2, learner_alone_duration: 1.0, auroc_runs: 2}
-dagger: {rounds: 1, episodes: 2, duration: 0.5,
-         training: {max_epochs: 1, patience: 1, batch_size: 64, observation_normalization: global}}
-selection: {trials: 2, duration: 0.5, first_epoch: 1}
-workers: 1
-"""
-
-# The end-to-end learner has no state estimate: its switch reads the force's total variance.
-TINY_END_TO_END = (
-    TINY_VISION.replace("sampling: head}", "sampling: head, uncertainty_of: control}")
-    + "learner: end_to_end\nswitch: {uncertainty: total}\n"
-)
-
-TINY_PERCEPTION = (
-    TINY_VISION
-    + """learner: perception
-perception: {training: {max_epochs: 1, patience: 1, batch_size: 64,
-                        observation_normalization: global},
-             controller_hidden_sizes: [16],
-             controller_training: {max_epochs: 2, patience: 2, batch_size: 64},
-             dagger_rounds: 1, ensemble_size: 2,
-             dagger_training: {max_epochs: 1, patience: 1, batch_size: 64,
-                               observation_normalization: global}}
-"""
-)
-
-
-def _run_vision_cli(tmp_path, config_text: str):
-    """Runs the vision CLI on ``config_text``; returns its output folder and metrics."""
+def _run_vision_cli(tmp_path, name: str):
+    """Runs the vision CLI on the shipped config ``name``; returns its output and metrics."""
     from diagrams.experiments import cartpole_vision
 
-    config = tmp_path / "tiny.yaml"
-    config.write_text(config_text)
     output = tmp_path / "out"
-    cartpole_vision.main(["--config", str(config), "--output", str(output), "--quiet"])
+    cartpole_vision.main(["--config_name", name, "--output", str(output), "--quiet"])
     return output, json.loads((output / "metrics.json").read_text())
 
 
 def test_cartpole_vision_cli_writes_the_contracted_outputs(tmp_path):
-    output, metrics = _run_vision_cli(tmp_path, TINY_END_TO_END)
+    output, metrics = _run_vision_cli(tmp_path, "tiny_end_to_end")
     assert metrics["training_frames_with_object"] == 0
     assert metrics["training_frames"] == 3 * 100 + 100
     # One DAgger round: 2 learner episodes of 0.5 s (25 ticks each, or fewer off the rail),
@@ -267,7 +229,7 @@ def test_perception_learner_runs_the_whole_job(tmp_path):
     # frames, a Bayesian MLP controller on the expert's force, one perception DAgger round.
     from systems.learning import PerceptionControlPolicy, PerceptionEnsemble, load_checkpoint
 
-    output, metrics = _run_vision_cli(tmp_path, TINY_PERCEPTION)
+    output, metrics = _run_vision_cli(tmp_path, "tiny")
     assert metrics["training"]["learner"] == "perception"
     assert metrics["training"]["perception"]["best_epoch"] == 1
     (round_0,) = metrics["dagger"]

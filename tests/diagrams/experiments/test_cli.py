@@ -6,9 +6,7 @@ from diagrams.experiments import benchmark, swingup
 
 
 def test_swingup_cli_writes_metrics_plot_and_report(tmp_path):
-    config = tmp_path / "tiny.yaml"
-    config.write_text("duration: 3.0\nmeshcat_html: false\nmpc: {horizon: 50}\n")
-    swingup.main(["--config", str(config), "--output", str(tmp_path / "out")])
+    swingup.main(["--config_name", "tiny", "--output", str(tmp_path / "out")])
     metrics = json.loads((tmp_path / "out" / "metrics.json").read_text())
     assert metrics["success"] is True
     assert metrics["mpc"]["solves"] == 150
@@ -41,27 +39,12 @@ def test_policy_benchmark_reports_its_keys():
     assert results["learner_episode_realtime_factor"] > 0
 
 
-TINY_STATE = """
-imitation:
-  demonstrations: {episodes: 3, duration: 3.0}
-  heldout: {episodes: 1, duration: 3.0, seed: 1}
-  network: {hidden_sizes: [16, 16]}
-  training: {max_epochs: 4, patience: 4}
-cart_masses: [0.1, 0.2, 0.3]
-cem: {episodes: 2, rollouts_per_episode: 3, elite_count: 2, min_successes: 0, duration: 1.5,
-      disturbance_time_range: [0.2, 0.6]}
-evaluation: {trials: 2, grid: [1.0, 10.0], sweep_points: 2, sweep_trials: 1}
-workers: 1
-"""
-
-
 def test_cartpole_state_cli_writes_the_contracted_metrics_and_figures(tmp_path):
     from diagrams.experiments import cartpole_state
 
-    config = tmp_path / "tiny.yaml"
-    config.write_text(TINY_STATE)
-    output = tmp_path / "fo"
-    cartpole_state.main(["--config", str(config), "--output", str(output), "--quiet"])
+    output = tmp_path / "state"
+    arguments = ["--config_name", "tiny", "--output", str(output), "--quiet"]
+    cartpole_state.main(arguments)
     metrics = json.loads((output / "metrics.json").read_text())
     assert set(metrics["scenarios"]) == {"0.1", "0.2", "0.3"}
     for scenario in metrics["scenarios"].values():
@@ -76,7 +59,7 @@ def test_cartpole_state_cli_writes_the_contracted_metrics_and_figures(tmp_path):
     assert "learned" in (output / "report.md").read_text()
     # A second run reuses every checkpoint (demonstrations, policy, CEM) and agrees.
     first = metrics["scenarios"]
-    cartpole_state.main(["--config", str(config), "--output", str(output), "--quiet"])
+    cartpole_state.main(arguments)
     second = json.loads((output / "metrics.json").read_text())["scenarios"]
     assert json.dumps(first, sort_keys=True) == json.dumps(second, sort_keys=True)
     assert "wall_seconds" in json.loads((output / "timings.json").read_text())

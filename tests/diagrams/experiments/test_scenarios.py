@@ -1,0 +1,57 @@
+"""The shipped named configs load into their jobs' typed configs (no stale or unknown keys)."""
+
+import pytest
+import yaml
+from pydrake.common.yaml import yaml_dump_typed
+
+from diagrams.experiments.cartpole_state import CartPoleStateConfig
+from diagrams.experiments.imitation import ImitationConfig
+from diagrams.experiments.swingup import SwingUpConfig
+from diagrams.study.cli import load_config, scenarios_file
+from diagrams.vision.config import CartPoleVisionConfig
+
+JOBS = {
+    "cartpole_state": CartPoleStateConfig,
+    "cartpole_vision": CartPoleVisionConfig,
+    "imitation": ImitationConfig,
+    "swingup": SwingUpConfig,
+}
+
+
+def _names(job: str) -> list[str]:
+    return list(yaml.safe_load(scenarios_file(job).read_text()))
+
+
+@pytest.mark.parametrize("job", sorted(JOBS))
+def test_every_job_ships_default_and_tiny(job):
+    assert {"default", "tiny"} <= set(_names(job))
+
+
+@pytest.mark.parametrize("job, name", [(job, name) for job in sorted(JOBS) for name in _names(job)])
+def test_every_named_config_loads(job, name):
+    config = load_config(JOBS[job], scenarios_file(job), name)
+    assert isinstance(config, JOBS[job])
+    if name == "default":
+        # The default entry is the embedded defaults (compared as YAML: Drake's configs have
+        # no equality).
+        assert yaml_dump_typed(config) == yaml_dump_typed(JOBS[job]())
+
+
+def test_a_named_config_overrides_only_what_it_names():
+    tiny = load_config(CartPoleStateConfig, scenarios_file("cartpole_state"), "tiny")
+    assert tiny.cem.episodes == 2 and tiny.imitation.network.hidden_sizes == [16, 16]
+    assert tiny.cem.smoothing == CartPoleStateConfig().cem.smoothing
+
+
+def test_an_unknown_key_is_an_error_naming_it(tmp_path):
+    path = tmp_path / "bad.yaml"
+    path.write_text("tiny: {cem: {episode_count: 3}}\n")
+    with pytest.raises(RuntimeError, match="episode_count"):
+        load_config(CartPoleStateConfig, path, "tiny")
+
+
+def test_text_overrides_apply_last():
+    config = load_config(
+        CartPoleStateConfig, scenarios_file("cartpole_state"), "tiny", "cem: {episodes: 5}"
+    )
+    assert config.cem.episodes == 5 and config.workers == 1
