@@ -4,7 +4,7 @@ VENV := .venv
 PY := $(VENV)/bin/python
 STAMP := $(VENV)/.installed
 
-.PHONY: venv run vision test benchmark swingup imitation lint format clean
+.PHONY: venv run vision test benchmark swingup imitation results format clean
 
 $(STAMP): requirements.lock pyproject.toml
 	test -x $(PY) || $(PYTHON) -m venv $(VENV)
@@ -34,6 +34,10 @@ test: $(STAMP)
 	$(PY) -m ruff check .
 	$(PY) -m ruff format --check .
 	$(PY) -m pytest -q
+
+## docs/results.md, generated from results/*/metrics.json (never edited by hand).
+results: $(STAMP)
+	$(VENV)/bin/safe-mpc-results --results results --output docs/results.md
 
 benchmark: $(STAMP)
 	$(VENV)/bin/safe-mpc-benchmark

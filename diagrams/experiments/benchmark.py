@@ -58,7 +58,7 @@ from systems.control.mpc import DdpMpcController, MpcConfig
 from systems.plants.cartpole import CartPoleModel, CartPoleParams, CartPolePlant, cartpole_dynamics
 
 MPC_SETTINGS = ((50, 1), (100, 1), (100, 2))
-"""(horizon, iterations per tick) pairs the issue asks for."""
+"""(horizon, iterations per tick) pairs timed: the default and two longer horizons."""
 
 
 def pin_to_one_core() -> None:

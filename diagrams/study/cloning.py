@@ -70,7 +70,7 @@ class ImitationEvaluationConfig:
         compute_runs: Starts averaged in the expert-compute comparison.
     """
 
-    trials: int = 100  # the issue's 100 seeded trials
+    trials: int = 100  # a success rate to within a few points
     duration: float = 8.0  # the task's episode length
     seed: int = 1000  # evaluation starts never coincide with demonstration starts
     num_samples_heldout: int = 50  # the policy's own K
@@ -78,9 +78,9 @@ class ImitationEvaluationConfig:
     disturbance_time_range: list[float] = dataclasses.field(
         default_factory=lambda: [0.2, 1.0]
     )  # during the swing-up, when full force on a light cart throws it off the rail
-    disturbance_window: float = 1.0  # the issue's "1 s after the cart mass changes"
+    disturbance_window: float = 1.0  # the second after the cart mass changes
     auroc_runs: int = 20  # 20 x 50 disturbed samples against 20 x 400 nominal ones
-    handover_time: float = 4.0  # the issue's hybrid run
+    handover_time: float = 4.0  # mid-episode: half the run on each side
     compute_runs: int = 3  # a few starts smooth the wall-clock comparison
 
 

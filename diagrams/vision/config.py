@@ -63,7 +63,7 @@ class VisionEvaluationConfig:
         seed: Seed of these checks (disjoint from CEM's and the arms').
     """
 
-    learner_alone_trials: int = 100  # the issue's 100 seeded trials
+    learner_alone_trials: int = 100  # a success rate to within a few points
     learner_alone_duration: float = 8.0  # as the state-based learner-alone check
     auroc_runs: int = 24  # x 200 ticks on each side: thousands of samples per AUROC
     uncertainty_window: float = 1.0  # the object stays; the first second is the hand-over's
@@ -171,27 +171,13 @@ class PerceptionLearnerConfig:
     ``DaggerConfig.duration`` from ``DaggerConfig.seed``); the frames of the states it visited
     are rendered; the perception is refit on all frames so far.
 
-    The refit needs no expert. Every rendered frame has its state, so the learner's own visits
-    are labelled for free. Its perception errors are worst there: measured with a plain CNN,
-    theta and thetadot errors on the learner's near-upright states were 7x and 10x those on
-    the demonstrations. The same refit, done with scratch scripts, took a composed learner (a
-    plain deterministic CNN fitted to the state by squared error, then the state-based
-    policy) from 3/30 to 19/30 to 28/30 alone over two rounds, with the stack 0.08 s apart
-    (``camera.frame_interval = 4``). With this config the product learner (5 members) went
-    0.00, 0.00 and 0.88 on its three rounds' starts and 95/100 alone after the last refit
-    (session 7; one perception, session 6: 0.00, 0.05, 0.60 and 97/100; 7/100 with a novel
-    object in view either way).
-    Cloning the expert's force straight from pixels (``"end_to_end"``, stack 0.04 s apart)
-    reached 16/100 (session 4) and 40/100 (session 5).
-
-    The perception is trained with the faithful heteroscedastic loss (Stirn et al. 2023:
-    ``TrainingConfig.loss = "faithful"`` with ``DropoutVGGConfig.faithful_variance``): the
-    mean gets a squared error's gradient and the variance is fitted on the same features
-    through a stop-gradient. With the paper's joint loss the same ``DropoutVGG`` read thetadot
-    on held-out demonstration frames with R^2 0.63 (0.66 with beta-NLL), with the faithful
-    loss 0.84, a squared error alone 0.86: the variance's gradient reshaped the features and
-    the rate was read worse (session 6, one-off probes, 6 epochs, interval 4). One-cycle
-    beats cosine annealing on the near-upright rate (R^2 0.73 vs 0.50 with a squared error).
+    The refit needs no expert: every rendered frame has its state, so the learner's own visits
+    are labelled for free, and its perception errors are worst there. The perception is trained
+    with the faithful heteroscedastic loss (Stirn et al. 2023: ``TrainingConfig.loss =
+    "faithful"`` with ``DropoutVGGConfig.faithful_variance``): the mean gets a squared error's
+    gradient and the variance is fitted on the same features through a stop-gradient, so the
+    variance's gradient cannot reshape the features that read the pole's rate. The measured
+    reasons for these settings are in ``docs/decisions.md``.
 
     Attributes:
         network: The perception's ``DropoutVGG`` (its output is the 5 state features).
@@ -209,9 +195,8 @@ class PerceptionLearnerConfig:
         default_factory=lambda: VisionNetworkConfig(
             convs_per_block=1, input_dropout=False, faithful_variance=True
         )
-    )  # no dropout on the input frames (it hides their motion); with the joint loss (session
-    # 5) two convs per block read thetadot no better than one (R^2 0.74 vs 0.75) at twice the
-    # first block's cost
+    )  # no dropout on the input frames (it hides their motion); one conv per block reads the
+    # rate as well as two at half the first block's cost
     training: TrainingConfig = dataclasses.field(
         default_factory=lambda: TrainingConfig(
             batch_size=64,
@@ -244,10 +229,9 @@ class PerceptionLearnerConfig:
             learning_rate_schedule="one_cycle",
             loss="faithful",
         )
-    )  # the epochs, peak rate and schedule of the plain-CNN scratch refits (3/30 -> 28/30)
-    ensemble_size: int = 5  # one perception's MC dropout variance barely saw the object
-    # (before vs after t' AUROC 0.45); the disagreement of 4 / 5 members did (0.97 / 0.98;
-    # full MC over members and masks 0.956 / 0.963 with the refits' drop rates, session 7)
+    )  # few epochs from the last weights: a refit adds the learner's visits, it does not restart
+    ensemble_size: int = 5  # dropout masks read a novel object alike; differently
+    # initialised members read it differently, and their disagreement is the signal
 
     def validate(self) -> None:
         """Raises ValueError naming the bad field."""
@@ -334,7 +318,7 @@ class CartPoleVisionConfig:
     )  # CNN epochs are costly on CPU: small batches (more steps per second), early stopping;
     # images are normalised globally; snapshots every 2 epochs for the closed-loop selection
     training_subsample: int = 2  # ticks 0.02 s apart are near duplicates: half the cost
-    learner: str = "perception"  # 95/100 alone; "end_to_end" reached 40/100 (interval 2)
+    learner: str = "perception"  # drives alone far more reliably than "end_to_end"
     perception: PerceptionLearnerConfig = dataclasses.field(default_factory=PerceptionLearnerConfig)
     selection: CheckpointSelectionConfig = dataclasses.field(
         default_factory=CheckpointSelectionConfig
@@ -345,9 +329,9 @@ class CartPoleVisionConfig:
         default_factory=lambda: PolicyConfig(
             num_samples=32, sampling="head", uncertainty_of="state"
         )
-    )  # the issue's K = 32 with the fast scheme; full MC is measured beside it. The switch
-    # reads the perception's uncertainty about the state: a novel object is a perception
-    # failure, and the force's variance is dominated by the swing-up's (aleatoric) spread
+    )  # K = 32 with the fast scheme (full MC is measured beside it). The switch reads the
+    # perception's uncertainty about the state: a novel object is a perception failure, and
+    # the force's variance is dominated by the swing-up's (aleatoric) spread
     switch: SwitchConfig = dataclasses.field(
         default_factory=lambda: SwitchConfig(uncertainty="epistemic")
     )  # the state's epistemic variance: the object is novel input, not label noise (the

@@ -32,10 +32,10 @@ class PerceptionEnsemble(nn.Module):
     * with sampling off, every member sees every row and the output is the mixture's moments
       (mean of the means; log of the mean variance plus the variance of the means).
 
-    Measured in session 7 on the vision job's frames: the members' disagreement separated the
-    ticks after a novel object appears from those before it with AUROC 0.97 (4 members),
-    where one member's MC dropout variance scored 0.45: dropout barely reacts to the object,
-    differently initialised members read it differently.
+    On the camera job's frames the members' disagreement separates the ticks after a novel
+    object appears from those before it far better than one member's MC dropout variance:
+    dropout barely reacts to the object, differently initialised members read it differently
+    (the figures are in ``docs/decisions.md``).
 
     Args:
         members: At least one perception, each with ``input_shape``, ``output_dim`` and
