@@ -32,7 +32,8 @@ import numpy as np
 import torch
 from pydrake.systems.framework import BasicVector, EventStatus, LeafSystem
 
-from systems.learning import MCPrediction, mc_predict, mc_predict_head
+from systems.learning import MCPrediction, NormalizedPolicy, mc_predict, mc_predict_head
+from systems.learning.protocols import StateEstimate, TrunkAndHead
 
 SAMPLING_SCHEMES = {"full": mc_predict, "head": mc_predict_head}
 """The Monte-Carlo schemes ``PolicyConfig.sampling`` selects."""
@@ -119,8 +120,8 @@ class PolicyConfig:
 
 
 def _has_trunk_and_head(model: torch.nn.Module) -> bool:
-    core = getattr(model, "core", model)
-    return hasattr(core, "features") and hasattr(core, "head")
+    core = model.core if isinstance(model, NormalizedPolicy) else model
+    return isinstance(core, TrunkAndHead)
 
 
 class BayesianPolicy(LeafSystem):
@@ -153,7 +154,7 @@ class BayesianPolicy(LeafSystem):
                 "PolicyConfig.sampling 'head' needs a model with a convolutional trunk and a "
                 f"dropout head (features, head), got {type(model).__name__}"
             )
-        if self.config.uncertainty_of == "state" and not hasattr(model, "forward_with_state"):
+        if self.config.uncertainty_of == "state" and not isinstance(model, StateEstimate):
             raise ValueError(
                 "PolicyConfig.uncertainty_of 'state' needs a model with a state estimate "
                 f"(forward_with_state, e.g. PerceptionControlPolicy), got {type(model).__name__}"

@@ -17,6 +17,7 @@ from systems.learning.dropout import (
     dropout_sampling,
 )
 from systems.learning.models.mlp import NormalizedPolicy
+from systems.learning.protocols import FixedInputShape, StateEstimate, StateHead, TrunkDropout
 
 
 @dataclass
@@ -72,9 +73,8 @@ def _prepare_mc_input(
         dtype = param.dtype if param is not None else torch.float32
         device = param.device if param is not None else None
         x = torch.as_tensor(np.asarray(x), dtype=dtype, device=device)
-    input_shape = getattr(model, "input_shape", None)
-    if input_shape is not None:
-        input_shape = tuple(input_shape)
+    if isinstance(model, FixedInputShape) and model.input_shape is not None:
+        input_shape = tuple(model.input_shape)
         if x.ndim != len(input_shape) + 1 or tuple(x.shape[1:]) != input_shape:
             expected = ", ".join(["batch", *map(str, input_shape)])
             raise ValueError(f"x must have shape ({expected}), got {tuple(x.shape)}")
@@ -125,7 +125,7 @@ def _sampled_outputs(forward, x: torch.Tensor, batch: int) -> tuple:
 
 def _forward_of(model: nn.Module):
     """The model's forward, with its state estimate when it has one."""
-    return getattr(model, "forward_with_state", model)
+    return model.forward_with_state if isinstance(model, StateEstimate) else model
 
 
 @contextmanager
@@ -275,7 +275,7 @@ def mc_predict_head(
     x, num_samples = _prepare_mc_input(model, x, num_samples)
     features, head, core = _split_model(model)
     batch = x.shape[0]
-    if hasattr(core, "feature_dropout_layers"):  # e.g. PerceptionControlPolicy
+    if isinstance(core, TrunkDropout):  # e.g. PerceptionControlPolicy
         trunk_layers = list(core.feature_dropout_layers())
     else:
         trunk_layers = [
@@ -292,7 +292,7 @@ def mc_predict_head(
         finally:
             for layer, flag in zip(trunk_layers, previous, strict=True):
                 layer.sample = flag
-        if core is model and hasattr(model, "head_with_state"):
+        if core is model and isinstance(model, StateHead):
             head = model.head_with_state
         mean, log_var, state = _sampled_outputs(
             head, shared.repeat(num_samples, 1), num_samples * batch
