@@ -12,6 +12,11 @@ import numpy as np
 from pydrake.systems.framework import LeafSystem
 
 
+def wrap_angle(theta: np.ndarray | float) -> np.ndarray | float:
+    """Wraps an angle to ``[-pi, pi)``: a pole that swung over the top is upright again."""
+    return (np.asarray(theta) + np.pi) % (2.0 * np.pi) - np.pi
+
+
 def angle_features(states: np.ndarray, angle_indices: Sequence[int]) -> np.ndarray:
     """State rows ``(..., n)`` to features ``(..., n + len(angle_indices))``: each angle is
     replaced, in place, by its sine and cosine."""

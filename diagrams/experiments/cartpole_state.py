@@ -27,14 +27,14 @@ from pydrake.common.yaml import yaml_dump_typed, yaml_load_typed
 
 from diagrams.hybrid import MakeHybridRollout
 from diagrams.study.cem import CemConfig
-from diagrams.study.cli import experiment_cli
+from diagrams.study.cli import arms_summary, run_job
 from diagrams.study.cloning import (
     ImitationConfig,
     demonstrations_stage,
     heldout_metrics,
     training_stage,
 )
-from diagrams.study.outputs import write_json, write_text
+from diagrams.study.outputs import write_job_outputs, write_json
 from diagrams.study.pool import RolloutPool
 from diagrams.study.threshold import (
     Scenario,
@@ -210,30 +210,21 @@ def run_cartpole_state(config: CartPoleStateConfig, progress: bool = True) -> di
         metrics["learner_alone_nominal"] = success_count(nominal)
         _scenarios(pool, config, (mu0, sigma0), sweep, output, metrics, timings, progress)
     timings["wall_seconds"] = time.perf_counter() - started
-    write_json(output / "metrics.json", metrics)
-    write_json(output / "timings.json", timings)
-    write_text(output / "config.yaml", yaml_dump_typed(config))
-    write_text(output / "report.md", _report(metrics, timings))
-    return metrics | {"timings": timings}
+    report = _report(metrics, timings)
+    return write_job_outputs(output, metrics, timings, yaml_dump_typed(config), report)
+
+
+def _summary(metrics: dict) -> list[str]:
+    return [
+        arms_summary(f"cart mass {mass}: ", scenario)
+        for mass, scenario in metrics["scenarios"].items()
+    ]
 
 
 def main(argv: list[str] | None = None) -> None:
     """Command-line entry point."""
-    config, progress = experiment_cli(
-        argv, __doc__.splitlines()[0], CartPoleStateConfig, "cartpole_state"
-    )
-    metrics = run_cartpole_state(config, progress=progress)
-    for mass, scenario in metrics["scenarios"].items():
-        arms = scenario["arms"]
-        print(
-            f"cart mass {mass}: learned threshold {scenario['learned_threshold']:.4g},"
-            f" success {arms['learned']['success_rate']:.2f},"
-            f" learner share {arms['learned']['learner_share']:.3f}"
-            f" (learner only {arms['learner_only']['success_rate']:.2f},"
-            f" expert only {arms['expert_only']['success_rate']:.2f})"
-        )
-    print(f"wall time {metrics['timings']['wall_seconds']:.0f} s")
-    print(f"outputs written to {Path(config.output_dir).resolve()}")
+    description = __doc__.splitlines()[0]
+    run_job(argv, description, CartPoleStateConfig, "cartpole_state", run_cartpole_state, _summary)
 
 
 if __name__ == "__main__":

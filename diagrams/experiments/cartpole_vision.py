@@ -1,7 +1,7 @@
 """The partially observable cart-pole experiment of the paper, end to end, from camera images.
 
-Only the observation, the network and the disturbance differ from the fully observable job
-(``diagrams.experiments.cartpole_state``), whose CEM and evaluation code this reuses:
+Only the observation, the network and the disturbance differ from the fully observable job;
+both run the same threshold study (``diagrams.study.threshold``):
 
 * observation: ``CartPoleCameraObservation`` renders the cart-pole (``RenderEngineVtk``, EGL)
   and stacks the last grayscale frames; the learner never sees the state, the expert does;
@@ -30,7 +30,7 @@ Writes ``results/cartpole_vision/``: ``metrics.json``, ``report.md``, ``timings.
 ``cem_vision.png`` (the paper's four panels), ``uncertainty_vs_size.png``,
 ``uncertainty_auroc.png``, ``frames.png`` (what the network sees), the checkpoints.
 
-Run ``safe-mpc-cartpole-vision [--config FILE] [--workers N] [--output DIR]``.
+Run ``safe-mpc-cartpole-vision [--config_name tiny] [--config_text YAML] [--workers N]``.
 """
 
 import dataclasses
@@ -45,7 +45,7 @@ import torch
 from pydrake.common.yaml import yaml_dump_typed
 
 from diagrams.disturbances import NovelObjectFamily
-from diagrams.study.cli import experiment_cli
+from diagrams.study.cli import arms_summary, run_job
 from diagrams.study.cloning import (
     demonstrations_stage,
     predict_in_chunks,
@@ -53,12 +53,14 @@ from diagrams.study.cloning import (
 )
 from diagrams.study.outputs import (
     without_keys,
+    write_job_outputs,
     write_json,
-    write_text,
 )
 from diagrams.study.pool import RolloutPool
 from diagrams.study.threshold import (
     Scenario,
+    arm_rows,
+    arm_table_row,
     evaluate_thresholds,
     plot_scenario,
     start_and_sweep,
@@ -88,9 +90,6 @@ from systems.switch import UNCERTAINTY_NAMES
 _LOG = logging.getLogger(__name__)
 
 
-# -- stages ---------------------------------------------------------------------------------
-
-
 # -- figures and report ---------------------------------------------------------------------
 
 
@@ -103,13 +102,6 @@ def _chosen_row(selection: dict) -> dict | None:
 
 
 def _report(metrics: dict, timings: dict) -> str:
-    arms = metrics["scenario"]["arms"]
-    rows = [
-        ("learned", arms["learned"]),
-        ("learner only", arms["learner_only"]),
-        ("expert only", arms["expert_only"]),
-        ("sweep best", arms["sweep_best"]),
-    ] + [(f"grid {g['threshold']:g}", g) for g in arms["grid"]["per_threshold"]]
     separation = metrics["uncertainty_separation"]
     fits = [("behaviour cloning", metrics["training"])] + [
         (f"DAgger round {r['round']}", r["training"]) for r in metrics["dagger"]
@@ -153,13 +145,7 @@ def _report(metrics: dict, timings: dict) -> str:
         "| arm | threshold | success | learner share | mean reward | hand-over delay (s) |",
         "|---|---|---|---|---|---|",
     ]
-    for name, arm in rows:
-        delay = arm["median_handover_delay_s"]
-        lines.append(
-            f"| {name} | {arm['threshold']:.4g} | {arm['success_rate']:.2f} |"
-            f" {arm['learner_share']:.3f} | {arm['mean_reward']:.1f} |"
-            f" {'-' if delay is None else f'{delay:.2f}'} |"
-        )
+    lines += [arm_table_row("", name, arm) for name, arm in arm_rows(metrics["scenario"])]
     cem = metrics["scenario"]["cem"]
     size = metrics["uncertainty_vs_object_size"]
     lines += [
@@ -355,36 +341,25 @@ def run_cartpole_vision(config: CartPoleVisionConfig, progress: bool = True) -> 
     object_runs = _closed_loop(config, checkpoint, start, sweep, metrics, timings, progress)
     _figures(config, metrics, object_runs, heldout)
     timings["wall_seconds"] = time.perf_counter() - started
-    write_json(output / "metrics.json", metrics)
-    write_json(output / "timings.json", timings)
-    write_text(output / "config.yaml", yaml_dump_typed(config))
-    write_text(output / "report.md", _report(metrics, timings))
-    return metrics | {"timings": timings}
+    report = _report(metrics, timings)
+    return write_job_outputs(output, metrics, timings, yaml_dump_typed(config), report)
+
+
+def _summary(metrics: dict) -> list[str]:
+    separation = metrics["uncertainty_separation"]
+    return [
+        f"learner alone (no objects): {metrics['learner_alone']}",
+        f"AUROC full MC {separation['full']['auroc']:.3f},"
+        f" head-only {separation['head']['auroc']:.3f}",
+        arms_summary("", metrics["scenario"]),
+    ]
 
 
 def main(argv: list[str] | None = None) -> None:
     """Command-line entry point."""
-    config, progress = experiment_cli(
-        argv, __doc__.splitlines()[0], CartPoleVisionConfig, "cartpole_vision"
-    )
-    metrics = run_cartpole_vision(config, progress=progress)
-    arms = metrics["scenario"]["arms"]
-    separation = metrics["uncertainty_separation"]
-    print(f"learner alone (no objects): {metrics['learner_alone']}")
-    print(
-        "AUROC full MC {:.3f}, head-only {:.3f}".format(
-            separation["full"]["auroc"], separation["head"]["auroc"]
-        )
-    )
-    print(
-        f"learned threshold {metrics['scenario']['learned_threshold']:.4g}:"
-        f" success {arms['learned']['success_rate']:.2f},"
-        f" learner share {arms['learned']['learner_share']:.3f}"
-        f" (learner only {arms['learner_only']['success_rate']:.2f},"
-        f" expert only {arms['expert_only']['success_rate']:.2f})"
-    )
-    print(f"wall time {metrics['timings']['wall_seconds']:.0f} s")
-    print(f"outputs written to {Path(config.output_dir).resolve()}")
+    description = __doc__.splitlines()[0]
+    job = "cartpole_vision"
+    run_job(argv, description, CartPoleVisionConfig, job, run_cartpole_vision, _summary)
 
 
 if __name__ == "__main__":

@@ -74,3 +74,27 @@ def experiment_cli(argv: list[str] | None, description: str, schema: type[Config
     if args.workers:
         config.workers = args.workers
     return config, not args.quiet
+
+
+def run_job(argv, description: str, schema: type[Config], job: str, run, summary) -> dict:
+    """A job's ``main``: parse the command line, ``run(config, progress)``, print ``summary``'s
+    lines, the wall time and where the outputs went; returns the metrics."""
+    config, progress = experiment_cli(argv, description, schema, job)
+    metrics = run(config, progress=progress)
+    for line in summary(metrics):
+        print(line)
+    print(f"wall time {metrics['timings']['wall_seconds']:.0f} s")
+    print(f"outputs written to {Path(config.output_dir).resolve()}")
+    return metrics
+
+
+def arms_summary(label: str, scenario: dict) -> str:
+    """One line: the learned threshold's success and share against the two pure arms."""
+    arms = scenario["arms"]
+    return (
+        f"{label}learned threshold {scenario['learned_threshold']:.4g},"
+        f" success {arms['learned']['success_rate']:.2f},"
+        f" learner share {arms['learned']['learner_share']:.3f}"
+        f" (learner only {arms['learner_only']['success_rate']:.2f},"
+        f" expert only {arms['expert_only']['success_rate']:.2f})"
+    )

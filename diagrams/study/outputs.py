@@ -87,3 +87,15 @@ def save_figure(figure, path: str | os.PathLike, dpi: int = 120) -> Path:
         figure.savefig(temporary, format="png", dpi=dpi, bbox_inches="tight")
     plt.close(figure)
     return Path(path)
+
+
+def write_job_outputs(
+    output: Path, metrics: dict, timings: dict, config_yaml: str, report: str
+) -> dict:
+    """A job's final files: ``metrics.json``, ``timings.json``, ``config.yaml``, ``report.md``
+    (each atomically); returns the metrics with the timings beside them."""
+    write_json(output / "metrics.json", metrics)
+    write_json(output / "timings.json", timings)
+    write_text(output / "config.yaml", config_yaml)
+    write_text(output / "report.md", report)
+    return metrics | {"timings": timings}

@@ -15,7 +15,7 @@ import numpy as np
 from pydrake.systems.analysis import SimulatorConfig
 
 from diagrams.disturbances import ParameterChangeFamily
-from systems.observation import StateFeatureObservation, angle_features
+from systems.observation import StateFeatureObservation, angle_features, wrap_angle
 from systems.plants.cartpole import (
     PARAMETER_NAMES,
     CartPoleGeometry,
@@ -32,11 +32,6 @@ SUCCESS_THETA_LIMIT = math.radians(15.0)
 
 ANGLE_INDICES = (2,)
 """``theta`` is the cart-pole's one angle."""
-
-
-def wrap_angle(theta: np.ndarray | float) -> np.ndarray | float:
-    """Wraps an angle to ``[-pi, pi)``: a pole that swung over the top is upright again."""
-    return (np.asarray(theta) + np.pi) % (2.0 * np.pi) - np.pi
 
 
 def is_success(state: np.ndarray) -> bool:

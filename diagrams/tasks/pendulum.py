@@ -27,7 +27,7 @@ from pydrake.examples import PendulumGeometry, PendulumPlant
 from pydrake.systems.analysis import SimulatorConfig
 
 from systems.control.mpc import MpcConfig
-from systems.observation import StateFeatureObservation
+from systems.observation import StateFeatureObservation, wrap_angle
 from systems.plants.pendulum import PARAMETER_NAMES, PendulumModel, check_pendulum_parameters
 from systems.switch import SwitchConfig
 
@@ -45,11 +45,6 @@ ANGLE_INDICES = (0,)
 
 UPRIGHT = (math.pi, 0.0)
 """The target state ``[theta, thetadot]``: upright, at rest."""
-
-
-def wrap_angle(theta: np.ndarray | float) -> np.ndarray | float:
-    """Wraps an angle to ``[-pi, pi)``."""
-    return (np.asarray(theta) + np.pi) % (2.0 * np.pi) - np.pi
 
 
 def is_success(state: np.ndarray) -> bool:
