@@ -33,6 +33,7 @@ from pathlib import Path
 import numpy as np
 from tqdm import tqdm
 
+from diagrams.study.cache import KEY_ENTRY, settings_key
 from diagrams.study.outputs import write_json
 
 # -- CEM ------------------------------------------------------------------------------------
@@ -210,12 +211,12 @@ def _episode_record(config: CemConfig, episode: int, attempts: list, mu: float, 
     }
 
 
-def _load_state(checkpoint: Path | None, stamp: dict, mu0: float, sigma0: float) -> dict:
-    """The saved history if ``checkpoint`` holds one with the same stamp, else a fresh one."""
-    state = {"stamp": stamp, "mu": mu0, "sigma": sigma0, "episodes": []}
+def _load_state(checkpoint: Path | None, key: str, mu0: float, sigma0: float) -> dict:
+    """The saved history if ``checkpoint`` holds one with the same key, else a fresh one."""
+    state = {KEY_ENTRY: key, "mu": mu0, "sigma": sigma0, "episodes": []}
     if checkpoint is not None and checkpoint.exists():
         saved = json.loads(checkpoint.read_text())
-        if saved.get("stamp") == json.loads(json.dumps(stamp)):
+        if saved.get(KEY_ENTRY) == key:
             state = saved
     return state
 
@@ -229,7 +230,7 @@ def run_cem(
     progress: bool = True,
     label: str = "",
     stream: int = 0,
-    stamp: dict | None = None,
+    depends_on: dict | None = None,
 ) -> dict:
     """Runs Algorithm 2 on ``score``; returns the whole history. Resumes from ``checkpoint``.
 
@@ -237,12 +238,14 @@ def run_cem(
         score: Scores thresholds in environments (``ScoreFunction``).
         config: CEM settings (validated here).
         mu0, sigma0: The initial distribution.
-        checkpoint: JSON file rewritten after every episode; a run with the same stamp resumes.
+        checkpoint: JSON file rewritten after every episode; a run with the same key (these
+            arguments' settings, ``diagrams.study.cache.settings_key``) resumes from it.
         progress: Show a progress bar.
         label: The bar's label.
         stream: An independent random stream under ``config.seed`` (thresholds and
             environments): scenarios of one job pass different streams.
-        stamp: What else the score depends on (e.g. the disturbance), for the resume check.
+        depends_on: What else the score depends on (e.g. the disturbance), for the resume
+            check.
 
     Returns:
         ``{"mu0", "sigma0", "mu", "sigma", "learned_threshold", "episodes": [{"episode",
@@ -250,9 +253,10 @@ def run_cem(
         "total_reward", ...}...], "converged_episode", "sigma_shrink"}``.
     """
     config.validate()
-    full_stamp = {"config": dataclasses.asdict(config), "mu0": mu0, "sigma0": sigma0}
-    full_stamp |= {"stream": stream, "score": stamp or {}}
-    state = _load_state(checkpoint, full_stamp, mu0, sigma0)
+    key = settings_key(
+        config=config, mu0=mu0, sigma0=sigma0, stream=stream, depends_on=depends_on or {}
+    )
+    state = _load_state(checkpoint, key, mu0, sigma0)
     mu, sigma = state["mu"], state["sigma"]
     done = len(state["episodes"])
     bar = tqdm(range(config.episodes), desc=f"CEM {label}".strip(), disable=not progress)

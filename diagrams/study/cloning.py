@@ -12,14 +12,13 @@ from pathlib import Path
 
 import numpy as np
 import torch
-from pydrake.common.yaml import yaml_dump_typed
 from pydrake.systems.analysis import SimulatorConfig
 
+from diagrams.study.cache import ArtifactCache, settings_key
 from diagrams.study.demonstrations import (
     DemonstrationConfig,
+    Demonstrations,
     collect_demonstrations,
-    load_demonstrations,
-    save_demonstrations,
 )
 from diagrams.study.statistics import interval_coverage
 from diagrams.tasks.cartpole import gym_simulator_config
@@ -28,9 +27,7 @@ from systems.learning import (
     BayesianMLPConfig,
     MCPrediction,
     TrainingConfig,
-    load_checkpoint,
     mc_predict,
-    save_checkpoint,
     train_bayesian_policy,
 )
 from systems.policy import PolicyConfig
@@ -104,7 +101,7 @@ class ImitationConfig:
         workers: Demonstration processes (the data do not depend on it).
         training_threads: Torch threads for training. A config value, not ``workers``: the
             weights depend on the thread count (floating-point reductions), so it is part of
-            the checkpoint's stamp; for a given count they are the same run to run.
+            the checkpoint's key; for a given count they are the same run to run.
     """
 
     output_dir: str = "results/imitation"
@@ -130,16 +127,18 @@ class ImitationConfig:
 
 def demonstrations_stage(
     config: DemonstrationConfig, path: Path, reuse: bool, progress: bool, workers: int = 1
-):
-    """Loads ``path`` if it was made from the same config, else collects and saves."""
-    expected = yaml_dump_typed(config)
-    if reuse and path.exists():
-        demonstrations = load_demonstrations(path)
-        if demonstrations.config_yaml == expected:
-            return demonstrations
-    demonstrations = collect_demonstrations(config, progress=progress, workers=workers)
-    save_demonstrations(path, demonstrations)
-    return demonstrations
+) -> Demonstrations:
+    """The demonstrations of ``config``: read from ``path`` when it holds them (same key),
+    else collected and saved there."""
+
+    def collect() -> dict[str, np.ndarray]:
+        collected = collect_demonstrations(config, progress=progress, workers=workers)
+        arrays = {f.name: getattr(collected, f.name) for f in dataclasses.fields(collected)}
+        return arrays | {"config_yaml": np.array(collected.config_yaml)}
+
+    key = settings_key(demonstrations=config)
+    arrays = ArtifactCache(reuse).arrays(path, key, collect)
+    return Demonstrations(**(arrays | {"config_yaml": str(arrays["config_yaml"])}))
 
 
 def training_summary(result, seconds: float) -> dict:
@@ -162,13 +161,21 @@ def training_stage(config: ImitationConfig, demonstrations, path: Path, progress
         raise ValueError(
             f"ImitationConfig.training_threads must be an int >= 1, got {config.training_threads!r}"
         )
-    stamp = yaml_dump_typed(config.network) + yaml_dump_typed(config.training)
-    stamp += demonstrations.config_yaml + f"seed: {config.training_seed}\n"
-    stamp += f"training_threads: {config.training_threads}\n"
-    if config.reuse and path.exists():
-        model, extra = load_checkpoint(path)
-        if extra.get("stamp") == stamp:
-            return model, extra["summary"]
+    key = settings_key(
+        network=config.network,
+        training=config.training,
+        demonstrations=demonstrations.config_yaml,
+        seed=config.training_seed,
+        threads=config.training_threads,
+    )
+    model, extra = ArtifactCache(config.reuse).checkpoint(
+        path, key, lambda: _fit(config, demonstrations, progress)
+    )
+    return model, extra["summary"]
+
+
+def _fit(config: ImitationConfig, demonstrations, progress: bool):
+    """Trains the Bayesian MLP on the demonstrations: ``(model, {"summary": ...})``."""
     network = BayesianMLPConfig(
         input_dim=demonstrations.observations.shape[1],
         output_dim=1,
@@ -201,8 +208,7 @@ def training_stage(config: ImitationConfig, demonstrations, path: Path, progress
             ],
         },
     }
-    save_checkpoint(path, result.model, {"stamp": stamp, "summary": summary})
-    return result.model, summary
+    return result.model, {"summary": summary}
 
 
 def predict_in_chunks(

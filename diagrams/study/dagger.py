@@ -4,12 +4,11 @@ Each round the current learner drives alone from the round's seeded starts (thre
 no disturbance); the rollout pool's ``relabel`` probe returns the states it visited and the
 expert's labels for them; the learner-specific ``refit`` turns them into training data (the
 camera learners render them first) and refits. A round's visits are saved with the round's
-stamp, so a re-run reuses them.
+key (``diagrams.study.cache``), so a re-run reuses them.
 """
 
 import dataclasses
 import functools
-import io
 import logging
 import math
 from collections.abc import Callable
@@ -17,13 +16,14 @@ from pathlib import Path
 
 import numpy as np
 
-from diagrams.study.outputs import atomic_path
+from diagrams.study.cache import ArtifactCache, settings_key
 from diagrams.study.pool import RolloutPool, RolloutSpec
 
 _LOG = logging.getLogger(__name__)
 
 Refit = Callable[[int, dict, str], tuple]
-"""``refit(round_index, visits, stamp) -> (model, checkpoint, summary, training_samples)``."""
+"""``refit(round_index, visits, key) -> (model, checkpoint, summary, training_samples)``: ``key``
+names the round's settings (for the refit's own artifacts)."""
 
 
 @dataclasses.dataclass(frozen=True)
@@ -37,7 +37,7 @@ class Rounds:
         duration: Their length (s).
         disturbance_time_range: ``t'`` window of the specs (nothing happens at ``t'``).
         workers: Rollout processes.
-        reuse: Reuse a round's saved visits when its stamp matches.
+        reuse: Reuse a round's saved visits when its key matches.
     """
 
     output_dir: Path
@@ -55,17 +55,20 @@ def learner_visits(
     checkpoint: Path,
     index: int,
     path: Path,
-    stamp: str,
+    key: str,
 ) -> dict[str, np.ndarray]:
     """One round's data: the learner drives alone, the expert labels what it visited.
 
     Saved to ``path`` (``states``, ``labels``, ``episodes``, ``success``) and reused when its
-    stamp matches. ``factory(checkpoint)`` builds a worker's rollout (picklable).
+    key matches. ``factory(checkpoint)`` builds a worker's rollout (picklable).
     """
-    if rounds.reuse and path.exists():
-        with np.load(path, allow_pickle=False) as data:
-            if str(data["stamp"]) == stamp:
-                return {key: data[key] for key in ("states", "labels", "episodes", "success")}
+    return ArtifactCache(rounds.reuse).arrays(
+        path, key, lambda: _drive(rounds, factory, checkpoint, index)
+    )
+
+
+def _drive(rounds: Rounds, factory, checkpoint: Path, index: int) -> dict[str, np.ndarray]:
+    """Round ``index``'s learner-alone episodes, relabelled by the expert."""
     specs = [
         RolloutSpec(
             threshold=math.inf,
@@ -88,10 +91,6 @@ def learner_visits(
         ),
         "success": np.array([o.success for o in outcomes]),
     }
-    buffer = io.BytesIO()
-    np.savez_compressed(buffer, stamp=np.array(stamp), **data)
-    with atomic_path(path) as temporary:
-        temporary.write_bytes(buffer.getvalue())
     return data
 
 
@@ -100,7 +99,7 @@ def run_rounds(
     factory: Callable[[str], object],
     count: int,
     start: tuple,
-    stamp: str,
+    key: str,
     tag: str,
     refit: Refit,
 ) -> tuple:
@@ -111,8 +110,9 @@ def run_rounds(
         factory: Builds a worker's rollout from a checkpoint path (picklable).
         count: How many rounds.
         start: The learner and its checkpoint before the first round.
-        stamp: What the learner so far depends on; each round appends ``"<tag>: <index>"``.
-        tag: The rounds' name in stamps and files (``round`` files are ``dagger_round_i``).
+        key: The key of what the learner so far depends on; each round's key chains it with
+            ``"<tag> <index>"`` (``diagrams.study.cache.settings_key``).
+        tag: The rounds' name in keys and files (``round`` files are ``dagger_round_i``).
         refit: The learner-specific refit.
 
     Returns:
@@ -124,9 +124,9 @@ def run_rounds(
     stem = "dagger_round" if tag == "round" else tag.replace(" ", "_")
     summaries = []
     for round_index in range(count):
-        stamp += f"{tag}: {round_index}\n"
+        key = settings_key(previous=key, round=f"{tag} {round_index}")
         path = Path(rounds.output_dir) / f"{stem}_{round_index}.npz"
-        visits = learner_visits(rounds, factory, checkpoint, round_index, path, stamp)
+        visits = learner_visits(rounds, factory, checkpoint, round_index, path, key)
         success = float(np.mean(visits["success"]))
         _LOG.info(
             "%s %d: learner alone %.2f on its starts, %d states added",
@@ -135,7 +135,7 @@ def run_rounds(
             success,
             len(visits["states"]),
         )
-        model, checkpoint, summary, samples = refit(round_index, visits, stamp)
+        model, checkpoint, summary, samples = refit(round_index, visits, key)
         summaries.append(
             {
                 "round": round_index,

@@ -215,7 +215,7 @@ def study_scenario(
         progress=progress,
         label=scenario.label,
         stream=scenario.stream,
-        stamp={"disturbance": _stamp(scenario.disturbance), "window": list(window)},
+        depends_on={"disturbance": _settings(scenario.disturbance), "window": list(window)},
     )
     cem_seconds = time.perf_counter() - began
     evaluate = functools.partial(
@@ -236,7 +236,7 @@ def study_scenario(
     return timings, metrics, outcomes
 
 
-def _stamp(disturbance: DisturbanceFamily | None):
+def _settings(disturbance: DisturbanceFamily | None):
     return None if disturbance is None else dataclasses.asdict(disturbance)
 
 

@@ -1,6 +1,6 @@
 """The camera learners: the end-to-end DropoutVGG (behaviour cloning, closed-loop checkpoint
 selection, expert-relabelled DAgger) and the perception learner (a perception ensemble on the
-rendered frames' states, a Bayesian controller, perception DAgger rounds), with the stamps that let
+rendered frames' states, a Bayesian controller, perception DAgger rounds), with the keys that let
 a re-run reuse each fit."""
 
 import copy
@@ -16,6 +16,7 @@ import torch
 from pydrake.common.yaml import yaml_dump_typed, yaml_load_typed
 
 from diagrams.hybrid import MakeHybridRollout
+from diagrams.study.cache import KEY_ENTRY, ArtifactCache, settings_key
 from diagrams.study.cloning import (
     training_summary,
 )
@@ -148,14 +149,18 @@ def image_observations(demonstrations, config: CartPoleVisionConfig, progress: b
     return observations, with_object
 
 
-def _training_stamp(config: CartPoleVisionConfig, demonstrations) -> str:
+def _training_key(config: CartPoleVisionConfig, demonstrations) -> str:
     """What the behaviour-cloning fit depends on (a checkpoint is reused only if it matches)."""
-    stamp = yaml_dump_typed(config.network) + yaml_dump_typed(config.training)
-    stamp += yaml_dump_typed(config.camera) + demonstrations.config_yaml
-    stamp += f"seed: {config.training_seed}\nsubsample: {config.training_subsample}\n"
-    stamp += f"training_threads: {config.training_threads}\n"
-    stamp += yaml_dump_typed(config.selection)
-    return stamp
+    return settings_key(
+        network=config.network,
+        training=config.training,
+        camera=config.camera,
+        demonstrations=demonstrations.config_yaml,
+        seed=config.training_seed,
+        subsample=config.training_subsample,
+        threads=config.training_threads,
+        selection=config.selection,
+    )
 
 
 def _learner_alone_success(
@@ -244,17 +249,19 @@ def select_weights(
 
 
 def _fit_or_reuse(
-    path: Path, stamp: str, reuse: bool, fit, select=None
+    path: Path, key: str, reuse: bool, fit, select=None
 ) -> tuple[torch.nn.Module, dict]:
-    """Loads ``path`` if its stamp matches (and ``reuse``), else runs ``fit()`` and saves it.
+    """Loads ``path`` if its key matches (and ``reuse``), else runs ``fit()`` and saves it.
 
     ``select(result) -> (model, selection summary)`` picks the weights to keep (default: the
     fit's best validation NLL).
     """
-    if reuse and path.exists():
-        model, extra = load_checkpoint(path)
-        if extra.get("stamp") == stamp:
-            return model, extra["summary"]
+    model, extra = ArtifactCache(reuse).checkpoint(path, key, lambda: _fitted(fit, select))
+    return model, extra["summary"]
+
+
+def _fitted(fit, select) -> tuple[torch.nn.Module, dict]:
+    """Runs ``fit()`` and ``select``; ``(model, {"summary": ...})``."""
     start = time.perf_counter()
     result = fit()
     model, selection = (result.model, None) if select is None else select(result)
@@ -263,8 +270,7 @@ def _fit_or_reuse(
     }
     if selection is not None:
         summary["selection"] = selection
-    save_checkpoint(path, model, {"stamp": stamp, "summary": summary})
-    return model, summary
+    return model, {"summary": summary}
 
 
 def train_vision_policy(
@@ -287,7 +293,7 @@ def train_vision_policy(
     keep = slice(None, None, config.training_subsample)
     return _fit_or_reuse(
         path,
-        _training_stamp(config, demonstrations),
+        _training_key(config, demonstrations),
         config.reuse,
         lambda: train_bayesian_policy(
             factory,
@@ -359,7 +365,7 @@ def dagger_stage(
     label_parts = [np.asarray(demonstrations.controls[keep], dtype=float)]
     output = Path(config.output_dir)
 
-    def refit(round_index: int, visits: dict, stamp: str):
+    def refit(round_index: int, visits: dict, key: str):
         observation_parts.append(render_visits(config, visits, progress))
         label_parts.append(visits["labels"][:, None])
         network = model_box[0]  # fine-tuned in place, with its observation and force scaling
@@ -367,7 +373,7 @@ def dagger_stage(
         path = output / f"policy_dagger_{round_index}.pt"
         refitted, summary = _fit_or_reuse(
             path,
-            stamp,
+            key,
             config.reuse,
             # Called only when no matching checkpoint exists: the 2 GB concatenation with it.
             lambda: train_bayesian_policy(
@@ -385,13 +391,13 @@ def dagger_stage(
         return refitted, path, summary, sum(len(part) for part in label_parts)
 
     model_box = [model]
-    stamp = _training_stamp(config, demonstrations) + yaml_dump_typed(dagger)
+    key = settings_key(fit=_training_key(config, demonstrations), dagger=dagger)
     return run_rounds(
         _rounds(config),
         _rollout_factory(config),
         dagger.rounds,
         (model, checkpoint),
-        stamp,
+        key,
         "round",
         refit,
     )
@@ -434,14 +440,19 @@ def _perception_factory(config: CartPoleVisionConfig, output_dim: int):
     return factory
 
 
-def _fit_members(config, stem: str, stamp: str, fits) -> tuple[list, list]:
+def _member_key(key: str, member: int) -> str:
+    """Member 0 keeps the fit's key (a single perception's), so growing an ensemble reuses it."""
+    return key if member == 0 else settings_key(fit=key, member=member)
+
+
+def _fit_members(config, stem: str, key: str, fits) -> tuple[list, list]:
     """Fits (or reuses) each ensemble member: ``fits[m]()`` trains member ``m``."""
     members, summaries = [], []
     output = Path(config.output_dir)
     for member, fit in enumerate(fits):
         network, summary = _fit_or_reuse(
             _member_path(output, stem, member),
-            stamp + (f"ensemble member: {member}\n" if member else ""),
+            _member_key(key, member),
             config.reuse,
             fit,
         )
@@ -450,13 +461,13 @@ def _fit_members(config, stem: str, stamp: str, fits) -> tuple[list, list]:
     return members, summaries
 
 
-def _fit_controller(config: CartPoleVisionConfig, demonstrations, stamp: str, progress: bool):
+def _fit_controller(config: CartPoleVisionConfig, demonstrations, key: str, progress: bool):
     """The Bayesian MLP controller: the expert's force from the state observation."""
     settings = config.perception
     inputs = state_to_observation(demonstrations.states)
     return _fit_or_reuse(
         Path(config.output_dir) / "controller.pt",
-        stamp,
+        key,
         config.reuse,
         lambda: train_bayesian_policy(
             BayesianMLPConfig(
@@ -474,12 +485,12 @@ def _fit_controller(config: CartPoleVisionConfig, demonstrations, stamp: str, pr
     )
 
 
-def _perception_stamp(config: CartPoleVisionConfig, demonstrations) -> str:
-    """The fits' stamp: member 0 and the controller keep a single perception's, so growing an
+def _perception_key(config: CartPoleVisionConfig, demonstrations) -> str:
+    """The fits' key: member 0 and the controller keep a single perception's, so growing an
     ensemble reuses them (the ensemble size is left out of the settings)."""
-    settings = dataclasses.replace(config.perception, ensemble_size=1)
-    settings_text = yaml_dump_typed(settings).replace("ensemble_size: 1\n", "")
-    return _training_stamp(config, demonstrations) + settings_text
+    settings = dataclasses.asdict(config.perception)
+    del settings["ensemble_size"]
+    return settings_key(fit=_training_key(config, demonstrations), perception=settings)
 
 
 def _perception_refit(config: CartPoleVisionConfig, frames, states, members, controller, progress):
@@ -489,7 +500,7 @@ def _perception_refit(config: CartPoleVisionConfig, frames, states, members, con
     settings = config.perception
     checkpoint = Path(config.output_dir) / "policy.pt"
 
-    def refit(round_index: int, visits: dict, round_stamp: str):
+    def refit(round_index: int, visits: dict, round_key: str):
         frames.append(render_visits(config, visits, progress))
         states.append(state_to_observation(visits["states"]))
         round_frames, round_states = np.concatenate(frames), np.concatenate(states)
@@ -507,9 +518,9 @@ def _perception_refit(config: CartPoleVisionConfig, frames, states, members, con
             for index, member in enumerate(members)
         ]
         stem = f"perception_round_{round_index}"
-        members[:], round_summaries = _fit_members(config, stem, round_stamp, refits)
+        members[:], round_summaries = _fit_members(config, stem, round_key, refits)
         composed = PerceptionControlPolicy(_as_perception(members), controller)
-        save_checkpoint(checkpoint, composed, {"stamp": round_stamp})
+        save_checkpoint(checkpoint, composed, {KEY_ENTRY: round_key})
         samples = sum(len(part) for part in states)
         return composed, checkpoint, _ensemble_summary(round_summaries), samples
 
@@ -526,7 +537,7 @@ def perception_stage(
 
     With ``ensemble_size`` M > 1, M perceptions are fitted from seeds ``training_seed +
     100 m`` and each is refit in every round; the learner that drives the rounds uses the
-    ``PerceptionEnsemble``. The rounds' stamps include M.
+    ``PerceptionEnsemble``. The rounds' keys include M.
 
     Returns the composed policy, its checkpoint (``policy.pt``), the summaries of the
     perception's and the controller's fits, and one summary per perception DAgger round.
@@ -538,7 +549,7 @@ def perception_stage(
     frames = [observations[keep]]
     states = [state_to_observation(demonstrations.states[keep])]
     size = int(settings.ensemble_size)
-    stamp = _perception_stamp(config, demonstrations)
+    key = _perception_key(config, demonstrations)
     factory = _perception_factory(config, states[0].shape[1])
     fits = [
         functools.partial(
@@ -552,14 +563,14 @@ def perception_stage(
         )
         for member in range(size)
     ]
-    members, summaries = _fit_members(config, "perception", stamp, fits)
+    members, summaries = _fit_members(config, "perception", key, fits)
     perception_summary = _ensemble_summary(summaries)
-    controller, controller_summary = _fit_controller(config, demonstrations, stamp, progress)
+    controller, controller_summary = _fit_controller(config, demonstrations, key, progress)
     checkpoint = Path(config.output_dir) / "policy.pt"
     if size > 1:
-        stamp += f"ensemble size: {size}\n"
+        key = settings_key(fit=key, ensemble_size=size)
     model = PerceptionControlPolicy(_as_perception(members), controller)
-    save_checkpoint(checkpoint, model, {"stamp": stamp})
+    save_checkpoint(checkpoint, model, {KEY_ENTRY: key})
 
     refit = _perception_refit(config, frames, states, members, controller, progress)
     model, checkpoint, rounds = run_rounds(
@@ -567,7 +578,7 @@ def perception_stage(
         _rollout_factory(config),
         settings.dagger_rounds,
         (model, checkpoint),
-        stamp,
+        key,
         "perception round",
         refit,
     )
