@@ -30,7 +30,7 @@ from diagrams.study.cem import CemConfig
 from diagrams.study.cli import arms_summary, run_job
 from diagrams.study.cloning import (
     ImitationConfig,
-    demonstrations_stage,
+    demonstration_stages,
     heldout_metrics,
     training_stage,
 )
@@ -84,7 +84,7 @@ def build_rollout(checkpoint: str, config_yaml: str):
     model, _ = load_checkpoint(checkpoint)
     imitation = config.imitation
     return MakeHybridRollout(
-        CartPoleTask(imitation.demonstrations.plant),
+        CartPoleTask(imitation.plant),
         model,
         imitation.policy,
         imitation.mpc,
@@ -143,11 +143,8 @@ def _learner(config: CartPoleStateConfig, output: Path, progress: bool):
     """Demonstrations, held-out episodes and the trained policy (each reused when unchanged)."""
     imitation = config.imitation
     imitation.reuse = True
-    demonstrations = demonstrations_stage(
-        imitation.demonstrations, output / "demonstrations.npz", True, progress, config.workers
-    )
-    heldout = demonstrations_stage(
-        imitation.heldout, output / "heldout_demonstrations.npz", True, progress, config.workers
+    demonstrations, heldout = demonstration_stages(
+        imitation, output, True, progress, config.workers
     )
     model, training = training_stage(imitation, demonstrations, output / "policy.pt", progress)
     return model, training, heldout

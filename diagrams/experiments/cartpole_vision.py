@@ -288,8 +288,9 @@ def _figures(config: CartPoleVisionConfig, metrics: dict, object_runs, heldout) 
 def _data(config: CartPoleVisionConfig, timings: dict, progress: bool):
     """Demonstrations and held-out episodes, and their rendered, stacked frames."""
     output = Path(config.output_dir)
+    loop = (config.plant, config.mpc, config.simulator)
     demonstrations, heldout = (
-        demonstrations_stage(part, output / name, config.reuse, progress, config.workers)
+        demonstrations_stage(part, loop, output / name, config.reuse, progress, config.workers)
         for part, name in (
             (config.demonstrations, "demonstrations.npz"),
             (config.heldout, "heldout_demonstrations.npz"),

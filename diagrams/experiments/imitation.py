@@ -31,7 +31,7 @@ from diagrams.study.cli import experiment_cli
 from diagrams.study.cloning import (
     ImitationConfig,
     ImitationEvaluationConfig,
-    demonstrations_stage,
+    demonstration_stages,
     heldout_metrics,
     training_stage,
 )
@@ -211,26 +211,15 @@ def run_imitation(config: ImitationConfig, progress: bool = True) -> dict:
     torch.set_num_threads(1)
     stage_seconds = {}
     start = time.perf_counter()
-    demonstrations = demonstrations_stage(
-        config.demonstrations,
-        output / "demonstrations.npz",
-        config.reuse,
-        progress,
-        config.workers,
-    )
-    heldout = demonstrations_stage(
-        config.heldout,
-        output / "heldout_demonstrations.npz",
-        config.reuse,
-        progress,
-        config.workers,
+    demonstrations, heldout = demonstration_stages(
+        config, output, config.reuse, progress, config.workers
     )
     stage_seconds["demonstrations"] = time.perf_counter() - start
     start = time.perf_counter()
     model, training = training_stage(config, demonstrations, output / "policy.pt", progress)
     stage_seconds["training"] = time.perf_counter() - start
     rollout = MakeHybridRollout(
-        CartPoleTask(config.demonstrations.plant),
+        CartPoleTask(config.plant),
         model,
         config.policy,
         config.mpc,

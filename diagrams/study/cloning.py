@@ -30,6 +30,7 @@ from systems.learning import (
     mc_predict,
     train_bayesian_policy,
 )
+from systems.plants.cartpole import CartPoleParams
 from systems.policy import PolicyConfig
 
 
@@ -87,13 +88,14 @@ class ImitationConfig:
 
     Attributes:
         output_dir: Where everything is written.
+        plant: The true plant's parameters (the demonstrations' and the rollouts').
         demonstrations: Training demonstrations.
         heldout: Held-out demonstrations (another seed) for RMSE and calibration.
         network: Architecture.
         training: Optimiser and early stopping.
         training_seed: Seed of initialisation, split, shuffling and masks.
         policy: The policy system (K, rate).
-        mpc: The run-time expert.
+        mpc: The expert (demonstrations and rollouts).
         simulator: Drake's integrator settings (Gym's explicit Euler at 0.02 s).
         evaluation: The checks.
         reuse: Reuse ``demonstrations.npz`` / ``policy.pt`` found in ``output_dir`` when they
@@ -105,6 +107,7 @@ class ImitationConfig:
     """
 
     output_dir: str = "results/imitation"
+    plant: CartPoleParams = dataclasses.field(default_factory=CartPoleParams)
     demonstrations: DemonstrationConfig = dataclasses.field(default_factory=DemonstrationConfig)
     heldout: DemonstrationConfig = dataclasses.field(
         default_factory=lambda: DemonstrationConfig(episodes=15, seed=1)
@@ -126,19 +129,39 @@ class ImitationConfig:
 
 
 def demonstrations_stage(
-    config: DemonstrationConfig, path: Path, reuse: bool, progress: bool, workers: int = 1
+    config: DemonstrationConfig,
+    loop: tuple,
+    path: Path,
+    reuse: bool,
+    progress: bool,
+    workers: int = 1,
 ) -> Demonstrations:
-    """The demonstrations of ``config``: read from ``path`` when it holds them (same key),
-    else collected and saved there."""
+    """The demonstrations of ``config`` in the closed loop ``loop = (plant, mpc, simulator)``:
+    read from ``path`` when it holds them (same key), else collected and saved there."""
+    plant, mpc, simulator = loop
 
     def collect() -> dict[str, np.ndarray]:
-        collected = collect_demonstrations(config, progress=progress, workers=workers)
+        collected = collect_demonstrations(config, progress, workers, plant, mpc, simulator)
         arrays = {f.name: getattr(collected, f.name) for f in dataclasses.fields(collected)}
         return arrays | {"config_yaml": np.array(collected.config_yaml)}
 
-    key = settings_key(demonstrations=config)
+    key = settings_key(demonstrations=config, plant=plant, mpc=mpc, simulator=simulator)
     arrays = ArtifactCache(reuse).arrays(path, key, collect)
     return Demonstrations(**(arrays | {"config_yaml": str(arrays["config_yaml"])}))
+
+
+def demonstration_stages(
+    config: ImitationConfig, output: Path, reuse: bool, progress: bool, workers: int
+) -> tuple[Demonstrations, Demonstrations]:
+    """The training and the held-out demonstrations of ``config`` in ``output``."""
+    loop = (config.plant, config.mpc, config.simulator)
+    return tuple(
+        demonstrations_stage(part, loop, output / name, reuse, progress, workers)
+        for part, name in (
+            (config.demonstrations, "demonstrations.npz"),
+            (config.heldout, "heldout_demonstrations.npz"),
+        )
+    )
 
 
 def training_summary(result, seconds: float) -> dict:

@@ -43,9 +43,8 @@ class DemonstrationConfig:
         random_thetadot_range: ``|thetadot0|`` bound of the other starts (any angle).
         noise_std_max: DART noise std (N) per episode is uniform in ``[0, noise_std_max]``.
         seed: Seed of every draw.
-        mpc: The expert.
-        plant: The plant.
-        simulator: Drake's integrator settings (Gym's explicit Euler at 0.02 s).
+
+    The expert, the plant and the integrator are the job's own (``DemonstrationSetup``).
     """
 
     episodes: int = 150  # 60k samples: 100/100 learner swing-ups (100 episodes gave 89/100)
@@ -58,9 +57,6 @@ class DemonstrationConfig:
     random_thetadot_range: float = 8.0  # a spinning pole: the learner's typical failure
     noise_std_max: float = 3.0  # up to 30% of the force limit: visible recoveries
     seed: int = 0
-    mpc: MpcConfig = dataclasses.field(default_factory=MpcConfig)
-    plant: CartPoleParams = dataclasses.field(default_factory=CartPoleParams)
-    simulator: SimulatorConfig = dataclasses.field(default_factory=gym_simulator_config)
 
     def validate(self) -> None:
         """Raises ValueError naming the bad field."""
@@ -75,6 +71,24 @@ class DemonstrationConfig:
 
 
 @dataclasses.dataclass
+class DemonstrationSetup:
+    """Everything that makes a set of demonstrations: how they are drawn, and the closed loop
+    (plant, expert, integrator) that runs them. Stored with the data as YAML.
+
+    Attributes:
+        demonstrations: Episodes, starts, noise, seed.
+        plant: The true plant's parameters.
+        mpc: The expert.
+        simulator: Drake's integrator settings.
+    """
+
+    demonstrations: DemonstrationConfig = dataclasses.field(default_factory=DemonstrationConfig)
+    plant: CartPoleParams = dataclasses.field(default_factory=CartPoleParams)
+    mpc: MpcConfig = dataclasses.field(default_factory=MpcConfig)
+    simulator: SimulatorConfig = dataclasses.field(default_factory=gym_simulator_config)
+
+
+@dataclasses.dataclass
 class Demonstrations:
     """Observation / expert-label pairs.
 
@@ -84,7 +98,7 @@ class Demonstrations:
         states: Full states ``(S, 4)``.
         times: Time of each sample within its episode ``(S,)``.
         episodes: Episode index of each sample ``(S,)``.
-        config_yaml: The ``DemonstrationConfig`` that made them.
+        config_yaml: The ``DemonstrationSetup`` that made them (YAML).
     """
 
     observations: np.ndarray
@@ -134,22 +148,22 @@ def draw_start(config: DemonstrationConfig, rng: np.random.Generator) -> np.ndar
 class _EpisodeRunner:
     """Runs demonstration episodes on one expert diagram (one per process)."""
 
-    def __init__(self, config_yaml: str) -> None:
-        config = demonstration_config_from_yaml(config_yaml)
-        self.config = config
-        self.noise = DartNoise(config.mpc.period, 0.0, config.mpc.force_limit)
-        task = CartPoleTask(config.plant)
-        expert = DdpMpcController(task.expert_model(), config.mpc)
-        self.loop = MakeClosedLoopDiagram(task, expert, config.mpc.period, actuator=self.noise)
+    def __init__(self, setup_yaml: str) -> None:
+        setup = demonstration_config_from_yaml(setup_yaml)
+        self.setup = setup
+        self.noise = DartNoise(setup.mpc.period, 0.0, setup.mpc.force_limit)
+        task = CartPoleTask(setup.plant)
+        expert = DdpMpcController(task.expert_model(), setup.mpc)
+        self.loop = MakeClosedLoopDiagram(task, expert, setup.mpc.period, actuator=self.noise)
 
     def __call__(self, episode: tuple[int, np.ndarray, float, int]) -> dict[str, np.ndarray]:
         index, start, noise_std, noise_seed = episode
-        config, loop, noise = self.config, self.loop, self.noise
-        simulator = loop.create_simulator(start, None, config.simulator, initialize=False)
+        setup, loop, noise = self.setup, self.loop, self.noise
+        simulator = loop.create_simulator(start, None, setup.simulator, initialize=False)
         context = simulator.get_mutable_context()
         noise.set_noise(noise.GetMyMutableContextFromRoot(context), noise_std, noise_seed)
         simulator.Initialize()
-        simulator.AdvanceTo(config.duration)
+        simulator.AdvanceTo(setup.demonstrations.duration)
         logs = loop.logs(simulator.get_context())
         count = logs["control"].size
         states = logs["state"][:count]
@@ -176,23 +190,41 @@ def _run_episode(episode) -> dict[str, np.ndarray]:
 
 
 def collect_demonstrations(
-    config: DemonstrationConfig, progress: bool = True, workers: int = 1
+    config: DemonstrationConfig,
+    progress: bool = True,
+    workers: int = 1,
+    plant: CartPoleParams | None = None,
+    mpc: MpcConfig | None = None,
+    simulator: SimulatorConfig | None = None,
 ) -> Demonstrations:
     """Runs the expert episodes and returns their samples.
 
     Every episode's start and noise are drawn up front from ``config.seed``, so the data are
     identical for any number of ``workers`` (processes, each with its own diagram).
+
+    Args:
+        config: How the episodes are drawn.
+        progress: Show a progress bar.
+        workers: Processes.
+        plant, mpc, simulator: The closed loop (defaults: Gym's cart-pole, the default expert,
+            Gym's explicit Euler).
     """
     config.validate()
     if workers < 1:
         raise ValueError(f"workers must be >= 1, got {workers}")
+    setup = DemonstrationSetup(
+        config,
+        CartPoleParams() if plant is None else plant,
+        MpcConfig() if mpc is None else mpc,
+        gym_simulator_config() if simulator is None else simulator,
+    )
     rng = np.random.default_rng(config.seed)
     episodes = []
     for index in range(config.episodes):
         start = draw_start(config, rng)
         noise_std = float(rng.uniform(0.0, config.noise_std_max))
         episodes.append((index, start, noise_std, int(rng.integers(2**31))))
-    config_yaml = yaml_dump_typed(config)
+    config_yaml = yaml_dump_typed(setup)
     if workers == 1:
         runner = _EpisodeRunner(config_yaml)
         results = [runner(e) for e in tqdm(episodes, desc="demonstrations", disable=not progress)]
@@ -254,6 +286,6 @@ def load_demonstrations(path: str | Path) -> Demonstrations:
         )
 
 
-def demonstration_config_from_yaml(text: str) -> DemonstrationConfig:
+def demonstration_config_from_yaml(text: str) -> DemonstrationSetup:
     """Parses the YAML stored with demonstrations."""
-    return yaml_load_typed(schema=DemonstrationConfig, data=text)
+    return yaml_load_typed(schema=DemonstrationSetup, data=text)

@@ -58,7 +58,7 @@ def test_npz_round_trip_keeps_config_and_seed(demonstrations, tmp_path):
     path = save_demonstrations(tmp_path / "demos.npz", demonstrations)
     loaded = load_demonstrations(path)
     np.testing.assert_array_equal(loaded.observations, demonstrations.observations)
-    assert demonstration_config_from_yaml(loaded.config_yaml).seed == 5
+    assert demonstration_config_from_yaml(loaded.config_yaml).demonstrations.seed == 5
     assert [p.name for p in tmp_path.iterdir()] == ["demos.npz"]  # no temp file left
     np.savez(tmp_path / "other.npz", a=np.zeros(2))
     with pytest.raises(ValueError, match="missing"):
