@@ -6,14 +6,14 @@ both run the same threshold study (``diagrams.study.threshold``):
 * observation: ``CartPoleCameraObservation`` renders the cart-pole (``RenderEngineVtk``, EGL)
   and stacks the last grayscale frames; the learner never sees the state, the expert does;
 * network: ``DropoutVGG`` (spatial concrete dropout in the conv blocks, a concrete-dropout
-  head, split mean / log-variance output). By default (``learner = "perception"``) it is the
+  head, split mean / log-variance output). By default (``PerceptionLearnerConfig``) it is the
   perception of a ``PerceptionControlPolicy``: a deep ensemble of them (``PerceptionEnsemble``)
   learns the state each rendered frame stack shows (the faithful heteroscedastic loss), a
   Bayesian MLP controller learns the expert's force from the state, and perception DAgger
   rounds refit every member on the frames the learner itself visits
   (``PerceptionLearnerConfig``); the switch compares the epistemic variance of the state
-  estimate (``PolicyConfig.uncertainty_of = "state"``). ``"end_to_end"`` clones the expert's
-  force straight from the frames with the paper's heteroscedastic loss, then
+  estimate (``PolicyConfig.uncertainty_of = "state"``). ``EndToEndLearnerConfig`` clones the
+  expert's force straight from the frames with the paper's heteroscedastic loss, then
   expert-relabelled DAgger rounds refit it;
 * disturbance: at ``t'`` a never-seen object (shape, size, grey level, position drawn from
   ``NovelObjectConfig``) appears in the camera's view, with a perception role only.
@@ -76,14 +76,14 @@ from diagrams.vision.checks import (
     uncertainty_label,
     uncertainty_separation,
 )
-from diagrams.vision.config import CartPoleVisionConfig
+from diagrams.vision.config import CartPoleVisionConfig, PerceptionLearnerConfig
 from diagrams.vision.learners import (
     build_vision_rollout,
     dagger_stage,
     image_observations,
-    perception_stage,
     train_vision_policy,
 )
+from diagrams.vision.perception import perception_stage
 from systems.policy import SAMPLING_SCHEMES, uncertainty_columns
 from systems.switch import UNCERTAINTY_NAMES
 
@@ -174,7 +174,7 @@ def _report(metrics: dict, timings: dict) -> str:
 def _train(config: CartPoleVisionConfig, observations, demonstrations, timings, progress):
     """The configured learner with its DAgger rounds: ``(model, checkpoint, training, rounds)``."""
     stage = time.perf_counter()
-    if config.learner == "perception":
+    if isinstance(config.learner, PerceptionLearnerConfig):
         model, checkpoint, training, rounds = perception_stage(
             config, observations, demonstrations, progress
         )

@@ -25,6 +25,17 @@ def scenarios_file(job: str) -> Path:
     return SCENARIOS / f"{job}.yaml"
 
 
+def scenario_names(job: str) -> list[str]:
+    """The names of ``job``'s shipped configs (typed variants' tags are read as plain maps)."""
+    import yaml
+
+    class _Loader(yaml.SafeLoader):
+        pass
+
+    _Loader.add_multi_constructor("!", lambda loader, _, node: loader.construct_mapping(node))
+    return list(yaml.load(scenarios_file(job).read_text(), Loader=_Loader))
+
+
 def load_config(
     schema: type[Config],
     path: str | Path | None = None,

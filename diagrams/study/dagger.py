@@ -94,6 +94,17 @@ def _drive(rounds: Rounds, factory, checkpoint: Path, index: int) -> dict[str, n
     return data
 
 
+def _where(rounds: Rounds) -> dict:
+    """The settings that change what the learner visits (not where files go or how many
+    processes run them)."""
+    return {
+        "seed": rounds.seed,
+        "episodes": rounds.episodes,
+        "duration": rounds.duration,
+        "disturbance_time_range": list(rounds.disturbance_time_range),
+    }
+
+
 def run_rounds(
     rounds: "Rounds",
     factory: Callable[[str], object],
@@ -124,7 +135,7 @@ def run_rounds(
     stem = "dagger_round" if tag == "round" else tag.replace(" ", "_")
     summaries = []
     for round_index in range(count):
-        key = settings_key(previous=key, round=f"{tag} {round_index}")
+        key = settings_key(previous=key, round=f"{tag} {round_index}", where=_where(rounds))
         path = Path(rounds.output_dir) / f"{stem}_{round_index}.npz"
         visits = learner_visits(rounds, factory, checkpoint, round_index, path, key)
         success = float(np.mean(visits["success"]))

@@ -72,42 +72,27 @@ class VisionEvaluationConfig:
 
 @dataclasses.dataclass
 class DaggerConfig:
-    """DAgger rounds after behaviour cloning (Ross, Gordon & Bagnell 2011).
+    """Where the DAgger rounds' learner drives (Ross, Gordon & Bagnell 2011), for either learner.
 
     Each round the current learner drives alone from the task's hanging starts; the expert
     labels every state it visited (``DdpMpcController.label_states``: the same warm-started
     receding-horizon solves as in closed loop); the frames of those states are rendered and
-    stacked as in the loop; the network is refit on all data so far, starting from the last
-    round's weights and scaling. A cloned learner drifts into states the demonstrations never
-    show; this shows it what the expert does there.
+    stacked as in the loop; the learner refits on all data so far (how many rounds and how
+    they refit is the learner's own setting). A cloned learner drifts into states the
+    demonstrations never show; this shows it what the expert does there.
 
     Attributes:
-        rounds: Rounds (0: behaviour cloning only).
         episodes: Learner episodes per round.
         duration: Their length (s).
-        training: The refit of each round (from the previous weights, so few epochs).
         seed: Seed of the rounds' starts and masks (disjoint from the checks' and CEM's).
     """
 
-    rounds: int = 1  # one round of 40 episodes: about 9 minutes with its selection on 2 cores
     episodes: int = 40  # x 400 ticks: 16k visited states per round
     duration: float = 8.0  # the learner-alone check's length: swing-up plus holding
-    training: TrainingConfig = dataclasses.field(
-        default_factory=lambda: TrainingConfig(
-            batch_size=64,
-            max_epochs=8,
-            learning_rate=5e-4,
-            patience=3,
-            observation_normalization="global",
-            snapshot_interval=2,
-        )
-    )  # fine-tuning: the weights start from the last round
     seed: int = 31337
 
     def validate(self) -> None:
         """Raises ValueError naming the bad field."""
-        if int(self.rounds) != self.rounds or self.rounds < 0:
-            raise ValueError(f"DaggerConfig.rounds must be an integer >= 0, got {self.rounds}")
         if int(self.episodes) != self.episodes or self.episodes < 1:
             raise ValueError(f"DaggerConfig.episodes must be an integer >= 1, got {self.episodes}")
         if not (math.isfinite(self.duration) and self.duration > 0):
@@ -155,8 +140,55 @@ class CheckpointSelectionConfig:
             raise ValueError("CheckpointSelectionConfig.duration must be finite and > 0")
 
 
-LEARNERS = ("perception", "end_to_end")
-"""``CartPoleVisionConfig.learner`` values."""
+@dataclasses.dataclass
+class EndToEndLearnerConfig:
+    """The end-to-end camera learner: a DropoutVGG clones the expert's force from the frames
+    (the paper's heteroscedastic loss), its weights picked by closed-loop selection, then
+    expert-relabelled DAgger rounds refit it.
+
+    Attributes:
+        network: The DropoutVGG.
+        training: The behaviour-cloning fit.
+        selection: How the fit and each refit pick their weights.
+        dagger_rounds: DAgger rounds (0: behaviour cloning only).
+        dagger_training: Each round's refit (from the previous weights, so few epochs).
+    """
+
+    network: VisionNetworkConfig = dataclasses.field(default_factory=VisionNetworkConfig)
+    training: TrainingConfig = dataclasses.field(
+        default_factory=lambda: TrainingConfig(
+            batch_size=64,
+            max_epochs=30,
+            learning_rate=1e-3,
+            patience=6,
+            observation_normalization="global",
+            snapshot_interval=2,
+        )
+    )  # CNN epochs are costly on CPU: small batches (more steps per second), early stopping;
+    # images are normalised globally; snapshots every 2 epochs for the closed-loop selection
+    selection: CheckpointSelectionConfig = dataclasses.field(
+        default_factory=CheckpointSelectionConfig
+    )
+    dagger_rounds: int = 1  # one round of 40 episodes: about 9 minutes with its selection
+    dagger_training: TrainingConfig = dataclasses.field(
+        default_factory=lambda: TrainingConfig(
+            batch_size=64,
+            max_epochs=8,
+            learning_rate=5e-4,
+            patience=3,
+            observation_normalization="global",
+            snapshot_interval=2,
+        )
+    )  # fine-tuning: the weights start from the last round
+
+    def validate(self) -> None:
+        """Raises ValueError naming the bad field."""
+        if int(self.dagger_rounds) != self.dagger_rounds or self.dagger_rounds < 0:
+            raise ValueError(
+                f"EndToEndLearnerConfig.dagger_rounds must be an integer >= 0, "
+                f"got {self.dagger_rounds}"
+            )
+        self.selection.validate()
 
 
 @dataclasses.dataclass
@@ -186,6 +218,7 @@ class PerceptionLearnerConfig:
         controller_training: The controller's fit (demonstration states -> expert force).
         dagger_rounds: Perception refits on the learner's visits.
         dagger_training: Each refit (from the last weights and scaling, so few epochs).
+        controller_init_dropout_p: The controller's initial drop probability.
         ensemble_size: Perceptions trained from different seeds on the same frames, and
             each refit in every round: with more than one the perception is a
             ``PerceptionEnsemble`` (a Monte-Carlo draw is a member and its dropout masks).
@@ -230,6 +263,7 @@ class PerceptionLearnerConfig:
             loss="faithful",
         )
     )  # few epochs from the last weights: a refit adds the learner's visits, it does not restart
+    controller_init_dropout_p: float = 0.1  # concrete dropout learns the rates from here
     ensemble_size: int = 5  # dropout masks read a novel object alike; differently
     # initialised members read it differently, and their disagreement is the signal
 
@@ -258,21 +292,15 @@ class CartPoleVisionConfig:
         demonstrations: Expert DART demonstrations (states; rendered afterwards).
         heldout: Held-out demonstrations (another seed) for RMSE, coverage and the CEM start.
         camera: The camera and the frame stack.
-        network: The DropoutVGG.
-        training: Training hyper-parameters.
         training_subsample: Train on every n-th demonstration tick.
-        learner: ``"perception"`` (default: ``PerceptionLearnerConfig``, a DropoutVGG
-            perception of the state and a Bayesian MLP controller, perception DAgger) or
-            ``"end_to_end"`` (the DropoutVGG clones the expert's force from the frames, then
-            expert-relabelled DAgger rounds with closed-loop checkpoint selection).
-        perception: The perception learner's settings.
-        selection: How the end-to-end fit and each of its DAgger refits pick their weights.
-        dagger: DAgger rounds: their rollouts serve both learners; ``rounds`` and
-            ``training`` are the end-to-end learner's.
+        learner: A typed variant (YAML tag ``!PerceptionLearnerConfig``, the default: a
+            DropoutVGG perception of the state and a Bayesian MLP controller, perception DAgger;
+            or ``!EndToEndLearnerConfig``: the DropoutVGG clones the expert's force).
+        dagger: Where the DAgger rounds' learner drives (both learners).
         training_seed: Seed of initialisation, split, shuffling and masks.
         policy: The learner system; ``sampling`` picks full MC or the fast head-only scheme,
             ``uncertainty_of`` the force's or the state estimate's variance (``"state"``
-            needs ``learner = "perception"``).
+            needs a ``PerceptionLearnerConfig``).
         switch: Which of the policy's variances the threshold is compared with (the
             threshold and arming time are set per rollout).
         mpc: The expert.
@@ -305,24 +333,10 @@ class CartPoleVisionConfig:
     # with the pivot, +-2.75 m of rail (the track's +-2.4 m and the cart) fill the 64 px, and
     # the pole is drawn 0.16 m thick (~2 px): held-out NLL 2.09 after 14 epochs against 2.15
     # with the default view and a 0.08 m pole
-    network: VisionNetworkConfig = dataclasses.field(default_factory=VisionNetworkConfig)
-    training: TrainingConfig = dataclasses.field(
-        default_factory=lambda: TrainingConfig(
-            batch_size=64,
-            max_epochs=30,
-            learning_rate=1e-3,
-            patience=6,
-            observation_normalization="global",
-            snapshot_interval=2,
-        )
-    )  # CNN epochs are costly on CPU: small batches (more steps per second), early stopping;
-    # images are normalised globally; snapshots every 2 epochs for the closed-loop selection
     training_subsample: int = 2  # ticks 0.02 s apart are near duplicates: half the cost
-    learner: str = "perception"  # drives alone far more reliably than "end_to_end"
-    perception: PerceptionLearnerConfig = dataclasses.field(default_factory=PerceptionLearnerConfig)
-    selection: CheckpointSelectionConfig = dataclasses.field(
-        default_factory=CheckpointSelectionConfig
-    )
+    learner: PerceptionLearnerConfig | EndToEndLearnerConfig = dataclasses.field(
+        default_factory=PerceptionLearnerConfig
+    )  # the perception learner drives alone far more reliably than the end-to-end one
     dagger: DaggerConfig = dataclasses.field(default_factory=DaggerConfig)
     training_seed: int = 0
     policy: PolicyConfig = dataclasses.field(
@@ -364,16 +378,15 @@ class CartPoleVisionConfig:
             raise ValueError(
                 f"CartPoleVisionConfig.training_subsample must be an integer >= 1, got {subsample}"
             )
-        if self.learner not in LEARNERS:
-            raise ValueError(
-                f"CartPoleVisionConfig.learner must be one of {LEARNERS}, got {self.learner!r}"
-            )
+        self.learner.validate()
         self.policy.validate()
         self.switch.validate()
-        if self.policy.uncertainty_of == "state" and self.learner != "perception":
+        perception = isinstance(self.learner, PerceptionLearnerConfig)
+        if self.policy.uncertainty_of == "state" and not perception:
             raise ValueError(
-                "CartPoleVisionConfig.policy.uncertainty_of 'state' needs learner 'perception' "
-                f"(the {self.learner!r} learner has no state estimate): use 'control'"
+                "CartPoleVisionConfig.policy.uncertainty_of 'state' needs a "
+                "PerceptionLearnerConfig learner (the end-to-end learner has no state "
+                "estimate): use 'control'"
             )
         self.camera.validate()
-        self.selection.validate()
+        self.dagger.validate()

@@ -1,7 +1,7 @@
-"""The camera learners: the end-to-end DropoutVGG (behaviour cloning, closed-loop checkpoint
-selection, expert-relabelled DAgger) and the perception learner (a perception ensemble on the
-rendered frames' states, a Bayesian controller, perception DAgger rounds), with the keys that let
-a re-run reuse each fit."""
+"""The camera learners' shared parts and the end-to-end learner: the DropoutVGG's config, the
+rendered training frames, the cache keys that let a re-run reuse each fit, the rounds' rollouts,
+and the end-to-end DropoutVGG (behaviour cloning, closed-loop checkpoint selection,
+expert-relabelled DAgger). The perception learner is ``diagrams.vision.perception``."""
 
 import copy
 import dataclasses
@@ -16,7 +16,7 @@ import torch
 from pydrake.common.yaml import yaml_dump_typed, yaml_load_typed
 
 from diagrams.hybrid import MakeHybridRollout
-from diagrams.study.cache import KEY_ENTRY, ArtifactCache, settings_key
+from diagrams.study.cache import ArtifactCache, settings_key
 from diagrams.study.cloning import (
     training_summary,
 )
@@ -25,9 +25,9 @@ from diagrams.study.pool import RolloutPool
 from diagrams.study.threshold import (
     evaluate_thresholds,
 )
-from diagrams.tasks.cartpole import CartPoleTask, state_to_observation
+from diagrams.tasks.cartpole import CartPoleTask
 from diagrams.tasks.cartpole_camera import render_frames, stack_frames
-from diagrams.vision.config import CartPoleVisionConfig, VisionNetworkConfig
+from diagrams.vision.config import CartPoleVisionConfig, EndToEndLearnerConfig, VisionNetworkConfig
 from systems.learning import (
     BayesianMLP,
     BayesianMLPConfig,
@@ -46,13 +46,11 @@ _LOG = logging.getLogger(__name__)
 
 def vgg_config(
     config: CartPoleVisionConfig,
+    network: VisionNetworkConfig,
     output_dim: int = 1,
-    network: VisionNetworkConfig | None = None,
     **regularizers: float,
 ) -> DropoutVGGConfig:
-    """The ``DropoutVGGConfig`` of ``network`` (default ``config.network``; input shape from
-    the camera)."""
-    network = config.network if network is None else network
+    """The ``DropoutVGGConfig`` of ``network`` (input shape from the camera)."""
     return DropoutVGGConfig(
         input_shape=config.camera.observation_shape,
         output_dim=output_dim,
@@ -69,27 +67,28 @@ def vgg_config(
 def untrained_learner(config: CartPoleVisionConfig) -> torch.nn.Module:
     """A randomly initialised network of ``config``'s learner architecture (for timing: the
     cost of a decision does not depend on the weights)."""
-    if config.learner == "end_to_end":
-        return DropoutVGG(vgg_config(config)).eval()
+    learner = config.learner
+    if isinstance(learner, EndToEndLearnerConfig):
+        return DropoutVGG(vgg_config(config, learner.network)).eval()
     shape = config.camera.observation_shape
     features = 5  # state_to_observation: x, xdot, sin, cos, thetadot
     members = [
         NormalizedPolicy(
-            DropoutVGG(vgg_config(config, output_dim=features, network=config.perception.network)),
+            DropoutVGG(vgg_config(config, learner.network, output_dim=features)),
             torch.zeros(shape),
             torch.ones(shape),
             torch.zeros(features),
             torch.ones(features),
         )
-        for _ in range(int(config.perception.ensemble_size))
+        for _ in range(int(learner.ensemble_size))
     ]
-    perception = _as_perception(members)
+    perception = as_perception(members)
     controller = NormalizedPolicy(
         BayesianMLP(
             config=BayesianMLPConfig(
                 input_dim=features,
                 output_dim=1,
-                hidden_sizes=tuple(config.perception.controller_hidden_sizes),
+                hidden_sizes=tuple(learner.controller_hidden_sizes),
             )
         ),
         torch.zeros(features),
@@ -149,17 +148,25 @@ def image_observations(demonstrations, config: CartPoleVisionConfig, progress: b
     return observations, with_object
 
 
-def _training_key(config: CartPoleVisionConfig, demonstrations) -> str:
-    """What the behaviour-cloning fit depends on (a checkpoint is reused only if it matches)."""
+def data_key(config: CartPoleVisionConfig, demonstrations) -> str:
+    """What every camera fit depends on besides its learner's settings."""
     return settings_key(
-        network=config.network,
-        training=config.training,
         camera=config.camera,
         demonstrations=demonstrations.config_yaml,
         seed=config.training_seed,
         subsample=config.training_subsample,
         threads=config.training_threads,
-        selection=config.selection,
+    )
+
+
+def _training_key(config: CartPoleVisionConfig, demonstrations) -> str:
+    """What the end-to-end fit depends on (a checkpoint is reused only if it matches)."""
+    learner = config.learner
+    return settings_key(
+        data=data_key(config, demonstrations),
+        network=learner.network,
+        training=learner.training,
+        selection=learner.selection,
     )
 
 
@@ -170,7 +177,7 @@ def _learner_alone_success(
 
     The model is written to ``path`` for the worker processes and removed afterwards.
     """
-    selection = config.selection
+    selection = config.learner.selection
     save_checkpoint(path, model, {})
     try:
         factory = functools.partial(build_vision_rollout, str(path), yaml_dump_typed(config))
@@ -196,7 +203,7 @@ def select_weights(
     first_epoch: int,
     starting_model: torch.nn.Module | None = None,
 ) -> tuple[torch.nn.Module, dict]:
-    """Picks a fit's weights by ``config.selection`` (see ``CheckpointSelectionConfig``).
+    """Picks a fit's weights by the learner's ``selection`` (``CheckpointSelectionConfig``).
 
     Args:
         config: The experiment (its selection, workers, camera and expert).
@@ -210,7 +217,7 @@ def select_weights(
         ``(model, summary)``; the summary lists every candidate's epoch, validation NLL and
         learner-alone success rate, and the chosen epoch.
     """
-    selection = config.selection
+    selection = config.learner.selection
     selection.validate()
     if selection.method == "validation_nll":
         return result.model, {"method": selection.method, "chosen_epoch": result.best_epoch}
@@ -248,7 +255,7 @@ def select_weights(
     return candidates[best][1], summary
 
 
-def _fit_or_reuse(
+def fit_or_reuse(
     path: Path, key: str, reuse: bool, fit, select=None
 ) -> tuple[torch.nn.Module, dict]:
     """Loads ``path`` if its key matches (and ``reuse``), else runs ``fit()`` and saves it.
@@ -285,13 +292,14 @@ def train_vision_policy(
         return DropoutVGG(
             vgg_config(
                 config,
+                config.learner.network,
                 weight_regularizer=weight_regularizer,
                 dropout_regularizer=dropout_regularizer,
             )
         )
 
     keep = slice(None, None, config.training_subsample)
-    return _fit_or_reuse(
+    return fit_or_reuse(
         path,
         _training_key(config, demonstrations),
         config.reuse,
@@ -299,11 +307,11 @@ def train_vision_policy(
             factory,
             observations[keep],
             demonstrations.controls[keep],
-            config.training,
+            config.learner.training,
             seed=config.training_seed,
             progress=progress,
         ),
-        lambda result: select_weights(config, result, path, config.selection.first_epoch),
+        lambda result: select_weights(config, result, path, config.learner.selection.first_epoch),
     )
 
 
@@ -323,7 +331,7 @@ def render_visits(config: CartPoleVisionConfig, visits: dict, progress: bool) ->
     return stack_frames(rendered.frames, visits["episodes"], camera.frames, camera.frame_interval)
 
 
-def _rounds(config: CartPoleVisionConfig) -> Rounds:
+def rounds_of(config: CartPoleVisionConfig) -> Rounds:
     """The DAgger settings of ``config`` for ``run_rounds``."""
     dagger = config.dagger
     return Rounds(
@@ -337,7 +345,7 @@ def _rounds(config: CartPoleVisionConfig) -> Rounds:
     )
 
 
-def _rollout_factory(config: CartPoleVisionConfig):
+def rollout_factory(config: CartPoleVisionConfig):
     """``checkpoint -> rollout`` for the rounds' workers (picklable)."""
     return functools.partial(_rollout_of, yaml_dump_typed(config))
 
@@ -354,7 +362,7 @@ def dagger_stage(
     demonstrations,
     progress: bool,
 ) -> tuple[torch.nn.Module, Path, list[dict]]:
-    """``config.dagger.rounds`` expert-relabelled DAgger rounds after the behaviour-cloning fit.
+    """The learner's ``dagger_rounds`` expert-relabelled DAgger rounds after the cloning fit.
 
     Returns the final model, its checkpoint and one summary per round (``run_rounds``).
     """
@@ -371,7 +379,7 @@ def dagger_stage(
         network = model_box[0]  # fine-tuned in place, with its observation and force scaling
         starting_network = copy.deepcopy(network)  # a selection candidate the refit leaves
         path = output / f"policy_dagger_{round_index}.pt"
-        refitted, summary = _fit_or_reuse(
+        refitted, summary = fit_or_reuse(
             path,
             key,
             config.reuse,
@@ -380,7 +388,7 @@ def dagger_stage(
                 network,
                 np.concatenate(observation_parts),
                 np.concatenate(label_parts),
-                dagger.training,
+                learner.dagger_training,
                 seed=config.training_seed + 1 + round_index,
                 progress=progress,
             ),
@@ -391,11 +399,16 @@ def dagger_stage(
         return refitted, path, summary, sum(len(part) for part in label_parts)
 
     model_box = [model]
-    key = settings_key(fit=_training_key(config, demonstrations), dagger=dagger)
+    learner = config.learner
+    key = settings_key(
+        fit=_training_key(config, demonstrations),
+        rounds=learner.dagger_rounds,
+        refit=learner.dagger_training,
+    )
     return run_rounds(
-        _rounds(config),
-        _rollout_factory(config),
-        dagger.rounds,
+        rounds_of(config),
+        rollout_factory(config),
+        learner.dagger_rounds,
         (model, checkpoint),
         key,
         "round",
@@ -403,190 +416,6 @@ def dagger_stage(
     )
 
 
-def _member_path(output: Path, stem: str, member: int) -> Path:
-    """``stem.pt`` for member 0 (a single perception's file), ``stem_member_M.pt`` after."""
-    return output / (f"{stem}.pt" if member == 0 else f"{stem}_member_{member}.pt")
-
-
-def _as_perception(members: list[torch.nn.Module]) -> torch.nn.Module:
+def as_perception(members: list[torch.nn.Module]) -> torch.nn.Module:
+    """One member as it is, several as a ``PerceptionEnsemble``."""
     return members[0] if len(members) == 1 else PerceptionEnsemble(members)
-
-
-def _ensemble_summary(summaries: list[dict]) -> dict:
-    """Member 0's fit summary, with every member's beside it and their summed seconds."""
-    if len(summaries) == 1:
-        return summaries[0]
-    return summaries[0] | {
-        "train_seconds": float(sum(summary["train_seconds"] for summary in summaries)),
-        "members": summaries,
-    }
-
-
-def _perception_factory(config: CartPoleVisionConfig, output_dim: int):
-    """``(weight_regularizer, dropout_regularizer) -> DropoutVGG`` of the perception's network."""
-    settings = config.perception
-
-    def factory(weight_regularizer: float, dropout_regularizer: float) -> DropoutVGG:
-        return DropoutVGG(
-            vgg_config(
-                config,
-                output_dim=output_dim,
-                network=settings.network,
-                weight_regularizer=weight_regularizer,
-                dropout_regularizer=dropout_regularizer,
-            )
-        )
-
-    return factory
-
-
-def _member_key(key: str, member: int) -> str:
-    """Member 0 keeps the fit's key (a single perception's), so growing an ensemble reuses it."""
-    return key if member == 0 else settings_key(fit=key, member=member)
-
-
-def _fit_members(config, stem: str, key: str, fits) -> tuple[list, list]:
-    """Fits (or reuses) each ensemble member: ``fits[m]()`` trains member ``m``."""
-    members, summaries = [], []
-    output = Path(config.output_dir)
-    for member, fit in enumerate(fits):
-        network, summary = _fit_or_reuse(
-            _member_path(output, stem, member),
-            _member_key(key, member),
-            config.reuse,
-            fit,
-        )
-        members.append(network)
-        summaries.append(summary)
-    return members, summaries
-
-
-def _fit_controller(config: CartPoleVisionConfig, demonstrations, key: str, progress: bool):
-    """The Bayesian MLP controller: the expert's force from the state observation."""
-    settings = config.perception
-    inputs = state_to_observation(demonstrations.states)
-    return _fit_or_reuse(
-        Path(config.output_dir) / "controller.pt",
-        key,
-        config.reuse,
-        lambda: train_bayesian_policy(
-            BayesianMLPConfig(
-                input_dim=inputs.shape[1],
-                output_dim=1,
-                hidden_sizes=tuple(settings.controller_hidden_sizes),
-                init_dropout_p=config.network.init_dropout_p,
-            ),
-            inputs,
-            demonstrations.controls,
-            settings.controller_training,
-            seed=config.training_seed,
-            progress=progress,
-        ),
-    )
-
-
-def _perception_key(config: CartPoleVisionConfig, demonstrations) -> str:
-    """The fits' key: member 0 and the controller keep a single perception's, so growing an
-    ensemble reuses them (the ensemble size is left out of the settings)."""
-    settings = dataclasses.asdict(config.perception)
-    del settings["ensemble_size"]
-    return settings_key(fit=_training_key(config, demonstrations), perception=settings)
-
-
-def _perception_refit(config: CartPoleVisionConfig, frames, states, members, controller, progress):
-    """The perception rounds' refit: the round's rendered visits are added to ``frames`` and
-    their states to ``states``, every member is fine-tuned in place (its image and state
-    scaling kept) and the composed policy is saved to ``policy.pt``."""
-    settings = config.perception
-    checkpoint = Path(config.output_dir) / "policy.pt"
-
-    def refit(round_index: int, visits: dict, round_key: str):
-        frames.append(render_visits(config, visits, progress))
-        states.append(state_to_observation(visits["states"]))
-        round_frames, round_states = np.concatenate(frames), np.concatenate(states)
-        seed = config.training_seed + 1 + round_index
-        refits = [
-            functools.partial(
-                train_bayesian_policy,
-                member,
-                round_frames,
-                round_states,
-                settings.dagger_training,
-                seed=seed + 100 * index,
-                progress=progress,
-            )
-            for index, member in enumerate(members)
-        ]
-        stem = f"perception_round_{round_index}"
-        members[:], round_summaries = _fit_members(config, stem, round_key, refits)
-        composed = PerceptionControlPolicy(_as_perception(members), controller)
-        save_checkpoint(checkpoint, composed, {KEY_ENTRY: round_key})
-        samples = sum(len(part) for part in states)
-        return composed, checkpoint, _ensemble_summary(round_summaries), samples
-
-    return refit
-
-
-def perception_stage(
-    config: CartPoleVisionConfig,
-    observations: np.ndarray,
-    demonstrations,
-    progress: bool,
-) -> tuple[torch.nn.Module, Path, dict, list[dict]]:
-    """Trains (or reuses) the perception learner (``PerceptionLearnerConfig``).
-
-    With ``ensemble_size`` M > 1, M perceptions are fitted from seeds ``training_seed +
-    100 m`` and each is refit in every round; the learner that drives the rounds uses the
-    ``PerceptionEnsemble``. The rounds' keys include M.
-
-    Returns the composed policy, its checkpoint (``policy.pt``), the summaries of the
-    perception's and the controller's fits, and one summary per perception DAgger round.
-    """
-    settings = config.perception
-    settings.validate()
-    config.dagger.validate()
-    keep = slice(None, None, config.training_subsample)
-    frames = [observations[keep]]
-    states = [state_to_observation(demonstrations.states[keep])]
-    size = int(settings.ensemble_size)
-    key = _perception_key(config, demonstrations)
-    factory = _perception_factory(config, states[0].shape[1])
-    fits = [
-        functools.partial(
-            train_bayesian_policy,
-            factory,
-            frames[0],
-            states[0],
-            settings.training,
-            seed=config.training_seed + 100 * member,
-            progress=progress,
-        )
-        for member in range(size)
-    ]
-    members, summaries = _fit_members(config, "perception", key, fits)
-    perception_summary = _ensemble_summary(summaries)
-    controller, controller_summary = _fit_controller(config, demonstrations, key, progress)
-    checkpoint = Path(config.output_dir) / "policy.pt"
-    if size > 1:
-        key = settings_key(fit=key, ensemble_size=size)
-    model = PerceptionControlPolicy(_as_perception(members), controller)
-    save_checkpoint(checkpoint, model, {KEY_ENTRY: key})
-
-    refit = _perception_refit(config, frames, states, members, controller, progress)
-    model, checkpoint, rounds = run_rounds(
-        _rounds(config),
-        _rollout_factory(config),
-        settings.dagger_rounds,
-        (model, checkpoint),
-        key,
-        "perception round",
-        refit,
-    )
-    training = {
-        "learner": "perception",
-        "ensemble_size": size,
-        "perception": perception_summary,
-        "controller": controller_summary,
-        "train_seconds": perception_summary["train_seconds"] + controller_summary["train_seconds"],
-    }
-    return model, checkpoint, training, rounds

@@ -1,5 +1,6 @@
 # Named configs of the camera cart-pole job (safe-mpc-cartpole-vision --config_name NAME).
-# Each entry overrides the job's defaults (diagrams.vision.config.CartPoleVisionConfig).
+# Each entry overrides the job's defaults (diagrams.vision.config.CartPoleVisionConfig); the
+# learner is a typed variant, tagged with its config's name.
 
 # The paper's camera experiment, as `make vision` runs it (the perception learner).
 default: {}
@@ -8,32 +9,32 @@ default: {}
 tiny: &tiny
   demonstrations: {episodes: 3, duration: 2.0}
   heldout: {episodes: 1, duration: 2.0, seed: 1}
-  network: {channels: [4, 8, 8], hidden: 16}
-  training: {max_epochs: 2, patience: 2, batch_size: 64, observation_normalization: global}
   policy: {num_samples: 8, sampling: head}
   cem: {episodes: 2, rollouts_per_episode: 3, environments_per_episode: 1, elite_count: 2,
         min_successes: 0, duration: 1.0, disturbance_time_range: [0.3, 0.6]}
   evaluation: {trials: 2, grid: [1.0], sweep_points: 2, sweep_trials: 1}
   checks: {learner_alone_trials: 2, learner_alone_duration: 1.0, auroc_runs: 2}
-  dagger: {rounds: 1, episodes: 2, duration: 0.5,
-           training: {max_epochs: 1, patience: 1, batch_size: 64,
-                      observation_normalization: global}}
-  selection: {trials: 2, duration: 0.5, first_epoch: 1}
+  dagger: {episodes: 2, duration: 0.5}
   workers: 1
-  learner: perception
-  perception: {training: {max_epochs: 1, patience: 1, batch_size: 64,
-                          observation_normalization: global},
-               controller_hidden_sizes: [16],
-               controller_training: {max_epochs: 2, patience: 2, batch_size: 64},
-               dagger_rounds: 1, ensemble_size: 2,
-               dagger_training: {max_epochs: 1, patience: 1, batch_size: 64,
-                                 observation_normalization: global}}
+  learner: !PerceptionLearnerConfig
+    training: {max_epochs: 1, patience: 1, batch_size: 64, observation_normalization: global}
+    controller_hidden_sizes: [16]
+    controller_training: {max_epochs: 2, patience: 2, batch_size: 64}
+    dagger_rounds: 1
+    ensemble_size: 2
+    dagger_training: {max_epochs: 1, patience: 1, batch_size: 64,
+                      observation_normalization: global}
 
 # The end-to-end learner in a few seconds: it has no state estimate, so its switch reads the
 # force's total variance.
 tiny_end_to_end:
   <<: *tiny
   policy: {num_samples: 8, sampling: head, uncertainty_of: control}
-  learner: end_to_end
   switch: {uncertainty: total}
-  perception: {}  # the perception learner's settings stay at their defaults (unused)
+  learner: !EndToEndLearnerConfig
+    network: {channels: [4, 8, 8], hidden: 16}
+    training: {max_epochs: 2, patience: 2, batch_size: 64, observation_normalization: global}
+    selection: {trials: 2, duration: 0.5, first_epoch: 1}
+    dagger_rounds: 1
+    dagger_training: {max_epochs: 1, patience: 1, batch_size: 64,
+                      observation_normalization: global}

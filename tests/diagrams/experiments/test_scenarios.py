@@ -1,13 +1,12 @@
 """The shipped named configs load into their jobs' typed configs (no stale or unknown keys)."""
 
 import pytest
-import yaml
 from pydrake.common.yaml import yaml_dump_typed
 
 from diagrams.experiments.cartpole_state import CartPoleStateConfig
 from diagrams.experiments.imitation import ImitationConfig
 from diagrams.experiments.swingup import SwingUpConfig
-from diagrams.study.cli import load_config, scenarios_file
+from diagrams.study.cli import load_config, scenario_names, scenarios_file
 from diagrams.vision.config import CartPoleVisionConfig
 
 JOBS = {
@@ -19,7 +18,7 @@ JOBS = {
 
 
 def _names(job: str) -> list[str]:
-    return list(yaml.safe_load(scenarios_file(job).read_text()))
+    return scenario_names(job)
 
 
 @pytest.mark.parametrize("job", sorted(JOBS))
