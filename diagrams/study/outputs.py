@@ -4,41 +4,25 @@ Every file is written to a temporary file in the destination folder and renamed 
 an interrupted run never leaves a half-written file behind.
 """
 
-import contextlib
 import json
 import math
 import os
-import tempfile
-from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
-_UMASK = os.umask(0)
-os.umask(_UMASK)
+from systems.atomic import atomic_path
 
-
-@contextlib.contextmanager
-def atomic_path(path: str | os.PathLike) -> Iterator[Path]:
-    """Yields a temporary path beside ``path``; on success it is fsynced and renamed to it.
-
-    On an exception the temporary file is removed and ``path`` is left untouched.
-    """
-    target = Path(path)
-    target.parent.mkdir(parents=True, exist_ok=True)
-    handle, temporary = tempfile.mkstemp(prefix=f".{target.name}.", dir=target.parent)
-    os.close(handle)
-    try:
-        yield Path(temporary)
-        with open(temporary, "rb+") as stream:
-            os.fsync(stream.fileno())
-        os.chmod(temporary, 0o666 & ~_UMASK)  # mkstemp makes 0600; give the usual mode
-        os.replace(temporary, target)
-    except BaseException:
-        with contextlib.suppress(FileNotFoundError):
-            os.unlink(temporary)
-        raise
+__all__ = [
+    "atomic_path",
+    "save_figure",
+    "to_jsonable",
+    "without_keys",
+    "write_job_outputs",
+    "write_json",
+    "write_text",
+]
 
 
 def write_text(path: str | os.PathLike, text: str) -> Path:

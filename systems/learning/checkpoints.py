@@ -1,13 +1,14 @@
 """Checkpoints: atomic writes, weights-only loading, one registry of model types."""
 
 import os
-import tempfile
 from collections.abc import Callable, Mapping
 from pathlib import Path
 from typing import Any
 
 import torch
 from torch import nn
+
+from systems.atomic import atomic_path
 
 CHECKPOINT_FORMAT_VERSION = 1
 
@@ -95,12 +96,13 @@ def save_checkpoint(
     """Atomically write ``model`` (config + weights) and ``extra`` to ``path``.
 
     The payload ``{'format_version', 'model_config', 'state_dict', 'extra'}``
-    is written to a temporary file in the same directory, flushed, fsynced,
-    re-read with ``torch.load(weights_only=True)`` (so an unloadable ``extra``
-    is caught now) and moved into place with ``os.replace``. On any failure
-    the temporary file is removed and an existing file at ``path`` is left
-    untouched. ``extra`` may hold only ``weights_only``-loadable values
-    (``int``, ``float``, ``str``, ``bool``, ``None``, lists/tuples/dicts, tensors).
+    is written through the project's atomic writer (``systems.atomic``): a
+    temporary file in the same directory, re-read with
+    ``torch.load(weights_only=True)`` (so an unloadable ``extra`` is caught
+    now), fsynced and moved into place. On any failure the temporary file is
+    removed and an existing file at ``path`` is left untouched. ``extra`` may
+    hold only ``weights_only``-loadable values (``int``, ``float``, ``str``,
+    ``bool``, ``None``, lists/tuples/dicts, tensors).
 
     Args:
         path: Destination file.
@@ -122,25 +124,15 @@ def save_checkpoint(
     }
     directory = path.parent
     try:
-        fd, tmp_name = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=directory)
-    except OSError as exc:
-        raise CheckpointError(f"cannot write checkpoint {path}: {exc}") from exc
-    tmp = Path(tmp_name)
-    try:
-        with os.fdopen(fd, "wb") as fh:
-            torch.save(payload, fh)
-            fh.flush()
-            os.fsync(fh.fileno())
-        torch.load(tmp, map_location="cpu", weights_only=True)
-        os.chmod(tmp, 0o644)
-        os.replace(tmp, path)
-    except BaseException as exc:
-        tmp.unlink(missing_ok=True)
-        if isinstance(exc, Exception):
-            raise CheckpointError(
-                f"cannot write checkpoint {path}: {type(exc).__name__}: {exc}"
-            ) from exc
-        raise
+        with atomic_path(path, make_parents=False) as temporary:
+            with open(temporary, "wb") as stream:  # a stream: the archive's name is fixed
+                torch.save(payload, stream)
+            # Re-read now, so an extra that weights-only loading refuses is caught here.
+            torch.load(temporary, map_location="cpu", weights_only=True)
+    except Exception as exc:
+        raise CheckpointError(
+            f"cannot write checkpoint {path}: {type(exc).__name__}: {exc}"
+        ) from exc
     _fsync_directory(directory)
 
 
