@@ -7,7 +7,11 @@ from diagrams.experiments.cartpole_state import CartPoleStateConfig
 from diagrams.experiments.imitation import ImitationConfig
 from diagrams.experiments.swingup import SwingUpConfig
 from diagrams.study.cli import load_config, scenario_names, scenarios_file
-from diagrams.vision.config import CartPoleVisionConfig
+from diagrams.vision.config import (
+    CartPoleVisionConfig,
+    EndToEndLearnerConfig,
+    PerceptionLearnerConfig,
+)
 
 JOBS = {
     "cartpole_state": CartPoleStateConfig,
@@ -54,3 +58,20 @@ def test_text_overrides_apply_last():
         CartPoleStateConfig, scenarios_file("cartpole_state"), "tiny", "cem: {episodes: 5}"
     )
     assert config.cem.episodes == 5 and config.workers == 1
+
+
+def test_a_variant_is_chosen_by_its_tag_and_merges_with_the_named_config():
+    path = scenarios_file("cartpole_vision")
+    tiny = load_config(CartPoleVisionConfig, path, "tiny")
+    assert isinstance(tiny.learner, PerceptionLearnerConfig) and tiny.learner.ensemble_size == 2
+    text = "learner: !EndToEndLearnerConfig {dagger_rounds: 2}"
+    other = load_config(CartPoleVisionConfig, path, "tiny_end_to_end", text)
+    assert isinstance(other.learner, EndToEndLearnerConfig)
+    assert other.learner.dagger_rounds == 2 and other.learner.network.channels == [4, 8, 8]
+    other.validate()
+
+
+def test_a_learner_without_a_state_estimate_cannot_switch_on_the_state():
+    config = load_config(CartPoleVisionConfig, text="learner: !EndToEndLearnerConfig {}")
+    with pytest.raises(ValueError, match="policy.uncertainty_of"):
+        config.validate()
