@@ -174,6 +174,8 @@ def _scenarios(pool, config, start, sweep, output, metrics, timings, progress) -
 
 def run_cartpole_state(config: CartPoleStateConfig, progress: bool = True) -> dict:
     """The whole reproduction; writes the outputs and returns the metrics."""
+    config.imitation.validate()
+    config.cem.validate()
     started = time.perf_counter()
     output = Path(config.output_dir)
     output.mkdir(parents=True, exist_ok=True)

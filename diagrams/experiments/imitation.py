@@ -206,6 +206,7 @@ def _plot_uncertainty(example, path: Path) -> None:
 
 def run_imitation(config: ImitationConfig, progress: bool = True) -> dict:
     """Runs every stage, writes the outputs, returns the metrics."""
+    config.validate()
     output = Path(config.output_dir)
     output.mkdir(parents=True, exist_ok=True)
     torch.set_num_threads(1)

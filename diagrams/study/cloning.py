@@ -14,6 +14,7 @@ import numpy as np
 import torch
 from pydrake.systems.analysis import SimulatorConfig
 
+from diagrams.builders import check_loop_settings
 from diagrams.study.cache import ArtifactCache, settings_key
 from diagrams.study.demonstrations import (
     DemonstrationConfig,
@@ -126,6 +127,19 @@ class ImitationConfig:
     reuse: bool = True  # a re-run after an interruption skips finished stages
     workers: int = 2  # demonstration processes (the data do not depend on it)
     training_threads: int = 2  # this machine's cores; 1 -> 2 measured 16.4 -> 13.6 s / 12 epochs
+
+    def validate(self) -> None:
+        """Raises ValueError naming the fields that disagree on the loop's rate and limit."""
+        check_loop_settings(
+            period={"mpc.period": self.mpc.period, "policy.period": self.policy.period},
+            force_limit={
+                "plant.force_limit": self.plant.force_limit,
+                "mpc.force_limit": self.mpc.force_limit,
+                "policy.force_limit": self.policy.force_limit,
+            },
+        )
+        self.mpc.validate()
+        self.policy.validate()
 
 
 def demonstrations_stage(

@@ -7,6 +7,7 @@ import math
 
 from pydrake.systems.analysis import SimulatorConfig
 
+from diagrams.builders import check_loop_settings
 from diagrams.study.cem import CemConfig
 from diagrams.study.demonstrations import DemonstrationConfig
 from diagrams.study.threshold import (
@@ -390,3 +391,17 @@ class CartPoleVisionConfig:
             )
         self.camera.validate()
         self.dagger.validate()
+        check_loop_settings(
+            period={
+                "mpc.period": self.mpc.period,
+                "policy.period": self.policy.period,
+                "switch.period": self.switch.period,
+                "camera.period": self.camera.period,
+            },
+            force_limit={
+                "plant.force_limit": self.plant.force_limit,
+                "mpc.force_limit": self.mpc.force_limit,
+                "policy.force_limit": self.policy.force_limit,
+                "switch.force_limit": self.switch.force_limit,
+            },
+        )

@@ -75,3 +75,24 @@ def test_a_learner_without_a_state_estimate_cannot_switch_on_the_state():
     config = load_config(CartPoleVisionConfig, text="learner: !EndToEndLearnerConfig {}")
     with pytest.raises(ValueError, match="policy.uncertainty_of"):
         config.validate()
+
+
+@pytest.mark.parametrize(
+    "text, named",
+    [
+        ("policy: {period: 0.01}", "policy.period = 0.01"),
+        ("switch: {force_limit: 5.0}", "switch.force_limit = 5.0"),
+        ("camera: {period: 0.04}", "camera.period = 0.04"),
+    ],
+)
+def test_the_loop_settings_must_agree_and_the_error_names_each_place(text, named):
+    config = load_config(CartPoleVisionConfig, text=text)
+    with pytest.raises(ValueError, match="must be one value") as error:
+        config.validate()
+    assert named in str(error.value) and "mpc." in str(error.value)
+
+
+def test_the_state_job_checks_its_loop_settings_too():
+    config = load_config(CartPoleStateConfig, text="imitation: {mpc: {force_limit: 8.0}}")
+    with pytest.raises(ValueError, match="mpc.force_limit = 8.0"):
+        config.imitation.validate()
