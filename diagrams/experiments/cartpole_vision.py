@@ -45,6 +45,7 @@ import torch
 from pydrake.common.yaml import yaml_dump_typed
 
 from diagrams.disturbances import NovelObjectFamily
+from diagrams.study import threshold
 from diagrams.study.cli import arms_summary, run_job
 from diagrams.study.cloning import (
     demonstrations_stage,
@@ -57,16 +58,6 @@ from diagrams.study.outputs import (
     write_json,
 )
 from diagrams.study.pool import RolloutPool
-from diagrams.study.threshold import (
-    Scenario,
-    arm_rows,
-    arm_table_row,
-    evaluate_thresholds,
-    plot_scenario,
-    start_and_sweep,
-    study_scenario,
-    success_count,
-)
 from diagrams.vision.checks import (
     plot_auroc,
     plot_frames,
@@ -145,7 +136,10 @@ def _report(metrics: dict, timings: dict) -> str:
         "| arm | threshold | success | learner share | mean reward | hand-over delay (s) |",
         "|---|---|---|---|---|---|",
     ]
-    lines += [arm_table_row("", name, arm) for name, arm in arm_rows(metrics["scenario"])]
+    lines += [
+        threshold.arm_table_row("", name, arm)
+        for name, arm in threshold.arm_rows(metrics["scenario"])
+    ]
     cem = metrics["scenario"]["cem"]
     size = metrics["uncertainty_vs_object_size"]
     lines += [
@@ -214,7 +208,7 @@ def _calibration(config: CartPoleVisionConfig, model, heldout_observations, held
 def _threshold_study(pool, config: CartPoleVisionConfig, start, sweep, metrics, timings, progress):
     """Learner alone without objects, then CEM and the arms with a novel object at ``t'``."""
     checks = config.checks
-    (nominal,), _ = evaluate_thresholds(
+    (nominal,), _ = threshold.evaluate_thresholds(
         pool,
         [math.inf],
         checks.learner_alone_trials,
@@ -223,17 +217,17 @@ def _threshold_study(pool, config: CartPoleVisionConfig, start, sweep, metrics, 
         checks.learner_alone_duration,
         checks.seed,
     )
-    metrics["learner_alone"] = success_count(nominal)
+    metrics["learner_alone"] = threshold.success_count(nominal)
     metrics["learner_alone_success_rate"] = nominal["success_rate"]
     _LOG.info("learner alone without objects: %s", metrics["learner_alone"])
-    scenario = Scenario(
+    scenario = threshold.Scenario(
         label="vision",
         disturbance=NovelObjectFamily(config.novel_objects),
         stream=0,
         checkpoint=Path(config.output_dir) / "cem_vision.json",
         description={"cart_mass": None},
     )
-    timings["scenario"], result, outcomes = study_scenario(
+    timings["scenario"], result, outcomes = threshold.study_scenario(
         pool, config.cem, config.evaluation, start, sweep, scenario, progress
     )
     metrics["scenario"] = result | {"novel_objects": dataclasses.asdict(config.novel_objects)}
@@ -271,7 +265,7 @@ def _closed_loop(config, checkpoint, start, sweep, metrics, timings, progress):
 
 def _figures(config: CartPoleVisionConfig, metrics: dict, object_runs, heldout) -> None:
     output = Path(config.output_dir)
-    plot_scenario(
+    threshold.plot_scenario(
         metrics["scenario"],
         output / "cem_vision.png",
         "Partially observable cart-pole (images), novel object at t'",
@@ -323,7 +317,7 @@ def run_cartpole_vision(config: CartPoleVisionConfig, progress: bool = True) -> 
     del observations
     held, uncertainty = _calibration(config, model, heldout_observations, heldout)
     del heldout_observations
-    mu0, sigma0, sweep = start_and_sweep(uncertainty, config.cem, config.evaluation)
+    mu0, sigma0, sweep = threshold.start_and_sweep(uncertainty, config.cem, config.evaluation)
     torch.set_num_threads(1)
     metrics: dict = {
         "training_frames_with_object": with_object + heldout_with_object,
