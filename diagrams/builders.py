@@ -135,6 +135,15 @@ def check_loop_settings(**settings) -> None:
             raise ValueError(f"the loop's {name} must be one value, got {listed}")
 
 
+def _add_loggers(builder: DiagramBuilder, ports: dict, period: float) -> dict:
+    """A ``VectorLogSink`` per named port (named ``<name>_logger``), logging every ``period``."""
+    loggers = {}
+    for name, port in ports.items():
+        loggers[name] = LogVectorOutput(port, builder, period)
+        loggers[name].set_name(f"{name}_logger")
+    return loggers
+
+
 def check_ports(system: System, role: str, inputs: dict[str, int], outputs: dict[str, int]) -> None:
     """Raises ValueError unless ``system`` has the named vector ports with the given sizes.
 
@@ -197,10 +206,9 @@ def MakeClosedLoopDiagram(  # noqa: N802 (Drake naming)
         builder.AddNamedSystem("actuator", actuator)
         builder.Connect(controller.GetOutputPort("control"), actuator.GetInputPort("control"))
         builder.Connect(actuator.GetOutputPort("control"), control)
-    state_logger = LogVectorOutput(state, builder, log_period)
-    state_logger.set_name("state_logger")
-    control_logger = LogVectorOutput(controller.GetOutputPort("control"), builder, log_period)
-    control_logger.set_name("control_logger")
+    loggers = _add_loggers(
+        builder, {"state": state, "control": controller.GetOutputPort("control")}, log_period
+    )
     scene_graph = visualizer = None
     if with_geometry or meshcat is not None:
         scene_graph = builder.AddNamedSystem("scene_graph", SceneGraph())
@@ -220,8 +228,8 @@ def MakeClosedLoopDiagram(  # noqa: N802 (Drake naming)
         diagram=diagram,
         plant=plant,
         controller=controller,
-        state_logger=state_logger,
-        control_logger=control_logger,
+        state_logger=loggers["state"],
+        control_logger=loggers["control"],
         scene_graph=scene_graph,
         meshcat=meshcat,
         visualizer=visualizer,
@@ -341,15 +349,13 @@ def MakeHybridDiagram(  # noqa: N802 (Drake naming)
         builder.AddNamedSystem(name, system)
     state = task.state_output(plant)
     _connect_hybrid(builder, state, task.control_input(plant), policy, expert, switch, observation)
-    loggers = {}
-    for name, port in (
-        ("state", state),
-        ("control", switch.GetOutputPort("control")),
-        ("mode", switch.GetOutputPort("mode")),
-        ("uncertainty", policy.GetOutputPort("uncertainty")),
-    ):
-        loggers[name] = LogVectorOutput(port, builder, log_period)
-        loggers[name].set_name(f"{name}_logger")
+    ports = {
+        "state": state,
+        "control": switch.GetOutputPort("control"),
+        "mode": switch.GetOutputPort("mode"),
+        "uncertainty": policy.GetOutputPort("uncertainty"),
+    }
+    loggers = _add_loggers(builder, ports, log_period)
     scene_graph = None
     if with_geometry:
         scene_graph = builder.AddNamedSystem("scene_graph", SceneGraph())
