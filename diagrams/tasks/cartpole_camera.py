@@ -1,8 +1,8 @@
 """The camera observation of the partially observable cart-pole, in the loop and offline.
 
 ``CartPoleCameraObservation`` is the observation box of the vision experiment: a ``Diagram`` with
-input ``state`` and output ``observation`` (like ``CartPoleStateObservation``), so it drops into
-``MakeCartPoleHybridDiagram`` unchanged. Inside it the cart-pole's geometry is registered with
+input ``state`` and output ``observation`` (like the task's state observation), so it drops into
+``MakeHybridDiagram`` unchanged. Inside it the cart-pole's geometry is registered with
 its own ``SceneGraph``, a fixed ``RgbdSensor`` renders it with ``RenderEngineVtk`` (EGL,
 headless), and ``ImageStack`` turns the colour image into the stacked grayscale frames. It also
 carries the ``NovelObject`` (perception role only), configured per rollout.
