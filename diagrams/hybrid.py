@@ -216,9 +216,8 @@ class HybridRollout:
         self.policy.set_seed(self.policy.GetMyMutableContextFromRoot(context), policy_seed)
         if isinstance(self.expert, ReportsSolves):
             self.expert.reset_statistics()
-        if isinstance(loop.observation, RendersNovelObject) and not isinstance(
-            disturbance, NovelObjectAppears
-        ):
+        if isinstance(loop.observation, RendersNovelObject):
+            # No object unless the disturbance brings one (its configure comes after).
             loop.observation.configure_novel_object(context, None, disturbance.time)
         disturbance.configure(loop, context)
         return simulator
