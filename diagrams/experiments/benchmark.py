@@ -91,7 +91,7 @@ def benchmark_mpc(episodes: int = 3, duration: float = 4.0) -> dict:
             rng = np.random.default_rng(episode)
             x0 = np.array([rng.uniform(-0.2, 0.2), 0.0, np.pi + rng.uniform(-0.1, 0.1), 0.0])
             mpc = DdpMpcController(
-                CartPoleModel(), MpcConfig(horizon=horizon, iterations_per_tick=iterations)
+                CartPoleModel(), MpcConfig(horizon=horizon, max_iterations_per_tick=iterations)
             )
             loop = MakeClosedLoopDiagram(CartPoleTask(), mpc)
             simulator = loop.create_simulator(x0)

@@ -119,7 +119,7 @@ def run_swingup(config: SwingUpConfig) -> dict:
         f"""# MPC-DDP swing-up
 
 From `{np.round(config.initial_state, 3).tolist()}`, horizon {config.mpc.horizon} at
-{1 / config.mpc.period:.0f} Hz, {config.mpc.iterations_per_tick} DDP iteration(s) per tick.
+{1 / config.mpc.period:.0f} Hz, up to {config.mpc.max_iterations_per_tick} DDP iterations per tick.
 
 | metric | value |
 |---|---|

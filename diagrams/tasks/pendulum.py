@@ -68,7 +68,6 @@ def pendulum_mpc_config(torque_limit: float = TORQUE_LIMIT) -> MpcConfig:
         # 2.5 s, nearly two natural periods (1.4 s): a 1.5 kg pendulum needs one more pump than
         # 1.5 or 2 s look ahead (measured from hanging: 16/16 up by 3.4 s; 15/16 with 75 or 100)
         horizon=125,
-        iterations_per_tick=1,  # real-time iteration
         cold_start_iterations=30,
         initial_guess_amplitude=torque_limit,  # a full-torque pump breaks the symmetry
         initial_guess_cycles=1.0,  # one slow pump over the horizon (2 cycles: no better)

@@ -37,6 +37,7 @@ Array conventions: a horizon of ``N`` has ``N`` controls ``u[0..N-1]`` (shape ``
 
 import dataclasses
 import math
+import time
 from collections.abc import Callable, Sequence
 
 import numpy as np
@@ -105,6 +106,7 @@ class DdpResult:
         iterations: Iterations run.
         converged: Whether the convergence test fired.
         regularization: Final ``mu``.
+        deadline_hit: Whether the iterations stopped because the ``deadline`` passed.
     """
 
     controls: np.ndarray
@@ -116,6 +118,7 @@ class DdpResult:
     iterations: int
     converged: bool
     regularization: float
+    deadline_hit: bool = False
 
 
 def _box_qp(
@@ -489,6 +492,7 @@ class DdpSolver:
         initial_controls: np.ndarray,
         max_iterations: int | None = None,
         regularization: float | None = None,
+        deadline: float | None = None,
     ) -> DdpResult:
         """Optimises a control sequence from ``x0``.
 
@@ -498,6 +502,9 @@ class DdpSolver:
                 state an all-zero guess is a stationary point: pass something nonzero.
             max_iterations: Overrides ``options.max_iterations`` (MPC passes 1 or 2).
             regularization: Starting ``mu`` (MPC passes the last tick's); default from options.
+            deadline: A ``time.perf_counter()`` value: no iteration starts after it (the first
+                always runs). A safety cap on wall time; the iteration budget is what makes a
+                solve deterministic.
 
         Returns:
             The optimised plan with its gains and cost history.
@@ -512,9 +519,12 @@ class DdpSolver:
         history = [cost]
         feedforward = np.zeros_like(controls)
         gains = np.zeros((controls.shape[0], self.dynamics.num_controls, x0.size))
-        converged = False
+        converged = deadline_hit = False
         done = 0
         for _ in range(iterations):
+            if done and deadline is not None and time.perf_counter() > deadline:
+                deadline_hit = True
+                break
             done += 1
             backward, mu, delta = self._regularized_backward(states, controls, mu, delta)
             if backward is None:
@@ -549,4 +559,5 @@ class DdpSolver:
             iterations=done,
             converged=converged,
             regularization=mu,
+            deadline_hit=deadline_hit,
         )

@@ -49,9 +49,24 @@ class MpcConfig:
     Attributes:
         period: Control period in s (also the DDP step ``dt``).
         horizon: DDP horizon ``N`` in control steps.
-        iterations_per_tick: DDP iterations run at every tick (after the first).
-        cold_start_iterations: Iterations of the first solve, which starts from
-            ``initial_guess`` rather than a shifted plan.
+        max_iterations_per_tick: Iteration budget of a warm tick: it iterates from the shifted
+            plan until the DDP converges (``ddp.tolerance``) or this many iterations ran.
+        cold_start_iterations: Iteration budget of a solve without a plan (the first tick, and
+            the first after the ``enable`` input turns on), from ``initial_guess``; also the
+            budget of each restart candidate.
+        tick_time_cap: Safety cap on one tick's wall time (s): no iteration starts after it.
+            The iteration budgets make every decision deterministic; a tick that reaches the
+            cap is counted (``SolveStatistics.time_cap_hits``), since its decision then
+            depends on the machine's speed.
+        restart_on_model_change: When the model's parameters differ from those the plan was
+            made with, the tick re-solves from candidate guesses (below) and keeps the best.
+        restart_on_stall: When the plan's cost rose over ``stall_ticks`` consecutive ticks
+            (each by more than ``stall_rise`` of it), the next tick re-solves from the
+            candidates.
+        stall_ticks: Consecutive rising ticks that count as a stalled plan.
+        stall_rise: Relative cost rise a tick must exceed to count as rising.
+        restart_iterations: Iteration budget of each restart candidate (the shifted plan and
+            ``restart_guesses``).
         initial_guess_amplitude: Amplitude (N) of the sinusoidal cold-start guess; an all-zero
             guess is a stationary point of DDP at the hanging state.
         initial_guess_cycles: Sine cycles of the cold-start guess over the horizon.
@@ -69,8 +84,16 @@ class MpcConfig:
     # "one more turn" local minima when the plant differs from the Euler model (20/20 hanging
     # starts under both Euler and RK3 integration; N = 100 needs the Gym-exact Euler plant).
     horizon: int = 50
-    iterations_per_tick: int = 1  # real-time iteration, as the paper's MPC
+    # Effort follows need: most warm ticks converge in 1-4 iterations, a tick after the plant
+    # changed needs more (one fixed iteration per tick failed 14/200 episodes at 0.2 kg).
+    max_iterations_per_tick: int = 10
     cold_start_iterations: int = 30  # the first plan starts from a blind guess
+    tick_time_cap: float = 0.02  # the control period: a later control is of no use in real time
+    restart_on_model_change: bool = True  # the shifted plan was made for the old dynamics
+    restart_on_stall: bool = True  # a plan whose cost keeps rising is in a bad local minimum
+    stall_ticks: int = 5  # 0.1 s of rising cost at 50 Hz
+    stall_rise: float = 0.01  # 1%: ignores the rounding-level wobble of a converged plan
+    restart_iterations: int = 10  # three candidates of 10 fit a tick with room to spare
     initial_guess_amplitude: float = 1.0  # breaks the hanging-state symmetry
     initial_guess_cycles: float = 2.0  # a slow pump at the pendulum's natural frequency
     state_weights: list[float] = dataclasses.field(
@@ -90,12 +113,19 @@ class MpcConfig:
             raise ValueError(f"MpcConfig.period must be finite and > 0, got {self.period}")
         if int(self.horizon) != self.horizon or self.horizon < 2:
             raise ValueError(f"MpcConfig.horizon must be an integer >= 2, got {self.horizon}")
-        if self.iterations_per_tick < 1:
-            raise ValueError(
-                f"MpcConfig.iterations_per_tick must be >= 1, got {self.iterations_per_tick}"
-            )
-        if self.cold_start_iterations < 1:
-            raise ValueError("MpcConfig.cold_start_iterations must be >= 1")
+        for name in (
+            "max_iterations_per_tick",
+            "cold_start_iterations",
+            "stall_ticks",
+            "restart_iterations",
+        ):
+            value = getattr(self, name)
+            if int(value) != value or value < 1:
+                raise ValueError(f"MpcConfig.{name} must be an integer >= 1, got {value}")
+        if not self.tick_time_cap > 0:  # inf is allowed: no cap
+            raise ValueError(f"MpcConfig.tick_time_cap must be > 0, got {self.tick_time_cap}")
+        if not (math.isfinite(self.stall_rise) and self.stall_rise >= 0):
+            raise ValueError(f"MpcConfig.stall_rise must be finite and >= 0, got {self.stall_rise}")
         if not (math.isfinite(self.force_limit) and self.force_limit > 0):
             raise ValueError(
                 f"MpcConfig.force_limit must be finite and > 0, got {self.force_limit}"
@@ -134,6 +164,12 @@ class MpcConfig:
         phase = np.linspace(0.0, 2.0 * np.pi * self.initial_guess_cycles, self.horizon)
         return np.repeat((self.initial_guess_amplitude * np.sin(phase))[:, None], num_controls, 1)
 
+    def restart_guesses(self, num_controls: int = 1) -> list[np.ndarray]:
+        """Fresh guesses a restart tries besides the shifted plan: the cold-start sine and its
+        mirror image (the pump in the other direction)."""
+        guess = self.initial_guess(num_controls)
+        return [guess, -guess]
+
 
 @dataclasses.dataclass
 class SolveStatistics:
@@ -146,30 +182,36 @@ class SolveStatistics:
     nonfinite_state_ticks: int = 0
     failed_solves: int = 0
     idle_ticks: int = 0
+    restarts: int = 0  # ticks that re-solved from candidate guesses
+    time_cap_hits: int = 0  # ticks stopped by ``MpcConfig.tick_time_cap``
 
     def summary(self) -> dict[str, float]:
-        """Counts, total, median, p90 and max of the solve times (ms)."""
+        """Counts; total, median, p90, p99 and max of the solve times (ms); iterations per
+        solve (mean, max)."""
         times = np.asarray(self.solve_ms)
-        if times.size == 0:
-            return {
-                "solves": 0,
-                "total_ms": 0.0,
-                "median_ms": float("nan"),
-                "p90_ms": float("nan"),
-                "max_ms": float("nan"),
-                "nonfinite_state_ticks": self.nonfinite_state_ticks,
-                "failed_solves": self.failed_solves,
-                "idle_ticks": self.idle_ticks,
-            }
-        return {
+        counts = {
             "solves": int(times.size),
-            "total_ms": float(times.sum()),
-            "median_ms": float(np.median(times)),
-            "p90_ms": float(np.percentile(times, 90)),
-            "max_ms": float(times.max()),
             "nonfinite_state_ticks": self.nonfinite_state_ticks,
             "failed_solves": self.failed_solves,
             "idle_ticks": self.idle_ticks,
+            "restarts": self.restarts,
+            "time_cap_hits": self.time_cap_hits,
+        }
+        if times.size == 0:
+            nan = float("nan")
+            return counts | {
+                "total_ms": 0.0,
+                **dict.fromkeys(("median_ms", "p90_ms", "p99_ms", "max_ms"), nan),
+                **dict.fromkeys(("mean_iterations", "max_iterations"), nan),
+            }
+        return counts | {
+            "total_ms": float(times.sum()),
+            "median_ms": float(np.median(times)),
+            "p90_ms": float(np.percentile(times, 90)),
+            "p99_ms": float(np.percentile(times, 99)),
+            "max_ms": float(times.max()),
+            "mean_iterations": float(np.mean(self.iterations)),
+            "max_iterations": int(np.max(self.iterations)),
         }
 
 
@@ -227,6 +269,7 @@ class DdpMpcController(LeafSystem):
             cfg.ddp,
         )
         self._initial_guess = cfg.initial_guess(m)
+        self._restart_guesses = cfg.restart_guesses(m)
         self.statistics = SolveStatistics()
 
         self._state_port = self.DeclareVectorInputPort("state", n)
@@ -234,9 +277,11 @@ class DdpMpcController(LeafSystem):
         self._parameter_index = self.DeclareNumericParameter(BasicVector(model_vector))
         self._control_index = self.DeclareDiscreteState(m)
         self._plan_index = self.DeclareDiscreteState(cfg.horizon * m)
+        # [mu, has_plan, the plan's cost, consecutive ticks its cost rose]
         self._solver_index = self.DeclareDiscreteState(
-            np.array([cfg.ddp.regularization_initial, 0])
+            np.array([cfg.ddp.regularization_initial, 0.0, math.inf, 0.0])
         )
+        self._planned_index = self.DeclareDiscreteState(model_vector)  # the plan's model
         self._control_port = self.DeclareStateOutputPort("control", self._control_index)
         self.DeclarePeriodicDiscreteUpdateEvent(cfg.period, 0.0, self._update)
 
@@ -341,32 +386,75 @@ class DdpMpcController(LeafSystem):
             return EventStatus.Succeeded()
         self._model_vector[:] = context.get_numeric_parameter(self._parameter_index).value()
         self._model_floats[:] = self._model_vector.tolist()
-        solver_state = context.get_discrete_state(self._solver_index).value()
-        mu, has_plan = float(solver_state[0]), bool(solver_state[1] > 0.5)
-        if has_plan:
-            plan = self.get_plan(context)
-            guess = np.concatenate([plan[1:], plan[-1:]])  # shift by one tick
-            iterations = self.config.iterations_per_tick
-        else:
-            guess = self._initial_guess
-            iterations = self.config.cold_start_iterations
-            mu = self.config.ddp.regularization_initial
         start = time.perf_counter()
-        result = self._solver.solve(state, guess, max_iterations=iterations, regularization=mu)
-        elapsed_ms = (time.perf_counter() - start) * 1e3
+        self._tick_iterations, self._tick_cap_hit = 0, False
+        result, fresh = self._plan(context, state, start)
         stats = self.statistics
-        stats.solve_ms.append(elapsed_ms)
-        stats.iterations.append(result.iterations)
+        stats.solve_ms.append((time.perf_counter() - start) * 1e3)
+        stats.iterations.append(self._tick_iterations)
         stats.costs.append(result.cost)
-        control = result.controls[0]
+        stats.time_cap_hits += int(self._tick_cap_hit)
         if not np.all(np.isfinite(result.controls)):
             stats.failed_solves += 1
             return EventStatus.Succeeded()  # keep the last finite control and plan
-        discrete_state.get_mutable_vector(self._control_index).SetFromVector(control)
+        _, _, last_cost, rising = context.get_discrete_state(self._solver_index).value()
+        if fresh:
+            rising = 0.0
+        else:
+            rising = rising + 1.0 if result.cost > last_cost * (1 + self.config.stall_rise) else 0.0
+        discrete_state.get_mutable_vector(self._control_index).SetFromVector(result.controls[0])
         discrete_state.get_mutable_vector(self._plan_index).SetFromVector(
             result.controls.reshape(-1)
         )
+        mu = max(result.regularization, self.config.ddp.regularization_min)
         discrete_state.get_mutable_vector(self._solver_index).SetFromVector(
-            [max(result.regularization, self.config.ddp.regularization_min), 1.0]
+            [mu, 1.0, result.cost, rising]
         )
+        discrete_state.get_mutable_vector(self._planned_index).SetFromVector(self._model_vector)
         return EventStatus.Succeeded()
+
+    def _restart_reason(self, context) -> str | None:
+        """Why this tick re-solves from fresh guesses (``None``: it does not)."""
+        cfg = self.config
+        planned = context.get_discrete_state(self._planned_index).value()
+        if cfg.restart_on_model_change and not np.array_equal(planned, self._model_vector):
+            return "model changed"
+        rising = context.get_discrete_state(self._solver_index).value()[3]
+        if cfg.restart_on_stall and rising >= cfg.stall_ticks:
+            return "cost stalled"
+        return None
+
+    def _plan(self, context, state: np.ndarray, start: float):
+        """This tick's solve: ``(result, fresh)``, fresh when it did not continue the plan."""
+        cfg = self.config
+        deadline = start + cfg.tick_time_cap
+        mu, has_plan = context.get_discrete_state(self._solver_index).value()[:2]
+        if has_plan < 0.5:
+            result = self._timed_solve(
+                state, self._initial_guess, cfg.cold_start_iterations, None, deadline
+            )
+            return result, True
+        plan = self.get_plan(context)
+        shifted = np.concatenate([plan[1:], plan[-1:]])  # the warm start: shifted by one tick
+        if self._restart_reason(context) is None:
+            return self._timed_solve(
+                state, shifted, cfg.max_iterations_per_tick, mu, deadline
+            ), False
+        self.statistics.restarts += 1
+        best = None
+        for guess in [shifted] + self._restart_guesses:
+            result = self._timed_solve(state, guess, cfg.restart_iterations, None, deadline)
+            if math.isfinite(result.cost) and (best is None or result.cost < best.cost):
+                best = result  # ties keep the earlier candidate: the shifted plan first
+        return (result if best is None else best), True
+
+    def _timed_solve(self, state, guess, iterations: int, mu, deadline: float):
+        """One DDP solve; its iterations and a cap hit count towards this tick's."""
+        if mu is None:
+            mu = self.config.ddp.regularization_initial
+        result = self._solver.solve(
+            state, guess, max_iterations=iterations, regularization=mu, deadline=deadline
+        )
+        self._tick_iterations += result.iterations
+        self._tick_cap_hit |= result.deadline_hit
+        return result

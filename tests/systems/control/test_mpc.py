@@ -126,7 +126,7 @@ def test_non_finite_state_holds_last_finite_control_and_is_reported():
     [
         ({"period": 0.0}, "period"),
         ({"horizon": 1}, "horizon"),
-        ({"iterations_per_tick": 0}, "iterations_per_tick"),
+        ({"max_iterations_per_tick": 0}, "max_iterations_per_tick"),
         ({"force_limit": -1.0}, "force_limit"),
         ({"state_weights": (1.0, 1.0, 1.0)}, "state_weights"),
     ],

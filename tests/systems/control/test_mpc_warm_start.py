@@ -48,7 +48,13 @@ def tick(mpc, context, time, state):
 
 
 def config():
-    return MpcConfig(horizon=HORIZON, cold_start_iterations=COLD, iterations_per_tick=WARM)
+    return MpcConfig(
+        horizon=HORIZON,
+        cold_start_iterations=COLD,
+        max_iterations_per_tick=WARM,
+        restart_on_model_change=False,
+        restart_on_stall=False,
+    )
 
 
 def test_first_tick_cold_starts_and_later_ticks_warm_start_from_the_shifted_plan():
