@@ -109,6 +109,30 @@ class EpisodeResult:
 # -- the rollout ----------------------------------------------------------------------------
 
 
+def termination_monitor(task: Task, plant: System) -> Callable:
+    """A Simulator monitor that ends the episode once ``task.termination`` fires."""
+
+    def monitor(root_context) -> EventStatus:
+        state = task.state_output(plant).Eval(plant.GetMyContextFromRoot(root_context))
+        reason = task.termination(state)
+        if reason is not None:
+            return EventStatus.ReachedTermination(plant, reason)
+        return EventStatus.Succeeded()
+
+    return monitor
+
+
+def advance_through(simulator, loop, disturbance: Disturbance, duration: float) -> bool:
+    """Initialises ``simulator`` and runs it to ``duration``, stopping at ``t'`` to apply the
+    disturbance if it interrupts; returns whether the episode ended early (a monitor)."""
+    simulator.Initialize()
+    if disturbance.interrupts and math.isfinite(disturbance.time) and disturbance.time < duration:
+        simulator.AdvanceTo(disturbance.time)
+        disturbance.apply(loop, simulator.get_mutable_context())
+    simulator.AdvanceTo(duration)
+    return simulator.get_context().get_time() < duration - 1e-9
+
+
 class HybridRollout:
     """Builds the hybrid loop of the given boxes once and runs seeded episodes on it.
 
@@ -153,15 +177,6 @@ class HybridRollout:
         self.terminate_early = terminate_early
         self.reward = reward
 
-    def _termination_monitor(self, root_context) -> EventStatus:
-        """Ends the episode once the task's termination test fires."""
-        plant = self.loop.plant
-        state = self.task.state_output(plant).Eval(plant.GetMyContextFromRoot(root_context))
-        reason = self.task.termination(state)
-        if reason is not None:
-            return EventStatus.ReachedTermination(plant, reason)
-        return EventStatus.Succeeded()
-
     def run(
         self,
         initial_state: np.ndarray,
@@ -186,18 +201,8 @@ class HybridRollout:
         if arm_time is None:
             arm_time = disturbance.time if math.isfinite(disturbance.time) else 0.0
         simulator = self._prepare(initial_state, threshold, disturbance, arm_time, policy_seed)
-        context = simulator.get_mutable_context()
         start = time.perf_counter()
-        simulator.Initialize()
-        if (
-            disturbance.interrupts
-            and math.isfinite(disturbance.time)
-            and disturbance.time < duration
-        ):
-            simulator.AdvanceTo(disturbance.time)
-            disturbance.apply(self.loop, context)
-        simulator.AdvanceTo(duration)
-        ended_early = simulator.get_context().get_time() < duration - 1e-9
+        ended_early = advance_through(simulator, self.loop, disturbance, duration)
         wall = time.perf_counter() - start
         return self._result(simulator, duration, disturbance, ended_early, wall)
 
@@ -208,7 +213,7 @@ class HybridRollout:
             initial_state, None, self.simulator_config, initialize=False
         )
         if self.terminate_early:
-            simulator.set_monitor(self._termination_monitor)
+            simulator.set_monitor(termination_monitor(self.task, loop.plant))
         context = simulator.get_mutable_context()
         switch_context = self.switch.GetMyMutableContextFromRoot(context)
         self.switch.set_threshold(switch_context, threshold)
@@ -296,5 +301,7 @@ __all__ = [
     "NoDisturbance",
     "NovelObjectAppears",
     "PlantParameterChange",
+    "advance_through",
     "paper_reward",
+    "termination_monitor",
 ]

@@ -172,18 +172,18 @@ class RolloutWorker:
         )
 
 
-_WORKER: RolloutWorker | None = None
+_WORKER = None  # this process's worker (RolloutPool's ``worker``)
 
 
-def _initialize_worker(factory) -> None:
+def _initialize_worker(factory, worker: type) -> None:
     global _WORKER
     import torch
 
     torch.set_num_threads(1)
-    _WORKER = RolloutWorker(factory)
+    _WORKER = worker(factory)
 
 
-def _run_in_worker(spec: RolloutSpec) -> RolloutOutcome:
+def _run_in_worker(spec: RolloutSpec):
     assert _WORKER is not None
     return _WORKER(spec)
 
@@ -192,28 +192,34 @@ class RolloutPool:
     """Maps rollout specs to outcomes, in order, over ``workers`` processes (1: in-process).
 
     Args:
-        factory: A picklable callable building the ``HybridRollout`` (e.g. a
-            ``functools.partial``); each worker calls it once.
+        factory: A picklable callable building the rollout (e.g. a ``functools.partial``
+            building a ``HybridRollout``); each worker calls it once.
         workers: Number of processes.
+        worker: What runs the specs on the built rollout: ``worker(factory)`` is called once
+            per process, then with each spec (default ``RolloutWorker``; the expert-alone
+            trials use ``diagrams.study.expert_trials.ExpertWorker``).
     """
 
-    def __init__(self, factory: Callable[[], object], workers: int = 1) -> None:
+    def __init__(
+        self, factory: Callable[[], object], workers: int = 1, worker: type = RolloutWorker
+    ) -> None:
         if workers < 1:
             raise ValueError(f"workers must be >= 1, got {workers}")
         self.workers = workers
         self._factory = factory
-        self._local: RolloutWorker | None = None
+        self._worker = worker
+        self._local = None
         self._pool = None
         if workers > 1:
             context = multiprocessing.get_context("forkserver" if os.name != "nt" else "spawn")
-            self._pool = context.Pool(workers, _initialize_worker, (factory,))
+            self._pool = context.Pool(workers, _initialize_worker, (factory, worker))
 
-    def map(self, specs: Sequence[RolloutSpec]) -> list[RolloutOutcome]:
+    def map(self, specs: Sequence[RolloutSpec]) -> list:
         """Outcomes of ``specs``, in their order."""
         if self._pool is not None:
             return self._pool.map(_run_in_worker, specs, chunksize=1)
         if self._local is None:
-            self._local = RolloutWorker(self._factory)
+            self._local = self._worker(self._factory)
         return [self._local(spec) for spec in specs]
 
     def close(self) -> None:

@@ -1,5 +1,7 @@
 """Small, exact statistics used by the experiments: AUROC, interval coverage, start draws."""
 
+import math
+
 import numpy as np
 
 
@@ -37,3 +39,37 @@ def interval_coverage(mean: np.ndarray, variance: np.ndarray, target: np.ndarray
     """Share of ``target`` inside the central 95% Gaussian interval ``mean +- 1.96 sigma``."""
     mean, variance, target = (np.asarray(a, dtype=float).ravel() for a in (mean, variance, target))
     return float(np.mean(np.abs(target - mean) <= 1.959963984540054 * np.sqrt(variance)))
+
+
+def binomial_tail(successes: int, trials: int, probability: float) -> float:
+    """``P(X >= successes)`` for ``X ~ Binomial(trials, probability)``, summed exactly."""
+    return float(
+        sum(
+            math.comb(trials, k) * probability**k * (1.0 - probability) ** (trials - k)
+            for k in range(successes, trials + 1)
+        )
+    )
+
+
+def clopper_pearson_lower(successes: int, trials: int, confidence: float = 0.95) -> float:
+    """One-sided Clopper-Pearson lower bound on a success probability.
+
+    The smallest ``p`` whose chance of ``successes`` or more in ``trials`` is at least
+    ``1 - confidence``, by bisection on the exact binomial tail (``nan`` without trials).
+    """
+    if not 0 <= successes <= trials:
+        raise ValueError(f"successes must lie in [0, trials], got {successes} of {trials}")
+    if not 0 < confidence < 1:
+        raise ValueError(f"confidence must lie in (0, 1), got {confidence}")
+    if trials == 0:
+        return math.nan
+    if successes == 0:
+        return 0.0
+    low, high = 0.0, successes / trials
+    for _ in range(60):  # 2^-60: far below any figure reported
+        middle = 0.5 * (low + high)
+        if binomial_tail(successes, trials, middle) < 1.0 - confidence:
+            low = middle
+        else:
+            high = middle
+    return high

@@ -88,7 +88,9 @@ class MpcConfig:
     # changed needs more (one fixed iteration per tick failed 14/200 episodes at 0.2 kg).
     max_iterations_per_tick: int = 10
     cold_start_iterations: int = 30  # the first plan starts from a blind guess
-    tick_time_cap: float = 0.02  # the control period: a later control is of no use in real time
+    # A watchdog, not the budget: the iteration budgets keep a tick's p99 within the period on
+    # one core, and a cap that binds would make decisions depend on the machine's load.
+    tick_time_cap: float = 0.1
     restart_on_model_change: bool = True  # the shifted plan was made for the old dynamics
     restart_on_stall: bool = True  # a plan whose cost keeps rising is in a bad local minimum
     stall_ticks: int = 5  # 0.1 s of rising cost at 50 Hz
@@ -344,6 +346,18 @@ class DdpMpcController(LeafSystem):
         """The last plan's controls ``(N, m)`` stored in ``context``."""
         m = self.model.num_controls
         return context.get_discrete_state(self._plan_index).value().reshape(-1, m).copy()
+
+    def get_solver_state(self, context) -> dict[str, float]:
+        """The tick-to-tick solver state in ``context``: ``regularization`` (mu),
+        ``has_plan``, ``plan_cost`` (the last plan's cost) and ``rising_ticks`` (consecutive
+        ticks its cost rose, the stall count)."""
+        mu, has_plan, cost, rising = context.get_discrete_state(self._solver_index).value()
+        return {
+            "regularization": float(mu),
+            "has_plan": bool(has_plan > 0.5),
+            "plan_cost": float(cost),
+            "rising_ticks": int(rising),
+        }
 
     def solve_statistics(self) -> dict[str, float]:
         """Summary of all solves since construction or ``reset_statistics``."""

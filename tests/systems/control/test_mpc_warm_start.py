@@ -1,4 +1,5 @@
-"""DdpMpcController's warm start: each tick's guess is the previous plan shifted by one tick.
+"""DdpMpcController's tick: a warm start from the shifted plan, iterations until convergence,
+restarts from candidate guesses when the model changes or the cost stalls, the time cap.
 
 The controller's own DdpSolver is wrapped by a recorder that forwards to the real ``solve``, so
 every tick runs the real DDP and the recorder sees exactly what the controller passed in.
@@ -34,7 +35,9 @@ def recording_controller(config):
                 "regularization": bound.arguments["regularization"],
             }
         )
-        return original(*args, **kwargs)
+        result = original(*args, **kwargs)
+        calls[-1].update(cost=result.cost, iterations=result.iterations)
+        return result
 
     solver.solve = recording_solve
     assert mpc.solver is solver  # the controller solves through this instance
@@ -134,3 +137,77 @@ def test_two_contexts_warm_start_independently(seed):
     tick(mpc, a, 0.02, xa)
     np.testing.assert_array_equal(calls[2]["guess"], np.concatenate([plan_a[1:], plan_a[-1:]]))
     assert calls[2]["max_iterations"] == WARM
+
+
+def recovery_config(**overrides):
+    return MpcConfig(horizon=HORIZON, cold_start_iterations=COLD, **overrides)
+
+
+def test_a_warm_tick_iterates_until_converged_within_its_budget():
+    mpc, calls = recording_controller(recovery_config(max_iterations_per_tick=6))
+    context = mpc.CreateDefaultContext()
+    state = np.array([0.0, 0.0, 0.4, 0.0])
+    tick(mpc, context, 0.0, state)
+    tick(mpc, context, 0.02, state + [0.0, 0.3, 0.2, -0.5])  # a kick: more than one iteration
+    assert calls[1]["max_iterations"] == 6
+    assert 1 < calls[1]["iterations"] <= 6
+    for k in range(2, 30):
+        tick(mpc, context, 0.02 * k, state * 0.0)  # at rest upright: the plan converges
+    assert calls[-1]["iterations"] < 6
+    assert mpc.statistics.iterations[-1] == calls[-1]["iterations"]
+
+
+def test_a_model_change_restarts_from_the_candidates_and_keeps_the_cheapest():
+    cfg = recovery_config(restart_iterations=4)
+    mpc, calls = recording_controller(cfg)
+    context = mpc.CreateDefaultContext()
+    state = np.array([0.0, 0.0, 0.4, 0.0])
+    tick(mpc, context, 0.0, state)
+    tick(mpc, context, 0.02, state)
+    assert len(calls) == 2 and mpc.statistics.restarts == 0
+    plan = mpc.get_plan(context)
+    mpc.set_model_parameters(context, cart_mass=0.2)
+    tick(mpc, context, 0.04, state)
+    restart = calls[2:]
+    assert mpc.statistics.restarts == 1
+    assert len(restart) == 3
+    np.testing.assert_array_equal(restart[0]["guess"], np.concatenate([plan[1:], plan[-1:]]))
+    np.testing.assert_array_equal(restart[1]["guess"], cfg.initial_guess())
+    np.testing.assert_array_equal(restart[2]["guess"], -cfg.initial_guess())
+    assert all(call["max_iterations"] == 4 for call in restart)
+    best = min(call["cost"] for call in restart)
+    assert mpc.get_solver_state(context)["plan_cost"] == best  # the kept plan is the cheapest
+    tick(mpc, context, 0.06, state)  # the plan now matches the model: a warm tick again
+    assert len(calls) == 6 and calls[5]["max_iterations"] == cfg.max_iterations_per_tick
+
+
+def test_without_restarts_a_model_change_is_one_warm_tick():
+    mpc, calls = recording_controller(recovery_config(restart_on_model_change=False))
+    context = mpc.CreateDefaultContext()
+    state = np.array([0.0, 0.0, 0.4, 0.0])
+    tick(mpc, context, 0.0, state)
+    mpc.set_model_parameters(context, cart_mass=0.2)
+    tick(mpc, context, 0.02, state)
+    assert len(calls) == 2 and mpc.statistics.restarts == 0
+
+
+def test_a_cost_that_keeps_rising_restarts_after_stall_ticks():
+    mpc, calls = recording_controller(recovery_config(stall_ticks=3, stall_rise=0.01))
+    context = mpc.CreateDefaultContext()
+    tick(mpc, context, 0.0, np.zeros(4))
+    for k, angle in enumerate([0.2, 0.4, 0.6], start=1):  # pushed further from upright: costlier
+        tick(mpc, context, 0.02 * k, np.array([0.0, 0.0, angle, 0.0]))
+    assert mpc.statistics.restarts == 0
+    assert mpc.get_solver_state(context)["rising_ticks"] == 3  # three rising ticks in a row
+    tick(mpc, context, 0.08, np.array([0.0, 0.0, 0.6, 0.0]))
+    assert mpc.statistics.restarts == 1
+    assert len(calls) == 4 + 3
+    assert mpc.get_solver_state(context)["rising_ticks"] == 0  # a restart starts the count again
+
+
+def test_the_time_cap_stops_iterating_and_is_counted():
+    mpc, calls = recording_controller(recovery_config(tick_time_cap=1e-9))
+    context = mpc.CreateDefaultContext()
+    tick(mpc, context, 0.0, np.array([0.0, 0.0, 0.4, 0.0]))
+    assert calls[0]["iterations"] == 1  # the first iteration always runs
+    assert mpc.statistics.time_cap_hits == 1

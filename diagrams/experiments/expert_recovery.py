@@ -1,0 +1,266 @@
+"""Does the safety net hold? The MPC-DDP expert alone, told of a plant change at a random time.
+
+For each case (a set of plant parameters that change at ``t'``, the expert's model told too),
+each expert of the config runs the same seeded trials: a hanging start, ``t'`` uniform over
+the episode, the task's success test at ``T``. The default compares the project's expert
+(iterations until convergence, restarts from fresh guesses) with the fixed one-iteration
+real-time expert on the paper's three cart masses, a cart-mass sweep and changes of the pole
+mass, pole length and gravity.
+
+Writes ``metrics.json`` (successes per case and expert, with a Clopper-Pearson lower bound and
+every failure; deterministic), ``timings.json`` (tick wall times: median, p90, p99, max),
+``recovery.png`` (success per case), ``recovery_trial.png`` (one trial the baseline fails:
+theta, force and iterations per tick for each expert), ``config.yaml`` and ``report.md``.
+
+Run ``safe-mpc-expert-recovery [--config_name tiny] [--config_text YAML] [--workers W]``.
+"""
+
+import dataclasses
+import functools
+import logging
+import time
+from pathlib import Path
+
+import numpy as np
+from pydrake.common.yaml import yaml_dump_typed
+from tqdm import tqdm
+
+from diagrams.disturbances import ParameterChangeFamily
+from diagrams.study.cli import run_job
+from diagrams.study.expert_trials import ExpertOutcome, ExpertWorker, make_expert_rollout
+from diagrams.study.outputs import write_job_outputs
+from diagrams.study.pool import RolloutPool, RolloutSpec
+from diagrams.study.recovery_report import (
+    find_example,
+    plot_recovery,
+    plot_trial,
+    recovery_report,
+)
+from diagrams.study.statistics import clopper_pearson_lower
+from diagrams.tasks.cartpole import CartPoleTask
+from systems.control.mpc import MpcConfig
+from systems.plants.cartpole import PARAMETER_NAMES, CartPoleParams
+
+_LOG = logging.getLogger(__name__)
+
+
+def fixed_one_iteration_expert() -> MpcConfig:
+    """The paper's real-time expert: one DDP iteration per tick, never a restart."""
+    return MpcConfig(
+        max_iterations_per_tick=1, restart_on_model_change=False, restart_on_stall=False
+    )
+
+
+def _default_cases() -> list[dict[str, float]]:
+    cart_masses = [0.05, 0.1, 0.15, 0.2, 0.25, 0.3, 0.4, 0.5, 0.7, 1.0]  # 1.0: the nominal mass
+    others = [
+        {"pole_mass": 0.05},  # half the pole
+        {"pole_mass": 0.3},  # three times the pole
+        {"pole_half_length": 0.3},  # a 40% shorter pole: faster dynamics
+        {"pole_half_length": 0.8},  # a 60% longer pole
+        {"gravity": 7.35},  # 25% less gravity
+        {"gravity": 12.25},  # 25% more gravity
+    ]
+    return [{"cart_mass": mass} for mass in cart_masses] + others
+
+
+@dataclasses.dataclass
+class ExpertRecoveryConfig:
+    """The expert-alone recovery study.
+
+    Attributes:
+        output_dir: Where the outputs go (created).
+        plant: The true plant's nominal parameters (the expert's model starts from them).
+        experts: Name -> expert settings; every expert runs every trial.
+        cases: Each a set of plant parameters (names of ``CartPoleParams``) set at ``t'``.
+        expert_knows: The expert's model gets the new values at ``t'`` too.
+        trials: Seeded trials per case.
+        duration: ``T`` (s).
+        disturbance_time_range: ``t'`` is uniform in this window (s).
+        required_successes: The pass mark per case (reported, not enforced).
+        seed: Seed of every draw.
+        workers: Rollout processes.
+    """
+
+    output_dir: str = "results/expert_recovery"  # everything this run writes goes here
+    plant: CartPoleParams = dataclasses.field(default_factory=CartPoleParams)
+    experts: dict[str, MpcConfig] = dataclasses.field(
+        default_factory=lambda: {
+            "expert": MpcConfig(),
+            "fixed_one_iteration": fixed_one_iteration_expert(),
+        }
+    )  # the project's expert against the paper's real-time iteration
+    cases: list[dict[str, float]] = dataclasses.field(default_factory=_default_cases)
+    expert_knows: bool = True  # the disturbance the expert is told about
+    trials: int = 200  # a 95% lower bound of 0.985 when all succeed
+    duration: float = 4.0  # the threshold studies' T
+    disturbance_time_range: list[float] = dataclasses.field(
+        default_factory=lambda: [0.0, 4.0]
+    )  # any time in the episode: mid swing-up, mid balance
+    required_successes: int = 199  # at most one failure in 200
+    seed: int = 0
+    workers: int = 2  # the machine's two cores
+
+    def validate(self) -> None:
+        """Raises ValueError naming the bad field."""
+        if not self.experts:
+            raise ValueError("ExpertRecoveryConfig.experts must name at least one expert")
+        for name, mpc in self.experts.items():
+            try:
+                mpc.validate()
+            except ValueError as error:
+                raise ValueError(f"ExpertRecoveryConfig.experts[{name!r}]: {error}") from None
+        self.plant.validate()
+        for index, case in enumerate(self.cases):
+            unknown = set(case) - set(PARAMETER_NAMES)
+            if not case or unknown:
+                raise ValueError(
+                    f"ExpertRecoveryConfig.cases[{index}] must set parameters of "
+                    f"{list(PARAMETER_NAMES)}, got {case}"
+                )
+            CartPoleParams(**(dataclasses.asdict(self.plant) | case)).validate()
+        if self.trials < 1 or not 0 <= self.required_successes <= self.trials:
+            raise ValueError(
+                "ExpertRecoveryConfig.trials must be >= 1 and required_successes <= it"
+            )
+        low, high = self.disturbance_time_range
+        if not 0 <= low <= high <= self.duration:
+            raise ValueError(
+                "ExpertRecoveryConfig.disturbance_time_range must lie in [0, duration], got "
+                f"{self.disturbance_time_range}"
+            )
+
+
+def case_label(case: dict[str, float]) -> str:
+    """``cart_mass 0.2`` (several parameters joined by ``, ``)."""
+    return ", ".join(f"{name} {value:g}" for name, value in case.items())
+
+
+def _specs(config: ExpertRecoveryConfig, index: int, case: dict) -> list[RolloutSpec]:
+    family = ParameterChangeFamily(tuple(case.items()), config.expert_knows)
+    return [
+        RolloutSpec(
+            threshold=0.0,  # unused: no switch
+            seed_words=(config.seed, index, trial),
+            disturbance=family,
+            disturbance_time_range=tuple(config.disturbance_time_range),
+            duration=config.duration,
+        )
+        for trial in range(config.trials)
+    ]
+
+
+def _case_metrics(config, case: dict, outcomes: list[ExpertOutcome]) -> dict:
+    successes = sum(outcome.success for outcome in outcomes)
+    return {
+        "case": case_label(case),
+        "values": case,
+        "trials": len(outcomes),
+        "successes": successes,
+        "success_rate": successes / len(outcomes),
+        "success_lower_95": clopper_pearson_lower(successes, len(outcomes)),
+        "passes": successes >= config.required_successes,
+        "restarts": sum(outcome.restarts for outcome in outcomes),
+        "mean_iterations": float(np.mean([outcome.mean_iterations for outcome in outcomes])),
+        "max_iterations": max(outcome.max_iterations for outcome in outcomes),
+        "failures": [
+            {"trial": trial} | outcome.to_dict()
+            for trial, outcome in enumerate(outcomes)
+            if not outcome.success
+        ],
+    }
+
+
+def _tick_timings(outcomes: list[ExpertOutcome]) -> dict:
+    ticks = np.concatenate([np.asarray(outcome.tick_ms) for outcome in outcomes])
+    return {
+        "ticks": int(ticks.size),
+        "median_ms": float(np.median(ticks)),
+        "p90_ms": float(np.percentile(ticks, 90)),
+        "p99_ms": float(np.percentile(ticks, 99)),
+        "max_ms": float(ticks.max()),
+        "time_cap_hits": sum(outcome.time_cap_hits for outcome in outcomes),
+    }
+
+
+def _run_expert(config, name: str, task, progress: bool) -> list[list[ExpertOutcome]]:
+    """Every case's trials under expert ``name``."""
+    factory = functools.partial(make_expert_rollout, task, config.experts[name])
+    per_case = []
+    with RolloutPool(factory, config.workers, worker=ExpertWorker) as pool:
+        for index, case in enumerate(
+            tqdm(config.cases, desc=f"{name}: cases", disable=not progress)
+        ):
+            per_case.append(pool.map(_specs(config, index, case)))
+    return per_case
+
+
+def _example_trial(config, task, outcomes: dict, output: Path) -> dict | None:
+    """``recovery_trial.png`` of the first trial an expert fails and the first one does not."""
+    found = find_example(outcomes)
+    if found is None:
+        return None
+    case_index, trial = found
+    case = config.cases[case_index]
+    spec = _specs(config, case_index, case)[trial]
+    title = f"{case_label(case)}, trial {trial}"
+    success = plot_trial(config.experts, task, spec, title, output / "recovery_trial.png")
+    return {"case": case_label(case), "trial": trial, "success": success}
+
+
+def run_expert_recovery(config: ExpertRecoveryConfig, progress: bool = True) -> dict:
+    """Runs the study and writes its outputs; returns the metrics (with the timings)."""
+    config.validate()
+    started = time.perf_counter()
+    output = Path(config.output_dir)
+    output.mkdir(parents=True, exist_ok=True)
+    task = CartPoleTask(config.plant)
+    metrics: dict = {"trials_per_case": config.trials, "experts": {}}
+    timings: dict = {"workers": config.workers, "experts": {}}
+    outcomes = {}
+    for name in config.experts:
+        outcomes[name] = _run_expert(config, name, task, progress)
+        cases = [
+            _case_metrics(config, case, result)
+            for case, result in zip(config.cases, outcomes[name], strict=True)
+        ]
+        metrics["experts"][name] = {
+            "cases": cases,
+            "cases_passed": sum(case["passes"] for case in cases),
+            "worst_success_rate": min(case["success_rate"] for case in cases),
+        }
+        timings["experts"][name] = _tick_timings([o for result in outcomes[name] for o in result])
+    plot_recovery(metrics, output / "recovery.png")
+    metrics["example_trial"] = _example_trial(config, task, outcomes, output)
+    timings["wall_seconds"] = time.perf_counter() - started
+    return write_job_outputs(
+        output,
+        metrics,
+        timings,
+        yaml_dump_typed(config),
+        recovery_report(config, metrics, timings),
+    )
+
+
+def _summary(metrics: dict) -> list[str]:
+    return [
+        f"{name}: {expert['cases_passed']}/{len(expert['cases'])} cases pass,"
+        f" worst success {expert['worst_success_rate']:.3f}"
+        for name, expert in metrics["experts"].items()
+    ]
+
+
+def main(argv: list[str] | None = None) -> None:
+    """``safe-mpc-expert-recovery``: the expert-alone recovery study."""
+    run_job(
+        argv,
+        "The MPC-DDP expert alone after a plant change it is told about.",
+        ExpertRecoveryConfig,
+        "expert_recovery",
+        run_expert_recovery,
+        _summary,
+    )
+
+
+if __name__ == "__main__":
+    main()
