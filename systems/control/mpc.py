@@ -88,9 +88,10 @@ class MpcConfig:
     # changed needs more (one fixed iteration per tick failed 14/200 episodes at 0.2 kg).
     max_iterations_per_tick: int = 10
     cold_start_iterations: int = 30  # the first plan starts from a blind guess
-    # A watchdog, not the budget: the iteration budgets keep a tick's p99 within the period on
-    # one core, and a cap that binds would make decisions depend on the machine's load.
-    tick_time_cap: float = 0.1
+    # No cap by default: the iteration budgets bound a tick, and a cap that binds makes the
+    # decisions depend on the machine's load (a loaded 2-core run hit even 0.1 s). A real-time
+    # deployment sets it to the period.
+    tick_time_cap: float = math.inf
     restart_on_model_change: bool = True  # the shifted plan was made for the old dynamics
     restart_on_stall: bool = True  # a plan whose cost keeps rising is in a bad local minimum
     stall_ticks: int = 5  # 0.1 s of rising cost at 50 Hz
@@ -272,6 +273,9 @@ class DdpMpcController(LeafSystem):
         )
         self._initial_guess = cfg.initial_guess(m)
         self._restart_guesses = cfg.restart_guesses(m)
+        # One throw-away iteration compiles (or loads) the solver's kernels now, so that no
+        # tick pays for it against its time cap.
+        self._solver.solve(np.zeros(n), self._initial_guess, max_iterations=1)
         self.statistics = SolveStatistics()
 
         self._state_port = self.DeclareVectorInputPort("state", n)

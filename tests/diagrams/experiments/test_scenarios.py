@@ -4,6 +4,7 @@ import pytest
 from pydrake.common.yaml import yaml_dump_typed
 
 from diagrams.experiments.cartpole_state import CartPoleStateConfig
+from diagrams.experiments.expert_recovery import ExpertRecoveryConfig
 from diagrams.experiments.imitation import ImitationConfig
 from diagrams.experiments.swingup import SwingUpConfig
 from diagrams.study.cli import load_config, scenario_names, scenarios_file
@@ -16,6 +17,7 @@ from diagrams.vision.config import (
 JOBS = {
     "cartpole_state": CartPoleStateConfig,
     "cartpole_vision": CartPoleVisionConfig,
+    "expert_recovery": ExpertRecoveryConfig,
     "imitation": ImitationConfig,
     "swingup": SwingUpConfig,
 }

@@ -1,0 +1,113 @@
+"""The expert recovery study: expert-alone rollouts with a told plant change, and its job.
+
+Real parts throughout: the cart-pole plant and the DDP expert under Drake's Simulator.
+"""
+
+import json
+
+import numpy as np
+import pytest
+
+from diagrams.disturbances import ParameterChangeFamily, PlantParameterChange
+from diagrams.experiments import expert_recovery
+from diagrams.experiments.expert_recovery import ExpertRecoveryConfig, fixed_one_iteration_expert
+from diagrams.study.expert_trials import ExpertWorker, make_expert_rollout
+from diagrams.study.pool import RolloutPool, RolloutSpec
+from diagrams.study.statistics import clopper_pearson_lower
+from diagrams.tasks.cartpole import CartPoleTask
+from systems.control.mpc import MpcConfig
+
+UPRIGHT = np.array([0.05, 0.0, 0.1, 0.0])
+
+
+def test_the_change_reaches_plant_and_expert_at_t_prime_and_changes_the_trajectory():
+    task = CartPoleTask()
+    rollout = make_expert_rollout(task, MpcConfig(horizon=20))
+    nominal = rollout.run(UPRIGHT, 1.0)
+    changed = rollout.run(UPRIGHT, 1.0, PlantParameterChange(0.4, {"cart_mass": 0.2}, True))
+    times = nominal.logs["time"]
+    before, after = times <= 0.4, times > 0.45
+    np.testing.assert_array_equal(nominal.logs["state"][before], changed.logs["state"][before])
+    assert not np.allclose(nominal.logs["state"][after], changed.logs["state"][after])
+    assert nominal.success and changed.success
+    assert changed.solves["restarts"] == 1 and nominal.solves["restarts"] == 0  # told: restarts
+
+
+def test_a_cart_off_the_rail_ends_the_episode_as_a_failure():
+    task = CartPoleTask()
+    rollout = make_expert_rollout(task, MpcConfig(horizon=20))
+    episode = rollout.run(np.array([2.3, 3.0, 0.0, 0.0]), 1.0)  # heading off the rail
+    assert episode.ended_early and not episode.success
+    assert episode.logs["time"][-1] < 1.0
+
+
+def test_the_pool_runs_expert_trials_in_order_and_identically_in_processes():
+    factory = expert_recovery.functools.partial(
+        make_expert_rollout, CartPoleTask(), MpcConfig(horizon=20)
+    )
+    family = ParameterChangeFamily((("cart_mass", 0.3),), True)
+    specs = [RolloutSpec(0.0, (1, k), family, (0.1, 0.5), 0.6) for k in range(3)]
+    with RolloutPool(factory, 1, worker=ExpertWorker) as pool:
+        local = pool.map(specs)
+    with RolloutPool(factory, 2, worker=ExpertWorker) as pool:
+        remote = pool.map(specs)
+    assert [o.to_dict() for o in local] == [o.to_dict() for o in remote]
+    assert len({o.disturbance_time for o in local}) == 3  # each trial its own t'
+    assert "tick_ms" not in local[0].to_dict()  # wall clock stays out of the metrics
+
+
+def test_clopper_pearson_lower_bounds():
+    assert clopper_pearson_lower(200, 200) == pytest.approx(0.05 ** (1 / 200), abs=1e-12)
+    assert clopper_pearson_lower(0, 10) == 0.0
+    assert clopper_pearson_lower(5, 10) == pytest.approx(0.22244, abs=1e-4)
+    assert clopper_pearson_lower(199, 200) < clopper_pearson_lower(200, 200)
+
+
+@pytest.mark.parametrize(
+    "override, field",
+    [
+        ({"cases": [{"cart_weight": 0.2}]}, "cases[0]"),
+        ({"cases": [{"cart_mass": -0.2}]}, "cart_mass"),
+        ({"disturbance_time_range": [0.0, 9.0]}, "disturbance_time_range"),
+        ({"experts": {}}, "experts"),
+        ({"trials": 0}, "trials"),
+    ],
+)
+def test_bad_settings_name_their_field(override, field):
+    config = ExpertRecoveryConfig(**override)
+    with pytest.raises(ValueError, match=field.replace("[", r"\[").replace("]", r"\]")):
+        config.validate()
+
+
+def test_bad_expert_settings_name_the_expert():
+    config = ExpertRecoveryConfig(experts={"mine": MpcConfig(max_iterations_per_tick=0)})
+    with pytest.raises(ValueError, match=r"experts\['mine'\].*max_iterations_per_tick"):
+        config.validate()
+
+
+def test_tiny_job_writes_consistent_deterministic_outputs(tmp_path):
+    arguments = ["--config_name", "tiny", "--quiet", "--config_text", "trials: 2"]
+    expert_recovery.main(arguments + ["--output", str(tmp_path / "a")])
+    metrics = json.loads((tmp_path / "a" / "metrics.json").read_text())
+    for name in ("expert", "fixed_one_iteration"):
+        cases = metrics["experts"][name]["cases"]
+        assert [case["case"] for case in cases] == [f"cart_mass {m}" for m in (0.1, 0.2, 0.3)]
+        for case in cases:
+            assert case["trials"] == 2
+            assert case["successes"] == 2 - len(case["failures"])
+            assert case["success_lower_95"] == clopper_pearson_lower(case["successes"], 2)
+    assert metrics["experts"]["fixed_one_iteration"]["cases"][0]["restarts"] == 0
+    assert metrics["experts"]["expert"]["cases"][0]["restarts"] >= 2  # one per told change
+    timings = json.loads((tmp_path / "a" / "timings.json").read_text())
+    assert timings["experts"]["expert"]["ticks"] > 0
+    assert (tmp_path / "a" / "recovery.png").stat().st_size > 0
+    assert "cart_mass 0.2" in (tmp_path / "a" / "report.md").read_text()
+    expert_recovery.main(arguments + ["--output", str(tmp_path / "b"), "--workers", "2"])
+    again = (tmp_path / "b" / "metrics.json").read_bytes()
+    assert again == (tmp_path / "a" / "metrics.json").read_bytes()
+
+
+def test_the_baseline_is_the_paper_real_time_iteration():
+    baseline = fixed_one_iteration_expert()
+    assert baseline.max_iterations_per_tick == 1
+    assert not baseline.restart_on_model_change and not baseline.restart_on_stall
