@@ -14,6 +14,12 @@ Each section adds its keys to the file (existing keys from other sections are ke
   N = 50 iteration of the expert's solver with its numba kernels (``systems.control.ddp_compiled``)
   and with the interpreted reference loops (``DdpOptions.compiled = False``), interleaved.
 
+* ``expert_tick``: per expert (``expert``, the project's; ``fixed_one_iteration``, the
+  paper's real-time iteration), the median, p90, p99 and max wall time of a tick, the share of
+  ticks over the control period, and DDP iterations per tick, on the same seeded trials of the
+  main job's episode (cart mass told at t'), interleaved; ``expert_tick_median_ratio``: their
+  medians' ratio.
+
 * ``policy_decision_ms``: median of one ``BayesianPolicy`` decision (K = 50 MC samples in one
   batched pass, the default 2 x 256 BayesianMLP), observation to (control, uncertainty).
 * ``mc_batched_speedup``: K = 50 sequential forward passes over one batched pass, same model,
@@ -41,6 +47,7 @@ Run ``safe-mpc-benchmark [--output benchmark.json] [--sections mpc]``.
 """
 
 import argparse
+import functools
 import json
 import os
 import platform
@@ -50,7 +57,14 @@ from pathlib import Path
 import numpy as np
 
 from diagrams.builders import MakeClosedLoopDiagram
+from diagrams.disturbances import ParameterChangeFamily
+from diagrams.study.expert_trials import (
+    ExpertWorker,
+    fixed_one_iteration_expert,
+    make_expert_rollout,
+)
 from diagrams.study.outputs import write_json
+from diagrams.study.pool import RolloutSpec
 from diagrams.tasks.cartpole import CartPoleTask
 from systems.control.ddp import DdpSolver
 from systems.control.discretization import EulerDiscretization, SystemEulerDiscretization
@@ -308,7 +322,58 @@ def benchmark_vision(
     return results
 
 
-SECTIONS = {"mpc": benchmark_mpc, "policy": benchmark_policy, "vision": benchmark_vision}
+def _tick_summary(ticks: list[float], iterations: list[int], period: float) -> dict:
+    ticks_ms = np.asarray(ticks)
+    return {
+        "median_ms": float(np.median(ticks_ms)),
+        "p90_ms": float(np.percentile(ticks_ms, 90)),
+        "p99_ms": float(np.percentile(ticks_ms, 99)),
+        "max_ms": float(ticks_ms.max()),
+        "over_period_share": float(np.mean(ticks_ms > period * 1e3)),
+        "mean_iterations": float(np.mean(iterations)),
+        "max_iterations": int(np.max(iterations)),
+        "ticks": int(ticks_ms.size),
+    }
+
+
+def benchmark_expert(trials: int = 20, cart_mass: float = 0.2) -> dict:
+    """Tick times of the project's expert and of the fixed one-iteration expert on the same
+    seeded trials (the main job's episode: a hanging start, the cart mass told at t' in
+    [0.2, 1.0] s), interleaved trial by trial in this process."""
+    task = CartPoleTask()
+    experts = {"expert": MpcConfig(), "fixed_one_iteration": fixed_one_iteration_expert()}
+    workers = {
+        name: ExpertWorker(functools.partial(make_expert_rollout, task, mpc))
+        for name, mpc in experts.items()
+    }
+    family = ParameterChangeFamily((("cart_mass", cart_mass),), True)
+    ticks: dict = {name: [] for name in experts}
+    iterations: dict = {name: [] for name in experts}
+    successes = dict.fromkeys(experts, 0)
+    for trial in range(trials):
+        spec = RolloutSpec(0.0, (2026, trial), family, (0.2, 1.0), 4.0)
+        for name, worker in workers.items():
+            outcome = worker(spec)
+            ticks[name].extend(outcome.tick_ms)
+            iterations[name].extend(worker.rollout.expert.statistics.iterations)
+            successes[name] += int(outcome.success)
+    period = MpcConfig().period
+    summary = {name: _tick_summary(ticks[name], iterations[name], period) for name in experts}
+    for name in experts:
+        summary[name]["successes"] = f"{successes[name]}/{trials}"
+    return {
+        "expert_tick": summary,
+        "expert_tick_median_ratio": summary["expert"]["median_ms"]
+        / summary["fixed_one_iteration"]["median_ms"],
+    }
+
+
+SECTIONS = {
+    "mpc": benchmark_mpc,
+    "expert": benchmark_expert,
+    "policy": benchmark_policy,
+    "vision": benchmark_vision,
+}
 
 
 def run_benchmarks(output: Path, sections: list[str]) -> dict:

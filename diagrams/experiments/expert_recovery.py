@@ -27,7 +27,12 @@ from tqdm import tqdm
 
 from diagrams.disturbances import ParameterChangeFamily
 from diagrams.study.cli import run_job
-from diagrams.study.expert_trials import ExpertOutcome, ExpertWorker, make_expert_rollout
+from diagrams.study.expert_trials import (
+    ExpertOutcome,
+    ExpertWorker,
+    fixed_one_iteration_expert,
+    make_expert_rollout,
+)
 from diagrams.study.outputs import write_job_outputs
 from diagrams.study.pool import RolloutPool, RolloutSpec
 from diagrams.study.recovery_report import (
@@ -42,13 +47,6 @@ from systems.control.mpc import MpcConfig
 from systems.plants.cartpole import PARAMETER_NAMES, CartPoleParams
 
 _LOG = logging.getLogger(__name__)
-
-
-def fixed_one_iteration_expert() -> MpcConfig:
-    """The paper's real-time expert: one DDP iteration per tick, never a restart."""
-    return MpcConfig(
-        max_iterations_per_tick=1, restart_on_model_change=False, restart_on_stall=False
-    )
 
 
 def _default_cases() -> list[dict[str, float]]:

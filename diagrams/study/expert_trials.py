@@ -56,6 +56,13 @@ EXPERT_TIMING_FIELDS = ("tick_ms", "time_cap_hits")
 """``ExpertOutcome`` fields that depend on the machine's speed."""
 
 
+def fixed_one_iteration_expert() -> MpcConfig:
+    """The paper's real-time expert: one DDP iteration per tick, never a restart."""
+    return MpcConfig(
+        max_iterations_per_tick=1, restart_on_model_change=False, restart_on_stall=False
+    )
+
+
 def make_expert_rollout(task: Task, mpc: MpcConfig) -> ExpertRollout:
     """The expert alone on ``task``: a ``DdpMpcController`` on ``task.expert_model()``."""
     return ExpertRollout(task, DdpMpcController(task.expert_model(), mpc), mpc.period)

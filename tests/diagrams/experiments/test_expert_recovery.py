@@ -3,6 +3,7 @@
 Real parts throughout: the cart-pole plant and the DDP expert under Drake's Simulator.
 """
 
+import functools
 import json
 
 import numpy as np
@@ -10,8 +11,12 @@ import pytest
 
 from diagrams.disturbances import ParameterChangeFamily, PlantParameterChange
 from diagrams.experiments import expert_recovery
-from diagrams.experiments.expert_recovery import ExpertRecoveryConfig, fixed_one_iteration_expert
-from diagrams.study.expert_trials import ExpertWorker, make_expert_rollout
+from diagrams.experiments.expert_recovery import ExpertRecoveryConfig
+from diagrams.study.expert_trials import (
+    ExpertWorker,
+    fixed_one_iteration_expert,
+    make_expert_rollout,
+)
 from diagrams.study.pool import RolloutPool, RolloutSpec
 from diagrams.study.statistics import clopper_pearson_lower
 from diagrams.tasks.cartpole import CartPoleTask
@@ -42,9 +47,7 @@ def test_a_cart_off_the_rail_ends_the_episode_as_a_failure():
 
 
 def test_the_pool_runs_expert_trials_in_order_and_identically_in_processes():
-    factory = expert_recovery.functools.partial(
-        make_expert_rollout, CartPoleTask(), MpcConfig(horizon=20)
-    )
+    factory = functools.partial(make_expert_rollout, CartPoleTask(), MpcConfig(horizon=20))
     family = ParameterChangeFamily((("cart_mass", 0.3),), True)
     specs = [RolloutSpec(0.0, (1, k), family, (0.1, 0.5), 0.6) for k in range(3)]
     with RolloutPool(factory, 1, worker=ExpertWorker) as pool:
