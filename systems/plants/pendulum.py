@@ -9,7 +9,9 @@ port ``tau`` is the joint torque (N m) and its numeric parameter is ``PendulumPa
 ``PendulumModel`` implements ``systems.plants.model.DynamicsModel`` on the plant itself: the
 expert's Jacobians come from Drake autodiff through the plant's ``ToAutoDiffXd()`` conversion
 (``EvalTimeDerivatives`` knot by knot on the ``AutoDiffXd`` system), so the model and the
-simulated plant are one and the same code. The float path is the formula above on Python floats
+simulated plant are one and the same code. Symbolic entries go through its ``ToSymbolic()``
+conversion the same way (``systems.control.symbolic_jacobians`` differentiates that expression
+and compiles it). The float path is the formula above on Python floats
 or numpy arrays, with the same IEEE operations as Drake's C++ (a test checks it is bit-identical
 to the float plant); it serves the solver's rollouts.
 """
@@ -21,6 +23,7 @@ from typing import Any
 import numpy as np
 from pydrake.autodiffutils import AutoDiffXd
 from pydrake.examples import PendulumParams, PendulumPlant
+from pydrake.symbolic import Expression, Variable
 
 from systems.plants.model import check_named_values
 
@@ -102,6 +105,7 @@ class PendulumModel:
         self.autodiff_plant = self.plant.ToAutoDiffXd()
         self._autodiff_context = self.autodiff_plant.CreateDefaultContext()
         self._autodiff_input = self.autodiff_plant.get_input_port()
+        self._symbolic = None  # (plant, context, input port), converted on first symbolic call
 
     def default_parameters(self) -> np.ndarray:
         """``[mass, length, damping, gravity]`` of ``params``."""
@@ -120,19 +124,22 @@ class PendulumModel:
         """``[thetadot, thetaddot]`` for ``state`` ``(2, ...)`` and ``control`` ``(1, ...)``.
 
         Args:
-            state: Floats, or ``AutoDiffXd`` entries (an object array).
+            state: Floats, or ``AutoDiffXd`` or ``symbolic.Expression`` / ``Variable`` entries
+                (an object array).
             control: The torque, of the same scalar type; its trailing axes broadcast against
                 the state's.
-            parameters: ``[mass, length, damping, gravity]``: floats, or ``AutoDiffXd``
-                entries (derivatives with respect to the parameters; then the result is
-                ``AutoDiffXd`` even for float states).
+            parameters: ``[mass, length, damping, gravity]``: floats, or entries of the same
+                object scalar type (derivatives with respect to the parameters, or the
+                parameters as symbols; then the result is of that type even for float states).
 
         Returns:
             An array ``(2, ...)`` of the inputs' scalar type: floats from the formula, or
-            ``AutoDiffXd`` from the ``AutoDiffXd`` plant's ``EvalTimeDerivatives``.
+            ``AutoDiffXd`` / ``Expression`` from that plant conversion's
+            ``EvalTimeDerivatives``.
 
         Raises:
-            TypeError: an object array of another scalar type (e.g. symbolic).
+            TypeError: an object array of another scalar type, or one mixing ``AutoDiffXd``
+                and symbolic entries.
         """
         state, control = np.asarray(state), np.asarray(control)
         floats = state.dtype != object and control.dtype != object
@@ -141,35 +148,54 @@ class PendulumModel:
                 values = [float(p) for p in parameters]
                 return np.array(pendulum_dynamics_floats(state.tolist(), control.tolist(), values))
             return _array_dynamics(state, control, parameters)
-        return self._autodiff_dynamics(state, control, parameters)
-
-    def _autodiff_dynamics(self, state: np.ndarray, control: np.ndarray, parameters) -> np.ndarray:
-        """``EvalTimeDerivatives`` of the ``AutoDiffXd`` plant, one knot at a time."""
-        trailing = np.broadcast_shapes(state.shape[1:], control.shape[1:])
-        states = _as_autodiff(np.broadcast_to(state, (2, *trailing)).reshape(2, -1))
-        controls = _as_autodiff(np.broadcast_to(control, (1, *trailing)).reshape(1, -1))
-        context, port = self._autodiff_context, self._autodiff_input
-        context.get_mutable_numeric_parameter(0).SetFromVector(_as_autodiff(parameters))
-        result = np.empty(states.shape, dtype=object)
-        for knot in range(states.shape[1]):
-            context.SetContinuousState(states[:, knot])
-            port.FixValue(context, controls[:, knot])
-            result[:, knot] = self.autodiff_plant.EvalTimeDerivatives(context).CopyToVector()
-        return result.reshape(2, *trailing)
+        if _is_symbolic(state, control, parameters):
+            if self._symbolic is None:
+                plant = self.plant.ToSymbolic()
+                self._symbolic = (plant, plant.CreateDefaultContext(), plant.get_input_port())
+            return _converted_dynamics(*self._symbolic, state, control, parameters, Expression)
+        autodiff = (self.autodiff_plant, self._autodiff_context, self._autodiff_input)
+        return _converted_dynamics(*autodiff, state, control, parameters, AutoDiffXd)
 
 
-def _as_autodiff(values) -> np.ndarray:
-    """An object array of ``AutoDiffXd`` of ``values``' shape (floats become constants)."""
+def _is_symbolic(*arrays) -> bool:
+    """Whether any entry of the (object) arrays is a ``symbolic.Expression`` or ``Variable``."""
+    return any(
+        isinstance(value, Expression | Variable)
+        for array in arrays
+        for value in np.asarray(array, dtype=object).flat
+    )
+
+
+def _converted_dynamics(plant, context, port, state, control, parameters, scalar) -> np.ndarray:
+    """``EvalTimeDerivatives`` of a scalar conversion of the plant, one knot at a time."""
+    trailing = np.broadcast_shapes(state.shape[1:], control.shape[1:])
+    states = _as_scalar(np.broadcast_to(state, (2, *trailing)).reshape(2, -1), scalar)
+    controls = _as_scalar(np.broadcast_to(control, (1, *trailing)).reshape(1, -1), scalar)
+    context.get_mutable_numeric_parameter(0).SetFromVector(_as_scalar(parameters, scalar))
+    result = np.empty(states.shape, dtype=object)
+    for knot in range(states.shape[1]):
+        context.SetContinuousState(states[:, knot])
+        port.FixValue(context, controls[:, knot])
+        result[:, knot] = plant.EvalTimeDerivatives(context).CopyToVector()
+    return result.reshape(2, *trailing)
+
+
+def _as_scalar(values, scalar: type) -> np.ndarray:
+    """An object array of ``scalar`` (``AutoDiffXd`` or ``Expression``) of ``values``' shape
+    (floats become constants, symbolic variables expressions)."""
     values = np.asarray(values, dtype=object)
     result = np.empty(values.shape, dtype=object)
     for index, value in np.ndenumerate(values):
-        if isinstance(value, AutoDiffXd):
+        if isinstance(value, scalar):
             result[index] = value
+        elif scalar is Expression and isinstance(value, Variable):
+            result[index] = Expression(value)
         elif isinstance(value, int | float | np.floating | np.integer):
-            result[index] = AutoDiffXd(float(value))
+            result[index] = scalar(float(value))
         else:
             raise TypeError(
-                f"PendulumModel.dynamics takes float or AutoDiffXd entries, got {type(value)}"
+                "PendulumModel.dynamics takes float, AutoDiffXd or symbolic entries (not both "
+                f"of the last two), got {type(value)} among {scalar.__name__}"
             )
     return result
 
