@@ -12,7 +12,10 @@ the paper leaves out:
   continuous dynamics are evaluated once on the seeded ``(n + m, N)`` array, and
   ``ExtractGradient`` reads all ``N`` Jacobians back. No finite differences, no hand-derived
   formulas. ``SystemEulerDiscretization`` does the same through any scalar-convertible Drake
-  ``System`` (slower: one ``EvalTimeDerivatives`` per knot).
+  ``System`` (slower: one ``EvalTimeDerivatives`` per knot). Where the model's dynamics are
+  also written for Drake's symbolic scalar, ``systems.control.symbolic_jacobians`` derives the
+  same Jacobians once by symbolic differentiation and compiles them (numba), and the solver
+  runs that kernel instead (``DdpOptions.compiled``).
 * **Regularisation**: Levenberg-Marquardt on ``Q_uu`` (``Q_uu + mu I``); ``mu`` grows when the
   backward pass meets a non-positive-definite ``Q_uu`` or the line search fails, and shrinks after
   an accepted step (Tassa, Erez & Todorov 2012 schedule).
@@ -63,8 +66,10 @@ class DdpOptions:
         armijo: Accept a step whose actual decrease is at least this share of the predicted one.
         boxqp_iterations: Projected-Newton iterations for the ``m > 1`` box QP.
         compiled: Run the rollouts and the ``m = 1`` backward recursion as numba-compiled
-            loops (``systems.control.ddp_compiled``) when the model offers compiled dynamics;
-            False runs the interpreted reference loops (the same operations, several times slower).
+            loops (``systems.control.ddp_compiled``) when the model offers compiled dynamics,
+            and the Jacobians through its compiled kernel when it offers one
+            (``EulerDiscretization.compiled_jacobians``); False runs the interpreted reference
+            loops (the same operations, several times slower) and the autodiff Jacobians.
     """
 
     max_iterations: int = 100  # offline solves converge in tens; MPC passes its own 1-2
@@ -324,12 +329,19 @@ class DdpSolver:
 
     # -- backward pass ----------------------------------------------------------------------
 
+    def _jacobians(self, states, controls) -> tuple[np.ndarray, np.ndarray]:
+        """``A``, ``B``: compiled when the model offers compiled Jacobians and
+        ``options.compiled`` allows them, else from autodiff."""
+        if getattr(self.dynamics, "compiled_jacobians", None) is None:
+            return self.dynamics.jacobians(states, controls)
+        return self.dynamics.jacobians(states, controls, compiled=self.options.compiled)
+
     def _backward(self, states, controls, mu):
         """One backward pass. Returns ``(k, K, dv_linear, dv_quadratic)`` or None if not PD."""
         dt = self.dynamics.time_step
         horizon = controls.shape[0]
         n, m = states.shape[1], controls.shape[1]
-        a, b = self.dynamics.jacobians(states[:-1], controls)
+        a, b = self._jacobians(states[:-1], controls)
         lx, lu, lxx, luu = self.cost.running_derivatives(states[:-1], controls)
         vx, vxx = self.cost.terminal_derivatives(states[-1])
         # Stack [A B] so the Q expansion is two products per knot.

@@ -6,8 +6,9 @@ three sequential loops over the horizon (the nominal rollout, the line-search ro
 backward pass). Interpreted Python spends microseconds per operation there; these kernels run
 the same loops compiled, with the same operations in the same order as the Python paths of
 ``DdpSolver`` (which stay, as the reference a test compares against and as the fallback when a
-model has no compiled dynamics). The Jacobians are not here: they still come from Drake's
-``AutoDiffXd`` (``EulerDiscretization.jacobians``).
+model has no compiled dynamics). The Jacobians are not here: they come from Drake's
+``AutoDiffXd`` or from a kernel compiled from their symbolic derivation
+(``EulerDiscretization.jacobians``, ``systems.control.symbolic_jacobians``).
 
 A compiled model is a ``numba.cfunc`` of ``COMPILED_DYNAMICS_SIGNATURE``
 (``systems.plants.model``),

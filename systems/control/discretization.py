@@ -2,7 +2,8 @@
 
 ``EulerDiscretization`` steps a vectorised continuous model ``x + dt f(x, u)`` and takes all
 ``N`` Jacobians of a horizon from one ``AutoDiffXd`` evaluation (``InitializeAutoDiff`` seeds
-the whole ``(n + m, N)`` array, ``ExtractGradient`` reads the gradients back).
+the whole ``(n + m, N)`` array, ``ExtractGradient`` reads the gradients back), or, given a
+compiled kernel of the same derivatives (``systems.control.symbolic_jacobians``), from that.
 ``SystemEulerDiscretization`` does the same through any scalar-convertible Drake ``System``
 (one ``EvalTimeDerivatives`` per knot). ``DiscreteDynamics`` is what the solver needs of either.
 """
@@ -48,15 +49,20 @@ class EulerDiscretization:
         float_dynamics: Optional: the same model for one state on Python floats,
             ``(x: list[n], u: list[m]) -> n floats`` (e.g. ``cartpole_dynamics_floats``). With
             it the solver's rollouts run on floats (``step_floats``), several times cheaper than
-            numpy's per-call overhead on 4-element arrays; without it they use ``step``. The
-            Jacobians always come from ``dynamics`` through autodiff.
+            numpy's per-call overhead on 4-element arrays; without it they use ``step``.
         compiled_dynamics: Optional: the same model as a ``numba.njit`` function
             ``(x, u, parameters, out) -> None`` writing ``xdot`` into ``out`` (e.g.
             ``cartpole_dynamics_compiled``). With it (and ``DdpOptions.compiled``) the solver's
             rollouts and its ``m = 1`` backward pass run compiled
             (``systems.control.ddp_compiled``).
-        parameters: The float array passed to ``compiled_dynamics`` (read at every call, so
-            changing it in place changes the model).
+        parameters: The float array passed to ``compiled_dynamics`` and ``compiled_jacobians``
+            (read at every call, so changing it in place changes the model).
+        compiled_jacobians: Optional: a kernel ``(states, controls, parameters, time_step,
+            a_out, b_out) -> None`` writing the same ``A`` and ``B`` as the autodiff path (to
+            rounding), e.g. ``systems.control.symbolic_jacobians.compile_jacobians(model)``.
+            With it ``jacobians`` runs the kernel unless called with ``compiled=False`` (the
+            solver passes ``DdpOptions.compiled``); without it the Jacobians always come from
+            ``dynamics`` through autodiff.
     """
 
     def __init__(
@@ -68,6 +74,7 @@ class EulerDiscretization:
         float_dynamics: Callable[[list[float], list[float]], Sequence[float]] | None = None,
         compiled_dynamics: Callable[..., None] | None = None,
         parameters: np.ndarray | None = None,
+        compiled_jacobians: Callable[..., None] | None = None,
     ) -> None:
         if not (time_step > 0 and math.isfinite(time_step)):
             raise ValueError(f"time_step must be finite and > 0, got {time_step}")
@@ -75,7 +82,10 @@ class EulerDiscretization:
         self.float_dynamics = float_dynamics
         if compiled_dynamics is not None and parameters is None:
             raise ValueError("EulerDiscretization.compiled_dynamics needs its parameters array")
+        if compiled_jacobians is not None and parameters is None:
+            raise ValueError("EulerDiscretization.compiled_jacobians needs its parameters array")
         self.compiled_dynamics = compiled_dynamics
+        self.compiled_jacobians = compiled_jacobians
         self.parameters = None if parameters is None else np.asarray(parameters, dtype=float)
         if self.parameters is not None and self.parameters is not parameters:
             raise ValueError(
@@ -99,15 +109,31 @@ class EulerDiscretization:
         dt = self.time_step
         return [xi + dt * di for xi, di in zip(x, self.float_dynamics(x, u), strict=True)]
 
-    def jacobians(self, states: np.ndarray, controls: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """Autodiff ``A = I + dt df/dx``, ``B = dt df/du`` at each of the ``N`` knots.
+    def jacobians(
+        self, states: np.ndarray, controls: np.ndarray, compiled: bool = True
+    ) -> tuple[np.ndarray, np.ndarray]:
+        """``A = I + dt df/dx``, ``B = dt df/du`` at each of the ``N`` knots.
 
         Args:
             states: Shape ``(N, n)`` (the last state of a trajectory is not needed).
             controls: Shape ``(N, m)``.
+            compiled: Run ``compiled_jacobians`` if there is one; False (or none) takes them
+                from one autodiff evaluation of ``dynamics``.
         """
         n, m = self.num_states, self.num_controls
         count = states.shape[0]
+        if compiled and self.compiled_jacobians is not None:
+            a = np.empty((count, n, n))
+            b = np.empty((count, n, m))
+            self.compiled_jacobians(
+                np.ascontiguousarray(states, dtype=float),
+                np.ascontiguousarray(controls, dtype=float),
+                self.parameters,
+                self.time_step,
+                a,
+                b,
+            )
+            return a, b
         values = np.concatenate([states.T, controls.T], axis=0)  # (n + m, N)
         seed = self._seed_cache.get(count)
         if seed is None:
