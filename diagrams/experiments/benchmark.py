@@ -19,6 +19,15 @@ Each section adds its keys to the file (existing keys from other sections are ke
   ticks over the control period, and DDP iterations per tick, on the same seeded trials of the
   main job's episode (cart mass told at t'), interleaved; ``expert_tick_median_ratio``: their
   medians' ratio.
+* ``ddp_jacobians_N50_us``: median of one ``EulerDiscretization.jacobians`` call along an
+  N = 50 cart-pole plan, from one ``AutoDiffXd`` evaluation (``autodiff``) and from the kernel
+  compiled from Drake's symbolic derivatives (``compiled``, ``systems.control.symbolic_jacobians``);
+  ``ddp_jacobians_compiled_speedup`` is their ratio.
+* ``ddp_solve_N50_one_iteration_jacobians_ms``: one warm-started N = 50 iteration of the
+  expert's compiled solver with either kind of Jacobian, interleaved;
+  ``ddp_jacobians_compiled_vs_autodiff_iteration_ratio`` is compiled over autodiff.
+* ``ddp_jacobians_compile_s``: what deriving and compiling the cart-pole kernel took, once per
+  process.
 
 * ``policy_decision_ms``: median of one ``BayesianPolicy`` decision (K = 50 MC samples in one
   batched pass, the default 2 x 256 BayesianMLP), observation to (control, uncertainty).
@@ -69,6 +78,7 @@ from diagrams.tasks.cartpole import CartPoleTask
 from systems.control.ddp import DdpSolver
 from systems.control.discretization import EulerDiscretization, SystemEulerDiscretization
 from systems.control.mpc import DdpMpcController, MpcConfig
+from systems.control.symbolic_jacobians import build_times, compile_jacobians
 from systems.plants.cartpole import CartPoleModel, CartPoleParams, CartPolePlant, cartpole_dynamics
 
 MPC_SETTINGS = ((50, 1), (100, 1), (100, 2))
@@ -175,6 +185,43 @@ def benchmark_mpc(episodes: int = 3, duration: float = 4.0) -> dict:
     results["ddp_jacobian_batched_ms"] = jacobians
     results["ddp_jacobian_batched_speedup"] = per_knot_ms / jacobians
     return results
+
+
+def benchmark_jacobians(repeats: int = 200) -> dict:
+    """Autodiff against compiled symbolic Jacobians: the call alone and one DDP iteration."""
+    expert = DdpMpcController(CartPoleModel(), MpcConfig())
+    solver, dynamics = expert.solver, expert.solver.dynamics
+    kernel = compile_jacobians(expert.model, dynamics.parameters)
+    build_s = build_times()[(CartPoleModel, 4, 1, 4)]
+    x0 = np.array([0.0, 0.0, np.pi, 0.0])
+    plan = solver.solve(x0, expert.config.initial_guess(), max_iterations=30)
+    states, controls = plan.states[:-1], plan.controls
+    dynamics.compiled_jacobians = kernel
+    autodiff_us = 1e3 * _median_time_ms(
+        lambda: dynamics.jacobians(states, controls, compiled=False), repeats
+    )
+    compiled_us = 1e3 * _median_time_ms(lambda: dynamics.jacobians(states, controls), 20 * repeats)
+    # One iteration with each, interleaved; everything else runs the same compiled kernels.
+    shifted = np.concatenate([plan.controls[1:], plan.controls[-1:]])
+    solve_times: dict[str, list[float]] = {"autodiff": [], "compiled": []}
+    for _ in range(repeats):
+        for name, jacobians in (("autodiff", None), ("compiled", kernel)):
+            dynamics.compiled_jacobians = jacobians
+            start = time.perf_counter()
+            solver.solve(
+                plan.states[1], shifted, max_iterations=1, regularization=plan.regularization
+            )
+            solve_times[name].append((time.perf_counter() - start) * 1e3)
+    solve_ms = {name: float(np.median(times)) for name, times in solve_times.items()}
+    return {
+        "ddp_jacobians_N50_us": {"autodiff": autodiff_us, "compiled": compiled_us},
+        "ddp_jacobians_compiled_speedup": autodiff_us / compiled_us,
+        "ddp_solve_N50_one_iteration_jacobians_ms": solve_ms,
+        "ddp_jacobians_compiled_vs_autodiff_iteration_ratio": (
+            solve_ms["compiled"] / solve_ms["autodiff"]
+        ),
+        "ddp_jacobians_compile_s": build_s,
+    }
 
 
 def _policy_model(checkpoint: str | None):
@@ -370,6 +417,7 @@ def benchmark_expert(trials: int = 20, cart_mass: float = 0.2) -> dict:
 
 SECTIONS = {
     "mpc": benchmark_mpc,
+    "jacobians": benchmark_jacobians,
     "expert": benchmark_expert,
     "policy": benchmark_policy,
     "vision": benchmark_vision,
