@@ -8,6 +8,7 @@ import pytest
 import torch
 from pydrake.autodiffutils import ExtractGradient, InitializeAutoDiff
 from pydrake.examples import PendulumParams, PendulumPlant
+from pydrake.symbolic import Expression
 
 from diagrams.builders import MakeClosedLoopDiagram
 from diagrams.disturbances import ParameterChangeFamily, PlantParameterChange
@@ -215,9 +216,16 @@ class RecordingModel(PendulumModel):
         self.masses: list[float] = []
 
     def dynamics(self, state, control, parameters):
-        """``PendulumModel.dynamics``, recording ``parameters[0]``."""
-        self.masses.append(float(parameters[0]))
+        """``PendulumModel.dynamics``, recording ``parameters[0]`` where it has a value (not
+        while the Jacobians are derived symbolically)."""
+        if not isinstance(parameters[0], Expression):
+            self.masses.append(float(parameters[0]))
         return super().dynamics(state, control, parameters)
+
+    def float_dynamics(self, state, control, parameters):
+        """``PendulumModel.float_dynamics`` (the rollouts), recording ``parameters[0]``."""
+        self.masses.append(float(parameters[0]))
+        return super().float_dynamics(state, control, parameters)
 
 
 class RecordingTask(PendulumTask):
