@@ -37,6 +37,7 @@ from pydrake.systems.framework import BasicVector, EventStatus, LeafSystem
 from systems.control.cost import AngleAwareQuadraticCost
 from systems.control.ddp import DdpOptions, DdpSolver
 from systems.control.discretization import EulerDiscretization
+from systems.control.symbolic_jacobians import compile_jacobians
 from systems.plants.model import DynamicsModel
 
 _LOG = logging.getLogger(__name__)
@@ -263,6 +264,7 @@ class DdpMpcController(LeafSystem):
             float_dynamics=float_dynamics,
             compiled_dynamics=model.compiled_dynamics,
             parameters=model_vector,
+            compiled_jacobians=compile_jacobians(model, model_vector) if cfg.ddp.compiled else None,
         )
         self._solver = DdpSolver(
             self._dynamics,

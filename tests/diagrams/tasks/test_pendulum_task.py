@@ -238,6 +238,7 @@ class RecordingTask(PendulumTask):
 
 def test_informed_expert_takes_over_at_the_mass_change_and_recovers(trained):
     rollout = build_pendulum_rollout(trained[0], RecordingTask())
+    rollout.expert.model.masses.clear()  # the constructor's warm-up iteration is not a plan
     change = PlantParameterChange(0.4, HEAVY, expert_knows=True)
     start = rollout.task.draw_start(np.random.default_rng(3))
     result = rollout.run(start, 5.0, threshold=0.0, disturbance=change)
