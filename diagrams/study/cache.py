@@ -3,11 +3,13 @@
 A key is the sha256 of the typed settings the artifact depends on (``settings_key``): each part
 is rendered canonically (``yaml_dump_typed`` for configs, sorted JSON for plain values) under its
 name, so a change to any setting that matters gives another key, and settings that do not
-matter are simply not passed. The key is stored inside the artifact (a checkpoint's extra, an
+matter are simply not passed. Every key also covers the project's source (``source_digest``):
+code that changed may change the result. The key is stored inside the artifact (a checkpoint's extra, an
 ``.npz`` entry), so a stale file is recomputed and overwritten, never silently reused.
 """
 
 import dataclasses
+import functools
 import hashlib
 import io
 import json
@@ -30,14 +32,32 @@ def _canonical(value: Any) -> str:
     return json.dumps(to_jsonable(value), sort_keys=True)
 
 
+_PACKAGES = ("systems", "diagrams")
+"""The project's packages: their source is part of every key."""
+
+
+@functools.lru_cache(maxsize=1)
+def source_digest() -> str:
+    """The sha256 (hex) of the project's Python source (every ``.py`` of ``systems`` and
+    ``diagrams``, by relative path): an artifact made by other code is never reused."""
+    root = Path(__file__).resolve().parents[2]
+    digest = hashlib.sha256()
+    for package in _PACKAGES:
+        for path in sorted((root / package).rglob("*.py")):
+            digest.update(f"{path.relative_to(root).as_posix()}\n".encode())
+            digest.update(path.read_bytes())
+    return digest.hexdigest()
+
+
 def settings_key(**parts: Any) -> str:
-    """The sha256 (hex) of the named parts, each rendered canonically.
+    """The sha256 (hex) of the named parts, each rendered canonically, and of the source.
 
     Args:
         **parts: Typed configs (dataclasses or Drake's configs) or plain values (numbers,
             strings, lists, dicts, other keys).
     """
     digest = hashlib.sha256()
+    digest.update(f"source\n{source_digest()}\n".encode())
     for name in sorted(parts):
         digest.update(f"{name}\n{_canonical(parts[name])}\n".encode())
     return digest.hexdigest()

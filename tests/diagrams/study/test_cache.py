@@ -5,6 +5,7 @@ import numpy as np
 import pytest
 import torch
 
+from diagrams.study import cache
 from diagrams.study.cache import ArtifactCache, settings_key
 from diagrams.study.cem import CemConfig
 from systems.learning import BayesianMLP
@@ -69,3 +70,23 @@ def test_the_key_is_stored_with_the_arrays(tmp_path, value):
     ArtifactCache().arrays(path, f"key {value}", Counting(value))
     with np.load(path) as data:
         assert str(data["cache_key"]) == f"key {value}"
+
+
+def test_the_key_covers_the_project_source(monkeypatch):
+    key = cache.settings_key(config=CemConfig())
+    assert cache.source_digest() == cache.source_digest()  # stable within a process
+    monkeypatch.setattr(cache, "source_digest", lambda: "0" * 64)  # other code
+    assert cache.settings_key(config=CemConfig()) != key
+
+
+def test_the_source_digest_reads_every_module(tmp_path, monkeypatch):
+    for package in ("systems", "diagrams"):
+        (tmp_path / package / "sub").mkdir(parents=True)
+        (tmp_path / package / "sub" / "module.py").write_text("x = 1\n")
+    monkeypatch.setattr(cache, "Path", lambda _: tmp_path / "diagrams" / "study" / "cache.py")
+    cache.source_digest.cache_clear()
+    before = cache.source_digest()
+    (tmp_path / "systems" / "sub" / "module.py").write_text("x = 2\n")
+    cache.source_digest.cache_clear()
+    assert cache.source_digest() != before
+    cache.source_digest.cache_clear()
