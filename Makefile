@@ -4,7 +4,7 @@ VENV := .venv
 PY := $(VENV)/bin/python
 STAMP := $(VENV)/.installed
 
-.PHONY: venv run vision test benchmark swingup imitation results format clean
+.PHONY: venv run vision test benchmark swingup imitation recovery results format clean
 
 $(STAMP): requirements.lock pyproject.toml
 	test -x $(PY) || $(PYTHON) -m venv $(VENV)
@@ -28,6 +28,10 @@ imitation: $(STAMP)
 
 swingup: $(STAMP)
 	$(VENV)/bin/safe-mpc-swingup
+
+## The expert alone after told plant changes: does the safety net hold?
+recovery: $(STAMP)
+	$(VENV)/bin/safe-mpc-expert-recovery
 
 ## The test suite (what CI runs).
 test: $(STAMP)

@@ -164,7 +164,7 @@ def test_a_job_without_metrics_is_listed_as_not_run(tmp_path):
         assert f"not run (no `results/{job}/metrics.json`)" in section
         assert "sha256 `" not in section
     empty = results_markdown(tmp_path / "nothing")
-    assert empty.count("not run") == 4
+    assert empty.count("not run") == 5
 
 
 def test_each_section_names_the_sha256_of_the_file_it_read(tmp_path):
@@ -199,3 +199,47 @@ def test_main_writes_the_file_atomically_and_reproducibly(tmp_path):
     assert [p.name for p in output.parent.iterdir()] == ["results.md"]  # no temporary left
     main(["--results", str(results), "--output", str(output)])
     assert output.read_text() == text
+
+
+def _case(label: str, successes: int, lower: float, restarts: int) -> dict:
+    return {
+        "case": label,
+        "trials": 200,
+        "successes": successes,
+        "success_lower_95": lower,
+        "restarts": restarts,
+    }
+
+
+RECOVERY = {
+    "trials_per_case": 200,
+    "experts": {
+        "expert": {
+            "cases": [
+                _case("cart_mass 0.2", 200, 0.9851, 200),
+                _case("gravity 12", 199, 0.9765, 210),
+            ],
+            "cases_passed": 2,
+            "worst_success_rate": 0.995,
+        },
+        "fixed_one_iteration": {
+            "cases": [_case("cart_mass 0.2", 186, 0.9036, 0), _case("gravity 12", 200, 0.9851, 0)],
+            "cases_passed": 1,
+            "worst_success_rate": 0.93,
+        },
+    },
+}
+
+
+def test_recovery_tables_put_each_expert_in_its_column(tmp_path):
+    _write(tmp_path, "expert_recovery", RECOVERY)
+    section = _section(results_markdown(tmp_path), "The expert alone after a plant change")
+    cases, summary = _tables(section)
+    by_case = {row["case"]: row for row in cases}
+    assert by_case["cart_mass 0.2"]["expert"] == "200/200 (0.985)"
+    assert by_case["cart_mass 0.2"]["fixed_one_iteration"] == "186/200 (0.904)"
+    assert by_case["gravity 12"]["expert"] == "199/200 (0.977)"
+    experts = {row["expert"]: row for row in summary}
+    assert experts["expert"]["cases passed"] == "2/2"
+    assert experts["fixed_one_iteration"]["worst success"] == "0.930"
+    assert experts["expert"]["restarts"] == "410"
