@@ -68,7 +68,8 @@ def plot_trial(experts: dict, task, spec, title: str, path: Path) -> dict:
         times = episode.logs["time"]
         label = f"{name} ({'success' if episode.success else 'failure'})"
         axes[0].plot(times, episode.logs["state"][:, 2], label=label)
-        axes[1].plot(times[: len(episode.logs["control"])], episode.logs["control"][:, 0])
+        controls = episode.logs["control"].reshape(len(episode.logs["control"]), -1)
+        axes[1].plot(times[: len(controls)], controls[:, 0])  # the first control
         ticks = np.arange(len(episode.iterations)) * mpc.period
         axes[2].step(ticks, episode.iterations, where="post")
     for axis in axes:

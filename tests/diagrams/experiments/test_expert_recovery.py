@@ -18,6 +18,7 @@ from diagrams.study.expert_trials import (
     make_expert_rollout,
 )
 from diagrams.study.pool import RolloutPool, RolloutSpec
+from diagrams.study.recovery_report import plot_trial
 from diagrams.study.statistics import clopper_pearson_lower
 from diagrams.tasks.cartpole import CartPoleTask
 from systems.control.mpc import MpcConfig
@@ -114,3 +115,12 @@ def test_the_baseline_is_the_paper_real_time_iteration():
     baseline = fixed_one_iteration_expert()
     assert baseline.max_iterations_per_tick == 1
     assert not baseline.restart_on_model_change and not baseline.restart_on_stall
+
+
+def test_the_trial_figure_reruns_one_spec_with_every_expert(tmp_path):
+    experts = {"expert": MpcConfig(horizon=20), "fixed": fixed_one_iteration_expert()}
+    family = ParameterChangeFamily((("cart_mass", 0.3),), True)
+    spec = RolloutSpec(0.0, (5, 0), family, (0.2, 0.4), 1.0)
+    shown = plot_trial(experts, CartPoleTask(), spec, "cart_mass 0.3", tmp_path / "trial.png")
+    assert set(shown) == {"expert", "fixed"}
+    assert (tmp_path / "trial.png").stat().st_size > 0
