@@ -1,9 +1,13 @@
 """Receding-horizon DDP (MPC-DDP) as a Drake LeafSystem: the paper's expert controller.
 
 ``DdpMpcController`` reads the full ``state``, and on a periodic discrete update (50 Hz by
-default, inside the paper's 40-60 Hz band) runs a few DDP iterations from the measured state,
-warm-started with the previous plan shifted by one tick, and holds the plan's first control on its
-``control`` output until the next tick. The output is a discrete state (``DeclareStateOutputPort``),
+default, inside the paper's 40-60 Hz band) iterates its DDP from the measured state until it
+converges (within an iteration budget), warm-started with the previous plan shifted by one tick,
+and holds the plan's first control on its ``control`` output until the next tick. When the
+model's parameters changed since the plan was made, or the plan's cost kept rising over several
+ticks, the tick re-solves from candidate guesses (the shifted plan, the cold-start guess and its
+mirror image) and keeps the cheapest. Every decision depends only on the state and the history
+in the context (the budgets count iterations; the optional wall-clock cap is counted when hit). The output is a discrete state (``DeclareStateOutputPort``),
 so the controller has no direct feedthrough and closes a loop with the plant without an algebraic
 loop.
 
@@ -21,7 +25,8 @@ drives (the paper's point: the expert's compute is saved); at hand-over it solve
 current state.
 
 Discrete state (all in the context, so cloned contexts and parallel rollouts are independent):
-``control`` (m), ``plan`` (N m controls of the last plan), ``solver`` (``[mu, has_plan]``).
+``control`` (m), ``plan`` (N m controls of the last plan), ``solver`` (``[mu, has_plan, plan
+cost, rising ticks]``), ``planned`` (the model parameters the plan was made with).
 Wall-clock solve statistics are diagnostics, not state: they accumulate on the system
 (``solve_statistics()``).
 """
