@@ -76,6 +76,7 @@ def pendulum_mpc_config(torque_limit: float = TORQUE_LIMIT) -> MpcConfig:
         terminal_weights=[100.0, 1.0],  # end upright and at rest
         force_limit=torque_limit,
         target_state=list(UPRIGHT),
+        state_limits=None,  # nothing to keep off
     )
 
 

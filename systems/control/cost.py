@@ -24,6 +24,10 @@ class AngleAwareQuadraticCost:
         angle_indices: Which state coordinates are angles.
         target_state: ``x_ref`` (default zeros).
         target_control: ``u_ref`` (default zeros).
+        state_limits: Soft bounds on ``|x_i|`` (``inf``: none; default none): beyond one, the
+            cost grows by ``0.5 * limit_weight * (|x_i| - limit_i)^2`` (running, per second, and
+            terminal), e.g. to keep a cart away from the end of its rail.
+        limit_weight: The soft bounds' weight.
     """
 
     def __init__(
@@ -34,6 +38,8 @@ class AngleAwareQuadraticCost:
         angle_indices: Sequence[int] = (),
         target_state: Sequence[float] | None = None,
         target_control: Sequence[float] | None = None,
+        state_limits: Sequence[float] | None = None,
+        limit_weight: float = 0.0,
     ) -> None:
         self.state_weights = np.asarray(state_weights, dtype=float)
         self.control_weights = np.asarray(control_weights, dtype=float)
@@ -55,6 +61,13 @@ class AngleAwareQuadraticCost:
         )
         self._is_angle = np.zeros(n, dtype=bool)
         self._is_angle[list(self.angle_indices)] = True
+        limits = np.full(n, np.inf) if state_limits is None else np.asarray(state_limits, float)
+        if limits.shape != (n,) or np.any(np.isnan(limits)) or np.any(limits <= 0):
+            raise ValueError(f"state_limits must be {n} values > 0 (inf: none), got {limits}")
+        if not (np.isfinite(limit_weight) and limit_weight >= 0):
+            raise ValueError(f"limit_weight must be finite and >= 0, got {limit_weight}")
+        self.state_limits, self.limit_weight = limits, float(limit_weight)
+        self._limited = bool(np.any(np.isfinite(limits)) and limit_weight > 0)
 
     @property
     def num_states(self) -> int:
@@ -74,7 +87,14 @@ class AngleAwareQuadraticCost:
         gradient = np.where(self._is_angle, sin_e, error) * weights
         # Gauss-Newton: features (sin e, 1 - cos e) have Jacobian (cos e, sin e); J'J = 1.
         hessian_diag = np.broadcast_to(weights, states.shape)
-        return value_terms @ weights, gradient, hessian_diag
+        value = value_terms @ weights
+        if self._limited:
+            excess = np.maximum(np.abs(states) - self.state_limits, 0.0)
+            weight = self.limit_weight
+            value = value + 0.5 * weight * np.sum(excess * excess, axis=-1)
+            gradient = gradient + weight * excess * np.sign(states)
+            hessian_diag = hessian_diag + weight * (excess > 0)
+        return value, gradient, hessian_diag
 
     def running(self, states: np.ndarray, controls: np.ndarray) -> np.ndarray:
         """``l`` per knot for ``states`` ``(..., n)`` and ``controls`` ``(..., m)``."""

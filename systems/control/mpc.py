@@ -83,6 +83,9 @@ class MpcConfig:
         force_limit: Bound on each planned control (the plant's actuator limit).
         target_state: The state the cost pulls towards (``None``: zeros, the cart-pole's
             upright).
+        state_limits: Soft bounds on ``|x_i|`` (``inf``: none; ``None``: none at all), one per
+            state coordinate (``AngleAwareQuadraticCost``).
+        limit_weight: Weight of the soft bounds' quadratic excess.
     """
 
     period: float = 0.02  # 50 Hz: the paper's 40-60 Hz band, and Gym's tau
@@ -114,6 +117,12 @@ class MpcConfig:
     )  # end upright and centred
     force_limit: float = 10.0  # Gym force_mag
     target_state: list[float] | None = None  # zeros: the cart-pole upright and centred
+    # The cart keeps off the rail's ends (|x| < 2.4): a 1 s plan does not see them otherwise,
+    # and full force on a light cart covered the last metre within the horizon.
+    state_limits: list[float] | None = dataclasses.field(
+        default_factory=lambda: [1.5, math.inf, math.inf, math.inf]
+    )
+    limit_weight: float = 100.0  # at the rail's end, 40/s: more than the pole fallen (2/s)
     ddp: DdpOptions = dataclasses.field(default_factory=DdpOptions)
 
     def validate(self, num_states: int = 4) -> None:
@@ -152,6 +161,16 @@ class MpcConfig:
             len(target) != num_states or not all(math.isfinite(v) for v in target)
         ):
             raise ValueError(f"MpcConfig.target_state must be {num_states} finite values or null")
+        limits = self.state_limits
+        if limits is not None and (len(limits) != num_states or not all(v > 0 for v in limits)):
+            raise ValueError(
+                f"MpcConfig.state_limits must be {num_states} values > 0 (.inf: none) or null,"
+                f" got {limits}"
+            )
+        if not (math.isfinite(self.limit_weight) and self.limit_weight >= 0):
+            raise ValueError(
+                f"MpcConfig.limit_weight must be finite and >= 0, got {self.limit_weight}"
+            )
         if not (math.isfinite(self.control_weight) and self.control_weight > 0):
             raise ValueError("MpcConfig.control_weight must be finite and > 0")
         self.ddp.validate()
@@ -166,6 +185,8 @@ class MpcConfig:
             self.terminal_weights,
             angle_indices=list(angle_indices),
             target_state=self.target_state,
+            state_limits=self.state_limits,
+            limit_weight=self.limit_weight,
         )
 
     def initial_guess(self, num_controls: int = 1) -> np.ndarray:
@@ -177,7 +198,7 @@ class MpcConfig:
         """Fresh guesses a restart tries besides the shifted plan: the cold-start sine and its
         mirror image (the pump in the other direction)."""
         guess = self.initial_guess(num_controls)
-        return [guess, -guess]
+        return [np.zeros_like(guess), guess, -guess]
 
 
 @dataclasses.dataclass
