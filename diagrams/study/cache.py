@@ -4,8 +4,8 @@ A key is the sha256 of the typed settings the artifact depends on (``settings_ke
 is rendered canonically (``yaml_dump_typed`` for configs, sorted JSON for plain values) under its
 name, so a change to any setting that matters gives another key, and settings that do not
 matter are simply not passed. Every key also covers the project's source (``source_digest``):
-code that changed may change the result. The key is stored inside the artifact (a checkpoint's extra, an
-``.npz`` entry), so a stale file is recomputed and overwritten, never silently reused.
+code that changed may change the result. The key is stored inside the artifact (a checkpoint's
+extra, an ``.npz`` entry), so a stale file is recomputed and overwritten, never silently reused.
 """
 
 import dataclasses

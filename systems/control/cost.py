@@ -89,12 +89,27 @@ class AngleAwareQuadraticCost:
         hessian_diag = np.broadcast_to(weights, states.shape)
         value = value_terms @ weights
         if self._limited:
+            if states.dtype == object:  # symbolic (the IPOPT check): the value only
+                return value + self._symbolic_limit_value(states), gradient, hessian_diag
             excess = np.maximum(np.abs(states) - self.state_limits, 0.0)
             weight = self.limit_weight
             value = value + 0.5 * weight * np.sum(excess * excess, axis=-1)
             gradient = gradient + weight * excess * np.sign(states)
             hessian_diag = hessian_diag + weight * (excess > 0)
         return value, gradient, hessian_diag
+
+    def _symbolic_limit_value(self, states: np.ndarray):
+        """The soft bounds' term on ``pydrake.symbolic`` entries (Drake's ``max`` and ``abs``)."""
+        from pydrake.math import abs as drake_abs
+        from pydrake.math import max as drake_max
+
+        def term(value, limit):
+            excess = drake_max(drake_abs(value) - limit, 0.0)
+            return 0.5 * self.limit_weight * excess * excess
+
+        elementwise = np.frompyfunc(term, 2, 1)
+        limited = np.flatnonzero(np.isfinite(self.state_limits))
+        return elementwise(states[..., limited], self.state_limits[limited]).sum(axis=-1)
 
     def running(self, states: np.ndarray, controls: np.ndarray) -> np.ndarray:
         """``l`` per knot for ``states`` ``(..., n)`` and ``controls`` ``(..., m)``."""

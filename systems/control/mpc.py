@@ -5,11 +5,11 @@ default, inside the paper's 40-60 Hz band) iterates its DDP from the measured st
 converges (within an iteration budget), warm-started with the previous plan shifted by one tick,
 and holds the plan's first control on its ``control`` output until the next tick. When the
 model's parameters changed since the plan was made, or the plan's cost kept rising over several
-ticks, the tick re-solves from candidate guesses (the shifted plan, the cold-start guess and its
-mirror image) and keeps the cheapest. Every decision depends only on the state and the history
-in the context (the budgets count iterations; the optional wall-clock cap is counted when hit). The output is a discrete state (``DeclareStateOutputPort``),
-so the controller has no direct feedthrough and closes a loop with the plant without an algebraic
-loop.
+ticks, the tick re-solves from candidate guesses (the shifted plan, no force, the cold-start
+guess and its mirror image) and keeps the cheapest. Every decision depends only on the state and
+the history in the context (the budgets count iterations; the optional wall-clock cap is counted
+when hit). The output is a discrete state (``DeclareStateOutputPort``), so the controller has no
+direct feedthrough and closes a loop with the plant without an algebraic loop.
 
 Timing semantics: the update at ``t_k`` reads ``x(t_k)``; the new control is in force on
 ``[t_k, t_k+1)`` (Drake applies discrete updates before integrating), which is exactly the
@@ -195,8 +195,9 @@ class MpcConfig:
         return np.repeat((self.initial_guess_amplitude * np.sin(phase))[:, None], num_controls, 1)
 
     def restart_guesses(self, num_controls: int = 1) -> list[np.ndarray]:
-        """Fresh guesses a restart tries besides the shifted plan: the cold-start sine and its
-        mirror image (the pump in the other direction)."""
+        """Fresh guesses a restart tries besides the shifted plan: no force (near an upright
+        equilibrium it converges in a few iterations, where a plan made for other dynamics
+        may not), the cold-start sine and its mirror image (the pump the other way)."""
         guess = self.initial_guess(num_controls)
         return [np.zeros_like(guess), guess, -guess]
 

@@ -170,15 +170,16 @@ def test_a_model_change_restarts_from_the_candidates_and_keeps_the_cheapest():
     tick(mpc, context, 0.04, state)
     restart = calls[2:]
     assert mpc.statistics.restarts == 1
-    assert len(restart) == 3
+    assert len(restart) == 4
     np.testing.assert_array_equal(restart[0]["guess"], np.concatenate([plan[1:], plan[-1:]]))
-    np.testing.assert_array_equal(restart[1]["guess"], cfg.initial_guess())
-    np.testing.assert_array_equal(restart[2]["guess"], -cfg.initial_guess())
+    np.testing.assert_array_equal(restart[1]["guess"], np.zeros((HORIZON, 1)))
+    np.testing.assert_array_equal(restart[2]["guess"], cfg.initial_guess())
+    np.testing.assert_array_equal(restart[3]["guess"], -cfg.initial_guess())
     assert all(call["max_iterations"] == 4 for call in restart)
     best = min(call["cost"] for call in restart)
     assert mpc.get_solver_state(context)["plan_cost"] == best  # the kept plan is the cheapest
     tick(mpc, context, 0.06, state)  # the plan now matches the model: a warm tick again
-    assert len(calls) == 6 and calls[5]["max_iterations"] == cfg.max_iterations_per_tick
+    assert len(calls) == 7 and calls[6]["max_iterations"] == cfg.max_iterations_per_tick
 
 
 def test_without_restarts_a_model_change_is_one_warm_tick():
@@ -201,7 +202,7 @@ def test_a_cost_that_keeps_rising_restarts_after_stall_ticks():
     assert mpc.get_solver_state(context)["rising_ticks"] == 3  # three rising ticks in a row
     tick(mpc, context, 0.08, np.array([0.0, 0.0, 0.6, 0.0]))
     assert mpc.statistics.restarts == 1
-    assert len(calls) == 4 + 3
+    assert len(calls) == 4 + 4
     assert mpc.get_solver_state(context)["rising_ticks"] == 0  # a restart starts the count again
 
 
