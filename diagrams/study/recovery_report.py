@@ -33,7 +33,8 @@ def plot_recovery(metrics: dict, path: Path) -> None:
         axis.bar(x, rates, width, label=name)
         axis.scatter(x, lows, marker="_", color="black", s=80, zorder=3)
     axis.set_xticks(positions, labels, rotation=45, ha="right")
-    axis.set_ylim(min(0.8, axis.get_ylim()[0]), 1.01)
+    lowest = min(case["success_lower_95"] for e in experts.values() for case in e["cases"])
+    axis.set_ylim(max(0.0, lowest - 0.05), 1.005)  # the differences are a few percent
     axis.set_ylabel("success rate (ticks: 95% lower bound)")
     axis.set_title(
         "Expert alone after a plant change it is told about"
