@@ -73,3 +73,48 @@ def clopper_pearson_lower(successes: int, trials: int, confidence: float = 0.95)
         else:
             high = middle
     return high
+
+
+def clopper_pearson_upper(failures: int, trials: int, confidence: float = 0.95) -> float:
+    """One-sided Clopper-Pearson upper bound on a failure probability: ``1 -`` the lower bound
+    on the success probability of the other ``trials - failures`` (``nan`` without trials)."""
+    if not 0 <= failures <= trials:
+        raise ValueError(f"failures must lie in [0, trials], got {failures} of {trials}")
+    if trials == 0:
+        return math.nan
+    return 1.0 - clopper_pearson_lower(trials - failures, trials, confidence)
+
+
+def learn_then_test(
+    thresholds: list[float], failures: list[int], trials: int, risk: float, delta: float
+) -> int | None:
+    """The largest threshold whose failure rate is certified at most ``risk`` (Learn then Test,
+    Angelopoulos et al. 2021, with fixed-sequence testing).
+
+    Thresholds are tested from the first (the safest: e.g. the smallest switching threshold) on;
+    each null hypothesis "the failure rate exceeds ``risk``" is rejected when its exact binomial
+    p-value ``P(Binomial(trials, risk) <= failures)`` is at most ``delta``, and testing stops at
+    the first threshold not rejected. With probability at least ``1 - delta`` over the
+    calibration rollouts, the chosen threshold's failure rate is at most ``risk``.
+
+    Args:
+        thresholds: Candidates, safest first.
+        failures: Failures of each candidate in ``trials`` fresh rollouts.
+        trials: Rollouts per candidate.
+        risk: The failure rate to certify (e.g. the expert's plus a tolerance).
+        delta: The allowed probability that the certificate is wrong.
+
+    Returns:
+        The index of the chosen threshold, or ``None`` if not even the first is certified.
+    """
+    if len(thresholds) != len(failures):
+        raise ValueError("thresholds and failures must have the same length")
+    if not (0 < risk < 1 and 0 < delta < 1):
+        raise ValueError(f"risk and delta must lie in (0, 1), got {risk}, {delta}")
+    chosen = None
+    for index, count in enumerate(failures):
+        p_value = 1.0 - binomial_tail(count + 1, trials, risk)  # P(X <= count)
+        if p_value > delta:
+            break
+        chosen = index
+    return chosen

@@ -31,3 +31,39 @@ def test_interval_coverage_of_gaussian_samples_is_95_percent():
     assert interval_coverage(np.full_like(target, 2.0), np.full_like(target, 9.0), target) == (
         pytest.approx(0.95, abs=0.003)
     )
+
+
+def test_clopper_pearson_upper_is_one_minus_the_lower_bound_of_the_successes():
+    from diagrams.study.statistics import clopper_pearson_lower, clopper_pearson_upper
+
+    assert clopper_pearson_upper(0, 200) == pytest.approx(1 - 0.05 ** (1 / 200), abs=1e-12)
+    assert clopper_pearson_upper(3, 100) == pytest.approx(1 - clopper_pearson_lower(97, 100))
+    assert clopper_pearson_upper(10, 10) == 1.0
+    with pytest.raises(ValueError, match="failures"):
+        clopper_pearson_upper(11, 10)
+
+
+def test_learn_then_test_stops_at_the_first_threshold_it_cannot_certify():
+    from diagrams.study.statistics import learn_then_test
+
+    # 500 trials, risk 0.05: P(Binomial(500, 0.05) <= 12) is about 0.01; <= 25 about 0.55.
+    thresholds = [0.1, 1.0, 10.0, 100.0]
+    assert learn_then_test(thresholds, [0, 5, 12, 25], 500, 0.05, 0.05) == 2
+    assert learn_then_test(thresholds, [0, 40, 0, 0], 500, 0.05, 0.05) == 0  # fixed sequence
+    assert learn_then_test(thresholds, [30, 0, 0, 0], 500, 0.05, 0.05) is None
+    assert learn_then_test(thresholds, [0, 0, 0, 0], 500, 0.05, 0.05) == 3
+
+
+def test_learn_then_test_holds_its_guarantee_on_simulated_calibrations():
+    from diagrams.study.statistics import learn_then_test
+
+    # Candidates whose true failure rates rise past the risk; over many simulated calibration
+    # sets, the chosen threshold's true rate exceeds the risk in at most about delta of them.
+    rates = [0.0, 0.02, 0.04, 0.06, 0.1]
+    rng = np.random.default_rng(0)
+    wrong = 0
+    for _ in range(2000):
+        failures = [int(rng.binomial(300, rate)) for rate in rates]
+        chosen = learn_then_test(list(range(5)), failures, 300, 0.05, 0.1)
+        wrong += chosen is not None and rates[chosen] > 0.05
+    assert wrong / 2000 <= 0.1 + 0.02
