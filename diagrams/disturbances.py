@@ -159,3 +159,37 @@ class NovelObjectFamily:
     def draw(self, time: float, rng: np.random.Generator) -> NovelObjectAppears:
         """``NovelObjectAppears`` with an object drawn from ``objects``."""
         return NovelObjectAppears(time, NovelObjectSpec.draw(self.objects, rng))
+
+
+@dataclasses.dataclass(frozen=True)
+class DisturbanceMixture:
+    """One of several families, drawn by weight for each rollout: the disturbances a deployed
+    switch may meet (e.g. the paper's three cart masses, other parameters, other magnitudes).
+
+    Attributes:
+        members: ``(weight, family)`` pairs; weights are positive and need not sum to one
+            (``None`` as a family: nothing changes at ``t'``).
+    """
+
+    members: tuple[tuple[float, DisturbanceFamily | None], ...]
+
+    def __post_init__(self) -> None:
+        if not self.members:
+            raise ValueError("DisturbanceMixture.members must name at least one family")
+        for index, (weight, _) in enumerate(self.members):
+            if not (math.isfinite(weight) and weight > 0):
+                raise ValueError(
+                    f"DisturbanceMixture.members[{index}] weight must be finite and > 0, "
+                    f"got {weight}"
+                )
+
+    def probabilities(self) -> np.ndarray:
+        """Each member's probability (the weights normalised)."""
+        weights = np.array([weight for weight, _ in self.members], dtype=float)
+        return weights / weights.sum()
+
+    def draw(self, time: float, rng: np.random.Generator) -> Disturbance:
+        """A member by weight, then that member's disturbance at ``time`` (same generator)."""
+        index = int(rng.choice(len(self.members), p=self.probabilities()))
+        family = self.members[index][1]
+        return NoDisturbance(time) if family is None else family.draw(time, rng)

@@ -107,3 +107,30 @@ def test_unknown_parameter_name_raises_before_the_simulation(rollout):
     early = PlantParameterChange(time=0.1, values={"cart_weight": 0.5})
     with pytest.raises(ValueError, match=r"\['cart_weight'\].*cartpole task"):
         rollout.run(START, 0.2, disturbance=early)
+
+
+def test_a_mixture_draws_its_members_by_weight_from_the_rollout_generator():
+    from diagrams.disturbances import DisturbanceMixture, ParameterChangeFamily
+
+    light = ParameterChangeFamily((("cart_mass", 0.1),), True)
+    heavy = ParameterChangeFamily((("pole_mass", 0.3),), True)
+    mixture = DisturbanceMixture(((3.0, light), (1.0, heavy), (1.0, None)))
+    np.testing.assert_allclose(mixture.probabilities(), [0.6, 0.2, 0.2])
+    draws = [mixture.draw(0.5, np.random.default_rng([7, k])) for k in range(2000)]
+    kinds = ["none" if isinstance(d, NoDisturbance) else next(iter(d.values)) for d in draws]
+    shares = {kind: kinds.count(kind) / len(kinds) for kind in ("cart_mass", "pole_mass", "none")}
+    assert shares["cart_mass"] == pytest.approx(0.6, abs=0.04)
+    assert shares["pole_mass"] == pytest.approx(0.2, abs=0.03)
+    assert all(d.time == 0.5 for d in draws)
+    again = mixture.draw(0.5, np.random.default_rng([7, 3]))
+    assert type(again) is type(draws[3]) and getattr(again, "values", None) == getattr(
+        draws[3], "values", None
+    )  # the rollout's own generator decides
+
+
+@pytest.mark.parametrize("members", [(), ((0.0, None),), ((float("nan"), None),)])
+def test_a_mixture_rejects_empty_or_non_positive_weights(members):
+    from diagrams.disturbances import DisturbanceMixture
+
+    with pytest.raises(ValueError, match="DisturbanceMixture.members"):
+        DisturbanceMixture(members)
