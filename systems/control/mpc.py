@@ -477,25 +477,25 @@ class DdpMpcController(LeafSystem):
         deadline = start + cfg.tick_time_cap
         mu, has_plan = context.get_discrete_state(self._solver_index).value()[:2]
         if has_plan < 0.5:
-            result = self._timed_solve(
+            result = self._counted_solve(
                 state, self._initial_guess, cfg.cold_start_iterations, None, deadline
             )
             return result, True
         plan = self.get_plan(context)
         shifted = np.concatenate([plan[1:], plan[-1:]])  # the warm start: shifted by one tick
         if self._restart_reason(context) is None:
-            return self._timed_solve(
+            return self._counted_solve(
                 state, shifted, cfg.max_iterations_per_tick, mu, deadline
             ), False
         self.statistics.restarts += 1
         best = None
         for guess in [shifted] + self._restart_guesses:
-            result = self._timed_solve(state, guess, cfg.restart_iterations, None, deadline)
+            result = self._counted_solve(state, guess, cfg.restart_iterations, None, deadline)
             if math.isfinite(result.cost) and (best is None or result.cost < best.cost):
                 best = result  # ties keep the earlier candidate: the shifted plan first
         return (result if best is None else best), True
 
-    def _timed_solve(self, state, guess, iterations: int, mu, deadline: float):
+    def _counted_solve(self, state, guess, iterations: int, mu, deadline: float):
         """One DDP solve; its iterations and a cap hit count towards this tick's."""
         if mu is None:
             mu = self.config.ddp.regularization_initial
