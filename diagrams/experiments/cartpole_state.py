@@ -34,6 +34,13 @@ from diagrams.study.cloning import (
     heldout_metrics,
     training_stage,
 )
+from diagrams.study.deployable import (
+    DeployableConfig,
+    StudyContext,
+    deployable_report,
+    plot_deployable,
+    study_deployable,
+)
 from diagrams.study.outputs import write_job_outputs, write_json
 from diagrams.study.pool import RolloutPool
 from diagrams.study.threshold import (
@@ -61,6 +68,8 @@ class CartPoleStateConfig:
         cart_masses: One scenario per post-disturbance cart mass (kg).
         cem: Algorithm 2's settings.
         evaluation: The final comparison.
+        deployable: One switch learned over a mixture of disturbances, certified, and
+            compared with the peers' rules (``diagrams.study.deployable``).
         workers: Rollout processes (results do not depend on it).
         expert_knows_disturbance: The expert's model gets the new cart mass at ``t'`` (the
             paper's expert has the simulator's own model); with the nominal model the expert
@@ -74,8 +83,21 @@ class CartPoleStateConfig:
     evaluation: ThresholdEvaluationConfig = dataclasses.field(
         default_factory=ThresholdEvaluationConfig
     )
+    deployable: DeployableConfig = dataclasses.field(default_factory=DeployableConfig)
     workers: int = 2  # this machine's cores
     expert_knows_disturbance: bool = True  # the paper's expert has the simulator's model
+
+    def validate(self) -> None:
+        """Raises ValueError naming the bad field."""
+        self.imitation.validate()
+        self.cem.validate()
+        if self.deployable.enabled:
+            self.deployable.validate(CartPoleTask.parameter_names)
+            if not self.cart_masses:
+                raise ValueError(
+                    "CartPoleStateConfig.cart_masses must not be empty when the deployable "
+                    "study runs (its per-scenario CEM arm reads them)"
+                )
 
 
 def build_rollout(checkpoint: str, config_yaml: str):
@@ -100,6 +122,30 @@ def heldout_uncertainty(model, heldout, num_samples: int, seed: int) -> np.ndarr
             model, torch.as_tensor(heldout.observations, dtype=torch.float32), num_samples
         )
     return prediction.total.numpy()[:, 0]
+
+
+def _paper_thresholds(metrics: dict) -> dict[str, float]:
+    """The per-scenario learned thresholds by the deployable study's family labels."""
+    return {
+        f"cart_mass={mass}": scenario["learned_threshold"]
+        for mass, scenario in metrics["scenarios"].items()
+    }
+
+
+def _deployable(pool, config, start, uncertainty, output: Path, progress, metrics) -> None:
+    """The deployable switch's study into ``metrics["deployable"]`` and its figure."""
+    context = StudyContext(
+        pool=pool,
+        cem=config.cem,
+        start=start,
+        heldout_signal=uncertainty,
+        paper_thresholds=_paper_thresholds(metrics),
+        expert_knows=config.expert_knows_disturbance,
+        checkpoint=output / "cem_deployable.json",
+        progress=progress,
+    )
+    metrics["deployable"] = study_deployable(config.deployable, context)
+    plot_deployable(metrics["deployable"], output / "deployable.png")
 
 
 def _report(metrics: dict, timings: dict) -> str:
@@ -136,6 +182,8 @@ def _report(metrics: dict, timings: dict) -> str:
             f" {boundary['smallest_unsafe_sweep_threshold']} |"
         )
     lines += ["", "Figures: `cem_mass_<m>.png` (panels a-d as in the paper's Fig. 4)."]
+    if "deployable" in metrics:
+        lines += ["", *deployable_report(metrics["deployable"]), "", "Figure: `deployable.png`."]
     return "\n".join(lines) + "\n"
 
 
@@ -174,8 +222,7 @@ def _scenarios(pool, config, start, sweep, output, metrics, timings, progress) -
 
 def run_cartpole_state(config: CartPoleStateConfig, progress: bool = True) -> dict:
     """The whole reproduction; writes the outputs and returns the metrics."""
-    config.imitation.validate()
-    config.cem.validate()
+    config.validate()
     started = time.perf_counter()
     output = Path(config.output_dir)
     output.mkdir(parents=True, exist_ok=True)
@@ -208,6 +255,10 @@ def run_cartpole_state(config: CartPoleStateConfig, progress: bool = True) -> di
         )
         metrics["learner_alone_nominal"] = success_count(nominal)
         _scenarios(pool, config, (mu0, sigma0), sweep, output, metrics, timings, progress)
+        if config.deployable.enabled:
+            began = time.perf_counter()
+            _deployable(pool, config, (mu0, sigma0), uncertainty, output, progress, metrics)
+            timings["deployable_seconds"] = time.perf_counter() - began
     timings["wall_seconds"] = time.perf_counter() - started
     report = _report(metrics, timings)
     return write_job_outputs(output, metrics, timings, yaml_dump_typed(config), report)

@@ -64,6 +64,7 @@ class RolloutOutcome:
     disturbance_time: float
     handover_delay: float  # handover time - t' (nan if no hand-over)
     expert_solve_ms: float
+    expert_solves: int = 0  # control ticks the expert solved (its compute, load-independent)
     object_size: float = math.nan  # the novel object's size (nan: none)
     mean_uncertainty_after: float = math.nan  # mean switching uncertainty in the window after t'
     max_uncertainty_before: float = math.nan  # largest switching uncertainty before t'
@@ -162,6 +163,7 @@ class RolloutWorker:
             disturbance_time=start_time,
             handover_delay=result.handover_time - start_time,
             expert_solve_ms=result.expert_solve_ms,
+            expert_solves=result.expert_solves,
             object_size=math.nan if shown is None else float(shown.size),
             mean_uncertainty_after=float(np.mean(signal[after])) if after.any() else math.nan,
             max_uncertainty_before=float(np.max(signal[before])) if before.any() else math.nan,

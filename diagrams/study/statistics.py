@@ -85,6 +85,14 @@ def clopper_pearson_upper(failures: int, trials: int, confidence: float = 0.95) 
     return 1.0 - clopper_pearson_lower(trials - failures, trials, confidence)
 
 
+def failure_p_value(failures: int, trials: int, risk: float) -> float:
+    """The exact p-value of "the failure rate exceeds ``risk``" after ``failures`` in
+    ``trials``: ``P(Binomial(trials, risk) <= failures)``."""
+    if not 0 <= failures <= trials:
+        raise ValueError(f"failures must lie in [0, trials], got {failures} of {trials}")
+    return 1.0 - binomial_tail(failures + 1, trials, risk)
+
+
 def learn_then_test(
     thresholds: list[float], failures: list[int], trials: int, risk: float, delta: float
 ) -> int | None:
@@ -113,8 +121,7 @@ def learn_then_test(
         raise ValueError(f"risk and delta must lie in (0, 1), got {risk}, {delta}")
     chosen = None
     for index, count in enumerate(failures):
-        p_value = 1.0 - binomial_tail(count + 1, trials, risk)  # P(X <= count)
-        if p_value > delta:
+        if failure_p_value(count, trials, risk) > delta:
             break
         chosen = index
     return chosen

@@ -20,6 +20,7 @@ import numpy as np
 
 from diagrams.disturbances import DisturbanceFamily
 from diagrams.study.cem import CemConfig, ScoreFunction, initial_distribution, run_cem
+from diagrams.study.objectives import Objective, paper_objective
 from diagrams.study.outputs import save_figure
 from diagrams.study.pool import RolloutOutcome, RolloutPool, RolloutSpec
 
@@ -120,7 +121,13 @@ def _summarise(threshold: float, block: list[RolloutOutcome]) -> dict:
         "success_rate": float(np.mean([o.success for o in block])),
         "learner_share": float(np.mean([o.learner_share for o in block])),
         "mean_reward": float(np.mean([o.reward for o in block])),
+        "failures": int(sum(not o.success for o in block)),
         "handover_fraction": len(delays) / len(block),
+        # Hand-overs after the learner drove (an expert armed at t = 0 never switches).
+        "context_switches": float(
+            np.mean([o.handover_delay + o.disturbance_time > 0 for o in block])
+        ),
+        "mean_expert_solves": float(np.mean([o.expert_solves for o in block])),
         "median_handover_delay_s": float(np.median(delays)) if delays else None,
         "mean_expert_solve_ms": float(np.mean([o.expert_solve_ms for o in block])),
     }
@@ -136,8 +143,13 @@ def rollout_score(
     disturbance: DisturbanceFamily | None,
     disturbance_time_range: Sequence[float],
     duration: float,
+    objective: Objective = paper_objective,
 ) -> ScoreFunction:
-    """CEM's score function: each (threshold, environment) pair as one rollout in ``pool``."""
+    """CEM's score function: each (threshold, environment) pair as one rollout in ``pool``.
+
+    Each outcome's ``reward`` is ``objective``'s value (what CEM ranks); the rollout's own
+    reward (Algorithm 2's) is kept as ``paper_reward``.
+    """
 
     def score(thresholds: Sequence[float], environments: Sequence[tuple[int, ...]]) -> list:
         specs = [
@@ -151,7 +163,11 @@ def rollout_score(
             for threshold in thresholds
             for environment in environments
         ]
-        return [outcome.to_dict() for outcome in pool.map(specs)]
+        outcomes = [outcome.to_dict() for outcome in pool.map(specs)]
+        for outcome in outcomes:
+            outcome["paper_reward"] = outcome["reward"]
+            outcome["reward"] = objective(outcome)
+        return outcomes
 
     return score
 

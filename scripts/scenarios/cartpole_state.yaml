@@ -16,3 +16,11 @@ tiny:
         disturbance_time_range: [0.2, 0.6]}
   evaluation: {trials: 2, grid: [1.0, 10.0], sweep_points: 2, sweep_trials: 1}
   workers: 1
+  deployable:
+    families:
+      - {label: cart_mass=0.1, values: {cart_mass: 0.1}, weight: 1.0}
+      - {label: gravity=12.25, values: {gravity: 12.25}, disturbance_time_range: [0.5, 1.0]}
+    environments_per_episode: 1
+    certification: {trials: 2, confirmation_trials: 2, ladder_factors: [0.5, 1.0]}
+    rules: {conformal_episodes: 2}
+    trials: 2

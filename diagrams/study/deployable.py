@@ -1,0 +1,485 @@
+"""One switch a user can deploy: a threshold learned over a mixture of disturbances, certified on
+fresh rollouts, and compared with the peers' switching rules on the same trials.
+
+The paper learns one threshold per scenario, for a disturbance known in advance. A deployed
+switch meets whatever comes, so here:
+
+1. CEM learns one threshold over a ``DisturbanceMixture`` of the config's families with a
+   positive weight (the paper's three cart masses among them), under a selectable objective
+   (``diagrams.study.objectives``; ``constrained`` by default: the learner's share subject to
+   a failure rate within ``tolerance``);
+2. ``diagrams.study.certification`` calibrates it on fresh mixture rollouts: a Clopper-Pearson
+   bound on its failure rate, a Learn-then-Test choice, and a second fresh set that must stay
+   within the chosen threshold's bound;
+3. every family of the config (those learned on and those held out: other magnitudes, other
+   plant parameters, other times) runs the same fresh trials under each arm: the expert alone,
+   the learner alone, a fixed hand-picked threshold (DropoutDAgger), the ThriftyDAgger
+   quantile, a split-conformal threshold, the paper's per-scenario CEM threshold, this
+   mixture's CEM threshold and its certified choice (``diagrams.study.switching_rules``).
+
+``study_deployable`` returns the metrics; ``deployable_report`` and ``plot_deployable`` render
+them.
+"""
+
+import dataclasses
+import math
+from collections.abc import Mapping, Sequence
+from pathlib import Path
+
+import numpy as np
+
+from diagrams.disturbances import DisturbanceMixture, ParameterChangeFamily
+from diagrams.study.cem import CemConfig, run_cem
+from diagrams.study.certification import CertificationConfig, Trials, certify, ladder_rows
+from diagrams.study.objectives import ObjectiveConfig, make_objective
+from diagrams.study.outputs import save_figure
+from diagrams.study.pool import RolloutPool, RolloutSpec
+from diagrams.study.statistics import clopper_pearson_upper
+from diagrams.study.switching_rules import episode_scores, split_conformal, thrifty_quantile
+from diagrams.study.threshold import evaluate_thresholds, rollout_score
+
+CONFORMAL_TAG = 155921
+"""Seed word of the split-conformal calibration episodes."""
+
+DEPLOYABLE_STREAM = 999_983
+"""CEM's random stream for the mixture (the per-scenario streams are the masses in grams)."""
+
+
+@dataclasses.dataclass
+class FamilyConfig:
+    """One disturbance family: plant parameters that take new values at ``t'``.
+
+    Attributes:
+        label: Its name in tables (e.g. ``cart_mass=0.1``).
+        values: Parameter name -> value from ``t'`` on (empty: nothing changes).
+        weight: Its weight in the mixture the threshold is learned on (0: held out, evaluated
+            only).
+        disturbance_time_range: ``t'`` window of its evaluation (``None``: the study's).
+    """
+
+    label: str = ""
+    values: dict[str, float] = dataclasses.field(default_factory=dict)
+    weight: float = 0.0
+    disturbance_time_range: list[float] | None = None
+
+    def family(self, expert_knows: bool) -> ParameterChangeFamily | None:
+        """The picklable family a ``RolloutSpec`` carries (``None`` when nothing changes)."""
+        if not self.values:
+            return None
+        return ParameterChangeFamily(tuple(sorted(self.values.items())), expert_knows)
+
+
+def _default_families() -> list[FamilyConfig]:
+    paper = [
+        FamilyConfig(f"cart_mass={mass:g}", {"cart_mass": mass}, weight=1.0)
+        for mass in (0.1, 0.2, 0.3)
+    ]
+    held_out = [
+        FamilyConfig("cart_mass=0.05", {"cart_mass": 0.05}),  # another magnitude
+        FamilyConfig("pole_mass=0.3", {"pole_mass": 0.3}),  # another parameter: 3x the pole
+        FamilyConfig("gravity=12.25", {"gravity": 12.25}),  # another parameter: +25%
+        FamilyConfig(  # another time: the paper's hardest mass while balancing
+            "cart_mass=0.1 late", {"cart_mass": 0.1}, disturbance_time_range=[1.5, 3.0]
+        ),
+    ]
+    return paper + held_out
+
+
+@dataclasses.dataclass
+class SwitchingRulesConfig:
+    """The peers' rules.
+
+    Attributes:
+        fixed_threshold: DropoutDAgger's hand-picked threshold.
+        thrifty_target_rate: ThriftyDAgger's target rate of help requests on held-out states.
+        conformal_alpha: Split conformal's allowed rate of hand-overs on nominal episodes.
+        conformal_episodes: Nominal learner-only episodes that calibrate it.
+    """
+
+    fixed_threshold: float = 3.0  # the middle of the paper-study grid
+    thrifty_target_rate: float = 0.01  # ThriftyDAgger's default-scale target
+    conformal_alpha: float = 0.1
+    conformal_episodes: int = 50  # ceil(51 * 0.9) = 46th of 50 scores
+
+    def validate(self) -> None:
+        """Raises ValueError naming the bad field."""
+        if not (math.isfinite(self.fixed_threshold) and self.fixed_threshold >= 0):
+            raise ValueError("SwitchingRulesConfig.fixed_threshold must be finite and >= 0")
+        if not 0 < self.thrifty_target_rate < 1:
+            raise ValueError("SwitchingRulesConfig.thrifty_target_rate must lie in (0, 1)")
+        if not 0 < self.conformal_alpha < 1:
+            raise ValueError("SwitchingRulesConfig.conformal_alpha must lie in (0, 1)")
+        if self.conformal_episodes < 1:
+            raise ValueError("SwitchingRulesConfig.conformal_episodes must be >= 1")
+
+
+@dataclasses.dataclass
+class DeployableConfig:
+    """The deployable switch's study.
+
+    Attributes:
+        enabled: Run it (after the paper's per-scenario study).
+        families: The disturbance families; those with a positive weight form the mixture.
+        objective: What CEM maximises (``constrained`` keeps failures within its tolerance).
+        environments_per_episode: CEM's shared environments per episode (more than the
+            per-scenario study's: they are drawn from the mixture).
+        certification: The calibration of the learned threshold.
+        rules: The peers' rules.
+        trials: Fresh trials per family and arm.
+        seed: Seed of those trials.
+    """
+
+    enabled: bool = True
+    families: list[FamilyConfig] = dataclasses.field(default_factory=_default_families)
+    objective: ObjectiveConfig = dataclasses.field(
+        default_factory=lambda: ObjectiveConfig(name="constrained")
+    )
+    environments_per_episode: int = 8  # about two per family of the mixture
+    certification: CertificationConfig = dataclasses.field(default_factory=CertificationConfig)
+    rules: SwitchingRulesConfig = dataclasses.field(default_factory=SwitchingRulesConfig)
+    trials: int = 100
+    seed: int = 8675309
+
+    def validate(self, parameter_names: Sequence[str]) -> None:
+        """Raises ValueError naming the bad field."""
+        if not self.families:
+            raise ValueError("DeployableConfig.families must name at least one family")
+        labels = [family.label for family in self.families]
+        if len(set(labels)) != len(labels) or "" in labels:
+            raise ValueError(f"DeployableConfig.families labels must be unique, got {labels}")
+        for index, family in enumerate(self.families):
+            unknown = set(family.values) - set(parameter_names)
+            if unknown:
+                raise ValueError(
+                    f"DeployableConfig.families[{index}].values names {sorted(unknown)}, not "
+                    f"parameters {list(parameter_names)}"
+                )
+            if not (math.isfinite(family.weight) and family.weight >= 0):
+                raise ValueError(f"DeployableConfig.families[{index}].weight must be >= 0")
+        if not any(family.weight > 0 for family in self.families):
+            raise ValueError("DeployableConfig.families: at least one weight must be > 0")
+        if self.environments_per_episode < 1 or self.trials < 1:
+            raise ValueError("DeployableConfig.environments_per_episode and trials must be >= 1")
+        self.objective.validate()
+        self.certification.validate()
+        self.rules.validate()
+
+    def mixture(self, expert_knows: bool) -> DisturbanceMixture:
+        """The families with a positive weight, drawn by weight."""
+        return DisturbanceMixture(
+            tuple((f.weight, f.family(expert_knows)) for f in self.families if f.weight > 0)
+        )
+
+
+@dataclasses.dataclass(frozen=True)
+class StudyContext:
+    """What the deployable study shares with the job that runs it.
+
+    Attributes:
+        pool: The rollout workers.
+        cem: The job's CEM settings (``T``, the ``t'`` window, the seed, the schedule).
+        start: CEM's data-driven ``(mu0, sigma0)``.
+        heldout_signal: The switching signal on held-out demonstrations (ThriftyDAgger's data).
+        paper_thresholds: Family label -> the paper's per-scenario learned threshold.
+        expert_knows: The expert's model is told of the change.
+        checkpoint: CEM's resumable history.
+        progress: Show progress bars.
+    """
+
+    pool: RolloutPool
+    cem: CemConfig
+    start: tuple[float, float]
+    heldout_signal: np.ndarray
+    paper_thresholds: Mapping[str, float]
+    expert_knows: bool
+    checkpoint: Path | None
+    progress: bool
+
+
+def learn_over_mixture(config: DeployableConfig, context: StudyContext) -> dict:
+    """CEM over the mixture under ``config.objective``; the history as ``run_cem`` returns it."""
+    cem = dataclasses.replace(context.cem, environments_per_episode=config.environments_per_episode)
+    mixture = config.mixture(context.expert_knows)
+    score = rollout_score(
+        context.pool,
+        mixture,
+        cem.disturbance_time_range,
+        cem.duration,
+        make_objective(config.objective),
+    )
+    return run_cem(
+        score,
+        cem,
+        *context.start,
+        checkpoint=context.checkpoint,
+        progress=context.progress,
+        label="mixture",
+        stream=DEPLOYABLE_STREAM,
+        depends_on={
+            "mixture": [dataclasses.asdict(f) for f in config.families if f.weight > 0],
+            "objective": dataclasses.asdict(config.objective),
+            "expert_knows": context.expert_knows,
+        },
+    )
+
+
+def conformal_threshold(config: DeployableConfig, context: StudyContext) -> float:
+    """Split conformal over nominal learner-only episodes' largest signal after ``t'``."""
+    rules = config.rules
+    specs = [
+        RolloutSpec(
+            threshold=math.inf,
+            seed_words=(config.seed, CONFORMAL_TAG, episode),
+            disturbance=None,
+            disturbance_time_range=tuple(context.cem.disturbance_time_range),
+            duration=context.cem.duration,
+            probes=("uncertainty_trace",),
+        )
+        for episode in range(rules.conformal_episodes)
+    ]
+    outcomes = context.pool.map(specs)
+    scores = episode_scores(
+        [o.uncertainty_trace for o in outcomes], [o.disturbance_time for o in outcomes]
+    )
+    return split_conformal(scores, rules.conformal_alpha)
+
+
+def _paper_threshold(label: str, paper: Mapping[str, float]) -> tuple[float, bool]:
+    """The paper's threshold for ``label``: its own scenario's, else (no scenario was learned
+    for this disturbance) the median of all of them. ``(threshold, had_its_own)``."""
+    if label in paper:
+        return float(paper[label]), True
+    return float(np.median(list(paper.values()))), False
+
+
+ARMS = (
+    "expert_only",
+    "learner_only",
+    "fixed",
+    "thrifty",
+    "conformal",
+    "paper_cem",
+    "mixture_cem",
+    "deployable",
+)
+"""The arms of the per-family comparison, in table order (``deployable``: ours, certified)."""
+
+
+def _arm_entry(summary: dict) -> dict:
+    keys = (
+        "threshold",
+        "trials",
+        "failures",
+        "success_rate",
+        "learner_share",
+        "context_switches",
+        "mean_expert_solves",
+        "median_handover_delay_s",
+    )
+    entry = {key: summary[key] for key in keys}
+    bound = clopper_pearson_upper(summary["failures"], summary["trials"])
+    entry["failure_rate_upper_bound"] = bound
+    return entry
+
+
+def evaluate_families(
+    config: DeployableConfig, context: StudyContext, thresholds: dict, expert_arms: set
+) -> dict:
+    """Every arm on the same ``config.trials`` fresh trials of every family; the arms named in
+    ``expert_arms`` are armed from t = 0 (the expert alone, and the certified switch when
+    nothing was certified)."""
+    families = {}
+    for family in config.families:
+        paper, own = _paper_threshold(family.label, context.paper_thresholds)
+        named = thresholds | {"paper_cem": paper}
+        window = family.disturbance_time_range or context.cem.disturbance_time_range
+        summaries, _ = evaluate_thresholds(
+            context.pool,
+            [named[arm] for arm in ARMS],
+            config.trials,
+            family.family(context.expert_knows),
+            window,
+            context.cem.duration,
+            config.seed,
+            armed_from_start=[arm in expert_arms for arm in ARMS],
+        )
+        families[family.label] = {
+            "values": dict(family.values),
+            "learned_on": family.weight > 0,
+            "disturbance_time_range_s": list(window),
+            "paper_threshold_is_its_own": own,
+            "arms": {arm: _arm_entry(s) for arm, s in zip(ARMS, summaries, strict=True)},
+        }
+    return families
+
+
+def _safety(families: dict, tolerance: float) -> dict:
+    """Per family: the deployable switch's success minus the expert's; and the verdict."""
+    gaps = {
+        label: f["arms"]["deployable"]["success_rate"] - f["arms"]["expert_only"]["success_rate"]
+        for label, f in families.items()
+    }
+    return {
+        "tolerance": tolerance,
+        "success_minus_expert": gaps,
+        "worst_gap": min(gaps.values()),
+        "within_tolerance_on_every_family": all(g >= -tolerance - 1e-12 for g in gaps.values()),
+    }
+
+
+def study_deployable(config: DeployableConfig, context: StudyContext) -> dict:
+    """Learns, certifies and compares the deployable switch; returns its metrics."""
+    cem = learn_over_mixture(config, context)
+    learned = cem["learned_threshold"]
+    trials = Trials(
+        config.mixture(context.expert_knows),
+        tuple(context.cem.disturbance_time_range),
+        context.cem.duration,
+    )
+    certification = certify(
+        context.pool, trials, learned, config.certification, config.objective.tolerance
+    )
+    thresholds = {
+        "expert_only": 0.0,
+        "learner_only": math.inf,
+        "fixed": config.rules.fixed_threshold,
+        "thrifty": thrifty_quantile(context.heldout_signal, config.rules.thrifty_target_rate),
+        "conformal": conformal_threshold(config, context),
+        "mixture_cem": learned,
+        "deployable": certification["chosen_threshold"],
+    }
+    expert_arms = {"expert_only"} | ({"deployable"} if certification["falls_back"] else set())
+    families = evaluate_families(config, context, thresholds, expert_arms)
+    summary_keys = ("mu0", "sigma0", "mu", "sigma", "converged_episode", "sigma_shrink")
+    return {
+        "mixture": [
+            {"label": f.label, "weight": f.weight, "values": dict(f.values)}
+            for f in config.families
+            if f.weight > 0
+        ],
+        "objective": dataclasses.asdict(config.objective),
+        "learned_threshold": learned,
+        "cem": {key: cem[key] for key in summary_keys} | {"episodes": cem["episodes"]},
+        "certification": certification,
+        "thresholds": thresholds,
+        "families": families,
+        "safety": _safety(families, config.objective.tolerance),
+    }
+
+
+ARM_LABELS = {
+    "expert_only": "expert only",
+    "learner_only": "learner only",
+    "fixed": "fixed (DropoutDAgger)",
+    "thrifty": "quantile (ThriftyDAgger)",
+    "conformal": "split conformal",
+    "paper_cem": "per-scenario CEM (paper)",
+    "mixture_cem": "mixture CEM",
+    "deployable": "mixture CEM, certified (ours)",
+}
+"""Table names of the arms."""
+
+
+def _table(header: Sequence[str], rows: Sequence[Sequence[str]]) -> list[str]:
+    lines = ["| " + " | ".join(header) + " |", "|" + "---|" * len(header)]
+    return lines + ["| " + " | ".join(row) + " |" for row in rows]
+
+
+def family_rows(family: dict) -> list[list[str]]:
+    """Report rows of one family: ``[arm, threshold, success, share, switches, expert solves,
+    failure bound]``."""
+    rows = []
+    for arm in ARMS:
+        entry = family["arms"][arm]
+        rows.append(
+            [
+                ARM_LABELS[arm],
+                f"{entry['threshold']:.4g}",
+                f"{entry['success_rate']:.3f}",
+                f"{entry['learner_share']:.3f}",
+                f"{entry['context_switches']:.2f}",
+                f"{entry['mean_expert_solves']:.0f}",
+                f"{entry['failure_rate_upper_bound']:.3f}",
+            ]
+        )
+    return rows
+
+
+FAMILY_HEADER = (
+    "arm",
+    "threshold",
+    "success",
+    "learner share",
+    "switches / episode",
+    "expert solves / episode",
+    "failure bound (95%)",
+)
+
+
+def deployable_report(metrics: dict) -> list[str]:
+    """The report's section on the deployable switch."""
+    certification, safety = metrics["certification"], metrics["safety"]
+    confirmation = certification["confirmation"]
+    objective = metrics["objective"]
+    lines = [
+        "## One deployable switch",
+        "",
+        f"CEM learned {metrics['learned_threshold']:.4g} over the mixture"
+        f" {', '.join(m['label'] for m in metrics['mixture'])} with the `{objective['name']}`"
+        f" objective (tolerance {objective['tolerance']:g}). Certification on"
+        f" {certification['calibration_trials']} fresh mixture trials: the expert failed"
+        f" {certification['expert_failures']}, risk {certification['risk']:.3f},"
+        f" delta {certification['delta']:g}; chosen threshold"
+        f" {certification['chosen_threshold']:.4g}, failure-rate bound"
+        f" {certification['chosen']['failure_rate_upper_bound']:.3f}; on a second fresh set"
+        f" {confirmation['failures']}/{confirmation['trials']} failed"
+        f" ({'within' if confirmation['within_bound'] else 'OUTSIDE'} the bound).",
+        "",
+        *_table(
+            ("candidate", "failures", "p-value", "failure bound", "certified"),
+            ladder_rows(certification),
+        ),
+        "",
+        f"Worst success gap to the expert over the families: {safety['worst_gap']:+.3f}"
+        f" ({'within' if safety['within_tolerance_on_every_family'] else 'beyond'} the"
+        f" tolerance {safety['tolerance']:g}).",
+    ]
+    for label, family in metrics["families"].items():
+        learned = "learned on" if family["learned_on"] else "held out"
+        lines += [
+            "",
+            f"### {label} ({learned}; t' in {family['disturbance_time_range_s']} s)",
+            "",
+        ]
+        lines += _table(FAMILY_HEADER, family_rows(family))
+    return lines
+
+
+def plot_deployable(metrics: dict, path: Path) -> None:
+    """Success and learner share per family for every arm (grouped bars)."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    labels = list(metrics["families"])
+    figure, axes = plt.subplots(2, 1, figsize=(max(8, 1.6 * len(labels)), 8), sharex=True)
+    width = 0.8 / len(ARMS)
+    positions = np.arange(len(labels))
+    for index, arm in enumerate(ARMS):
+        arms = [metrics["families"][label]["arms"][arm] for label in labels]
+        offset = positions + (index - (len(ARMS) - 1) / 2) * width
+        axes[0].bar(offset, [a["success_rate"] for a in arms], width, label=ARM_LABELS[arm])
+        axes[1].bar(offset, [a["learner_share"] for a in arms], width)
+    axes[0].set_ylabel("success rate")
+    axes[0].set_ylim(0, 1.05)
+    axes[0].legend(fontsize=7, ncol=4, loc="lower left")
+    axes[0].set_title("One deployable switch against the peers' rules, per disturbance family")
+    axes[1].set_ylabel("learner share after t'")
+    axes[1].set_xticks(positions, [_tick(label, metrics) for label in labels], fontsize=8)
+    figure.tight_layout()
+    save_figure(figure, path)
+
+
+def _tick(label: str, metrics: dict) -> str:
+    return label + ("" if metrics["families"][label]["learned_on"] else "\n(held out)")
