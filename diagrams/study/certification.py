@@ -15,9 +15,14 @@ After CEM has learned a threshold, ``certify`` calibrates on rollouts no learnin
    certified candidate the choice falls back to the expert alone (threshold 0, armed from
    t = 0: ``falls_back``);
 3. every tested candidate and the learned threshold get a one-sided Clopper-Pearson upper
-   bound on their failure rate at confidence ``1 - delta``;
-4. the chosen threshold runs on a second fresh set, whose observed failure rate must lie
-   within its bound.
+   bound on their failure rate at confidence ``1 - delta`` (a candidate is certified exactly
+   when its bound is at most the risk: the exact binomial test and the Clopper-Pearson bound
+   are dual);
+4. the certified bound of the choice (``failure_rate_bound``) is the risk, or, when it falls
+   back to the expert, the expert's own Clopper-Pearson bound; the choice runs on a second
+   fresh set, whose observed failure rate is compared with that bound. (The comparison is a
+   check, not a second guarantee: a threshold whose true rate sits just below the risk
+   exceeds it on a finite set about half the time.)
 
 Every trial is named by seed words under ``seed`` with its own tag, so the calibration and
 confirmation sets are disjoint from each other and from CEM's and the evaluation's.
@@ -127,7 +132,8 @@ def certify(
     Returns:
         ``{"risk", "expert_failures", "candidates": [...tested, smallest first],
         "learned": {...}, "chosen_threshold", "falls_back", "chosen": {...},
-        "confirmation": {"failures", "trials", "failure_rate", "within_bound"}}``;
+        "failure_rate_bound", "confirmation": {"failures", "trials", "failure_rate",
+        "failure_rate_upper_bound", "within_bound"}}``;
         the learned threshold's and the chosen one's entries carry
         ``failure_rate_upper_bound``.
     """
@@ -157,6 +163,7 @@ def certify(
     confirmed = run_trials(pool, trials, chosen_threshold, confirmation, armed=chosen is None)
     confirmed_failures = _failures(confirmed)
     rate = confirmed_failures / config.confirmation_trials
+    bound = chosen_entry["failure_rate_upper_bound"] if chosen is None else risk
     return {
         "risk": risk,
         "delta": config.delta,
@@ -167,11 +174,15 @@ def certify(
         "chosen_threshold": chosen_threshold,
         "falls_back": chosen is None,
         "chosen": chosen_entry,
+        "failure_rate_bound": bound,
         "confirmation": {
             "failures": confirmed_failures,
             "trials": config.confirmation_trials,
             "failure_rate": rate,
-            "within_bound": bool(rate <= chosen_entry["failure_rate_upper_bound"]),
+            "failure_rate_upper_bound": clopper_pearson_upper(
+                confirmed_failures, config.confirmation_trials, 1.0 - config.delta
+            ),
+            "within_bound": bool(rate <= bound),
         },
     }
 

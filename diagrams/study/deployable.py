@@ -430,8 +430,8 @@ def deployable_report(metrics: dict) -> list[str]:
         f" {certification['calibration_trials']} fresh mixture trials: the expert failed"
         f" {certification['expert_failures']}, risk {certification['risk']:.3f},"
         f" delta {certification['delta']:g}; chosen threshold"
-        f" {certification['chosen_threshold']:.4g}, failure-rate bound"
-        f" {certification['chosen']['failure_rate_upper_bound']:.3f}; on a second fresh set"
+        f" {certification['chosen_threshold']:.4g}, certified failure-rate bound"
+        f" {certification['failure_rate_bound']:.3f}; on a second fresh set"
         f" {confirmation['failures']}/{confirmation['trials']} failed"
         f" ({'within' if confirmation['within_bound'] else 'OUTSIDE'} the bound).",
         "",

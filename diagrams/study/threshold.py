@@ -123,10 +123,9 @@ def _summarise(threshold: float, block: list[RolloutOutcome]) -> dict:
         "mean_reward": float(np.mean([o.reward for o in block])),
         "failures": int(sum(not o.success for o in block)),
         "handover_fraction": len(delays) / len(block),
-        # Hand-overs after the learner drove (an expert armed at t = 0 never switches).
-        "context_switches": float(
-            np.mean([o.handover_delay + o.disturbance_time > 0 for o in block])
-        ),
+        # Learner-to-expert switches from t' on: the expert-only arm, armed from t = 0, takes
+        # over at its first decision, before t', and counts none.
+        "context_switches": float(np.mean([o.handover_delay >= 0.0 for o in block])),
         "mean_expert_solves": float(np.mean([o.expert_solves for o in block])),
         "median_handover_delay_s": float(np.median(delays)) if delays else None,
         "mean_expert_solve_ms": float(np.mean([o.expert_solve_ms for o in block])),

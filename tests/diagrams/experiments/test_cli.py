@@ -2,6 +2,8 @@
 
 import json
 
+import numpy as np
+
 from diagrams.experiments import benchmark, swingup
 
 
@@ -57,12 +59,43 @@ def test_cartpole_state_cli_writes_the_contracted_metrics_and_figures(tmp_path):
     for mass in ("0.1", "0.2", "0.3"):
         assert (output / f"cem_mass_{mass}.png").stat().st_size > 20_000
     assert "learned" in (output / "report.md").read_text()
+    _check_deployable(metrics["deployable"], metrics["scenarios"], output)
     # A second run reuses every checkpoint (demonstrations, policy, CEM) and agrees.
-    first = metrics["scenarios"]
     cartpole_state.main(arguments)
-    second = json.loads((output / "metrics.json").read_text())["scenarios"]
-    assert json.dumps(first, sort_keys=True) == json.dumps(second, sort_keys=True)
+    second = json.loads((output / "metrics.json").read_text())
+    assert json.dumps(metrics, sort_keys=True) == json.dumps(second, sort_keys=True)
     assert "wall_seconds" in json.loads((output / "timings.json").read_text())
+
+
+def _check_deployable(deployable: dict, scenarios: dict, output) -> None:
+    """The deployable study's contracted keys, and figures that agree with each other."""
+    from diagrams.study.deployable import ARMS
+
+    certification = deployable["certification"]
+    learned = deployable["learned_threshold"]
+    assert learned > 0 and deployable["objective"]["name"] == "constrained"
+    ladder = [c["threshold"] for c in certification["candidates"]]
+    assert ladder == sorted(ladder) and certification["learned"]["threshold"] == learned
+    assert certification["chosen_threshold"] in [0.0, *ladder]
+    assert certification["falls_back"] == (certification["chosen_threshold"] == 0.0)
+    assert isinstance(certification["confirmation"]["within_bound"], bool)
+    assert set(deployable["families"]) == {"cart_mass=0.1", "gravity=12.25"}
+    for family in deployable["families"].values():
+        assert set(family["arms"]) == set(ARMS)
+        arms = family["arms"]
+        assert arms["deployable"]["threshold"] == certification["chosen_threshold"]
+        assert arms["expert_only"]["context_switches"] == 0.0
+        assert arms["learner_only"]["mean_expert_solves"] == 0.0
+        for arm in arms.values():
+            assert 0.0 <= arm["failure_rate_upper_bound"] <= 1.0
+    # The paper's arm: its own scenario's threshold, else the median of the scenarios'.
+    paper = [s["learned_threshold"] for s in scenarios.values()]
+    families = deployable["families"]
+    assert families["cart_mass=0.1"]["arms"]["paper_cem"]["threshold"] == paper[0]
+    assert families["gravity=12.25"]["arms"]["paper_cem"]["threshold"] == np.median(paper)
+    assert not families["gravity=12.25"]["paper_threshold_is_its_own"]
+    assert (output / "deployable.png").stat().st_size > 20_000
+    assert "One deployable switch" in (output / "report.md").read_text()
 
 
 def test_vision_benchmark_reports_its_keys():

@@ -140,6 +140,26 @@ def test_evaluation_uses_common_random_numbers(factory):
     assert 0.0 < handover_at_disturbance["median_handover_delay_s"] <= 0.02
     assert expert_only["learner_share"] == 0.0
     assert expert_only["median_handover_delay_s"] < -0.1  # handed over long before t'
+    # Context switches count hand-overs from t' on: none for the expert alone.
+    assert learner_only["context_switches"] == 0.0 and expert_only["context_switches"] == 0.0
+    assert handover_at_disturbance["context_switches"] == 1.0
+    assert expert_only["mean_expert_solves"] > handover_at_disturbance["mean_expert_solves"] > 0
+    assert learner_only["mean_expert_solves"] == 0.0
+
+
+def test_the_score_carries_the_objectives_value_and_keeps_the_paper_reward(factory):
+    from diagrams.study.objectives import constrained_objective
+
+    with RolloutPool(factory, 1) as pool:
+        family = cart_mass_change(0.1, True)
+        paper = rollout_score(pool, family, [0.2, 0.6], 1.5)([0.0, 1e9], [(0, 1)])
+        constrained = rollout_score(pool, family, [0.2, 0.6], 1.5, constrained_objective(0.1))(
+            [0.0, 1e9], [(0, 1)]
+        )
+    for plain, scored in zip(paper, constrained, strict=True):
+        assert scored["paper_reward"] == plain["reward"] == plain["paper_reward"]
+        penalty = 0.0 if scored["success"] else 10.0
+        assert scored["reward"] == pytest.approx(scored["learner_share"] - penalty)
 
 
 def test_elite_order_prefers_reward_then_the_larger_threshold():
