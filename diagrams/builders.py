@@ -246,7 +246,8 @@ class HybridDiagram(ClosedLoopDiagram):
         expert: The expert (``state`` -> ``control``; ``enable`` if it has one).
         switch: The switch (learner/expert control, uncertainty -> ``control``, ``mode``).
         mode_logger: Logs the switch's ``mode``.
-        uncertainty_logger: Logs the policy's ``uncertainty``.
+        uncertainty_logger: Logs the uncertainty the switch compares (the policy's, or the
+            signal box's).
     """
 
     observation: System | None = None
@@ -289,6 +290,28 @@ def _check_hybrid_ports(task: Task, policy, expert, switch, observation) -> None
     )
 
 
+def _check_signal_ports(task: Task, signal) -> None:
+    check_ports(
+        signal,
+        "signal",
+        inputs={"state": task.num_states, "control": task.num_controls, "uncertainty": 3},
+        outputs={"uncertainty": 3},
+    )
+
+
+def _connect_signal(builder, state, policy, switch, signal):
+    """The switching signal: the policy's ``uncertainty``, or ``signal``'s (fed the policy's,
+    the plant state and the applied control). Returns the port the switch compares."""
+    if signal is None:
+        builder.Connect(policy.GetOutputPort("uncertainty"), switch.GetInputPort("uncertainty"))
+        return policy.GetOutputPort("uncertainty")
+    builder.Connect(policy.GetOutputPort("uncertainty"), signal.GetInputPort("uncertainty"))
+    builder.Connect(state, signal.GetInputPort("state"))
+    builder.Connect(switch.GetOutputPort("control"), signal.GetInputPort("control"))
+    builder.Connect(signal.GetOutputPort("uncertainty"), switch.GetInputPort("uncertainty"))
+    return signal.GetOutputPort("uncertainty")
+
+
 def _connect_hybrid(builder, state, control, policy, expert, switch, observation) -> None:
     """plant -> observation -> policy, plant -> expert, both -> switch -> plant; the optional
     idling wires (``handover_request`` -> ``expert.enable``, ``learner_enable`` ->
@@ -297,7 +320,6 @@ def _connect_hybrid(builder, state, control, policy, expert, switch, observation
     builder.Connect(observation.GetOutputPort("observation"), policy.GetInputPort("observation"))
     builder.Connect(state, expert.GetInputPort("state"))
     builder.Connect(policy.GetOutputPort("control"), switch.GetInputPort("learner_control"))
-    builder.Connect(policy.GetOutputPort("uncertainty"), switch.GetInputPort("uncertainty"))
     builder.Connect(expert.GetOutputPort("control"), switch.GetInputPort("expert_control"))
     builder.Connect(switch.GetOutputPort("control"), control)
     if expert.HasInputPort("enable") and switch.HasOutputPort("handover_request"):
@@ -314,6 +336,7 @@ def MakeHybridDiagram(  # noqa: N802 (Drake naming)
     observation: System,
     log_period: float = 0.02,
     with_geometry: bool = False,
+    signal: System | None = None,
 ) -> HybridDiagram:
     """Wires plant -> observation -> policy, plant -> expert, both -> switch -> plant.
 
@@ -325,7 +348,10 @@ def MakeHybridDiagram(  # noqa: N802 (Drake naming)
     * ``switch``: inputs ``learner_control``, ``expert_control``, ``uncertainty``; outputs
       ``control``, ``mode`` and optionally ``handover_request`` (wired to ``expert.enable`` so
       the expert idles while the learner drives) and ``learner_enable`` (wired to
-      ``policy.enable`` so the policy idles once the expert drives).
+      ``policy.enable`` so the policy idles once the expert drives);
+    * ``signal`` (optional, e.g. ``systems.model_surprise.ModelSurpriseSignal``): inputs
+      ``uncertainty`` (3, the policy's), ``state`` (n), ``control`` (m, the applied control);
+      output ``uncertainty`` (3), which the switch then compares instead of the policy's.
 
     Args:
         task: Supplies the plant, its ports, sizes and geometry.
@@ -336,8 +362,11 @@ def MakeHybridDiagram(  # noqa: N802 (Drake naming)
             camera stack).
         log_period: Logger period (s).
         with_geometry: Adds SceneGraph geometry (renderers need it).
+        signal: The switching signal's box (``None``: the policy's uncertainty).
     """
     _check_hybrid_ports(task, policy, expert, switch, observation)
+    if signal is not None:
+        _check_signal_ports(task, signal)
     builder = DiagramBuilder()
     plant = builder.AddNamedSystem("plant", task.make_plant())
     for name, system in (
@@ -347,13 +376,16 @@ def MakeHybridDiagram(  # noqa: N802 (Drake naming)
         ("switch", switch),
     ):
         builder.AddNamedSystem(name, system)
+    if signal is not None:
+        builder.AddNamedSystem("signal", signal)
     state = task.state_output(plant)
     _connect_hybrid(builder, state, task.control_input(plant), policy, expert, switch, observation)
+    compared = _connect_signal(builder, state, policy, switch, signal)
     ports = {
         "state": state,
         "control": switch.GetOutputPort("control"),
         "mode": switch.GetOutputPort("mode"),
-        "uncertainty": policy.GetOutputPort("uncertainty"),
+        "uncertainty": compared,
     }
     loggers = _add_loggers(builder, ports, log_period)
     scene_graph = None

@@ -152,6 +152,8 @@ class HybridRollout:
             the rail keeps earning +1 per step while failing, which made "never hand over" the
             reward-optimal threshold.
         reward: The rollout's score (default ``paper_reward``).
+        signal: The switching signal's box between the policy and the switch (``None``: the
+            policy's uncertainty; see ``MakeHybridDiagram``).
     """
 
     def __init__(
@@ -166,12 +168,20 @@ class HybridRollout:
         with_geometry: bool = False,
         terminate_early: bool = True,
         reward: Reward = paper_reward,
+        signal: System | None = None,
     ) -> None:
         self.task = task
         self.simulator_config = simulator_config
         self.policy, self.expert, self.switch = policy, expert, switch
         self.loop = MakeHybridDiagram(
-            task, policy, expert, switch, observation, period, with_geometry=with_geometry
+            task,
+            policy,
+            expert,
+            switch,
+            observation,
+            period,
+            with_geometry=with_geometry,
+            signal=signal,
         )
         self.period = period
         self.terminate_early = terminate_early
@@ -274,7 +284,7 @@ def MakeHybridRollout(  # noqa: N802 (Drake naming)
         observation: The observation box (default the task's state observation).
         observation_shape: Shape the policy reshapes its observation to (images).
         **rollout_options: ``HybridRollout``'s ``simulator_config``, ``with_geometry``,
-            ``terminate_early`` and ``reward``.
+            ``terminate_early``, ``reward`` and ``signal``.
     """
     observation = task.make_state_observation() if observation is None else observation
     size = observation.GetOutputPort("observation").size()
