@@ -270,8 +270,19 @@ class HybridDiagram(ClosedLoopDiagram):
         return logs
 
 
-def _check_hybrid_ports(task: Task, policy, expert, switch, observation) -> None:
+def _check_signal_ports(task: Task, signal) -> None:
+    check_ports(
+        signal,
+        "signal",
+        inputs={"state": task.num_states, "control": task.num_controls, "uncertainty": 3},
+        outputs={"uncertainty": 3},
+    )
+
+
+def _check_hybrid_ports(task: Task, policy, expert, switch, observation, signal=None) -> None:
     """Raises ValueError unless every box has the ports ``MakeHybridDiagram`` wires."""
+    if signal is not None:
+        _check_signal_ports(task, signal)
     n, m = task.num_states, task.num_controls
     check_ports(observation, "observation", inputs={"state": n}, outputs={"observation": None})
     observation_size = observation.GetOutputPort("observation").size()
@@ -287,15 +298,6 @@ def _check_hybrid_ports(task: Task, policy, expert, switch, observation) -> None
         "switch",
         inputs={"learner_control": m, "expert_control": m, "uncertainty": 3},
         outputs={"control": m, "mode": 1},
-    )
-
-
-def _check_signal_ports(task: Task, signal) -> None:
-    check_ports(
-        signal,
-        "signal",
-        inputs={"state": task.num_states, "control": task.num_controls, "uncertainty": 3},
-        outputs={"uncertainty": 3},
     )
 
 
@@ -326,6 +328,15 @@ def _connect_hybrid(builder, state, control, policy, expert, switch, observation
         builder.Connect(switch.GetOutputPort("handover_request"), expert.GetInputPort("enable"))
     if policy.HasInputPort("enable") and switch.HasOutputPort("learner_enable"):
         builder.Connect(switch.GetOutputPort("learner_enable"), policy.GetInputPort("enable"))
+
+
+def _export_hybrid(builder, state, policy, switch) -> None:
+    """The diagram's outputs: the plant state, the switch's control and mode, the policy's
+    uncertainty."""
+    builder.ExportOutput(state, "plant.state")
+    builder.ExportOutput(switch.GetOutputPort("control"), "switch.control")
+    builder.ExportOutput(switch.GetOutputPort("mode"), "switch.mode")
+    builder.ExportOutput(policy.GetOutputPort("uncertainty"), "policy.uncertainty")
 
 
 def MakeHybridDiagram(  # noqa: N802 (Drake naming)
@@ -364,9 +375,7 @@ def MakeHybridDiagram(  # noqa: N802 (Drake naming)
         with_geometry: Adds SceneGraph geometry (renderers need it).
         signal: The switching signal's box (``None``: the policy's uncertainty).
     """
-    _check_hybrid_ports(task, policy, expert, switch, observation)
-    if signal is not None:
-        _check_signal_ports(task, signal)
+    _check_hybrid_ports(task, policy, expert, switch, observation, signal)
     builder = DiagramBuilder()
     plant = builder.AddNamedSystem("plant", task.make_plant())
     for name, system in (
@@ -374,10 +383,10 @@ def MakeHybridDiagram(  # noqa: N802 (Drake naming)
         ("policy", policy),
         ("expert", expert),
         ("switch", switch),
+        ("signal", signal),
     ):
-        builder.AddNamedSystem(name, system)
-    if signal is not None:
-        builder.AddNamedSystem("signal", signal)
+        if system is not None:
+            builder.AddNamedSystem(name, system)
     state = task.state_output(plant)
     _connect_hybrid(builder, state, task.control_input(plant), policy, expert, switch, observation)
     compared = _connect_signal(builder, state, policy, switch, signal)
@@ -392,10 +401,7 @@ def MakeHybridDiagram(  # noqa: N802 (Drake naming)
     if with_geometry:
         scene_graph = builder.AddNamedSystem("scene_graph", SceneGraph())
         task.add_geometry(builder, state, scene_graph)
-    builder.ExportOutput(state, "plant.state")
-    builder.ExportOutput(switch.GetOutputPort("control"), "switch.control")
-    builder.ExportOutput(switch.GetOutputPort("mode"), "switch.mode")
-    builder.ExportOutput(policy.GetOutputPort("uncertainty"), "policy.uncertainty")
+    _export_hybrid(builder, state, policy, switch)
     diagram = builder.Build()
     diagram.set_name(f"{task.name}_hybrid_loop")
     return HybridDiagram(

@@ -192,7 +192,7 @@ def ladder_rows(certification: dict) -> list[list[str]]:
     delta = certification["delta"]
     return [
         [
-            f"{c['threshold']:.4g}",
+            f"{c['threshold']:.4g}",  # a candidate is finite
             f"{c['failures']}/{c['trials']}",
             f"{c['p_value']:.3g}",
             f"{c['failure_rate_upper_bound']:.3f}",

@@ -31,6 +31,7 @@ import numpy as np
 from diagrams.disturbances import DisturbanceMixture, ParameterChangeFamily
 from diagrams.study.cem import CemConfig, run_cem
 from diagrams.study.certification import CertificationConfig, Trials, certify, ladder_rows
+from diagrams.study.markdown import fmt, table
 from diagrams.study.objectives import ObjectiveConfig, make_objective
 from diagrams.study.outputs import save_figure
 from diagrams.study.pool import RolloutPool, RolloutSpec
@@ -380,11 +381,6 @@ ARM_LABELS = {
 """Table names of the arms."""
 
 
-def _table(header: Sequence[str], rows: Sequence[Sequence[str]]) -> list[str]:
-    lines = ["| " + " | ".join(header) + " |", "|" + "---|" * len(header)]
-    return lines + ["| " + " | ".join(row) + " |" for row in rows]
-
-
 def family_rows(family: dict) -> list[list[str]]:
     """Report rows of one family: ``[arm, threshold, success, share, switches, expert solves,
     failure bound]``."""
@@ -394,12 +390,12 @@ def family_rows(family: dict) -> list[list[str]]:
         rows.append(
             [
                 ARM_LABELS[arm],
-                f"{entry['threshold']:.4g}",
-                f"{entry['success_rate']:.3f}",
-                f"{entry['learner_share']:.3f}",
-                f"{entry['context_switches']:.2f}",
-                f"{entry['mean_expert_solves']:.0f}",
-                f"{entry['failure_rate_upper_bound']:.3f}",
+                fmt(entry["threshold"], ".4g"),
+                fmt(entry["success_rate"], ".3f"),
+                fmt(entry["learner_share"], ".3f"),
+                fmt(entry["context_switches"], ".2f"),
+                fmt(entry["mean_expert_solves"], ".0f"),
+                fmt(entry["failure_rate_upper_bound"], ".3f"),
             ]
         )
     return rows
@@ -416,26 +412,26 @@ FAMILY_HEADER = (
 )
 
 
-def deployable_report(metrics: dict) -> list[str]:
-    """The report's section on the deployable switch."""
+def deployable_report(metrics: dict, level: int = 2) -> list[str]:
+    """The report's section on the deployable switch, its heading at markdown ``level``."""
     certification, safety = metrics["certification"], metrics["safety"]
     confirmation = certification["confirmation"]
     objective = metrics["objective"]
     lines = [
-        "## One deployable switch",
+        "#" * level + " One deployable switch",
         "",
-        f"CEM learned {metrics['learned_threshold']:.4g} over the mixture"
+        f"CEM learned {fmt(metrics['learned_threshold'], '.4g')} over the mixture"
         f" {', '.join(m['label'] for m in metrics['mixture'])} with the `{objective['name']}`"
         f" objective (tolerance {objective['tolerance']:g}). Certification on"
         f" {certification['calibration_trials']} fresh mixture trials: the expert failed"
         f" {certification['expert_failures']}, risk {certification['risk']:.3f},"
         f" delta {certification['delta']:g}; chosen threshold"
-        f" {certification['chosen_threshold']:.4g}, certified failure-rate bound"
+        f" {fmt(certification['chosen_threshold'], '.4g')}, certified failure-rate bound"
         f" {certification['failure_rate_bound']:.3f}; on a second fresh set"
         f" {confirmation['failures']}/{confirmation['trials']} failed"
         f" ({'within' if confirmation['within_bound'] else 'OUTSIDE'} the bound).",
         "",
-        *_table(
+        *table(
             ("candidate", "failures", "p-value", "failure bound", "certified"),
             ladder_rows(certification),
         ),
@@ -448,10 +444,11 @@ def deployable_report(metrics: dict) -> list[str]:
         learned = "learned on" if family["learned_on"] else "held out"
         lines += [
             "",
-            f"### {label} ({learned}; t' in {family['disturbance_time_range_s']} s)",
+            "#" * (level + 1) + f" {label} ({learned}; t' in"
+            f" {family['disturbance_time_range_s']} s)",
             "",
         ]
-        lines += _table(FAMILY_HEADER, family_rows(family))
+        lines += table(FAMILY_HEADER, family_rows(family))
     return lines
 
 

@@ -15,14 +15,12 @@ import argparse
 import dataclasses
 import hashlib
 import json
-from collections.abc import Callable, Iterable, Mapping, Sequence
+from collections.abc import Callable, Mapping, Sequence
 from pathlib import Path
 from typing import Any
 
+from diagrams.study.markdown import MISSING, fmt, table
 from diagrams.study.outputs import write_text
-
-MISSING = "-"
-"""What a table shows for a figure the metrics do not have."""
 
 METRICS_FILE = "metrics.json"
 
@@ -92,36 +90,6 @@ def get(mapping: Any, *keys: str | int) -> Any:
         else:
             return None
     return value
-
-
-def fmt(value: Any, spec: str = ".3g") -> str:
-    """One table cell: a number in ``spec``, a string as it is, ``MISSING`` for ``None``.
-
-    Args:
-        value: The figure.
-        spec: A format specification for numbers (e.g. ``".2f"``).
-    """
-    if value is None:
-        return MISSING
-    if isinstance(value, bool):
-        return "yes" if value else "no"
-    if isinstance(value, float) and spec.endswith("d"):  # a count stored as a float
-        return format(int(value), spec) if value.is_integer() else format(value, "g")
-    if isinstance(value, int | float):
-        return format(value, spec)
-    return str(value)
-
-
-def table(header: Sequence[str], rows: Iterable[Sequence[str]]) -> list[str]:
-    """A markdown table's lines.
-
-    Args:
-        header: Column titles.
-        rows: Cells, one sequence per row, as many as ``header``.
-    """
-    lines = ["| " + " | ".join(header) + " |", "|" + "---|" * len(header)]
-    lines += ["| " + " | ".join(row) + " |" for row in rows]
-    return lines
 
 
 def named_arms(arms: Mapping) -> list[tuple[str, Mapping]]:
@@ -276,7 +244,15 @@ def state_section(metrics: Mapping) -> list[str]:
     lines += table(["cart mass", *CEM_COLUMNS], cem)
     lines += ["", "Every arm:", ""]
     rows = [r for mass, s in scenarios.items() for r in arms_table(s.get("arms") or {}, [mass])]
-    return lines + table(["cart mass", *ARM_COLUMNS], rows)
+    lines += table(["cart mass", *ARM_COLUMNS], rows)
+    if "deployable" in metrics:
+        from diagrams.study.deployable import deployable_report
+
+        lines += [
+            "",
+            *(line.replace("## ", "### ", 1) for line in deployable_report(metrics["deployable"])),
+        ]
+    return lines
 
 
 def size_lines(size: Mapping | None) -> list[str]:

@@ -1,0 +1,37 @@
+"""Markdown cells and tables for the reports and ``docs/results.md``."""
+
+from collections.abc import Iterable, Sequence
+from typing import Any
+
+MISSING = "-"
+"""What a table shows for a figure the metrics do not have."""
+
+
+def fmt(value: Any, spec: str = ".3g") -> str:
+    """One table cell: a number in ``spec``, a string as it is, ``MISSING`` for ``None``.
+
+    Args:
+        value: The figure.
+        spec: A format specification for numbers (e.g. ``".2f"``).
+    """
+    if value is None:
+        return MISSING
+    if isinstance(value, bool):
+        return "yes" if value else "no"
+    if isinstance(value, float) and spec.endswith("d"):  # a count stored as a float
+        return format(int(value), spec) if value.is_integer() else format(value, "g")
+    if isinstance(value, int | float):
+        return format(value, spec)
+    return str(value)
+
+
+def table(header: Sequence[str], rows: Iterable[Sequence[str]]) -> list[str]:
+    """A markdown table's lines.
+
+    Args:
+        header: Column titles.
+        rows: Cells, one sequence per row, as many as ``header``.
+    """
+    lines = ["| " + " | ".join(header) + " |", "|" + "---|" * len(header)]
+    lines += ["| " + " | ".join(row) + " |" for row in rows]
+    return lines
