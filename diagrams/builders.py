@@ -248,6 +248,7 @@ class HybridDiagram(ClosedLoopDiagram):
         mode_logger: Logs the switch's ``mode``.
         uncertainty_logger: Logs the uncertainty the switch compares (the policy's, or the
             signal box's).
+        signals_logger: Logs the signal box's ``signals`` (where it has them).
     """
 
     observation: System | None = None
@@ -256,6 +257,7 @@ class HybridDiagram(ClosedLoopDiagram):
     switch: System | None = None
     mode_logger: VectorLogSink | None = None
     uncertainty_logger: VectorLogSink | None = None
+    signals_logger: VectorLogSink | None = None
 
     def logs(self, context) -> dict[str, np.ndarray]:
         """``ClosedLoopDiagram.logs`` plus ``mode`` and ``uncertainty`` aligned with ``control``.
@@ -267,6 +269,8 @@ class HybridDiagram(ClosedLoopDiagram):
         count = logs["control"].size
         logs["mode"] = self.mode_logger.FindLog(context).data()[0][1:][:count].copy()
         logs["uncertainty"] = self.uncertainty_logger.FindLog(context).data().T[1:][:count].copy()
+        if self.signals_logger is not None:
+            logs["signals"] = self.signals_logger.FindLog(context).data().T[1:][:count].copy()
         return logs
 
 
@@ -301,17 +305,21 @@ def _check_hybrid_ports(task: Task, policy, expert, switch, observation, signal=
     )
 
 
-def _connect_signal(builder, state, policy, switch, signal):
+def _connect_signal(builder, state, policy, switch, signal) -> dict:
     """The switching signal: the policy's ``uncertainty``, or ``signal``'s (fed the policy's,
-    the plant state and the applied control). Returns the port the switch compares."""
+    the plant state and the applied control). Returns the ports to log: ``uncertainty`` (what
+    the switch compares) and the signal box's ``signals`` where it has them."""
     if signal is None:
         builder.Connect(policy.GetOutputPort("uncertainty"), switch.GetInputPort("uncertainty"))
-        return policy.GetOutputPort("uncertainty")
+        return {"uncertainty": policy.GetOutputPort("uncertainty")}
     builder.Connect(policy.GetOutputPort("uncertainty"), signal.GetInputPort("uncertainty"))
     builder.Connect(state, signal.GetInputPort("state"))
     builder.Connect(switch.GetOutputPort("control"), signal.GetInputPort("control"))
     builder.Connect(signal.GetOutputPort("uncertainty"), switch.GetInputPort("uncertainty"))
-    return signal.GetOutputPort("uncertainty")
+    ports = {"uncertainty": signal.GetOutputPort("uncertainty")}
+    if signal.HasOutputPort("signals"):
+        ports["signals"] = signal.GetOutputPort("signals")
+    return ports
 
 
 def _connect_hybrid(builder, state, control, policy, expert, switch, observation) -> None:
@@ -389,12 +397,11 @@ def MakeHybridDiagram(  # noqa: N802 (Drake naming)
             builder.AddNamedSystem(name, system)
     state = task.state_output(plant)
     _connect_hybrid(builder, state, task.control_input(plant), policy, expert, switch, observation)
-    compared = _connect_signal(builder, state, policy, switch, signal)
     ports = {
         "state": state,
         "control": switch.GetOutputPort("control"),
         "mode": switch.GetOutputPort("mode"),
-        "uncertainty": compared,
+        **_connect_signal(builder, state, policy, switch, signal),
     }
     loggers = _add_loggers(builder, ports, log_period)
     scene_graph = None
@@ -418,4 +425,5 @@ def MakeHybridDiagram(  # noqa: N802 (Drake naming)
         switch=switch,
         mode_logger=loggers["mode"],
         uncertainty_logger=loggers["uncertainty"],
+        signals_logger=loggers.get("signals"),
     )

@@ -10,10 +10,12 @@ the surprise is the largest unexplained rate of change,
 acceleration of the cart (m/s^2) or the pole (rad/s^2) when the velocities differ.
 
 ``ModelSurpriseSignal`` sits between the policy and the switch with the same ``uncertainty``
-port conventions (3 entries: total, epistemic, aleatoric): each entry is the larger of the
-policy's entry divided by ``policy_scale`` and the surprise divided by ``surprise_scale``
-(the aleatoric entry keeps the policy's alone: a model mismatch is epistemic). A non-finite
-input gives a non-finite output, so the switch hands over.
+port conventions (3 entries: total, epistemic, aleatoric). With ``compare: combined`` each
+entry is the larger of the policy's entry divided by ``policy_scale`` and the surprise divided
+by ``surprise_scale`` (the aleatoric entry keeps the policy's alone: a model mismatch is
+epistemic); with ``compare: policy`` it passes the policy's entries on, divided by
+``policy_scale``, and the surprise is only measured (``signals``). A non-finite input gives a
+non-finite output, so the switch hands over.
 
 Input ports: ``state`` (n), ``control`` (m: the control the plant received, e.g. the switch's
 ``control``), ``uncertainty`` (3: the policy's). Output ports: ``uncertainty`` (3, what the
@@ -29,26 +31,36 @@ from pydrake.systems.framework import BasicVector, EventStatus, LeafSystem
 from systems.observation import wrap_angle
 from systems.plants.model import DynamicsModel
 
+SIGNAL_COMPARISONS = ("combined", "policy")
+"""Values of ``ModelSurpriseConfig.compare``."""
+
 
 @dataclasses.dataclass
 class ModelSurpriseConfig:
     """Settings of the model-surprise signal.
 
     Attributes:
-        period: The control period ``h`` (s): one prediction per tick.
         policy_scale: The policy's uncertainties are divided by this (e.g. a held-out quantile
             of its total variance, so that 1 is "as uncertain as the familiar states get").
         surprise_scale: The surprise is divided by this (its unit: the state's units per
             second; for the cart-pole m/s^2 and rad/s^2).
+        compare: What the ``uncertainty`` output carries: ``combined`` (the larger of the
+            scaled policy uncertainty and the scaled surprise) or ``policy`` (the scaled policy
+            uncertainty alone; the surprise is still measured).
     """
 
-    period: float = 0.02  # the control period
-    policy_scale: float = 1.0
-    surprise_scale: float = 1.0  # 1 m/s^2 (or rad/s^2) unexplained: as alarming as scale 1
+    policy_scale: float = 1.0  # the policy's own unit (the cart-pole's: N^2)
+    surprise_scale: float = 1e-3  # 1 m/s^2 unexplained counts as 1000 N^2 of variance
+    compare: str = "combined"
 
     def validate(self) -> None:
         """Raises ValueError naming the bad field."""
-        for name in ("period", "policy_scale", "surprise_scale"):
+        if self.compare not in SIGNAL_COMPARISONS:
+            raise ValueError(
+                f"ModelSurpriseConfig.compare must be one of {SIGNAL_COMPARISONS}, "
+                f"got {self.compare!r}"
+            )
+        for name in ("policy_scale", "surprise_scale"):
             value = getattr(self, name)
             if not (math.isfinite(value) and value > 0):
                 raise ValueError(f"ModelSurpriseConfig.{name} must be finite and > 0, got {value}")
@@ -58,14 +70,20 @@ class ModelSurpriseSignal(LeafSystem):
     """The policy's uncertainty combined with the model's one-step surprise (see the module).
 
     Args:
-        model: The plant model (the expert's), planned with its nominal parameters.
-        config: Scales and period.
+        model: The plant model (the expert's), with its nominal parameters.
+        period: The control period ``h`` (s): one prediction per tick.
+        config: Scales and what the ``uncertainty`` output carries.
     """
 
-    def __init__(self, model: DynamicsModel, config: ModelSurpriseConfig | None = None) -> None:
+    def __init__(
+        self, model: DynamicsModel, period: float, config: ModelSurpriseConfig | None = None
+    ) -> None:
         super().__init__()
+        if not (math.isfinite(period) and period > 0):
+            raise ValueError(f"ModelSurpriseSignal period must be finite and > 0, got {period}")
         self.config = ModelSurpriseConfig() if config is None else config
         self.config.validate()
+        self.period = float(period)
         self._model = model
         self._parameters = np.asarray(model.default_parameters(), dtype=float)
         n, m = model.num_states, model.num_controls
@@ -75,7 +93,7 @@ class ModelSurpriseSignal(LeafSystem):
         self._uncertainty_port = self.DeclareVectorInputPort("uncertainty", 3)
         # [previous state (n), has a previous state (1), surprise (1)].
         self._index = self.DeclareDiscreteState(BasicVector(np.zeros(n + 2)))
-        self.DeclarePeriodicDiscreteUpdateEvent(self.config.period, 0.0, self._update)
+        self.DeclarePeriodicDiscreteUpdateEvent(self.period, 0.0, self._update)
         self.DeclareForcedDiscreteUpdateEvent(self._update)  # a tick on demand (tests, tools)
         state_ticket = {self.discrete_state_ticket(self._index), self._uncertainty_port.ticket()}
         self.DeclareVectorOutputPort(
@@ -104,7 +122,7 @@ class ModelSurpriseSignal(LeafSystem):
     def predict(self, state: np.ndarray, control: np.ndarray) -> np.ndarray:
         """One explicit Euler step of the control period with the nominal parameters."""
         derivative = self._model.dynamics(state, control, self._parameters)
-        return state + self.config.period * np.asarray(derivative, dtype=float)
+        return state + self.period * np.asarray(derivative, dtype=float)
 
     def _update(self, context, discrete_state) -> EventStatus:
         n = self._model.num_states
@@ -116,7 +134,7 @@ class ModelSurpriseSignal(LeafSystem):
             control = np.asarray(self._control_port.Eval(context), dtype=float)
             error = state - self.predict(stored[:n], control)
             error[self._angles] = wrap_angle(error[self._angles])
-            surprise = float(np.max(np.abs(error))) / self.config.period
+            surprise = float(np.max(np.abs(error))) / self.period
             if not math.isfinite(surprise):
                 surprise = math.inf
         discrete_state.get_mutable_vector(self._index).SetFromVector(
@@ -131,6 +149,9 @@ class ModelSurpriseSignal(LeafSystem):
 
     def _calc_uncertainty(self, context, output) -> None:
         policy, surprise = self._scaled(context)
+        if self.config.compare == "policy":
+            output.SetFromVector(policy)
+            return
         combined = np.array(
             [max(policy[0], surprise), max(policy[1], surprise), policy[2]], dtype=float
         )

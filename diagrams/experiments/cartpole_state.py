@@ -56,6 +56,7 @@ from diagrams.study.threshold import (
 )
 from diagrams.tasks.cartpole import CartPoleTask, cart_mass_change
 from systems.learning import load_checkpoint, mc_predict
+from systems.model_surprise import ModelSurpriseSignal
 
 
 @dataclasses.dataclass
@@ -100,17 +101,24 @@ class CartPoleStateConfig:
                 )
 
 
-def build_rollout(checkpoint: str, config_yaml: str):
-    """Worker-side factory: loads the policy and builds the hybrid diagram (picklable args)."""
+def build_rollout(checkpoint: str, config_yaml: str, with_signal: bool = False):
+    """Worker-side factory: loads the policy and builds the hybrid diagram (picklable args);
+    ``with_signal`` puts the deployable study's signal box between the policy and the switch."""
     config = yaml_load_typed(schema=CartPoleStateConfig, data=config_yaml)
     model, _ = load_checkpoint(checkpoint)
     imitation = config.imitation
+    task = CartPoleTask(imitation.plant)
+    signal = None
+    if with_signal and config.deployable.signal is not None:
+        period = imitation.policy.period
+        signal = ModelSurpriseSignal(task.expert_model(), period, config.deployable.signal)
     return MakeHybridRollout(
-        CartPoleTask(imitation.plant),
+        task,
         model,
         imitation.policy,
         imitation.mpc,
         simulator_config=imitation.simulator,
+        signal=signal,
     )
 
 
@@ -132,9 +140,17 @@ def _paper_thresholds(metrics: dict) -> dict[str, float]:
     }
 
 
-def _deployable(pool, config, start, uncertainty, output: Path, progress, metrics) -> None:
-    """The deployable switch's study into ``metrics["deployable"]`` and its figure."""
-    context = StudyContext(
+def _deployable(factory, config, start, uncertainty, output: Path, progress, metrics) -> None:
+    """The deployable switch's study (on a pool whose loops carry its signal box) into
+    ``metrics["deployable"]`` and its figure."""
+    with RolloutPool(functools.partial(factory, with_signal=True), config.workers) as pool:
+        context = _study_context(pool, config, start, uncertainty, output, progress, metrics)
+        metrics["deployable"] = study_deployable(config.deployable, context)
+    plot_deployable(metrics["deployable"], output / "deployable.png")
+
+
+def _study_context(pool, config, start, uncertainty, output, progress, metrics) -> StudyContext:
+    return StudyContext(
         pool=pool,
         cem=config.cem,
         start=start,
@@ -144,8 +160,6 @@ def _deployable(pool, config, start, uncertainty, output: Path, progress, metric
         checkpoint=output / "cem_deployable.json",
         progress=progress,
     )
-    metrics["deployable"] = study_deployable(config.deployable, context)
-    plot_deployable(metrics["deployable"], output / "deployable.png")
 
 
 def _report(metrics: dict, timings: dict) -> str:
@@ -255,10 +269,10 @@ def run_cartpole_state(config: CartPoleStateConfig, progress: bool = True) -> di
         )
         metrics["learner_alone_nominal"] = success_count(nominal)
         _scenarios(pool, config, (mu0, sigma0), sweep, output, metrics, timings, progress)
-        if config.deployable.enabled:
-            began = time.perf_counter()
-            _deployable(pool, config, (mu0, sigma0), uncertainty, output, progress, metrics)
-            timings["deployable_seconds"] = time.perf_counter() - began
+    if config.deployable.enabled:
+        began = time.perf_counter()
+        _deployable(factory, config, (mu0, sigma0), uncertainty, output, progress, metrics)
+        timings["deployable_seconds"] = time.perf_counter() - began
     timings["wall_seconds"] = time.perf_counter() - started
     report = _report(metrics, timings)
     return write_job_outputs(output, metrics, timings, yaml_dump_typed(config), report)

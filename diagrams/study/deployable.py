@@ -35,12 +35,16 @@ from diagrams.study.markdown import fmt, table
 from diagrams.study.objectives import ObjectiveConfig, make_objective
 from diagrams.study.outputs import save_figure
 from diagrams.study.pool import RolloutPool, RolloutSpec
-from diagrams.study.statistics import clopper_pearson_upper
+from diagrams.study.statistics import auroc, clopper_pearson_upper
 from diagrams.study.switching_rules import episode_scores, split_conformal, thrifty_quantile
 from diagrams.study.threshold import evaluate_thresholds, rollout_score
+from systems.model_surprise import ModelSurpriseConfig
 
 CONFORMAL_TAG = 155921
 """Seed word of the split-conformal calibration episodes."""
+
+DETECTION_TAG = 175447
+"""Seed word of the detection trials."""
 
 DEPLOYABLE_STREAM = 999_983
 """CEM's random stream for the mixture (the per-scenario streams are the masses in grams)."""
@@ -126,6 +130,11 @@ class DeployableConfig:
             per-scenario study's: they are drawn from the mixture).
         certification: The calibration of the learned threshold.
         rules: The peers' rules.
+        signal: The switching signal: the policy's uncertainty combined with the expert
+            model's one-step surprise (``systems.model_surprise``), or ``null`` for the policy's
+            uncertainty alone (the paper's).
+        detection_trials: Learner-only trials per family that measure how well each signal
+            detects it (AUROC of its peak after ``t'`` against its peak before).
         trials: Fresh trials per family and arm.
         seed: Seed of those trials.
     """
@@ -138,6 +147,8 @@ class DeployableConfig:
     environments_per_episode: int = 8  # about two per family of the mixture
     certification: CertificationConfig = dataclasses.field(default_factory=CertificationConfig)
     rules: SwitchingRulesConfig = dataclasses.field(default_factory=SwitchingRulesConfig)
+    signal: ModelSurpriseConfig | None = dataclasses.field(default_factory=ModelSurpriseConfig)
+    detection_trials: int = 50
     trials: int = 100
     seed: int = 8675309
 
@@ -159,8 +170,11 @@ class DeployableConfig:
                 raise ValueError(f"DeployableConfig.families[{index}].weight must be >= 0")
         if not any(family.weight > 0 for family in self.families):
             raise ValueError("DeployableConfig.families: at least one weight must be > 0")
-        if self.environments_per_episode < 1 or self.trials < 1:
-            raise ValueError("DeployableConfig.environments_per_episode and trials must be >= 1")
+        for name in ("environments_per_episode", "trials", "detection_trials"):
+            if getattr(self, name) < 1:
+                raise ValueError(f"DeployableConfig.{name} must be >= 1")
+        if self.signal is not None:
+            self.signal.validate()
         self.objective.validate()
         self.certification.validate()
         self.rules.validate()
@@ -243,6 +257,41 @@ def conformal_threshold(config: DeployableConfig, context: StudyContext) -> floa
         [o.uncertainty_trace for o in outcomes], [o.disturbance_time for o in outcomes]
     )
     return split_conformal(scores, rules.conformal_alpha)
+
+
+def detection(config: DeployableConfig, context: StudyContext) -> dict:
+    """Per family and signal: the AUROC of the signal's peak in the window after ``t'``
+    against its peak before ``t'`` on learner-only trials (1: the signal always rises when the
+    disturbance comes; 0.5: blind to it), and the mean peaks."""
+    result = {}
+    for family in config.families:
+        window = family.disturbance_time_range or context.cem.disturbance_time_range
+        specs = [
+            RolloutSpec(
+                threshold=math.inf,
+                seed_words=(config.seed, DETECTION_TAG, trial),
+                disturbance=family.family(context.expert_knows),
+                disturbance_time_range=tuple(window),
+                duration=context.cem.duration,
+                probes=("signal_peaks",),
+            )
+            for trial in range(config.detection_trials)
+        ]
+        peaks = [outcome.probes["signal_peaks"] for outcome in context.pool.map(specs)]
+        result[family.label] = {
+            name: _detection_entry(np.array([p[name] for p in peaks])) for name in peaks[0]
+        }
+    return result
+
+
+def _detection_entry(peaks: np.ndarray) -> dict:
+    """``peaks``: ``(trials, 2)`` of ``[before, after]`` (``inf``: a non-finite signal,
+    ``-inf``: an empty window)."""
+    return {
+        "auroc": auroc(peaks[:, 0], peaks[:, 1]),
+        "median_peak_before": float(np.median(peaks[:, 0])),
+        "median_peak_after": float(np.median(peaks[:, 1])),
+    }
 
 
 def _paper_threshold(label: str, paper: Mapping[str, float]) -> tuple[float, bool]:
@@ -351,6 +400,7 @@ def study_deployable(config: DeployableConfig, context: StudyContext) -> dict:
     }
     expert_arms = {"expert_only"} | ({"deployable"} if certification["falls_back"] else set())
     families = evaluate_families(config, context, thresholds, expert_arms)
+    detected = detection(config, context)
     summary_keys = ("mu0", "sigma0", "mu", "sigma", "converged_episode", "sigma_shrink")
     return {
         "mixture": [
@@ -363,7 +413,9 @@ def study_deployable(config: DeployableConfig, context: StudyContext) -> dict:
         "cem": {key: cem[key] for key in summary_keys} | {"episodes": cem["episodes"]},
         "certification": certification,
         "thresholds": thresholds,
+        "signal": None if config.signal is None else dataclasses.asdict(config.signal),
         "families": families,
+        "detection": detected,
         "safety": _safety(families, config.objective.tolerance),
     }
 
@@ -440,6 +492,7 @@ def deployable_report(metrics: dict, level: int = 2) -> list[str]:
         f" ({'within' if safety['within_tolerance_on_every_family'] else 'beyond'} the"
         f" tolerance {safety['tolerance']:g}).",
     ]
+    lines += ["", *detection_lines(metrics)]
     for label, family in metrics["families"].items():
         learned = "learned on" if family["learned_on"] else "held out"
         lines += [
@@ -450,6 +503,24 @@ def deployable_report(metrics: dict, level: int = 2) -> list[str]:
         ]
         lines += table(FAMILY_HEADER, family_rows(family))
     return lines
+
+
+def detection_lines(metrics: dict) -> list[str]:
+    """Which signal detects which disturbance: AUROC of each signal's peak after ``t'``
+    against its peak before, per family (learner-only trials)."""
+    detected = metrics.get("detection") or {}
+    names = sorted({name for family in detected.values() for name in family})
+    signal = metrics.get("signal")
+    compared = "the policy's uncertainty" if signal is None else f"`{signal['compare']}`"
+    lines = [
+        f"Detection (AUROC after t' against before, learner only; the switch compares {compared}):",
+        "",
+    ]
+    rows = [
+        [label, *(fmt((family.get(name) or {}).get("auroc"), ".3f") for name in names)]
+        for label, family in detected.items()
+    ]
+    return lines + table(["family", *names], rows)
 
 
 def plot_deployable(metrics: dict, path: Path) -> None:

@@ -108,19 +108,49 @@ def rollout_draws(task, spec: RolloutSpec):
     return start, disturbance, policy_seed
 
 
-def _uncertainty_trace(rollout, result, times: np.ndarray, signal: np.ndarray) -> list:
+def _uncertainty_trace(rollout, result, times: np.ndarray, signal: np.ndarray, windows) -> list:
     return np.stack([times, signal], axis=1).tolist()
 
 
-def _relabel(rollout, result, times: np.ndarray, signal: np.ndarray) -> dict:
+def _relabel(rollout, result, times: np.ndarray, signal: np.ndarray, windows) -> dict:
     # The state each control tick decided from, and what the expert would have done.
     logs = result.logs
     states = logs["state"][: logs["control"].shape[0]]
     return {"states": states, "labels": rollout.expert.label_states(states)}
 
 
-PROBES: dict[str, Callable] = {"uncertainty_trace": _uncertainty_trace, "relabel": _relabel}
-"""Optional measurements a ``RolloutSpec`` may ask for: ``(rollout, result, times, signal)``."""
+SIGNAL_NAMES = ("policy", "surprise")
+"""The entries of a signal box's ``signals`` port, in order
+(``systems.model_surprise.ModelSurpriseSignal``)."""
+
+
+def _peak(values: np.ndarray) -> float:
+    """The largest value (``inf`` if one is nan: a nan hands over; ``-inf`` if empty)."""
+    values = np.where(np.isnan(values), np.inf, values)
+    return float(np.max(values)) if values.size else -math.inf
+
+
+def _signal_peaks(rollout, result, times: np.ndarray, signal: np.ndarray, windows) -> dict:
+    """Each signal's largest value before ``t'`` and in the window after it (``[before,
+    after]`` by name): ``compared`` (what the switch compares) and, where the loop has a
+    signal box, its ``policy`` and ``surprise`` entries."""
+    before, after = windows
+    signals = {"compared": signal}
+    logs = result.logs
+    if "signals" in logs:
+        for index, name in enumerate(SIGNAL_NAMES):
+            signals[name] = logs["signals"][: times.size, index]
+    return {name: [_peak(values[before]), _peak(values[after])] for name, values in signals.items()}
+
+
+PROBES: dict[str, Callable] = {
+    "uncertainty_trace": _uncertainty_trace,
+    "relabel": _relabel,
+    "signal_peaks": _signal_peaks,
+}
+"""Optional measurements a ``RolloutSpec`` may ask for: ``(rollout, result, times, signal,
+(before, after))``, the last two the masks of the ticks before ``t'`` and in the window after
+it."""
 
 
 class RolloutWorker:
@@ -169,7 +199,8 @@ class RolloutWorker:
             max_uncertainty_before=float(np.max(signal[before])) if before.any() else math.nan,
             median_decision_ms=float(np.median(decisions)) if decisions else math.nan,
             probes={
-                name: PROBES[name](self.rollout, result, times, signal) for name in spec.probes
+                name: PROBES[name](self.rollout, result, times, signal, (before, after))
+                for name in spec.probes
             },
         )
 

@@ -23,4 +23,5 @@ tiny:
     environments_per_episode: 1
     certification: {trials: 2, confirmation_trials: 2, ladder_factors: [0.5, 1.0]}
     rules: {conformal_episodes: 2}
+    detection_trials: 2
     trials: 2

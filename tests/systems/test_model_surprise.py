@@ -35,7 +35,9 @@ def _tick(signal, context):
 
 def test_the_surprise_is_the_unexplained_rate_of_change_and_combines_by_maximum():
     model = CartPoleModel()
-    signal = ModelSurpriseSignal(model, ModelSurpriseConfig(policy_scale=2.0, surprise_scale=4.0))
+    signal = ModelSurpriseSignal(
+        model, 0.02, ModelSurpriseConfig(policy_scale=2.0, surprise_scale=4.0)
+    )
     context = _signal_context(signal, START, [3.0], [1.0, 0.5, 0.5])
     _tick(signal, context)
     assert signal.surprise(context) == 0.0  # nothing to compare yet
@@ -50,7 +52,7 @@ def test_the_surprise_is_the_unexplained_rate_of_change_and_combines_by_maximum(
 
 
 def test_a_non_finite_policy_uncertainty_or_state_reaches_the_switch_as_non_finite():
-    signal = ModelSurpriseSignal(CartPoleModel())
+    signal = ModelSurpriseSignal(CartPoleModel(), 0.02)
     context = _signal_context(signal, START, [0.0], [np.nan, 0.1, 0.1])
     assert np.isnan(signal.GetOutputPort("uncertainty").Eval(context)[0])
     _tick(signal, context)
@@ -60,9 +62,23 @@ def test_a_non_finite_policy_uncertainty_or_state_reaches_the_switch_as_non_fini
     assert math.isinf(signal.surprise(context))
 
 
+def test_compare_policy_passes_the_policy_on_and_still_measures_the_surprise():
+    config = ModelSurpriseConfig(policy_scale=2.0, surprise_scale=4.0, compare="policy")
+    signal = ModelSurpriseSignal(CartPoleModel(), 0.02, config)
+    context = _signal_context(signal, START, [3.0], [1.0, 0.5, 0.5])
+    _tick(signal, context)
+    moved = signal.predict(START, np.array([3.0])) + np.array([0.0, 0.0, 0.0, -0.3])
+    signal.get_state_input_port().FixValue(context, moved)
+    _tick(signal, context)
+    np.testing.assert_allclose(signal.GetOutputPort("uncertainty").Eval(context), [0.5, 0.25, 0.25])
+    np.testing.assert_allclose(signal.GetOutputPort("signals").Eval(context), [0.5, 3.75])
+
+
 def test_bad_config_names_the_field():
     with pytest.raises(ValueError, match="surprise_scale"):
         ModelSurpriseConfig(surprise_scale=0.0).validate()
+    with pytest.raises(ValueError, match="compare"):
+        ModelSurpriseConfig(compare="both").validate()
 
 
 @pytest.fixture(scope="module")
@@ -72,7 +88,7 @@ def rollout():
     torch.manual_seed(0)
     network = BayesianMLP(5, 1, hidden_sizes=(16, 16)).eval()
     signal = ModelSurpriseSignal(
-        CartPoleModel(), ModelSurpriseConfig(policy_scale=1e12, surprise_scale=1.0)
+        CartPoleModel(), 0.02, ModelSurpriseConfig(policy_scale=1e12, surprise_scale=1.0)
     )
     return MakeHybridRollout(CartPoleTask(), network, PolicyConfig(num_samples=4), signal=signal)
 

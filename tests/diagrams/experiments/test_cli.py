@@ -94,6 +94,13 @@ def _check_deployable(deployable: dict, scenarios: dict, output) -> None:
     assert families["cart_mass=0.1"]["arms"]["paper_cem"]["threshold"] == paper[0]
     assert families["gravity=12.25"]["arms"]["paper_cem"]["threshold"] == np.median(paper)
     assert not families["gravity=12.25"]["paper_threshold_is_its_own"]
+    # Each signal's detection per family: the loop carries the surprise box.
+    assert deployable["signal"]["compare"] == "combined"
+    assert set(deployable["detection"]) == set(families)
+    for detected in deployable["detection"].values():
+        assert set(detected) == {"compared", "policy", "surprise"}
+        for entry in detected.values():
+            assert 0.0 <= entry["auroc"] <= 1.0
     assert (output / "deployable.png").stat().st_size > 20_000
     assert "One deployable switch" in (output / "report.md").read_text()
 
