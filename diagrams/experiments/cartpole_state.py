@@ -15,9 +15,11 @@ figures go to ``timings.json``, so ``metrics.json`` is identical for any worker 
 Run ``safe-mpc-cartpole-state [--config FILE] [--config_text YAML] [--workers N] [--output DIR]``.
 """
 
+import copy
 import dataclasses
 import functools
 import math
+import shutil
 import time
 from pathlib import Path
 
@@ -43,6 +45,7 @@ from diagrams.study.deployable import (
 )
 from diagrams.study.outputs import write_job_outputs, write_json
 from diagrams.study.pool import RolloutPool
+from diagrams.study.seed_spread import seed_spread, spread_lines
 from diagrams.study.threshold import (
     Scenario,
     ThresholdEvaluationConfig,
@@ -71,6 +74,9 @@ class CartPoleStateConfig:
         evaluation: The final comparison.
         deployable: One switch learned over a mixture of disturbances, certified, and
             compared with the peers' rules (``diagrams.study.deployable``).
+        training_seeds: Runs of the pipeline, with training seeds
+            ``imitation.training_seed + k``; the first writes to ``output_dir``, the others to
+            ``output_dir/seeds/<seed>/``, and the spread of every arm goes to ``metrics.json``.
         workers: Rollout processes (results do not depend on it).
         expert_knows_disturbance: The expert's model gets the new cart mass at ``t'`` (the
             paper's expert has the simulator's own model); with the nominal model the expert
@@ -85,6 +91,7 @@ class CartPoleStateConfig:
         default_factory=ThresholdEvaluationConfig
     )
     deployable: DeployableConfig = dataclasses.field(default_factory=DeployableConfig)
+    training_seeds: int = 1  # one training run; 3 measure each arm's spread
     workers: int = 2  # this machine's cores
     expert_knows_disturbance: bool = True  # the paper's expert has the simulator's model
 
@@ -92,6 +99,10 @@ class CartPoleStateConfig:
         """Raises ValueError naming the bad field."""
         self.imitation.validate()
         self.cem.validate()
+        if self.training_seeds < 1:
+            raise ValueError(
+                f"CartPoleStateConfig.training_seeds must be >= 1, got {self.training_seeds}"
+            )
         if self.deployable.enabled:
             self.deployable.validate(CartPoleTask.parameter_names)
             if not self.cart_masses:
@@ -235,8 +246,53 @@ def _scenarios(pool, config, start, sweep, output, metrics, timings, progress) -
 
 
 def run_cartpole_state(config: CartPoleStateConfig, progress: bool = True) -> dict:
-    """The whole reproduction; writes the outputs and returns the metrics."""
+    """The whole reproduction, once per training seed; writes the outputs and returns the
+    (first seed's) metrics, with the spread over the seeds when there are several."""
     config.validate()
+    if config.training_seeds == 1:
+        return _run_once(config, progress)
+    started = time.perf_counter()
+    runs, seeds = _run_seeds(config, progress)
+    metrics = _without_timings(runs[0])
+    metrics["seed_spread"] = seed_spread(seeds, [_without_timings(run) for run in runs])
+    timings = runs[0]["timings"] | {
+        "per_seed_wall_seconds": [run["timings"]["wall_seconds"] for run in runs],
+        "wall_seconds": time.perf_counter() - started,
+    }
+    report = _report(metrics, timings) + "\n".join(["", *spread_lines(metrics["seed_spread"])])
+    output = Path(config.output_dir)
+    return write_job_outputs(output, metrics, timings, yaml_dump_typed(config), report + "\n")
+
+
+def _run_seeds(config: CartPoleStateConfig, progress: bool) -> tuple[list[dict], list[int]]:
+    """The pipeline once per training seed (sharing the demonstrations)."""
+    base, runs, seeds = Path(config.output_dir), [], []
+    for repeat in range(config.training_seeds):
+        run = copy.deepcopy(config)
+        run.training_seeds = 1
+        run.imitation.training_seed = config.imitation.training_seed + repeat
+        if repeat > 0:
+            run.output_dir = str(base / "seeds" / str(run.imitation.training_seed))
+            _share_demonstrations(base, Path(run.output_dir))
+        runs.append(_run_once(run, progress))
+        seeds.append(run.imitation.training_seed)
+    return runs, seeds
+
+
+def _without_timings(metrics: dict) -> dict:
+    return {key: value for key, value in metrics.items() if key != "timings"}
+
+
+def _share_demonstrations(source: Path, target: Path) -> None:
+    """The seeds share the demonstrations: copies them (their cache keys decide reuse)."""
+    target.mkdir(parents=True, exist_ok=True)
+    for name in ("demonstrations.npz", "heldout_demonstrations.npz"):
+        if (source / name).exists() and not (target / name).exists():
+            shutil.copy2(source / name, target / name)
+
+
+def _run_once(config: CartPoleStateConfig, progress: bool) -> dict:
+    """One training seed's pipeline; writes its outputs and returns its metrics."""
     started = time.perf_counter()
     output = Path(config.output_dir)
     output.mkdir(parents=True, exist_ok=True)

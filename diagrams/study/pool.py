@@ -8,8 +8,9 @@ others unchanged.
 
 The outcome is the core every consumer needs (reward, success, learner share, hand-over delay,
 summaries of the switching signal around ``t'``); a caller that needs more asks for probes by
-name (``PROBES``): ``"uncertainty_trace"`` (the switching signal over time) and ``"relabel"``
-(the visited states and the expert's labels, for DAgger).
+name (``PROBES``): ``"uncertainty_trace"`` (the switching signal over time), ``"relabel"``
+(the visited states and the expert's labels, for DAgger) and ``"signal_peaks"`` (each
+signal's peak before and after ``t'``, for detection AUROCs).
 
 ``RolloutPool`` runs specs over ``multiprocessing`` workers that each build their own diagram
 once from a picklable factory (``RolloutWorker``); ``workers=1`` runs in-process. Results come

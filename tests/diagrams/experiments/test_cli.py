@@ -111,3 +111,26 @@ def test_vision_benchmark_reports_its_keys():
         assert results[key] > 0
     assert results["vision_episode_realtime_factor"] > 0
     assert results["vision_model"].startswith("untrained")
+
+
+def test_cartpole_state_repeats_the_pipeline_per_training_seed(tmp_path):
+    from diagrams.experiments import cartpole_state
+
+    output = tmp_path / "seeds"
+    text = "{training_seeds: 2, deployable: {enabled: false}, cart_masses: [0.2]}"
+    arguments = ["--config_name", "tiny", "--config_text", text, "--output", str(output)]
+    cartpole_state.main([*arguments, "--quiet"])
+    metrics = json.loads((output / "metrics.json").read_text())
+    second = json.loads((output / "seeds" / "1" / "metrics.json").read_text())
+    spread = metrics["seed_spread"]
+    assert spread["training_seeds"] == [0, 1]
+    learned = spread["scenarios"]["0.2"]["learned"]["learner_share"]
+    runs = [metrics, second]
+    assert learned["values"] == [
+        r["scenarios"]["0.2"]["arms"]["learned"]["learner_share"] for r in runs
+    ]
+    assert learned["min"] <= learned["mean"] <= learned["max"]
+    # The seeds differ in training only: the same demonstrations, another network.
+    assert metrics["training"] != second["training"]
+    assert "Spread over training seeds 0, 1" in (output / "report.md").read_text()
+    assert len(json.loads((output / "timings.json").read_text())["per_seed_wall_seconds"]) == 2
