@@ -152,11 +152,8 @@ class ModelSurpriseSignal(LeafSystem):
         if self.config.compare == "policy":
             output.SetFromVector(policy)
             return
-        combined = np.array(
-            [max(policy[0], surprise), max(policy[1], surprise), policy[2]], dtype=float
-        )
-        combined[~np.isfinite(policy)] = np.nan  # max() would hide a nan policy entry
-        output.SetFromVector(combined)
+        # max(nan, s) is nan (the policy's entry comes first): a nan still hands over.
+        output.SetFromVector([max(policy[0], surprise), max(policy[1], surprise), policy[2]])
 
     def _calc_signals(self, context, output) -> None:
         policy, surprise = self._scaled(context)

@@ -34,7 +34,7 @@ from collections.abc import Sequence
 
 from diagrams.disturbances import DisturbanceFamily
 from diagrams.study.pool import RolloutPool, RolloutSpec
-from diagrams.study.statistics import clopper_pearson_upper, failure_p_value
+from diagrams.study.statistics import clopper_pearson_upper, failure_p_value, learn_then_test
 
 CALIBRATION_TAG = 104729
 """Seed word of the calibration trials."""
@@ -148,8 +148,10 @@ def certify(
     for threshold in ladder:
         failures = _failures(run_trials(pool, trials, threshold, calibration))
         tested[threshold] = _candidate(threshold, failures, config.trials, risk, config.delta)
-        if tested[threshold]["p_value"] > config.delta:
-            break  # fixed-sequence testing: nothing above is tested
+        counts = [entry["failures"] for entry in tested.values()]
+        index = learn_then_test(list(tested), counts, config.trials, risk, config.delta)
+        if index != len(tested) - 1:
+            break  # fixed-sequence testing: nothing above the first rejection is tested
         chosen = threshold
     if float(learned) not in tested:
         failures = _failures(run_trials(pool, trials, learned, calibration))
