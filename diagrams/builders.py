@@ -25,19 +25,14 @@ from pydrake.systems.framework import Diagram, DiagramBuilder, System
 from pydrake.systems.primitives import LogVectorOutput, VectorLogSink
 
 from diagrams.tasks.base import Task
+from systems.validation import check_choice, check_positive
 
 
 def check_simulator_config(config: SimulatorConfig) -> None:
     """Raises ValueError naming the bad field of Drake's ``SimulatorConfig``."""
-    if config.integration_scheme not in GetIntegrationSchemes():
-        raise ValueError(
-            f"SimulatorConfig.integration_scheme must be one of {GetIntegrationSchemes()}, "
-            f"got {config.integration_scheme!r}"
-        )
-    for name in ("max_step_size", "accuracy"):
-        value = getattr(config, name)
-        if not (math.isfinite(value) and value > 0):
-            raise ValueError(f"SimulatorConfig.{name} must be finite and > 0, got {value}")
+    schemes = GetIntegrationSchemes()
+    check_choice("SimulatorConfig", "integration_scheme", config.integration_scheme, schemes)
+    check_positive("SimulatorConfig", max_step_size=config.max_step_size, accuracy=config.accuracy)
 
 
 @dataclasses.dataclass

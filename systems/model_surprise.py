@@ -30,6 +30,7 @@ from pydrake.systems.framework import BasicVector, EventStatus, LeafSystem
 
 from systems.observation import wrap_angle
 from systems.plants.model import DynamicsModel
+from systems.validation import check_choice, check_positive
 
 SIGNAL_COMPARISONS = ("combined", "policy")
 """Values of ``ModelSurpriseConfig.compare``."""
@@ -55,15 +56,12 @@ class ModelSurpriseConfig:
 
     def validate(self) -> None:
         """Raises ValueError naming the bad field."""
-        if self.compare not in SIGNAL_COMPARISONS:
-            raise ValueError(
-                f"ModelSurpriseConfig.compare must be one of {SIGNAL_COMPARISONS}, "
-                f"got {self.compare!r}"
-            )
-        for name in ("policy_scale", "surprise_scale"):
-            value = getattr(self, name)
-            if not (math.isfinite(value) and value > 0):
-                raise ValueError(f"ModelSurpriseConfig.{name} must be finite and > 0, got {value}")
+        check_choice("ModelSurpriseConfig", "compare", self.compare, SIGNAL_COMPARISONS)
+        check_positive(
+            "ModelSurpriseConfig",
+            policy_scale=self.policy_scale,
+            surprise_scale=self.surprise_scale,
+        )
 
 
 class ModelSurpriseSignal(LeafSystem):
@@ -79,8 +77,7 @@ class ModelSurpriseSignal(LeafSystem):
         self, model: DynamicsModel, period: float, config: ModelSurpriseConfig | None = None
     ) -> None:
         super().__init__()
-        if not (math.isfinite(period) and period > 0):
-            raise ValueError(f"ModelSurpriseSignal period must be finite and > 0, got {period}")
+        check_positive("ModelSurpriseSignal", period=period)
         self.config = ModelSurpriseConfig() if config is None else config
         self.config.validate()
         self.period = float(period)
