@@ -89,9 +89,15 @@ class Trials:
 
 
 def run_trials(
-    pool: RolloutPool, trials: Trials, threshold: float, seed_words: Sequence[tuple], armed=False
+    pool: RolloutPool,
+    trials: Trials,
+    threshold: float,
+    seed_words: Sequence[tuple],
+    armed: bool = False,
+    desc: str | None = None,
 ) -> list:
-    """``threshold`` on one rollout per entry of ``seed_words`` (outcomes in order)."""
+    """``threshold`` on one rollout per entry of ``seed_words`` (outcomes in order; ``armed``:
+    from t = 0; ``desc`` labels a progress bar)."""
     specs = [
         RolloutSpec(
             threshold=float(threshold),
@@ -103,7 +109,7 @@ def run_trials(
         )
         for words in seed_words
     ]
-    return pool.map(specs)
+    return pool.map(specs, desc)
 
 
 def _failures(outcomes: list) -> int:
@@ -126,8 +132,9 @@ def certify(
     learned: float,
     config: CertificationConfig,
     tolerance: float,
+    progress: bool = False,
 ) -> dict:
-    """Calibrates ``learned`` (see the module's docstring).
+    """Calibrates ``learned`` (see the module's docstring); ``progress`` shows a bar per set.
 
     Returns:
         ``{"risk", "expert_failures", "candidates": [...tested, smallest first],
@@ -139,14 +146,19 @@ def certify(
     """
     config.validate()
     calibration = [(config.seed, CALIBRATION_TAG, i) for i in range(config.trials)]
-    expert = run_trials(pool, trials, 0.0, calibration, armed=True)
+
+    def label(name: str) -> str | None:
+        return f"certification: {name}" if progress else None
+
+    expert = run_trials(pool, trials, 0.0, calibration, True, label("expert"))
     expert_failures = _failures(expert)
     risk = min(expert_failures / config.trials + tolerance, 1.0 - 1e-12)
     ladder = sorted({float(learned) * factor for factor in config.ladder_factors})
     tested: dict[float, dict] = {}
     chosen = None
     for threshold in ladder:
-        failures = _failures(run_trials(pool, trials, threshold, calibration))
+        outcomes = run_trials(pool, trials, threshold, calibration, desc=label(f"{threshold:.4g}"))
+        failures = _failures(outcomes)
         tested[threshold] = _candidate(threshold, failures, config.trials, risk, config.delta)
         counts = [entry["failures"] for entry in tested.values()]
         index = learn_then_test(list(tested), counts, config.trials, risk, config.delta)
@@ -154,7 +166,8 @@ def certify(
             break  # fixed-sequence testing: nothing above the first rejection is tested
         chosen = threshold
     if float(learned) not in tested:
-        failures = _failures(run_trials(pool, trials, learned, calibration))
+        outcomes = run_trials(pool, trials, learned, calibration, desc=label("learned"))
+        failures = _failures(outcomes)
         tested[float(learned)] = _candidate(learned, failures, config.trials, risk, config.delta)
     chosen_threshold = 0.0 if chosen is None else chosen
     if chosen is None:
@@ -162,7 +175,9 @@ def certify(
     else:
         chosen_entry = tested[chosen]
     confirmation = [(config.seed, CONFIRMATION_TAG, i) for i in range(config.confirmation_trials)]
-    confirmed = run_trials(pool, trials, chosen_threshold, confirmation, armed=chosen is None)
+    confirmed = run_trials(
+        pool, trials, chosen_threshold, confirmation, chosen is None, label("second set")
+    )
     confirmed_failures = _failures(confirmed)
     rate = confirmed_failures / config.confirmation_trials
     bound = chosen_entry["failure_rate_upper_bound"] if chosen is None else risk

@@ -211,6 +211,11 @@ class StudyContext:
     progress: bool
 
 
+def _label(context: StudyContext, name: str) -> str | None:
+    """A progress bar's label when the study shows progress."""
+    return name if context.progress else None
+
+
 def learn_over_mixture(config: DeployableConfig, context: StudyContext) -> dict:
     """CEM over the mixture under ``config.objective``; the history as ``run_cem`` returns it."""
     cem = dataclasses.replace(context.cem, environments_per_episode=config.environments_per_episode)
@@ -252,7 +257,7 @@ def conformal_threshold(config: DeployableConfig, context: StudyContext) -> floa
         )
         for episode in range(rules.conformal_episodes)
     ]
-    outcomes = context.pool.map(specs)
+    outcomes = context.pool.map(specs, _label(context, "split conformal"))
     scores = episode_scores(
         [o.uncertainty_trace for o in outcomes], [o.disturbance_time for o in outcomes]
     )
@@ -277,7 +282,8 @@ def detection(config: DeployableConfig, context: StudyContext) -> dict:
             )
             for trial in range(config.detection_trials)
         ]
-        peaks = [outcome.probes["signal_peaks"] for outcome in context.pool.map(specs)]
+        outcomes = context.pool.map(specs, _label(context, f"detection {family.label}"))
+        peaks = [outcome.probes["signal_peaks"] for outcome in outcomes]
         result[family.label] = {
             name: _detection_entry(np.array([p[name] for p in peaks])) for name in peaks[0]
         }
@@ -352,6 +358,7 @@ def evaluate_families(
             context.cem.duration,
             config.seed,
             armed_from_start=[arm in expert_arms for arm in ARMS],
+            desc=_label(context, f"arms {family.label}"),
         )
         families[family.label] = {
             "values": dict(family.values),
@@ -387,7 +394,12 @@ def study_deployable(config: DeployableConfig, context: StudyContext) -> dict:
         context.cem.duration,
     )
     certification = certify(
-        context.pool, trials, learned, config.certification, config.objective.tolerance
+        context.pool,
+        trials,
+        learned,
+        config.certification,
+        config.objective.tolerance,
+        context.progress,
     )
     thresholds = {
         "expert_only": 0.0,

@@ -24,6 +24,7 @@ import os
 from collections.abc import Callable, Sequence
 
 import numpy as np
+from tqdm import tqdm
 
 from diagrams.disturbances import DisturbanceFamily, NoDisturbance, NovelObjectAppears
 
@@ -248,13 +249,16 @@ class RolloutPool:
             context = multiprocessing.get_context("forkserver" if os.name != "nt" else "spawn")
             self._pool = context.Pool(workers, _initialize_worker, (factory, worker))
 
-    def map(self, specs: Sequence[RolloutSpec]) -> list:
-        """Outcomes of ``specs``, in their order."""
+    def map(self, specs: Sequence[RolloutSpec], desc: str | None = None) -> list:
+        """Outcomes of ``specs``, in their order; with ``desc``, a progress bar so labelled."""
         if self._pool is not None:
-            return self._pool.map(_run_in_worker, specs, chunksize=1)
-        if self._local is None:
-            self._local = self._worker(self._factory)
-        return [self._local(spec) for spec in specs]
+            results = self._pool.imap(_run_in_worker, specs, chunksize=1)
+        else:
+            if self._local is None:
+                self._local = self._worker(self._factory)
+            results = map(self._local, specs)
+        bar = tqdm(results, total=len(specs), desc=desc, disable=desc is None, leave=False)
+        return list(bar)
 
     def close(self) -> None:
         """Stops the worker processes."""

@@ -84,11 +84,12 @@ def evaluate_thresholds(
     duration: float,
     seed: int,
     armed_from_start: Sequence[bool] | None = None,
+    desc: str | None = None,
 ) -> tuple[list[dict], list[RolloutOutcome]]:
     """Each threshold on the same ``trials`` seeded rollouts (common random numbers).
 
     ``armed_from_start[i]`` arms threshold ``i``'s switch at t = 0 rather than at ``t'``
-    (with threshold 0: the expert drives the whole episode).
+    (with threshold 0: the expert drives the whole episode); ``desc`` labels a progress bar.
 
     Returns:
         Per threshold: success rate, mean learner share after ``t'``, mean reward, median
@@ -108,7 +109,7 @@ def evaluate_thresholds(
         for threshold, armed_here in zip(thresholds, armed, strict=True)
         for trial in range(trials)
     ]
-    outcomes = pool.map(specs)
+    outcomes = pool.map(specs, desc)
     blocks = [outcomes[i * trials : (i + 1) * trials] for i in range(len(thresholds))]
     return [_summarise(t, block) for t, block in zip(thresholds, blocks, strict=True)], outcomes
 
@@ -241,8 +242,16 @@ def study_scenario(
         duration=duration,
     )
     _LOG.info("%s: sweep over %d thresholds", scenario.label, len(sweep_thresholds))
-    sweep, _ = evaluate(list(sweep_thresholds), evaluation.sweep_trials, seed=evaluation.seed + 1)
-    arms, outcomes = _run_arms(evaluate, evaluation, cem["learned_threshold"], sweep)
+    label = (lambda name: f"{scenario.label} {name}") if progress else (lambda name: None)
+    sweep, _ = evaluate(
+        list(sweep_thresholds),
+        evaluation.sweep_trials,
+        seed=evaluation.seed + 1,
+        desc=label("sweep"),
+    )
+    arms, outcomes = _run_arms(
+        functools.partial(evaluate, desc=label("arms")), evaluation, cem["learned_threshold"], sweep
+    )
     timings = {
         "cem_seconds": cem_seconds,
         "mean_expert_solve_ms": {name: arm["mean_expert_solve_ms"] for name, arm in arms.items()},
