@@ -22,7 +22,9 @@ nominal when the plant is disturbed, as in the paper's experiments).
 
 An optional ``enable`` input lets the uncertainty switch keep the expert idle while the learner
 drives (the paper's point: the expert's compute is saved); at hand-over it solves from the
-current state.
+current state, from every fresh guess, and keeps the cheapest plan: a single swing-up guess
+taken over at the upright equilibrium of a changed plant (a 0.1 kg cart) converged to a plan
+that turns the pole a full circle.
 
 Discrete state (all in the context, so cloned contexts and parallel rollouts are independent):
 ``control`` (m), ``plan`` (N m controls of the last plan), ``solver`` (``[mu, has_plan, plan
@@ -57,9 +59,9 @@ class MpcConfig:
         horizon: DDP horizon ``N`` in control steps.
         max_iterations_per_tick: Iteration budget of a warm tick: it iterates from the shifted
             plan until the DDP converges (``ddp.tolerance``) or this many iterations ran.
-        cold_start_iterations: Iteration budget of a solve without a plan (the first tick, and
-            the first after the ``enable`` input turns on), from ``initial_guess``; also the
-            budget of each restart candidate.
+        cold_start_iterations: Iteration budget of each fresh guess (no force, the
+            ``initial_guess`` sine and its mirror image) in a solve without a plan (the first
+            tick, and the first after the ``enable`` input turns on); the cheapest is kept.
         tick_time_cap: Safety cap on one tick's wall time (s): no iteration starts after it.
             The iteration budgets make every decision deterministic; a tick that reaches the
             cap is counted (``SolveStatistics.time_cap_hits``), since its decision then
@@ -477,10 +479,8 @@ class DdpMpcController(LeafSystem):
         deadline = start + cfg.tick_time_cap
         mu, has_plan = context.get_discrete_state(self._solver_index).value()[:2]
         if has_plan < 0.5:
-            result = self._counted_solve(
-                state, self._initial_guess, cfg.cold_start_iterations, None, deadline
-            )
-            return result, True
+            guesses = self._restart_guesses
+            return self._cheapest(state, guesses, cfg.cold_start_iterations, deadline), True
         plan = self.get_plan(context)
         shifted = np.concatenate([plan[1:], plan[-1:]])  # the warm start: shifted by one tick
         if self._restart_reason(context) is None:
@@ -488,12 +488,17 @@ class DdpMpcController(LeafSystem):
                 state, shifted, cfg.max_iterations_per_tick, mu, deadline
             ), False
         self.statistics.restarts += 1
+        guesses = [shifted] + self._restart_guesses
+        return self._cheapest(state, guesses, cfg.restart_iterations, deadline), True
+
+    def _cheapest(self, state, guesses: list, iterations: int, deadline: float):
+        """The cheapest finite solve over ``guesses`` (ties keep the earlier guess)."""
         best = None
-        for guess in [shifted] + self._restart_guesses:
-            result = self._counted_solve(state, guess, cfg.restart_iterations, None, deadline)
+        for guess in guesses:
+            result = self._counted_solve(state, guess, iterations, None, deadline)
             if math.isfinite(result.cost) and (best is None or result.cost < best.cost):
-                best = result  # ties keep the earlier candidate: the shifted plan first
-        return (result if best is None else best), True
+                best = result
+        return result if best is None else best
 
     def _counted_solve(self, state, guess, iterations: int, mu, deadline: float):
         """One DDP solve; its iterations and a cap hit count towards this tick's."""

@@ -69,13 +69,16 @@ def test_first_tick_cold_starts_and_later_ticks_warm_start_from_the_shifted_plan
     states += [states[0] + rng.normal(scale=0.02, size=4) for _ in range(3)]
 
     tick(mpc, context, 0.0, states[0])
-    assert len(calls) == 1
-    first = calls[0]
-    np.testing.assert_array_equal(first["x0"], states[0])
-    np.testing.assert_array_equal(first["guess"], cfg.initial_guess())
-    assert first["guess"].shape == (HORIZON, 1)
-    assert first["max_iterations"] == COLD
-    assert first["regularization"] == cfg.ddp.regularization_initial
+    # The cold start: every fresh guess (no force, the sine, its mirror), the cheapest kept.
+    assert len(calls) == 3
+    for call, guess in zip(calls, cfg.restart_guesses(), strict=True):
+        np.testing.assert_array_equal(call["x0"], states[0])
+        np.testing.assert_array_equal(call["guess"], guess)
+        assert call["guess"].shape == (HORIZON, 1)
+        assert call["max_iterations"] == COLD
+        assert call["regularization"] == cfg.ddp.regularization_initial
+    cheapest = min(call["cost"] for call in calls)
+    assert mpc.get_solver_state(context)["plan_cost"] == cheapest
 
     for k in range(1, len(states)):
         plan = mpc.get_plan(context)
@@ -86,8 +89,8 @@ def test_first_tick_cold_starts_and_later_ticks_warm_start_from_the_shifted_plan
         assert not np.array_equal(expected, cfg.initial_guess())
 
         tick(mpc, context, 0.02 * k, states[k])
-        assert len(calls) == k + 1
-        call = calls[k]
+        assert len(calls) == k + 3
+        call = calls[-1]
         np.testing.assert_array_equal(call["x0"], states[k])
         np.testing.assert_array_equal(call["guess"], expected)
         assert call["guess"].shape == (HORIZON, 1)
@@ -106,20 +109,21 @@ def test_idle_ticks_drop_the_plan_and_the_next_solve_cold_starts():
     enable.FixValue(context, [1.0])
     tick(mpc, context, 0.00, state)
     tick(mpc, context, 0.02, state)
-    assert [c["max_iterations"] for c in calls] == [COLD, WARM]
+    assert [c["max_iterations"] for c in calls] == [COLD, COLD, COLD, WARM]
 
     enable.FixValue(context, [0.0])
     held = mpc.get_control_output_port().Eval(context)[0]
     tick(mpc, context, 0.04, state)
-    assert len(calls) == 2  # idle: no solve
+    assert len(calls) == 4  # idle: no solve
     assert mpc.get_control_output_port().Eval(context)[0] == held
 
     enable.FixValue(context, [1.0])
     tick(mpc, context, 0.06, state)
-    assert len(calls) == 3
-    np.testing.assert_array_equal(calls[2]["guess"], cfg.initial_guess())
-    assert calls[2]["max_iterations"] == COLD
-    assert calls[2]["regularization"] == cfg.ddp.regularization_initial
+    assert len(calls) == 7
+    for call, guess in zip(calls[4:], cfg.restart_guesses(), strict=True):
+        np.testing.assert_array_equal(call["guess"], guess)
+        assert call["max_iterations"] == COLD
+        assert call["regularization"] == cfg.ddp.regularization_initial
 
 
 @pytest.mark.parametrize("seed", [0, 1])
@@ -135,8 +139,9 @@ def test_two_contexts_warm_start_independently(seed):
     tick(mpc, b, 0.0, xb)
     plan_a = mpc.get_plan(a)
     tick(mpc, a, 0.02, xa)
-    np.testing.assert_array_equal(calls[2]["guess"], np.concatenate([plan_a[1:], plan_a[-1:]]))
-    assert calls[2]["max_iterations"] == WARM
+    # Two cold starts of three guesses each, then a's warm tick from a's own plan.
+    np.testing.assert_array_equal(calls[6]["guess"], np.concatenate([plan_a[1:], plan_a[-1:]]))
+    assert calls[6]["max_iterations"] == WARM
 
 
 def recovery_config(**overrides):
@@ -149,8 +154,8 @@ def test_a_warm_tick_iterates_until_converged_within_its_budget():
     state = np.array([0.0, 0.0, 0.4, 0.0])
     tick(mpc, context, 0.0, state)
     tick(mpc, context, 0.02, state + [0.0, 0.3, 0.2, -0.5])  # a kick: more than one iteration
-    assert calls[1]["max_iterations"] == 6
-    assert 1 < calls[1]["iterations"] <= 6
+    assert calls[3]["max_iterations"] == 6  # after the cold start's three guesses
+    assert 1 < calls[3]["iterations"] <= 6
     for k in range(2, 30):
         tick(mpc, context, 0.02 * k, state * 0.0)  # at rest upright: the plan converges
     assert calls[-1]["iterations"] < 6
@@ -164,11 +169,11 @@ def test_a_model_change_restarts_from_the_candidates_and_keeps_the_cheapest():
     state = np.array([0.0, 0.0, 0.4, 0.0])
     tick(mpc, context, 0.0, state)
     tick(mpc, context, 0.02, state)
-    assert len(calls) == 2 and mpc.statistics.restarts == 0
+    assert len(calls) == 3 + 1 and mpc.statistics.restarts == 0
     plan = mpc.get_plan(context)
     mpc.set_model_parameters(context, cart_mass=0.2)
     tick(mpc, context, 0.04, state)
-    restart = calls[2:]
+    restart = calls[4:]
     assert mpc.statistics.restarts == 1
     assert len(restart) == 4
     np.testing.assert_array_equal(restart[0]["guess"], np.concatenate([plan[1:], plan[-1:]]))
@@ -179,7 +184,7 @@ def test_a_model_change_restarts_from_the_candidates_and_keeps_the_cheapest():
     best = min(call["cost"] for call in restart)
     assert mpc.get_solver_state(context)["plan_cost"] == best  # the kept plan is the cheapest
     tick(mpc, context, 0.06, state)  # the plan now matches the model: a warm tick again
-    assert len(calls) == 7 and calls[6]["max_iterations"] == cfg.max_iterations_per_tick
+    assert len(calls) == 9 and calls[8]["max_iterations"] == cfg.max_iterations_per_tick
 
 
 def test_without_restarts_a_model_change_is_one_warm_tick():
@@ -189,7 +194,7 @@ def test_without_restarts_a_model_change_is_one_warm_tick():
     tick(mpc, context, 0.0, state)
     mpc.set_model_parameters(context, cart_mass=0.2)
     tick(mpc, context, 0.02, state)
-    assert len(calls) == 2 and mpc.statistics.restarts == 0
+    assert len(calls) == 3 + 1 and mpc.statistics.restarts == 0
 
 
 def test_a_cost_that_keeps_rising_restarts_after_stall_ticks():
@@ -202,7 +207,7 @@ def test_a_cost_that_keeps_rising_restarts_after_stall_ticks():
     assert mpc.get_solver_state(context)["rising_ticks"] == 3  # three rising ticks in a row
     tick(mpc, context, 0.08, np.array([0.0, 0.0, 0.6, 0.0]))
     assert mpc.statistics.restarts == 1
-    assert len(calls) == 4 + 4
+    assert len(calls) == 3 + 3 + 4  # cold start, three warm ticks, the restart
     assert mpc.get_solver_state(context)["rising_ticks"] == 0  # a restart starts the count again
 
 
@@ -212,3 +217,22 @@ def test_the_time_cap_stops_iterating_and_is_counted():
     tick(mpc, context, 0.0, np.array([0.0, 0.0, 0.4, 0.0]))
     assert calls[0]["iterations"] == 1  # the first iteration always runs
     assert mpc.statistics.time_cap_hits == 1
+
+
+@pytest.mark.parametrize("cart_mass", [1.0, 0.1])
+def test_a_cold_start_at_the_upright_equilibrium_holds_the_pole(cart_mass):
+    """The hand-over case: the expert takes over a balanced pole with a changed plant. From the
+    swing-up sine alone, a 0.1 kg cart's plan turned the pole a full circle."""
+    from diagrams.builders import MakeClosedLoopDiagram
+    from diagrams.tasks.cartpole import CartPoleTask
+
+    task = CartPoleTask()
+    expert = DdpMpcController(task.expert_model(), MpcConfig())
+    loop = MakeClosedLoopDiagram(task, expert)
+    start = np.array([0.0, 0.0, 0.02, 0.0])
+    simulator = loop.create_simulator(start, plant_parameters={"cart_mass": cart_mass})
+    context = expert.GetMyMutableContextFromRoot(simulator.get_mutable_context())
+    expert.set_model_parameters(context, cart_mass=cart_mass)
+    simulator.AdvanceTo(1.0)
+    theta = loop.logs(simulator.get_context())["state"][:, 2]
+    assert np.max(np.abs(theta)) < 0.1
