@@ -15,6 +15,7 @@ figures go to ``timings.json``, so ``metrics.json`` is identical for any worker 
 Run ``safe-mpc-cartpole-state [--config FILE] [--config_text YAML] [--workers N] [--output DIR]``.
 """
 
+import contextlib
 import copy
 import dataclasses
 import functools
@@ -151,26 +152,27 @@ def _paper_thresholds(metrics: dict) -> dict[str, float]:
     }
 
 
-def _deployable(factory, config, start, uncertainty, output: Path, progress, metrics) -> None:
-    """The deployable switch's study (on a pool whose loops carry its signal box) into
-    ``metrics["deployable"]`` and its figure."""
-    with RolloutPool(functools.partial(factory, with_signal=True), config.workers) as pool:
-        context = _study_context(pool, config, start, uncertainty, output, progress, metrics)
+def _deployable(pool, factory, config, start, uncertainty, output: Path, progress, metrics):
+    """The deployable switch's study into ``metrics["deployable"]`` and its figure: the peers'
+    arms on ``pool``, its own on a second pool whose loops carry its signal box."""
+    if config.deployable.signal is None:
+        signal_pool = contextlib.nullcontext(pool)
+    else:
+        signal_pool = RolloutPool(functools.partial(factory, with_signal=True), config.workers)
+    with signal_pool as signals:
+        context = StudyContext(
+            pool=pool,
+            signal_pool=signals,
+            cem=config.cem,
+            start=start,
+            heldout_signal=uncertainty,
+            paper_thresholds=_paper_thresholds(metrics),
+            expert_knows=config.expert_knows_disturbance,
+            checkpoint=output / "cem_deployable.json",
+            progress=progress,
+        )
         metrics["deployable"] = study_deployable(config.deployable, context)
     plot_deployable(metrics["deployable"], output / "deployable.png")
-
-
-def _study_context(pool, config, start, uncertainty, output, progress, metrics) -> StudyContext:
-    return StudyContext(
-        pool=pool,
-        cem=config.cem,
-        start=start,
-        heldout_signal=uncertainty,
-        paper_thresholds=_paper_thresholds(metrics),
-        expert_knows=config.expert_knows_disturbance,
-        checkpoint=output / "cem_deployable.json",
-        progress=progress,
-    )
 
 
 def _report(metrics: dict, timings: dict) -> str:
@@ -325,10 +327,11 @@ def _run_once(config: CartPoleStateConfig, progress: bool) -> dict:
         )
         metrics["learner_alone_nominal"] = success_count(nominal)
         _scenarios(pool, config, (mu0, sigma0), sweep, output, metrics, timings, progress)
-    if config.deployable.enabled:
-        began = time.perf_counter()
-        _deployable(factory, config, (mu0, sigma0), uncertainty, output, progress, metrics)
-        timings["deployable_seconds"] = time.perf_counter() - began
+        if config.deployable.enabled:
+            began = time.perf_counter()
+            start = (mu0, sigma0)
+            _deployable(pool, factory, config, start, uncertainty, output, progress, metrics)
+            timings["deployable_seconds"] = time.perf_counter() - began
     timings["wall_seconds"] = time.perf_counter() - started
     report = _report(metrics, timings)
     return write_job_outputs(output, metrics, timings, yaml_dump_typed(config), report)

@@ -22,6 +22,7 @@ them.
 """
 
 import dataclasses
+import functools
 import math
 from collections.abc import Mapping, Sequence
 from pathlib import Path
@@ -191,7 +192,12 @@ class StudyContext:
     """What the deployable study shares with the job that runs it.
 
     Attributes:
-        pool: The rollout workers.
+        pool: Rollout workers whose switch compares the policy's uncertainty (the peers'
+            signal; their rules, the experts' and learners' arms and split conformal's
+            calibration run here).
+        signal_pool: Rollout workers whose loops carry the deployable signal box (the mixture's
+            CEM, its certification, its arms and the detection study run here); ``pool`` when
+            the study has no signal box.
         cem: The job's CEM settings (``T``, the ``t'`` window, the seed, the schedule).
         start: CEM's data-driven ``(mu0, sigma0)``.
         heldout_signal: The switching signal on held-out demonstrations (ThriftyDAgger's data).
@@ -202,6 +208,7 @@ class StudyContext:
     """
 
     pool: RolloutPool
+    signal_pool: RolloutPool
     cem: CemConfig
     start: tuple[float, float]
     heldout_signal: np.ndarray
@@ -221,7 +228,7 @@ def learn_over_mixture(config: DeployableConfig, context: StudyContext) -> dict:
     cem = dataclasses.replace(context.cem, environments_per_episode=config.environments_per_episode)
     mixture = config.mixture(context.expert_knows)
     score = rollout_score(
-        context.pool,
+        context.signal_pool,
         mixture,
         cem.disturbance_time_range,
         cem.duration,
@@ -282,7 +289,7 @@ def detection(config: DeployableConfig, context: StudyContext) -> dict:
             )
             for trial in range(config.detection_trials)
         ]
-        outcomes = context.pool.map(specs, _label(context, f"detection {family.label}"))
+        outcomes = context.signal_pool.map(specs, _label(context, f"detection {family.label}"))
         peaks = [outcome.probes["signal_peaks"] for outcome in outcomes]
         result[family.label] = {
             name: _detection_entry(np.array([p[name] for p in peaks])) for name in peaks[0]
@@ -320,6 +327,13 @@ ARMS = (
 )
 """The arms of the per-family comparison, in table order (``deployable``: ours, certified)."""
 
+SIGNAL_ARMS = ("mixture_cem", "deployable")
+"""The arms whose switch compares the deployable signal (``StudyContext.signal_pool``); the
+others compare the policy's uncertainty, as their rules were made for."""
+
+PEER_ARMS = tuple(arm for arm in ARMS if arm not in SIGNAL_ARMS)
+"""The arms on ``StudyContext.pool``."""
+
 
 def _arm_entry(summary: dict) -> dict:
     keys = (
@@ -349,23 +363,29 @@ def evaluate_families(
         paper, own = _paper_threshold(family.label, context.paper_thresholds)
         named = thresholds | {"paper_cem": paper}
         window = family.disturbance_time_range or context.cem.disturbance_time_range
-        summaries, _ = evaluate_thresholds(
-            context.pool,
-            [named[arm] for arm in ARMS],
-            config.trials,
-            family.family(context.expert_knows),
-            window,
-            context.cem.duration,
-            config.seed,
-            armed_from_start=[arm in expert_arms for arm in ARMS],
-            desc=_label(context, f"arms {family.label}"),
+        evaluate = functools.partial(
+            evaluate_thresholds,
+            trials=config.trials,
+            disturbance=family.family(context.expert_knows),
+            disturbance_time_range=window,
+            duration=context.cem.duration,
+            seed=config.seed,  # the same trials in both pools: common random numbers
         )
+        arms = {}
+        for pool, names in ((context.pool, PEER_ARMS), (context.signal_pool, SIGNAL_ARMS)):
+            summaries, _ = evaluate(
+                pool,
+                [named[arm] for arm in names],
+                armed_from_start=[arm in expert_arms for arm in names],
+                desc=_label(context, f"arms {family.label}"),
+            )
+            arms |= {arm: _arm_entry(s) for arm, s in zip(names, summaries, strict=True)}
         families[family.label] = {
             "values": dict(family.values),
             "learned_on": family.weight > 0,
             "disturbance_time_range_s": list(window),
             "paper_threshold_is_its_own": own,
-            "arms": {arm: _arm_entry(s) for arm, s in zip(ARMS, summaries, strict=True)},
+            "arms": {arm: arms[arm] for arm in ARMS},
         }
     return families
 
@@ -394,7 +414,7 @@ def study_deployable(config: DeployableConfig, context: StudyContext) -> dict:
         context.cem.duration,
     )
     certification = certify(
-        context.pool,
+        context.signal_pool,
         trials,
         learned,
         config.certification,

@@ -72,3 +72,54 @@ def test_the_verdict_is_the_worst_gap_to_the_expert_against_the_tolerance():
     rows = family_rows(families["c"])
     assert len(rows) == len(ARMS) and rows[-1][2] == "0.950"
     assert np.all([len(row) == 7 for row in rows])
+
+
+class _FixedOutcomeWorker:
+    """A rollout that always ends the same way (``success`` on the class): which pool ran an
+    arm shows in its success rate."""
+
+    success = True
+
+    def __init__(self, factory) -> None:
+        pass
+
+    def __call__(self, spec):
+        from diagrams.study.pool import RolloutOutcome
+
+        return RolloutOutcome(
+            threshold=spec.threshold,
+            reward=0.0,
+            success=self.success,
+            learner_share=0.0,
+            disturbance_time=0.5,
+            handover_delay=float("nan"),
+            expert_solve_ms=0.0,
+        )
+
+
+class _FailingWorker(_FixedOutcomeWorker):
+    success = False
+
+
+def test_the_peers_arms_run_on_the_policy_signal_and_ours_on_the_signal_box():
+    from diagrams.study.cem import CemConfig
+    from diagrams.study.deployable import PEER_ARMS, SIGNAL_ARMS, StudyContext, evaluate_families
+    from diagrams.study.pool import RolloutPool
+
+    config = DeployableConfig(families=[FamilyConfig("m", {"cart_mass": 0.1}, 1.0)], trials=3)
+    context = StudyContext(
+        pool=RolloutPool(lambda: None, worker=_FixedOutcomeWorker),
+        signal_pool=RolloutPool(lambda: None, worker=_FailingWorker),
+        cem=CemConfig(),
+        start=(1.0, 1.0),
+        heldout_signal=np.ones(10),
+        paper_thresholds={"m": 5.0},
+        expert_knows=True,
+        checkpoint=None,
+        progress=False,
+    )
+    thresholds = {arm: 1.0 for arm in ARMS if arm != "paper_cem"}
+    arms = evaluate_families(config, context, thresholds, {"expert_only"})["m"]["arms"]
+    assert {arm for arm in ARMS if arms[arm]["success_rate"] == 1.0} == set(PEER_ARMS)
+    assert {arm for arm in ARMS if arms[arm]["success_rate"] == 0.0} == set(SIGNAL_ARMS)
+    assert arms["paper_cem"]["threshold"] == 5.0
