@@ -447,6 +447,7 @@ def study_deployable(config: DeployableConfig, context: StudyContext) -> dict:
         "thresholds": thresholds,
         "signal": None if config.signal is None else dataclasses.asdict(config.signal),
         "families": families,
+        "family_order": [family.label for family in config.families],  # JSON sorts keys
         "detection": detected,
         "safety": _safety(families, config.objective.tolerance),
     }
@@ -525,7 +526,8 @@ def deployable_report(metrics: dict, level: int = 2) -> list[str]:
         f" tolerance {safety['tolerance']:g}).",
     ]
     lines += ["", *detection_lines(metrics)]
-    for label, family in metrics["families"].items():
+    for label in _family_order(metrics):
+        family = metrics["families"][label]
         learned = "learned on" if family["learned_on"] else "held out"
         lines += [
             "",
@@ -549,8 +551,9 @@ def detection_lines(metrics: dict) -> list[str]:
         "",
     ]
     rows = [
-        [label, *(fmt((family.get(name) or {}).get("auroc"), ".3f") for name in names)]
-        for label, family in detected.items()
+        [label, *(fmt((detected[label].get(name) or {}).get("auroc"), ".3f") for name in names)]
+        for label in _family_order(metrics)
+        if label in detected
     ]
     return lines + table(["family", *names], rows)
 
@@ -562,7 +565,7 @@ def plot_deployable(metrics: dict, path: Path) -> None:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    labels = list(metrics["families"])
+    labels = _family_order(metrics)
     figure, axes = plt.subplots(2, 1, figsize=(max(8, 1.6 * len(labels)), 8), sharex=True)
     width = 0.8 / len(ARMS)
     positions = np.arange(len(labels))
@@ -573,12 +576,18 @@ def plot_deployable(metrics: dict, path: Path) -> None:
         axes[1].bar(offset, [a["learner_share"] for a in arms], width)
     axes[0].set_ylabel("success rate")
     axes[0].set_ylim(0, 1.05)
-    axes[0].legend(fontsize=7, ncol=4, loc="lower left")
     axes[0].set_title("One deployable switch against the peers' rules, per disturbance family")
     axes[1].set_ylabel("learner share after t'")
     axes[1].set_xticks(positions, [_tick(label, metrics) for label in labels], fontsize=8)
-    figure.tight_layout()
+    handles, names = axes[0].get_legend_handles_labels()
+    figure.legend(handles, names, loc="lower center", ncol=4, fontsize=8)
+    figure.tight_layout(rect=(0, 0.07, 1, 1))  # the legend below the panels, off the bars
     save_figure(figure, path)
+
+
+def _family_order(metrics: dict) -> list[str]:
+    """The families in the config's order (``metrics.json`` sorts its keys)."""
+    return list(metrics.get("family_order") or metrics["families"])
 
 
 def _tick(label: str, metrics: dict) -> str:
