@@ -4,6 +4,12 @@
 # The paper's reproduction, as `make run` runs it.
 default: {}
 
+# The deployable switch measured in full: three training seeds, 200 fresh trials per family and
+# arm (about three times `make run`'s time, and more).
+deployable_full:
+  training_seeds: 3
+  deployable: {trials: 200}
+
 # A few seconds of everything (the test suite's smoke run).
 tiny:
   imitation:
