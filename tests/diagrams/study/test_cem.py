@@ -99,11 +99,11 @@ class InterruptingPool:
     def __init__(self, pool, after):
         self.pool, self.calls, self.after = pool, 0, after
 
-    def map(self, specs):
+    def map(self, specs, desc=None):
         self.calls += 1
         if self.calls == self.after:
             raise KeyboardInterrupt
-        return self.pool.map(specs)
+        return self.pool.map(specs, desc)
 
 
 def test_interrupted_run_resumes_to_the_same_result(factory, tmp_path):

@@ -217,7 +217,7 @@ class RecordingPool:
     def __init__(self) -> None:
         self.calls: list[list] = []
 
-    def map(self, specs) -> list[RolloutOutcome]:
+    def map(self, specs, desc=None) -> list[RolloutOutcome]:
         """Real ``RolloutOutcome``s of ``specs``, in their order."""
         self.calls.append(list(specs))
         return [
