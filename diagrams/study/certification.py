@@ -95,9 +95,10 @@ def run_trials(
     seed_words: Sequence[tuple],
     armed: bool = False,
     desc: str | None = None,
+    probes: tuple[str, ...] = (),
 ) -> list:
     """``threshold`` on one rollout per entry of ``seed_words`` (outcomes in order; ``armed``:
-    from t = 0; ``desc`` labels a progress bar)."""
+    from t = 0; ``desc`` labels a progress bar; ``probes``: the extra measurements asked for)."""
     specs = [
         RolloutSpec(
             threshold=float(threshold),
@@ -106,6 +107,7 @@ def run_trials(
             disturbance_time_range=tuple(trials.disturbance_time_range),
             duration=trials.duration,
             armed_from_start=armed,
+            probes=probes,
         )
         for words in seed_words
     ]

@@ -31,11 +31,17 @@ import numpy as np
 
 from diagrams.disturbances import DisturbanceMixture, ParameterChangeFamily
 from diagrams.study.cem import CemConfig, run_cem
-from diagrams.study.certification import CertificationConfig, Trials, certify, ladder_rows
+from diagrams.study.certification import (
+    CertificationConfig,
+    Trials,
+    certify,
+    ladder_rows,
+    run_trials,
+)
 from diagrams.study.markdown import fmt, table
 from diagrams.study.objectives import ObjectiveConfig, make_objective
 from diagrams.study.outputs import save_figure
-from diagrams.study.pool import RolloutPool, RolloutSpec
+from diagrams.study.pool import RolloutPool
 from diagrams.study.statistics import auroc, clopper_pearson_upper
 from diagrams.study.switching_rules import episode_scores, split_conformal, thrifty_quantile
 from diagrams.study.threshold import evaluate_thresholds, rollout_score
@@ -46,6 +52,9 @@ CONFORMAL_TAG = 155921
 
 DETECTION_TAG = 175447
 """Seed word of the detection trials."""
+
+_TRACE, _PEAKS = ("uncertainty_trace",), ("signal_peaks",)
+"""The probes split conformal and the detection study ask for."""
 
 DEPLOYABLE_STREAM = 999_983
 """CEM's random stream for the mixture (the per-scenario streams are the masses in grams)."""
@@ -253,18 +262,12 @@ def learn_over_mixture(config: DeployableConfig, context: StudyContext) -> dict:
 def conformal_threshold(config: DeployableConfig, context: StudyContext) -> float:
     """Split conformal over nominal learner-only episodes' largest signal after ``t'``."""
     rules = config.rules
-    specs = [
-        RolloutSpec(
-            threshold=math.inf,
-            seed_words=(config.seed, CONFORMAL_TAG, episode),
-            disturbance=None,
-            disturbance_time_range=tuple(context.cem.disturbance_time_range),
-            duration=context.cem.duration,
-            probes=("uncertainty_trace",),
-        )
-        for episode in range(rules.conformal_episodes)
+    nominal = Trials(None, tuple(context.cem.disturbance_time_range), context.cem.duration)
+    episodes = [
+        (config.seed, CONFORMAL_TAG, episode) for episode in range(rules.conformal_episodes)
     ]
-    outcomes = context.pool.map(specs, _label(context, "split conformal"))
+    desc = _label(context, "split conformal")
+    outcomes = run_trials(context.pool, nominal, math.inf, episodes, desc=desc, probes=_TRACE)
     scores = episode_scores(
         [o.uncertainty_trace for o in outcomes], [o.disturbance_time for o in outcomes]
     )
@@ -274,22 +277,16 @@ def conformal_threshold(config: DeployableConfig, context: StudyContext) -> floa
 def detection(config: DeployableConfig, context: StudyContext) -> dict:
     """Per family and signal: the AUROC of the signal's peak in the window after ``t'``
     against its peak before ``t'`` on learner-only trials (1: the signal always rises when the
-    disturbance comes; 0.5: blind to it), and the mean peaks."""
+    disturbance comes; 0.5: blind to it), and the median peaks."""
     result = {}
     for family in config.families:
         window = family.disturbance_time_range or context.cem.disturbance_time_range
-        specs = [
-            RolloutSpec(
-                threshold=math.inf,
-                seed_words=(config.seed, DETECTION_TAG, trial),
-                disturbance=family.family(context.expert_knows),
-                disturbance_time_range=tuple(window),
-                duration=context.cem.duration,
-                probes=("signal_peaks",),
-            )
-            for trial in range(config.detection_trials)
-        ]
-        outcomes = context.signal_pool.map(specs, _label(context, f"detection {family.label}"))
+        trials = Trials(family.family(context.expert_knows), tuple(window), context.cem.duration)
+        seeds = [(config.seed, DETECTION_TAG, trial) for trial in range(config.detection_trials)]
+        desc = _label(context, f"detection {family.label}")
+        outcomes = run_trials(
+            context.signal_pool, trials, math.inf, seeds, desc=desc, probes=_PEAKS
+        )
         peaks = [outcome.probes["signal_peaks"] for outcome in outcomes]
         result[family.label] = {
             name: _detection_entry(np.array([p[name] for p in peaks])) for name in peaks[0]
