@@ -116,20 +116,6 @@ class ClosedLoopDiagram:
         }
 
 
-def check_loop_settings(**settings) -> None:
-    """Raises ValueError unless the loop's boxes agree on their shared settings.
-
-    Each keyword names a setting, its value a ``{field path: value}`` map of the places that
-    declare it, e.g. ``period={"mpc.period": 0.02, "policy.period": 0.02}``; the error names
-    every place and its value.
-    """
-    for name, places in settings.items():
-        values = {float(v) for v in places.values()}
-        if len(values) > 1:
-            listed = ", ".join(f"{place} = {value}" for place, value in places.items())
-            raise ValueError(f"the loop's {name} must be one value, got {listed}")
-
-
 def _add_loggers(builder: DiagramBuilder, ports: dict, period: float) -> dict:
     """A ``VectorLogSink`` per named port (named ``<name>_logger``), logging every ``period``."""
     loggers = {}

@@ -35,6 +35,7 @@ from diagrams.disturbances import (
     PlantParameterChange,
     RendersNovelObject,
 )
+from diagrams.loop_settings import check_loop_settings
 from diagrams.tasks.base import Task
 from systems.control.mpc import DdpMpcController, MpcConfig, SolveStatistics
 from systems.policy import BayesianPolicy, PolicyConfig
@@ -281,11 +282,27 @@ def MakeHybridRollout(  # noqa: N802 (Drake naming)
         policy: Policy system settings (its period is the loop's).
         mpc: Expert settings.
         switch: Switch settings (its threshold and arming time are set per run).
+            The three must agree on the period and the force limit (ValueError naming each).
         observation: The observation box (default the task's state observation).
         observation_shape: Shape the policy reshapes its observation to (images).
         **rollout_options: ``HybridRollout``'s ``simulator_config``, ``with_geometry``,
             ``terminate_early``, ``reward`` and ``signal``.
     """
+    policy = PolicyConfig() if policy is None else policy
+    mpc = MpcConfig() if mpc is None else mpc
+    switch = SwitchConfig() if switch is None else switch
+    check_loop_settings(
+        period={
+            "policy.period": policy.period,
+            "mpc.period": mpc.period,
+            "switch.period": switch.period,
+        },
+        force_limit={
+            "policy.force_limit": policy.force_limit,
+            "mpc.force_limit": mpc.force_limit,
+            "switch.force_limit": switch.force_limit,
+        },
+    )
     observation = task.make_state_observation() if observation is None else observation
     size = observation.GetOutputPort("observation").size()
     learner = BayesianPolicy(model, size, policy, observation_shape)

@@ -29,6 +29,7 @@ import torch
 from pydrake.common.yaml import yaml_dump_typed, yaml_load_typed
 
 from diagrams.hybrid import MakeHybridRollout
+from diagrams.loop_settings import share_loop_settings
 from diagrams.study.cem import CemConfig
 from diagrams.study.cli import arms_summary, run_job
 from diagrams.study.cloning import (
@@ -61,6 +62,7 @@ from diagrams.study.threshold import (
 from diagrams.tasks.cartpole import CartPoleTask, cart_mass_change
 from systems.learning import load_checkpoint, mc_predict
 from systems.model_surprise import ModelSurpriseSignal
+from systems.switch import SwitchConfig
 
 
 @dataclasses.dataclass
@@ -69,7 +71,10 @@ class CartPoleStateConfig:
 
     Attributes:
         output_dir: Where everything is written.
-        imitation: Demonstrations, held-out data, network, training, policy, expert.
+        imitation: Demonstrations, held-out data, network, training, policy, expert, and the
+            loop's period and plant.
+        switch: The switch's settings (its threshold and arming time are set per rollout;
+            its period and force limit are the loop's).
         cart_masses: One scenario per post-disturbance cart mass (kg).
         cem: Algorithm 2's settings.
         evaluation: The final comparison.
@@ -86,6 +91,7 @@ class CartPoleStateConfig:
 
     output_dir: str = "results/cartpole_state"
     imitation: ImitationConfig = dataclasses.field(default_factory=ImitationConfig)
+    switch: SwitchConfig = dataclasses.field(default_factory=SwitchConfig)
     cart_masses: list[float] = dataclasses.field(default_factory=lambda: [0.1, 0.2, 0.3])
     cem: CemConfig = dataclasses.field(default_factory=CemConfig)
     evaluation: ThresholdEvaluationConfig = dataclasses.field(
@@ -97,8 +103,18 @@ class CartPoleStateConfig:
     expert_knows_disturbance: bool = True  # the paper's expert has the simulator's model
 
     def validate(self) -> None:
-        """Raises ValueError naming the bad field."""
+        """Writes the loop's period and force limit into the boxes, then raises ValueError
+        naming the bad field."""
         self.imitation.validate()
+        share_loop_settings(
+            self,
+            "CartPoleStateConfig",
+            {
+                "imitation.control_period": ["switch.period"],
+                "imitation.plant.force_limit": ["switch.force_limit"],
+            },
+        )
+        self.switch.validate()
         self.cem.validate()
         if self.training_seeds < 1:
             raise ValueError(
@@ -122,13 +138,15 @@ def build_rollout(checkpoint: str, config_yaml: str, with_signal: bool = False):
     task = CartPoleTask(imitation.plant)
     signal = None
     if with_signal and config.deployable.signal is not None:
-        period = imitation.policy.period
-        signal = ModelSurpriseSignal(task.expert_model(), period, config.deployable.signal)
+        signal = ModelSurpriseSignal(
+            task.expert_model(), imitation.control_period, config.deployable.signal
+        )
     return MakeHybridRollout(
         task,
         model,
         imitation.policy,
         imitation.mpc,
+        config.switch,
         simulator_config=imitation.simulator,
         signal=signal,
     )

@@ -26,6 +26,7 @@ from pydrake.common.yaml import yaml_dump_typed
 from tqdm import tqdm
 
 from diagrams.disturbances import ParameterChangeFamily
+from diagrams.loop_settings import share_loop_settings
 from diagrams.study.cli import run_job
 from diagrams.study.expert_trials import (
     ExpertOutcome,
@@ -69,6 +70,8 @@ class ExpertRecoveryConfig:
     Attributes:
         output_dir: Where the outputs go (created).
         plant: The true plant's nominal parameters (the expert's model starts from them).
+        control_period: The loop's period (s): every expert's (their ``period`` is set from
+            it; their ``force_limit`` from the plant's).
         experts: Name -> expert settings; every expert runs every trial.
         cases: Each a set of plant parameters (names of ``CartPoleParams``) set at ``t'``.
         expert_knows: The expert's model gets the new values at ``t'`` too.
@@ -82,6 +85,7 @@ class ExpertRecoveryConfig:
 
     output_dir: str = "results/expert_recovery"  # everything this run writes goes here
     plant: CartPoleParams = dataclasses.field(default_factory=CartPoleParams)
+    control_period: float = 0.02  # 50 Hz: the paper's 40-60 Hz band, and Gym's tau
     experts: dict[str, MpcConfig] = dataclasses.field(
         default_factory=lambda: {
             "expert": MpcConfig(),
@@ -103,6 +107,14 @@ class ExpertRecoveryConfig:
         """Raises ValueError naming the bad field."""
         if not self.experts:
             raise ValueError("ExpertRecoveryConfig.experts must name at least one expert")
+        share_loop_settings(
+            self,
+            "ExpertRecoveryConfig",
+            {
+                "control_period": [f"experts.{name}.period" for name in self.experts],
+                "plant.force_limit": [f"experts.{name}.force_limit" for name in self.experts],
+            },
+        )
         for name, mpc in self.experts.items():
             try:
                 mpc.validate()

@@ -18,11 +18,13 @@ from pydrake.common.yaml import yaml_dump_typed
 from pydrake.systems.analysis import SimulatorConfig
 
 from diagrams.builders import MakeClosedLoopDiagram
+from diagrams.loop_settings import share_loop_settings
 from diagrams.study.cli import experiment_cli
 from diagrams.study.outputs import save_figure, write_json, write_text
 from diagrams.tasks.cartpole import CartPoleTask, gym_simulator_config, is_success, wrap_angle
 from systems.control.mpc import DdpMpcController, MpcConfig
 from systems.plants.cartpole import CartPoleParams
+from systems.validation import check_positive
 
 _LOG = logging.getLogger(__name__)
 
@@ -36,8 +38,9 @@ class SwingUpConfig:
         duration: Simulated seconds.
         initial_state: ``[x, xdot, theta, thetadot]`` at t = 0.
         upright_tolerance: ``|theta|`` (rad, wrapped) that counts as "swung up".
+        control_period: The loop's period (s), the expert's (its ``period`` is set from it).
         mpc: The expert's settings.
-        plant: The true plant's parameters.
+        plant: The true plant's parameters; its ``force_limit`` bounds the expert's plan.
         simulator: Drake's integrator settings (Gym's explicit Euler at 0.02 s).
         meshcat_html: Save a standalone Meshcat replay (skipped if Meshcat cannot start).
     """
@@ -48,10 +51,23 @@ class SwingUpConfig:
         default_factory=lambda: [0.0, 0.0, math.pi, 0.0]
     )  # hanging straight down, at rest
     upright_tolerance: float = 0.1  # rad: the DDP offline check's threshold
+    control_period: float = 0.02  # 50 Hz: the paper's 40-60 Hz band, and Gym's tau
     mpc: MpcConfig = dataclasses.field(default_factory=MpcConfig)
     plant: CartPoleParams = dataclasses.field(default_factory=CartPoleParams)
     simulator: SimulatorConfig = dataclasses.field(default_factory=gym_simulator_config)
     meshcat_html: bool = True  # a replay a reader can open in any browser
+
+    def validate(self) -> None:
+        """Writes the loop's period and force limit into the expert's settings, then raises
+        ValueError naming the first bad field."""
+        share_loop_settings(
+            self,
+            "SwingUpConfig",
+            {"control_period": ["mpc.period"], "plant.force_limit": ["mpc.force_limit"]},
+        )
+        check_positive("SwingUpConfig", duration=self.duration)
+        self.mpc.validate()
+        self.plant.validate()
 
 
 def _make_meshcat():
@@ -66,10 +82,9 @@ def _make_meshcat():
 
 def run_swingup(config: SwingUpConfig) -> dict:
     """Runs the experiment and writes its outputs; returns the metrics."""
+    config.validate()
     output = Path(config.output_dir)
     output.mkdir(parents=True, exist_ok=True)
-    if not (math.isfinite(config.duration) and config.duration > 0):
-        raise ValueError(f"SwingUpConfig.duration must be > 0, got {config.duration}")
     meshcat = _make_meshcat() if config.meshcat_html else None
     task = CartPoleTask(config.plant)
     controller = DdpMpcController(task.expert_model(), config.mpc)

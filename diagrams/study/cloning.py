@@ -14,7 +14,7 @@ import numpy as np
 import torch
 from pydrake.systems.analysis import SimulatorConfig
 
-from diagrams.builders import check_loop_settings
+from diagrams.loop_settings import share_loop_settings
 from diagrams.study.cache import ArtifactCache, settings_key
 from diagrams.study.demonstrations import (
     DemonstrationConfig,
@@ -95,8 +95,10 @@ class ImitationConfig:
         network: Architecture.
         training: Optimiser and early stopping.
         training_seed: Seed of initialisation, split, shuffling and masks.
-        policy: The policy system (K, rate).
-        mpc: The expert (demonstrations and rollouts).
+        control_period: The loop's period (s): the expert's, the policy's and the switch's.
+        policy: The policy system (K, sampling); its period and force limit are the loop's.
+        mpc: The expert (demonstrations and rollouts); its period and force limit are the
+            loop's.
         simulator: Drake's integrator settings (Gym's explicit Euler at 0.02 s).
         evaluation: The checks.
         reuse: Reuse ``demonstrations.npz`` / ``policy.pt`` found in ``output_dir`` when they
@@ -118,6 +120,7 @@ class ImitationConfig:
         default_factory=lambda: TrainingConfig(learning_rate=2e-3, max_epochs=250, patience=40)
     )  # a higher rate converges in ~170 epochs; patience rides out dropout noise
     training_seed: int = 0
+    control_period: float = 0.02  # 50 Hz: the paper's 40-60 Hz band, and Gym's tau
     policy: PolicyConfig = dataclasses.field(default_factory=PolicyConfig)
     mpc: MpcConfig = dataclasses.field(default_factory=MpcConfig)
     simulator: SimulatorConfig = dataclasses.field(default_factory=gym_simulator_config)
@@ -129,17 +132,19 @@ class ImitationConfig:
     training_threads: int = 2  # this machine's cores; 1 -> 2 measured 16.4 -> 13.6 s / 12 epochs
 
     def validate(self) -> None:
-        """Raises ValueError naming the fields that disagree on the loop's rate and limit."""
-        check_loop_settings(
-            period={"mpc.period": self.mpc.period, "policy.period": self.policy.period},
-            force_limit={
-                "plant.force_limit": self.plant.force_limit,
-                "mpc.force_limit": self.mpc.force_limit,
-                "policy.force_limit": self.policy.force_limit,
-            },
-        )
+        """Writes the loop's period and force limit into the boxes, then raises ValueError
+        naming the first bad field."""
+        share_loop_settings(self, "ImitationConfig", self.loop_fields())
         self.mpc.validate()
         self.policy.validate()
+
+    @staticmethod
+    def loop_fields() -> dict[str, list[str]]:
+        """The loop's two declarations and the box fields that copy them."""
+        return {
+            "control_period": ["mpc.period", "policy.period"],
+            "plant.force_limit": ["mpc.force_limit", "policy.force_limit"],
+        }
 
 
 def demonstrations_stage(

@@ -7,7 +7,7 @@ import math
 
 from pydrake.systems.analysis import SimulatorConfig
 
-from diagrams.builders import check_loop_settings
+from diagrams.loop_settings import share_loop_settings
 from diagrams.study.cem import CemConfig
 from diagrams.study.demonstrations import DemonstrationConfig
 from diagrams.study.threshold import (
@@ -304,9 +304,11 @@ class CartPoleVisionConfig:
             needs a ``PerceptionLearnerConfig``).
         switch: Which of the policy's variances the threshold is compared with (the
             threshold and arming time are set per rollout).
+        control_period: The loop's period (s): the expert's, the policy's, the switch's and
+            the frame stack's (each box's own ``period`` is set from it).
         mpc: The expert.
         simulator: Drake's integrator settings (Gym's explicit Euler at 0.02 s).
-        plant: The cart-pole.
+        plant: The cart-pole; its ``force_limit`` is every box's force bound.
         novel_objects: Where the novel objects are drawn from.
         cem: Algorithm 2's settings (the disturbance window, T).
         evaluation: The arms (trials, grid, sweep) as in the fully observable job; the grid
@@ -351,6 +353,7 @@ class CartPoleVisionConfig:
         default_factory=lambda: SwitchConfig(uncertainty="epistemic")
     )  # the state's epistemic variance: the object is novel input, not label noise (the
     # perception's aleatoric variance is largest in the swing-up, before any object)
+    control_period: float = 0.02  # 50 Hz: the paper's 40-60 Hz band, and Gym's tau
     mpc: MpcConfig = dataclasses.field(default_factory=MpcConfig)
     simulator: SimulatorConfig = dataclasses.field(default_factory=gym_simulator_config)
     plant: CartPoleParams = dataclasses.field(default_factory=CartPoleParams)
@@ -373,7 +376,20 @@ class CartPoleVisionConfig:
     reuse: bool = True
 
     def validate(self) -> None:
-        """Raises ValueError naming the first bad field (this config's and its parts')."""
+        """Writes the loop's period and force limit into the boxes, then raises ValueError
+        naming the first bad field (this config's and its parts')."""
+        share_loop_settings(
+            self,
+            "CartPoleVisionConfig",
+            {
+                "control_period": ["mpc.period", "policy.period", "switch.period", "camera.period"],
+                "plant.force_limit": [
+                    "mpc.force_limit",
+                    "policy.force_limit",
+                    "switch.force_limit",
+                ],
+            },
+        )
         subsample = self.training_subsample
         if int(subsample) != subsample or subsample < 1:
             raise ValueError(
@@ -391,17 +407,3 @@ class CartPoleVisionConfig:
             )
         self.camera.validate()
         self.dagger.validate()
-        check_loop_settings(
-            period={
-                "mpc.period": self.mpc.period,
-                "policy.period": self.policy.period,
-                "switch.period": self.switch.period,
-                "camera.period": self.camera.period,
-            },
-            force_limit={
-                "plant.force_limit": self.plant.force_limit,
-                "mpc.force_limit": self.mpc.force_limit,
-                "policy.force_limit": self.policy.force_limit,
-                "switch.force_limit": self.switch.force_limit,
-            },
-        )

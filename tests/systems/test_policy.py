@@ -11,8 +11,10 @@ from pydrake.systems.framework import DiagramBuilder, LeafSystem
 from diagrams.disturbances import PlantParameterChange
 from diagrams.hybrid import MakeHybridRollout
 from diagrams.tasks.cartpole import CartPoleTask, state_to_observation
+from systems.control.mpc import MpcConfig
 from systems.learning import BayesianMLP, mc_predict, mc_predict_head
 from systems.policy import BayesianPolicy, PolicyConfig
+from systems.switch import SwitchConfig
 
 
 @pytest.fixture(scope="module")
@@ -208,3 +210,17 @@ def test_episode_ends_as_a_failure_when_the_cart_leaves_the_rail(model):
         np.array([2.5, 3.0, 0.0, 0.0]), 0.5
     )
     assert kept.logs["time"][-1] == pytest.approx(0.5)
+
+
+@pytest.mark.parametrize(
+    "boxes, named",
+    [
+        ({"policy": PolicyConfig(period=0.01)}, "policy.period = 0.01"),
+        ({"mpc": MpcConfig(force_limit=8.0)}, "mpc.force_limit = 8.0"),
+        ({"switch": SwitchConfig(period=0.04)}, "switch.period = 0.04"),
+    ],
+)
+def test_the_hybrid_builder_refuses_boxes_that_disagree_on_the_loop(model, boxes, named):
+    with pytest.raises(ValueError, match="must be one value") as error:
+        MakeHybridRollout(CartPoleTask(), model, **boxes)
+    assert named in str(error.value)

@@ -82,19 +82,55 @@ def test_a_learner_without_a_state_estimate_cannot_switch_on_the_state():
 @pytest.mark.parametrize(
     "text, named",
     [
-        ("policy: {period: 0.01}", "policy.period = 0.01"),
-        ("switch: {force_limit: 5.0}", "switch.force_limit = 5.0"),
-        ("camera: {period: 0.04}", "camera.period = 0.04"),
+        ("policy: {period: 0.01}", "policy.period is 0.01"),
+        ("switch: {force_limit: 5.0}", "switch.force_limit is 5.0"),
+        ("camera: {period: 0.04}", "camera.period is 0.04"),
     ],
 )
-def test_the_loop_settings_must_agree_and_the_error_names_each_place(text, named):
+def test_a_box_copy_of_a_loop_setting_is_refused_and_the_error_names_both_places(text, named):
     config = load_config(CartPoleVisionConfig, text=text)
-    with pytest.raises(ValueError, match="must be one value") as error:
+    with pytest.raises(ValueError, match="declares it once") as error:
         config.validate()
-    assert named in str(error.value) and "mpc." in str(error.value)
+    message = str(error.value)
+    assert named in message
+    assert "control_period" in message or "plant.force_limit" in message
 
 
-def test_the_state_job_checks_its_loop_settings_too():
+LOOP_BOXES = {  # schema -> (the boxes that take the period, those that take the force limit)
+    CartPoleVisionConfig: ({"mpc", "policy", "switch", "camera"}, {"mpc", "policy", "switch"}),
+    CartPoleStateConfig: ({"switch"}, {"switch"}),
+    ImitationConfig: ({"mpc", "policy"}, {"mpc", "policy"}),
+    SwingUpConfig: ({"mpc"}, {"mpc"}),
+}
+
+
+@pytest.mark.parametrize("schema", list(LOOP_BOXES), ids=lambda schema: schema.__name__)
+def test_the_loop_is_declared_once_and_every_box_takes_it(schema):
+    period_boxes, limit_boxes = LOOP_BOXES[schema]
+    loop = "{control_period: 0.025, plant: {force_limit: 7.5}}"
+    text = f"imitation: {loop}" if schema is CartPoleStateConfig else loop
+    config = load_config(schema, text=text)
+    config.validate()
+    for box in period_boxes:
+        assert getattr(config, box).period == 0.025, box
+    for box in limit_boxes:
+        assert getattr(config, box).force_limit == 7.5, box
+    if schema is CartPoleStateConfig:
+        assert config.imitation.mpc.period == config.imitation.policy.period == 0.025
+        assert config.imitation.mpc.force_limit == config.imitation.policy.force_limit == 7.5
+
+
+def test_every_recovery_expert_takes_the_loop_settings():
+    config = load_config(
+        ExpertRecoveryConfig, text="control_period: 0.025\nplant: {force_limit: 7.5}"
+    )
+    config.validate()
+    assert len(config.experts) == 2
+    for mpc in config.experts.values():
+        assert (mpc.period, mpc.force_limit) == (0.025, 7.5)
+
+
+def test_the_state_job_refuses_a_second_declaration_in_its_imitation_part():
     config = load_config(CartPoleStateConfig, text="imitation: {mpc: {force_limit: 8.0}}")
-    with pytest.raises(ValueError, match="mpc.force_limit = 8.0"):
+    with pytest.raises(ValueError, match="mpc.force_limit is 8.0"):
         config.imitation.validate()
