@@ -116,6 +116,7 @@ class CartPoleStateConfig:
         )
         self.switch.validate()
         self.cem.validate()
+        self.evaluation.validate()
         if self.training_seeds < 1:
             raise ValueError(
                 f"CartPoleStateConfig.training_seeds must be >= 1, got {self.training_seeds}"

@@ -33,6 +33,13 @@ from systems.learning import (
 )
 from systems.plants.cartpole import CartPoleParams
 from systems.policy import PolicyConfig
+from systems.validation import (
+    check_between,
+    check_count,
+    check_positive,
+    check_probability,
+    check_window,
+)
 
 
 @dataclasses.dataclass
@@ -50,6 +57,14 @@ class NetworkConfig:
     )  # two wide layers imitated the expert best of the sizes tried
     activation: str = "relu"  # piecewise-linear, like the expert's saturated control
     init_dropout_p: float = 0.1  # Gal et al.'s initial value
+
+    def validate(self) -> None:
+        """Raises ValueError naming the bad field."""
+        if not self.hidden_sizes:
+            raise ValueError("NetworkConfig.hidden_sizes must name at least one layer, got []")
+        for index, width in enumerate(self.hidden_sizes):
+            check_count("NetworkConfig", **{f"hidden_sizes[{index}]": width})
+        check_probability("NetworkConfig", init_dropout_p=self.init_dropout_p)
 
 
 @dataclasses.dataclass
@@ -81,6 +96,27 @@ class ImitationEvaluationConfig:
     auroc_runs: int = 20  # 20 x 50 disturbed samples against 20 x 400 nominal ones
     handover_time: float = 4.0  # mid-episode: half the run on each side
     compute_runs: int = 3  # a few starts smooth the wall-clock comparison
+
+    def validate(self) -> None:
+        """Raises ValueError naming the bad field."""
+        owner = "ImitationEvaluationConfig"
+        check_count(
+            owner,
+            trials=self.trials,
+            num_samples_heldout=self.num_samples_heldout,
+            auroc_runs=self.auroc_runs,
+            compute_runs=self.compute_runs,
+        )
+        check_positive(
+            owner,
+            duration=self.duration,
+            disturbance_cart_mass=self.disturbance_cart_mass,
+            disturbance_window=self.disturbance_window,
+        )
+        check_window(
+            owner, "disturbance_time_range", self.disturbance_time_range, high=self.duration
+        )
+        check_between(owner, 0.0, self.duration, handover_time=self.handover_time)
 
 
 @dataclasses.dataclass
@@ -135,8 +171,15 @@ class ImitationConfig:
         """Writes the loop's period and force limit into the boxes, then raises ValueError
         naming the first bad field."""
         share_loop_settings(self, "ImitationConfig", self.loop_fields())
+        check_positive("ImitationConfig", control_period=self.control_period)
+        self.plant.validate()
+        self.demonstrations.validate()
+        self.heldout.validate()
+        self.network.validate()
+        self.training.validate()
         self.mpc.validate()
         self.policy.validate()
+        self.evaluation.validate()
 
     @staticmethod
     def loop_fields() -> dict[str, list[str]]:

@@ -26,6 +26,7 @@ from diagrams.tasks.cartpole import CartPoleTask, gym_simulator_config, state_to
 from systems.control.dart_noise import DartNoise
 from systems.control.mpc import DdpMpcController, MpcConfig
 from systems.plants.cartpole import CartPoleParams
+from systems.validation import check_between, check_count, check_non_negative, check_positive
 
 
 @dataclasses.dataclass
@@ -60,14 +61,19 @@ class DemonstrationConfig:
 
     def validate(self) -> None:
         """Raises ValueError naming the bad field."""
-        if self.episodes < 1:
-            raise ValueError(f"DemonstrationConfig.episodes must be >= 1, got {self.episodes}")
-        if not (math.isfinite(self.duration) and self.duration > 0):
-            raise ValueError("DemonstrationConfig.duration must be > 0")
-        if not 0 <= self.hanging_fraction <= 1:
-            raise ValueError("DemonstrationConfig.hanging_fraction must lie in [0, 1]")
-        if not (math.isfinite(self.noise_std_max) and self.noise_std_max >= 0):
-            raise ValueError("DemonstrationConfig.noise_std_max must be >= 0")
+        owner = "DemonstrationConfig"
+        check_count(owner, episodes=self.episodes)
+        check_positive(owner, duration=self.duration)
+        check_between(owner, 0.0, 1.0, hanging_fraction=self.hanging_fraction)
+        check_non_negative(
+            owner,
+            hanging_x_range=self.hanging_x_range,
+            hanging_theta_range=self.hanging_theta_range,
+            random_x_range=self.random_x_range,
+            random_xdot_range=self.random_xdot_range,
+            random_thetadot_range=self.random_thetadot_range,
+            noise_std_max=self.noise_std_max,
+        )
 
 
 @dataclasses.dataclass

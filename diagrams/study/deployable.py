@@ -46,6 +46,7 @@ from diagrams.study.statistics import auroc, clopper_pearson_upper
 from diagrams.study.switching_rules import episode_scores, split_conformal, thrifty_quantile
 from diagrams.study.threshold import evaluate_thresholds, rollout_score
 from systems.model_surprise import ModelSurpriseConfig
+from systems.validation import check_count, check_non_negative, check_probability, check_window
 
 CONFORMAL_TAG = 155921
 """Seed word of the split-conformal calibration episodes."""
@@ -76,6 +77,17 @@ class FamilyConfig:
     values: dict[str, float] = dataclasses.field(default_factory=dict)
     weight: float = 0.0
     disturbance_time_range: list[float] | None = None
+
+    def validate(self, owner: str, parameter_names: Sequence[str]) -> None:
+        """Raises ValueError naming the bad field (``owner`` is the path it sits at)."""
+        unknown = set(self.values) - set(parameter_names)
+        if unknown:
+            raise ValueError(
+                f"{owner}.values names {sorted(unknown)}, not parameters {list(parameter_names)}"
+            )
+        check_non_negative(owner, weight=self.weight)
+        if self.disturbance_time_range is not None:
+            check_window(owner, "disturbance_time_range", self.disturbance_time_range)
 
     def family(self, expert_knows: bool) -> ParameterChangeFamily | None:
         """The picklable family a ``RolloutSpec`` carries (``None`` when nothing changes)."""
@@ -118,14 +130,14 @@ class SwitchingRulesConfig:
 
     def validate(self) -> None:
         """Raises ValueError naming the bad field."""
-        if not (math.isfinite(self.fixed_threshold) and self.fixed_threshold >= 0):
-            raise ValueError("SwitchingRulesConfig.fixed_threshold must be finite and >= 0")
-        if not 0 < self.thrifty_target_rate < 1:
-            raise ValueError("SwitchingRulesConfig.thrifty_target_rate must lie in (0, 1)")
-        if not 0 < self.conformal_alpha < 1:
-            raise ValueError("SwitchingRulesConfig.conformal_alpha must lie in (0, 1)")
-        if self.conformal_episodes < 1:
-            raise ValueError("SwitchingRulesConfig.conformal_episodes must be >= 1")
+        owner = "SwitchingRulesConfig"
+        check_non_negative(owner, fixed_threshold=self.fixed_threshold)
+        check_probability(
+            owner,
+            thrifty_target_rate=self.thrifty_target_rate,
+            conformal_alpha=self.conformal_alpha,
+        )
+        check_count(owner, conformal_episodes=self.conformal_episodes)
 
 
 @dataclasses.dataclass
@@ -170,19 +182,15 @@ class DeployableConfig:
         if len(set(labels)) != len(labels) or "" in labels:
             raise ValueError(f"DeployableConfig.families labels must be unique, got {labels}")
         for index, family in enumerate(self.families):
-            unknown = set(family.values) - set(parameter_names)
-            if unknown:
-                raise ValueError(
-                    f"DeployableConfig.families[{index}].values names {sorted(unknown)}, not "
-                    f"parameters {list(parameter_names)}"
-                )
-            if not (math.isfinite(family.weight) and family.weight >= 0):
-                raise ValueError(f"DeployableConfig.families[{index}].weight must be >= 0")
+            family.validate(f"DeployableConfig.families[{index}]", parameter_names)
         if not any(family.weight > 0 for family in self.families):
             raise ValueError("DeployableConfig.families: at least one weight must be > 0")
-        for name in ("environments_per_episode", "trials", "detection_trials"):
-            if getattr(self, name) < 1:
-                raise ValueError(f"DeployableConfig.{name} must be >= 1")
+        check_count(
+            "DeployableConfig",
+            environments_per_episode=self.environments_per_episode,
+            trials=self.trials,
+            detection_trials=self.detection_trials,
+        )
         if self.signal is not None:
             self.signal.validate()
         self.objective.validate()

@@ -23,6 +23,7 @@ from diagrams.study.cem import CemConfig, ScoreFunction, initial_distribution, r
 from diagrams.study.objectives import Objective, paper_objective
 from diagrams.study.outputs import save_figure
 from diagrams.study.pool import RolloutOutcome, RolloutPool, RolloutSpec
+from systems.validation import check_count, check_non_negative, check_positive, check_window
 
 _LOG = logging.getLogger(__name__)
 
@@ -54,6 +55,20 @@ class ThresholdEvaluationConfig:
     sweep_quantiles: list[float] = dataclasses.field(default_factory=lambda: [0.05, 1.0])
     sweep_upper_factor: float = 3.0  # reach past the largest nominal uncertainty
     seed: int = 424242
+
+    def validate(self) -> None:
+        """Raises ValueError naming the bad field."""
+        owner = "ThresholdEvaluationConfig"
+        check_count(
+            owner,
+            trials=self.trials,
+            sweep_points=self.sweep_points,
+            sweep_trials=self.sweep_trials,
+        )
+        for index, threshold in enumerate(self.grid):
+            check_non_negative(owner, **{f"grid[{index}]": threshold})
+        check_window(owner, "sweep_quantiles", self.sweep_quantiles, high=1.0)
+        check_positive(owner, sweep_upper_factor=self.sweep_upper_factor)
 
 
 @dataclasses.dataclass

@@ -23,6 +23,7 @@ from systems.perception.novel_object import NovelObjectConfig
 from systems.plants.cartpole import CartPoleParams
 from systems.policy import PolicyConfig
 from systems.switch import SwitchConfig
+from systems.validation import check_count, check_positive, check_probability
 
 _LOG = logging.getLogger(__name__)
 
@@ -51,6 +52,15 @@ class VisionNetworkConfig:
     # taken with camera.frame_interval: 2; set it to reproduce them)
     faithful_variance: bool = False  # the paper's jointly trained split output layer
 
+    def validate(self, owner: str = "VisionNetworkConfig") -> None:
+        """Raises ValueError naming the bad field (``owner`` is the path it sits at)."""
+        if not self.channels:
+            raise ValueError(f"{owner}.channels must name at least one block, got []")
+        for index, width in enumerate(self.channels):
+            check_count(owner, **{f"channels[{index}]": width})
+        check_count(owner, convs_per_block=self.convs_per_block, hidden=self.hidden)
+        check_probability(owner, init_dropout_p=self.init_dropout_p)
+
 
 @dataclasses.dataclass
 class VisionEvaluationConfig:
@@ -69,6 +79,17 @@ class VisionEvaluationConfig:
     auroc_runs: int = 24  # x 200 ticks on each side: thousands of samples per AUROC
     uncertainty_window: float = 1.0  # the object stays; the first second is the hand-over's
     seed: int = 777
+
+    def validate(self) -> None:
+        """Raises ValueError naming the bad field."""
+        owner = "VisionEvaluationConfig"
+        check_count(owner, learner_alone_trials=self.learner_alone_trials)
+        check_count(owner, minimum=2, auroc_runs=self.auroc_runs)
+        check_positive(
+            owner,
+            learner_alone_duration=self.learner_alone_duration,
+            uncertainty_window=self.uncertainty_window,
+        )
 
 
 @dataclasses.dataclass
@@ -184,12 +205,11 @@ class EndToEndLearnerConfig:
 
     def validate(self) -> None:
         """Raises ValueError naming the bad field."""
-        if int(self.dagger_rounds) != self.dagger_rounds or self.dagger_rounds < 0:
-            raise ValueError(
-                f"EndToEndLearnerConfig.dagger_rounds must be an integer >= 0, "
-                f"got {self.dagger_rounds}"
-            )
+        check_count("EndToEndLearnerConfig", minimum=0, dagger_rounds=self.dagger_rounds)
+        self.network.validate("EndToEndLearnerConfig.network")
         self.selection.validate()
+        self.training.validate()
+        self.dagger_training.validate()
 
 
 @dataclasses.dataclass
@@ -270,18 +290,17 @@ class PerceptionLearnerConfig:
 
     def validate(self) -> None:
         """Raises ValueError naming the bad field."""
-        if int(self.ensemble_size) != self.ensemble_size or self.ensemble_size < 1:
-            raise ValueError(
-                "PerceptionLearnerConfig.ensemble_size must be an integer >= 1, "
-                f"got {self.ensemble_size}"
-            )
-        if int(self.dagger_rounds) != self.dagger_rounds or self.dagger_rounds < 0:
-            raise ValueError(
-                "PerceptionLearnerConfig.dagger_rounds must be an integer >= 0, "
-                f"got {self.dagger_rounds}"
-            )
-        if not self.controller_hidden_sizes or min(self.controller_hidden_sizes) < 1:
-            raise ValueError("PerceptionLearnerConfig.controller_hidden_sizes must be widths >= 1")
+        owner = "PerceptionLearnerConfig"
+        check_count(owner, ensemble_size=self.ensemble_size)
+        check_count(owner, minimum=0, dagger_rounds=self.dagger_rounds)
+        if not self.controller_hidden_sizes:
+            raise ValueError(f"{owner}.controller_hidden_sizes must name at least one layer")
+        for index, width in enumerate(self.controller_hidden_sizes):
+            check_count(owner, **{f"controller_hidden_sizes[{index}]": width})
+        check_probability(owner, controller_init_dropout_p=self.controller_init_dropout_p)
+        self.network.validate(f"{owner}.network")
+        for training in (self.training, self.controller_training, self.dagger_training):
+            training.validate()
 
 
 @dataclasses.dataclass
@@ -407,3 +426,8 @@ class CartPoleVisionConfig:
             )
         self.camera.validate()
         self.dagger.validate()
+        self.checks.validate()
+        self.evaluation.validate()
+        self.cem.validate()
+        self.plant.validate()
+        self.mpc.validate()

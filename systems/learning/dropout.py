@@ -8,13 +8,8 @@ from contextlib import contextmanager
 import torch
 from torch import nn
 
-from systems.learning.checks import (
-    _EPS,
-    _check_non_negative,
-    _check_positive_int,
-    _check_probability,
-    _logit,
-)
+from systems.learning.checks import _EPS, _logit
+from systems.validation import check_count, check_non_negative, check_probability
 
 
 class ConcreteDropout(nn.Module):
@@ -70,15 +65,17 @@ class ConcreteDropout(nn.Module):
         in_features: int | None = None,
     ) -> None:
         super().__init__()
-        _check_non_negative("weight_regularizer", weight_regularizer)
-        _check_non_negative("dropout_regularizer", dropout_regularizer)
-        _check_probability("init_p", init_p)
+        owner = type(self).__name__
+        check_non_negative(
+            owner, weight_regularizer=weight_regularizer, dropout_regularizer=dropout_regularizer
+        )
+        check_probability(owner, init_p=init_p)
         temperature = self.default_temperature if temperature is None else temperature
         if not (math.isfinite(temperature) and temperature > 0):
             raise ValueError(f"temperature must be a finite float > 0, got {temperature!r}")
         if in_features is None:
             in_features = self._infer_in_features(layer)
-        _check_positive_int("in_features", in_features)
+        check_count(owner, in_features=in_features)
         self.layer = layer
         self.weight_regularizer = float(weight_regularizer)
         self.dropout_regularizer = float(dropout_regularizer)
@@ -278,8 +275,11 @@ def set_regularizers(
         weight_regularizer: ``l**2 / N``.
         dropout_regularizer: ``2 / N``.
     """
-    _check_non_negative("weight_regularizer", weight_regularizer)
-    _check_non_negative("dropout_regularizer", dropout_regularizer)
+    check_non_negative(
+        "set_regularizers",
+        weight_regularizer=weight_regularizer,
+        dropout_regularizer=dropout_regularizer,
+    )
     method = getattr(model, "set_regularizers", None)
     if callable(method):
         method(weight_regularizer, dropout_regularizer)

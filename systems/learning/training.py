@@ -10,9 +10,6 @@ import torch
 from torch import nn
 from tqdm import tqdm
 
-from systems.learning.checks import (
-    _check_positive_int,
-)
 from systems.learning.dropout import (
     concrete_dropout_layers,
     dropout_sampling,
@@ -27,6 +24,13 @@ from systems.learning.losses import (
     heteroscedastic_loss,
 )
 from systems.learning.models.mlp import BayesianMLP, BayesianMLPConfig, NormalizedPolicy
+from systems.validation import (
+    check_between,
+    check_choice,
+    check_count,
+    check_positive,
+    check_probability,
+)
 
 
 @dataclass
@@ -89,38 +93,35 @@ class TrainingConfig:
     def validate(self) -> None:
         """Raises ValueError naming the first bad field (also run by the trainer, since
         ``yaml_load_typed`` sets fields after construction)."""
-        if not (0.0 < self.validation_fraction < 1.0):
-            raise ValueError(
-                f"validation_fraction must be in (0, 1), got {self.validation_fraction!r}"
-            )
-        _check_positive_int("batch_size", self.batch_size)
-        _check_positive_int("max_epochs", self.max_epochs)
-        _check_positive_int("patience", self.patience)
-        _check_positive_int("eval_batch_size", self.eval_batch_size)
-        if not (math.isfinite(self.learning_rate) and self.learning_rate > 0):
-            raise ValueError(f"learning_rate must be > 0, got {self.learning_rate!r}")
-        if not (math.isfinite(self.length_scale) and self.length_scale > 0):
-            raise ValueError(f"length_scale must be > 0, got {self.length_scale!r}")
-        if self.observation_normalization not in ("per_feature", "global"):
-            raise ValueError(
-                "observation_normalization must be 'per_feature' or 'global', "
-                f"got {self.observation_normalization!r}"
-            )
-        if int(self.snapshot_interval) != self.snapshot_interval or self.snapshot_interval < 0:
-            raise ValueError(
-                f"snapshot_interval must be an integer >= 0, got {self.snapshot_interval!r}"
-            )
-        if self.learning_rate_schedule not in ("constant", "cosine", "one_cycle"):
-            raise ValueError(
-                "learning_rate_schedule must be 'constant', 'cosine' or 'one_cycle', "
-                f"got {self.learning_rate_schedule!r}"
-            )
-        if not (isinstance(self.nll_beta, (int, float)) and 0.0 <= self.nll_beta <= 1.0):
-            raise ValueError(f"nll_beta must lie in [0, 1], got {self.nll_beta!r}")
-        if self.loss not in ("heteroscedastic", "faithful"):
-            raise ValueError(f"loss must be 'heteroscedastic' or 'faithful', got {self.loss!r}")
+        owner = "TrainingConfig"
+        check_probability(owner, validation_fraction=self.validation_fraction)
+        check_count(
+            owner,
+            batch_size=self.batch_size,
+            max_epochs=self.max_epochs,
+            patience=self.patience,
+            eval_batch_size=self.eval_batch_size,
+        )
+        check_positive(owner, learning_rate=self.learning_rate, length_scale=self.length_scale)
+        check_choice(
+            owner,
+            "observation_normalization",
+            self.observation_normalization,
+            ("per_feature", "global"),
+        )
+        check_count(owner, minimum=0, snapshot_interval=self.snapshot_interval)
+        check_choice(
+            owner,
+            "learning_rate_schedule",
+            self.learning_rate_schedule,
+            ("constant", "cosine", "one_cycle"),
+        )
+        check_between(owner, 0.0, 1.0, nll_beta=self.nll_beta)
+        check_choice(owner, "loss", self.loss, ("heteroscedastic", "faithful"))
         if self.loss == "faithful" and self.nll_beta != 0:
-            raise ValueError(f"nll_beta must be 0 with loss 'faithful', got {self.nll_beta!r}")
+            raise ValueError(
+                f"{owner}.nll_beta must be 0 with loss 'faithful', got {self.nll_beta!r}"
+            )
 
 
 @dataclass

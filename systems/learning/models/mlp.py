@@ -14,13 +14,13 @@ from systems.learning.checkpoints import (
     build_model_from_config,
     register_model_type,
 )
-from systems.learning.checks import _check_non_negative, _check_positive_int, _check_probability
 from systems.learning.dropout import (
     ConcreteDropout,
     concrete_dropout_layers,
     set_regularizers,
     total_regularization,
 )
+from systems.validation import check_choice, check_count, check_non_negative, check_probability
 
 _ACTIVATIONS: dict[str, type[nn.Module]] = {
     "relu": nn.ReLU,
@@ -57,22 +57,22 @@ class BayesianMLPConfig:
     init_dropout_p: float = 0.1
 
     def __post_init__(self) -> None:
-        _check_positive_int("input_dim", self.input_dim)
-        _check_positive_int("output_dim", self.output_dim)
+        owner = "BayesianMLPConfig"
+        check_count(owner, input_dim=self.input_dim, output_dim=self.output_dim)
         hidden = tuple(self.hidden_sizes)
-        for width in hidden:
-            _check_positive_int("hidden_sizes entries", width)
+        for index, width in enumerate(hidden):
+            check_count(owner, **{f"hidden_sizes[{index}]": width})
         # Normalise to plain Python types so to_dict() is weights_only-loadable.
         object.__setattr__(self, "input_dim", int(self.input_dim))
         object.__setattr__(self, "output_dim", int(self.output_dim))
         object.__setattr__(self, "hidden_sizes", tuple(int(w) for w in hidden))
-        if self.activation not in _ACTIVATIONS:
-            raise ValueError(
-                f"activation must be one of {sorted(_ACTIVATIONS)}, got {self.activation!r}"
-            )
-        _check_non_negative("weight_regularizer", self.weight_regularizer)
-        _check_non_negative("dropout_regularizer", self.dropout_regularizer)
-        _check_probability("init_dropout_p", self.init_dropout_p)
+        check_choice(owner, "activation", self.activation, sorted(_ACTIVATIONS))
+        check_non_negative(
+            owner,
+            weight_regularizer=self.weight_regularizer,
+            dropout_regularizer=self.dropout_regularizer,
+        )
+        check_probability(owner, init_dropout_p=self.init_dropout_p)
         object.__setattr__(self, "weight_regularizer", float(self.weight_regularizer))
         object.__setattr__(self, "dropout_regularizer", float(self.dropout_regularizer))
         object.__setattr__(self, "init_dropout_p", float(self.init_dropout_p))

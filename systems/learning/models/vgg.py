@@ -8,13 +8,13 @@ import torch
 from torch import nn
 
 from systems.learning.checkpoints import register_model_type
-from systems.learning.checks import _check_positive_int, _check_probability
 from systems.learning.dropout import (
     ConcreteDropout,
     SpatialConcreteDropout,
     concrete_dropout_layers,
     total_regularization,
 )
+from systems.validation import check_count, check_probability
 
 
 @dataclass
@@ -58,21 +58,26 @@ class DropoutVGGConfig:
     def __post_init__(self) -> None:
         self.input_shape = tuple(int(s) for s in self.input_shape)
         self.channels = tuple(int(c) for c in self.channels)
+        owner = "DropoutVGGConfig"
         if len(self.input_shape) != 3 or min(self.input_shape) < 1:
             raise ValueError(
-                f"input_shape must be (channels, height, width), got {self.input_shape}"
+                f"{owner}.input_shape must be (channels, height, width), got {self.input_shape}"
             )
-        _check_positive_int("output_dim", self.output_dim)
-        _check_positive_int("convs_per_block", self.convs_per_block)
-        _check_positive_int("hidden", self.hidden)
+        check_count(
+            owner,
+            output_dim=self.output_dim,
+            convs_per_block=self.convs_per_block,
+            hidden=self.hidden,
+        )
         for width in self.channels:
-            _check_positive_int("channels entries", width)
+            check_count(owner, **{"channels entry": width})
         pooled = 2 ** len(self.channels)
         if self.input_shape[1] % pooled or self.input_shape[2] % pooled:
             raise ValueError(
-                f"input_shape height and width must be divisible by 2**len(channels) = {pooled}"
+                f"{owner}.input_shape height and width must be divisible by "
+                f"2**len(channels) = {pooled}, got {self.input_shape}"
             )
-        _check_probability("init_dropout_p", self.init_dropout_p)
+        check_probability(owner, init_dropout_p=self.init_dropout_p)
 
     def to_dict(self) -> dict[str, Any]:
         """Plain-type dict."""

@@ -134,3 +134,70 @@ def test_the_state_job_refuses_a_second_declaration_in_its_imitation_part():
     config = load_config(CartPoleStateConfig, text="imitation: {mpc: {force_limit: 8.0}}")
     with pytest.raises(ValueError, match="mpc.force_limit is 8.0"):
         config.imitation.validate()
+
+
+@pytest.mark.parametrize(
+    "schema, text, named",
+    [
+        (CartPoleStateConfig, "evaluation: {trials: 0}", "ThresholdEvaluationConfig.trials"),
+        (
+            CartPoleStateConfig,
+            "evaluation: {grid: [1.0, -2.0]}",
+            "ThresholdEvaluationConfig.grid[1]",
+        ),
+        (
+            CartPoleStateConfig,
+            "imitation: {network: {hidden_sizes: [16, 0]}}",
+            "NetworkConfig.hidden_sizes[1]",
+        ),
+        (
+            CartPoleStateConfig,
+            "imitation: {evaluation: {disturbance_time_range: [2.0, 1.0]}}",
+            "ImitationEvaluationConfig.disturbance_time_range",
+        ),
+        (
+            CartPoleStateConfig,
+            "imitation: {training: {batch_size: 0}}",
+            "TrainingConfig.batch_size",
+        ),
+        (
+            CartPoleStateConfig,
+            "imitation: {demonstrations: {hanging_fraction: 1.5}}",
+            "DemonstrationConfig.hanging_fraction",
+        ),
+        (
+            CartPoleStateConfig,
+            "deployable: {families: [{label: a, values: {cart_mass: 0.1}, weight: -1.0}]}",
+            "DeployableConfig.families[0].weight",
+        ),
+        (
+            CartPoleStateConfig,
+            "deployable: {rules: {conformal_alpha: 1.0}}",
+            "SwitchingRulesConfig.conformal_alpha",
+        ),
+        (CartPoleVisionConfig, "checks: {auroc_runs: 1}", "VisionEvaluationConfig.auroc_runs"),
+        (
+            CartPoleVisionConfig,
+            "learner: !PerceptionLearnerConfig {network: {hidden: 0}}",
+            "PerceptionLearnerConfig.network.hidden",
+        ),
+        (
+            CartPoleVisionConfig,
+            "learner: !EndToEndLearnerConfig {network: {channels: []}}",
+            "EndToEndLearnerConfig.network.channels",
+        ),
+        (
+            CartPoleVisionConfig,
+            "plant: {pole_half_length: -1.0}",
+            "CartPoleParams.pole_half_length",
+        ),
+        (SwingUpConfig, "duration: 0.0", "SwingUpConfig.duration"),
+    ],
+)
+def test_a_bad_value_anywhere_in_a_job_tree_is_an_error_naming_its_class_and_field(
+    schema, text, named
+):
+    config = load_config(schema, text=text)
+    with pytest.raises(ValueError) as error:
+        config.validate()
+    assert named in str(error.value)
