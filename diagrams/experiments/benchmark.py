@@ -46,6 +46,12 @@ Each section adds its keys to the file (existing keys from other sections are ke
 * ``vision_perception_members``: the perception ensemble's size (the fast scheme runs that
   many convolutional trunks once each; full MC deals its 32 passes among the members).
 
+* ``vision_ensemble_trunk_batch{1,32}_ms``: the perception ensemble's trunks on one
+  observation and on 32, looped over the members (``loop``, what the policy runs) and batched
+  with ``torch.func`` (``batched``, ``PerceptionEnsemble.batched_features``), interleaved;
+  ``..._batched_vs_loop_ratio`` is batched over loop, ``..._max_abs_difference`` their largest
+  difference.
+
 The policy section times an untrained network of the experiment's architecture (the cost does
 not depend on the weights), or ``--checkpoint`` if given; the vision section uses
 ``results/cartpole_vision/policy.pt`` if it exists, else an untrained learner of the
@@ -369,6 +375,43 @@ def benchmark_vision(
     return results
 
 
+def benchmark_ensemble_trunk(repeats: int = 60) -> dict:
+    """The perception ensemble's trunks, looped over the members (``features``, what the
+    policy runs) against one ``vmap``-ed call over their stacked parameters
+    (``batched_features``): the vision experiment's default learner, untrained, trunk dropout
+    off, one observation (a tick) and a batch of 32 (an evaluation pass), interleaved."""
+    import torch
+
+    from diagrams.vision.config import CartPoleVisionConfig
+    from diagrams.vision.learners import untrained_learner
+    from systems.learning import dropout_sampling
+
+    config = CartPoleVisionConfig()
+    torch.manual_seed(0)
+    ensemble = untrained_learner(config).perception
+    results: dict = {"vision_ensemble_members": len(ensemble)}
+    for batch in (1, 32):
+        x = torch.rand(batch, *ensemble.input_shape)
+        times: dict[str, list[float]] = {"loop": [], "batched": []}
+        with torch.no_grad(), dropout_sampling(ensemble, False):
+            difference = float((ensemble.features(x) - ensemble.batched_features(x)).abs().max())
+            for _ in range(repeats):
+                for name, run in (
+                    ("loop", ensemble.features),
+                    ("batched", ensemble.batched_features),
+                ):
+                    start = time.perf_counter()
+                    run(x)
+                    times[name].append((time.perf_counter() - start) * 1e3)
+        medians = {name: float(np.median(values[5:])) for name, values in times.items()}
+        results[f"vision_ensemble_trunk_batch{batch}_ms"] = medians
+        results[f"vision_ensemble_trunk_batch{batch}_batched_vs_loop_ratio"] = (
+            medians["batched"] / medians["loop"]
+        )
+        results[f"vision_ensemble_trunk_batch{batch}_max_abs_difference"] = difference
+    return results
+
+
 def _tick_summary(ticks: list[float], iterations: list[int], period: float) -> dict:
     ticks_ms = np.asarray(ticks)
     return {
@@ -421,6 +464,7 @@ SECTIONS = {
     "expert": benchmark_expert,
     "policy": benchmark_policy,
     "vision": benchmark_vision,
+    "ensemble": benchmark_ensemble_trunk,
 }
 
 

@@ -1,5 +1,6 @@
 """``PerceptionEnsemble``: a deep ensemble of MC-dropout perceptions."""
 
+import copy
 from collections.abc import Mapping, Sequence
 from typing import Any
 
@@ -117,6 +118,26 @@ class PerceptionEnsemble(nn.Module):
         """Every member's trunk features, side by side: ``(batch, M * features)``."""
         return torch.cat([_split_model(member)[0](x) for member in self.members], dim=1)
 
+    def batched_features(self, x: torch.Tensor) -> torch.Tensor:
+        """:meth:`features` with the members batched: their trunks' parameters stacked
+        (``torch.func.stack_module_state``) and one ``vmap``-ed call instead of a loop.
+
+        Equal to :meth:`features` to float rounding (grouped convolutions sum in another
+        order). Not the default: on CPU it is slower than the loop (``make benchmark``,
+        section ``vision_ensemble_trunk``); trunk dropout must be off (the fast scheme's).
+        """
+        if any(layer.sample for layer in concrete_dropout_layers(self)):
+            raise ValueError("batched_features needs the trunks' dropout switched off")
+        trunks = [_Trunk(member) for member in self.members]
+        parameters, buffers = torch.func.stack_module_state(trunks)
+        template = copy.deepcopy(trunks[0]).to("meta")
+
+        def one(member_parameters, member_buffers, rows):
+            return torch.func.functional_call(template, (member_parameters, member_buffers), rows)
+
+        stacked = torch.func.vmap(one, in_dims=(0, 0, None))(parameters, buffers, x)
+        return stacked.permute(1, 0, 2).reshape(x.shape[0], -1)
+
     def head(self, features: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """The dense heads on :meth:`features`: each row through its dealt member's head."""
         if features.shape[1] % len(self.members):
@@ -141,6 +162,17 @@ class PerceptionEnsemble(nn.Module):
             "type": "PerceptionEnsemble",
             "members": [_model_config_of(member) for member in self.members],
         }
+
+
+class _Trunk(nn.Module):
+    """A member's trunk in raw units, as a module (what ``functional_call`` needs)."""
+
+    def __init__(self, member: nn.Module) -> None:
+        super().__init__()
+        self.member = member
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        return _split_model(self.member)[0](x)
 
 
 def _build_perception_ensemble(config: Mapping[str, Any]) -> nn.Module:

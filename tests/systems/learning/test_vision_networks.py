@@ -19,6 +19,7 @@ from systems.learning import (
     save_checkpoint,
     train_bayesian_policy,
 )
+from systems.learning.prediction import _split_model
 
 SMALL = DropoutVGGConfig(input_shape=(2, 16, 32), channels=(4, 8), convs_per_block=2, hidden=16)
 
@@ -292,3 +293,20 @@ def test_perception_ensemble_round_trips_and_rejects_mismatched_members(tmp_path
         PerceptionEnsemble([parts[0].perception, other])
     with pytest.raises(ValueError, match="input_shape"):
         PerceptionEnsemble([parts[0].perception, _vgg_member((1, 16, 32))])
+
+
+def test_the_batched_trunks_equal_the_members_loop_and_refuse_sampling_dropout():
+    model, parts = _ensemble_policy(3)
+    ensemble = model.perception
+    x = torch.rand(5, 2, 16, 32)
+    with torch.no_grad(), dropout_sampling(model, False):
+        looped = ensemble.features(x)
+        batched = ensemble.batched_features(x)
+        own = [_split_model(parts[m].perception)[0](x) for m in range(3)]
+    width = own[0].shape[1]
+    assert batched.shape == looped.shape == (5, 3 * width)
+    torch.testing.assert_close(batched, looped, rtol=1e-5, atol=1e-6)
+    for member in range(3):  # each block is that member's own trunk, not member 0's
+        torch.testing.assert_close(batched[:, member * width : (member + 1) * width], own[member])
+    with torch.no_grad(), dropout_sampling(model, True), pytest.raises(ValueError, match="off"):
+        ensemble.batched_features(x)
