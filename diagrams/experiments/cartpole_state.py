@@ -15,7 +15,6 @@ figures go to ``timings.json``, so ``metrics.json`` is identical for any worker 
 Run ``safe-mpc-cartpole-state [--config FILE] [--config_text YAML] [--workers N] [--output DIR]``.
 """
 
-import contextlib
 import copy
 import dataclasses
 import functools
@@ -38,13 +37,9 @@ from diagrams.study.cloning import (
     heldout_metrics,
     training_stage,
 )
-from diagrams.study.deployable import (
-    DeployableConfig,
-    StudyContext,
-    deployable_report,
-    plot_deployable,
-    study_deployable,
-)
+from diagrams.study.deployable import run_deployable_stage
+from diagrams.study.deployable_config import DeployableConfig
+from diagrams.study.deployable_report import deployable_report
 from diagrams.study.outputs import write_job_outputs, write_json
 from diagrams.study.pool import RolloutPool
 from diagrams.study.seed_spread import seed_spread, spread_lines
@@ -169,29 +164,6 @@ def _paper_thresholds(metrics: dict) -> dict[str, float]:
         f"cart_mass={mass}": scenario["learned_threshold"]
         for mass, scenario in metrics["scenarios"].items()
     }
-
-
-def _deployable(pool, factory, config, start, uncertainty, output: Path, progress, metrics):
-    """The deployable switch's study into ``metrics["deployable"]`` and its figure: the peers'
-    arms on ``pool``, its own on a second pool whose loops carry its signal box."""
-    if config.deployable.signal is None:
-        signal_pool = contextlib.nullcontext(pool)
-    else:
-        signal_pool = RolloutPool(functools.partial(factory, with_signal=True), config.workers)
-    with signal_pool as signals:
-        context = StudyContext(
-            pool=pool,
-            signal_pool=signals,
-            cem=config.cem,
-            start=start,
-            heldout_signal=uncertainty,
-            paper_thresholds=_paper_thresholds(metrics),
-            expert_knows=config.expert_knows_disturbance,
-            checkpoint=output / "cem_deployable.json",
-            progress=progress,
-        )
-        metrics["deployable"] = study_deployable(config.deployable, context)
-    plot_deployable(metrics["deployable"], output / "deployable.png")
 
 
 def _report(metrics: dict, timings: dict) -> str:
@@ -349,7 +321,19 @@ def _run_once(config: CartPoleStateConfig, progress: bool) -> dict:
         if config.deployable.enabled:
             began = time.perf_counter()
             start = (mu0, sigma0)
-            _deployable(pool, factory, config, start, uncertainty, output, progress, metrics)
+            metrics["deployable"] = run_deployable_stage(
+                config.deployable,
+                pool,
+                functools.partial(factory, with_signal=True),
+                config.workers,
+                output,
+                cem=config.cem,
+                start=start,
+                heldout_signal=uncertainty,
+                paper_thresholds=_paper_thresholds(metrics),
+                expert_knows=config.expert_knows_disturbance,
+                progress=progress,
+            )
             timings["deployable_seconds"] = time.perf_counter() - began
     timings["wall_seconds"] = time.perf_counter() - started
     report = _report(metrics, timings)

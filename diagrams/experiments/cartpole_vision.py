@@ -52,6 +52,8 @@ from diagrams.study.cloning import (
     predict_in_chunks,
     prediction_metrics,
 )
+from diagrams.study.deployable import run_deployable_stage
+from diagrams.study.deployable_report import deployable_report
 from diagrams.study.outputs import (
     without_keys,
     write_job_outputs,
@@ -159,6 +161,8 @@ def _report(metrics: dict, timings: dict) -> str:
         "Figures: `cem_vision.png` (panels a-d as in the paper), `uncertainty_vs_size.png`,"
         " `uncertainty_auroc.png`, `frames.png`.",
     ]
+    if "deployable" in metrics:
+        lines += ["", *deployable_report(metrics["deployable"]), "", "Figure: `deployable.png`."]
     return "\n".join(lines) + "\n"
 
 
@@ -234,9 +238,28 @@ def _threshold_study(pool, config: CartPoleVisionConfig, start, sweep, metrics, 
     metrics["uncertainty_vs_object_size"] = size_relation(outcomes["learner_only"])
 
 
-def _closed_loop(config, checkpoint, start, sweep, metrics, timings, progress):
-    """The AUROC under each sampling scheme; the threshold study under the configured one.
-    Returns the configured scheme's runs with an object (for the figure)."""
+def _deployable(pool, factory, config: CartPoleVisionConfig, start, uncertainty, metrics, progress):
+    """The deployable switch's study (its own arms on loops with its signal box); the paper's
+    arm uses the object scenario's learned threshold for every family."""
+    return run_deployable_stage(
+        config.deployable,
+        pool,
+        functools.partial(factory, with_signal=True),
+        config.workers,
+        Path(config.output_dir),
+        cem=config.cem,
+        start=start,
+        heldout_signal=uncertainty,
+        paper_thresholds={"novel object": metrics["scenario"]["learned_threshold"]},
+        expert_knows=config.expert_knows_disturbance,
+        progress=progress,
+        novel_objects=config.novel_objects,
+    )
+
+
+def _closed_loop(config, checkpoint, start, sweep, uncertainty, metrics, timings, progress):
+    """The AUROC under each sampling scheme; the threshold study (and the deployable switch's)
+    under the configured one. Returns the configured scheme's runs with an object."""
     config_yaml = yaml_dump_typed(config)
     timings["decision_ms"] = {}
     schemes = [config.policy.sampling]
@@ -257,6 +280,12 @@ def _closed_loop(config, checkpoint, start, sweep, metrics, timings, progress):
             object_runs = runs
             _threshold_study(pool, config, start, sweep, metrics, timings, progress)
             write_json(Path(config.output_dir) / "metrics.json", metrics)  # survives a crash
+            if config.deployable.enabled:
+                stage = time.perf_counter()
+                metrics["deployable"] = _deployable(
+                    pool, factory, config, start, uncertainty, metrics, progress
+                )
+                timings["deployable_seconds"] = time.perf_counter() - stage
     separation = metrics["uncertainty_separation"]
     gap = abs(separation["full"]["auroc"] - separation["head"]["auroc"])
     metrics["fast_scheme_auroc_gap"] = gap
@@ -333,7 +362,9 @@ def run_cartpole_vision(config: CartPoleVisionConfig, progress: bool = True) -> 
         "switching_uncertainty": uncertainty_label(config),
     }
     start = (mu0, sigma0)
-    object_runs = _closed_loop(config, checkpoint, start, sweep, metrics, timings, progress)
+    object_runs = _closed_loop(
+        config, checkpoint, start, sweep, uncertainty, metrics, timings, progress
+    )
     _figures(config, metrics, object_runs, heldout)
     timings["wall_seconds"] = time.perf_counter() - started
     report = _report(metrics, timings)

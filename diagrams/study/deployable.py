@@ -17,36 +17,35 @@ switch meets whatever comes, so here:
    quantile, a split-conformal threshold, the paper's per-scenario CEM threshold, this
    mixture's CEM threshold and its certified choice (``diagrams.study.switching_rules``).
 
-``study_deployable`` returns the metrics; ``deployable_report`` and ``plot_deployable`` render
-them.
+``study_deployable`` returns the metrics and ``run_deployable_stage`` is a job's whole stage
+(its two pools and the figure); the settings are in ``diagrams.study.deployable_config``, the
+tables and the figure in ``diagrams.study.deployable_report``. A family is a plant-parameter
+change or a novel object (the camera job's).
 """
 
+import contextlib
 import dataclasses
 import functools
 import math
-from collections.abc import Mapping, Sequence
+from collections.abc import Callable, Mapping
 from pathlib import Path
 
 import numpy as np
 
-from diagrams.disturbances import DisturbanceMixture, ParameterChangeFamily
 from diagrams.study.cem import CemConfig, run_cem
 from diagrams.study.certification import (
-    CertificationConfig,
     Trials,
     certify,
-    ladder_rows,
     run_trials,
 )
-from diagrams.study.markdown import fmt, table
-from diagrams.study.objectives import ObjectiveConfig, make_objective
-from diagrams.study.outputs import save_figure
+from diagrams.study.deployable_config import ARMS, PEER_ARMS, SIGNAL_ARMS, DeployableConfig
+from diagrams.study.deployable_report import plot_deployable
+from diagrams.study.objectives import make_objective
 from diagrams.study.pool import RolloutPool
 from diagrams.study.statistics import auroc, clopper_pearson_upper
 from diagrams.study.switching_rules import episode_scores, split_conformal, thrifty_quantile
 from diagrams.study.threshold import evaluate_thresholds, rollout_score
-from systems.model_surprise import ModelSurpriseConfig
-from systems.validation import check_count, check_non_negative, check_probability, check_window
+from systems.perception.novel_object import NovelObjectConfig
 
 CONFORMAL_TAG = 155921
 """Seed word of the split-conformal calibration episodes."""
@@ -59,149 +58,6 @@ _TRACE, _PEAKS = ("uncertainty_trace",), ("signal_peaks",)
 
 DEPLOYABLE_STREAM = 999_983
 """CEM's random stream for the mixture (the per-scenario streams are the masses in grams)."""
-
-
-@dataclasses.dataclass
-class FamilyConfig:
-    """One disturbance family: plant parameters that take new values at ``t'``.
-
-    Attributes:
-        label: Its name in tables (e.g. ``cart_mass=0.1``).
-        values: Parameter name -> value from ``t'`` on (empty: nothing changes).
-        weight: Its weight in the mixture the threshold is learned on (0: held out, evaluated
-            only).
-        disturbance_time_range: ``t'`` window of its evaluation (``None``: the study's).
-    """
-
-    label: str = ""
-    values: dict[str, float] = dataclasses.field(default_factory=dict)
-    weight: float = 0.0
-    disturbance_time_range: list[float] | None = None
-
-    def validate(self, owner: str, parameter_names: Sequence[str]) -> None:
-        """Raises ValueError naming the bad field (``owner`` is the path it sits at)."""
-        unknown = set(self.values) - set(parameter_names)
-        if unknown:
-            raise ValueError(
-                f"{owner}.values names {sorted(unknown)}, not parameters {list(parameter_names)}"
-            )
-        check_non_negative(owner, weight=self.weight)
-        if self.disturbance_time_range is not None:
-            check_window(owner, "disturbance_time_range", self.disturbance_time_range)
-
-    def family(self, expert_knows: bool) -> ParameterChangeFamily | None:
-        """The picklable family a ``RolloutSpec`` carries (``None`` when nothing changes)."""
-        if not self.values:
-            return None
-        return ParameterChangeFamily(tuple(sorted(self.values.items())), expert_knows)
-
-
-def _default_families() -> list[FamilyConfig]:
-    paper = [
-        FamilyConfig(f"cart_mass={mass:g}", {"cart_mass": mass}, weight=1.0)
-        for mass in (0.1, 0.2, 0.3)
-    ]
-    held_out = [
-        FamilyConfig("cart_mass=0.05", {"cart_mass": 0.05}),  # another magnitude
-        FamilyConfig("pole_mass=0.3", {"pole_mass": 0.3}),  # another parameter: 3x the pole
-        FamilyConfig("gravity=12.25", {"gravity": 12.25}),  # another parameter: +25%
-        FamilyConfig(  # another time: the paper's hardest mass while balancing
-            "cart_mass=0.1 late", {"cart_mass": 0.1}, disturbance_time_range=[1.5, 3.0]
-        ),
-    ]
-    return paper + held_out
-
-
-@dataclasses.dataclass
-class SwitchingRulesConfig:
-    """The peers' rules.
-
-    Attributes:
-        fixed_threshold: DropoutDAgger's hand-picked threshold.
-        thrifty_target_rate: ThriftyDAgger's target rate of help requests on held-out states.
-        conformal_alpha: Split conformal's allowed rate of hand-overs on nominal episodes.
-        conformal_episodes: Nominal learner-only episodes that calibrate it.
-    """
-
-    fixed_threshold: float = 3.0  # the middle of the paper-study grid
-    thrifty_target_rate: float = 0.01  # ThriftyDAgger's default-scale target
-    conformal_alpha: float = 0.1
-    conformal_episodes: int = 50  # ceil(51 * 0.9) = 46th of 50 scores
-
-    def validate(self) -> None:
-        """Raises ValueError naming the bad field."""
-        owner = "SwitchingRulesConfig"
-        check_non_negative(owner, fixed_threshold=self.fixed_threshold)
-        check_probability(
-            owner,
-            thrifty_target_rate=self.thrifty_target_rate,
-            conformal_alpha=self.conformal_alpha,
-        )
-        check_count(owner, conformal_episodes=self.conformal_episodes)
-
-
-@dataclasses.dataclass
-class DeployableConfig:
-    """The deployable switch's study.
-
-    Attributes:
-        enabled: Run it (after the paper's per-scenario study).
-        families: The disturbance families; those with a positive weight form the mixture.
-        objective: What CEM maximises (``constrained`` keeps failures within its tolerance).
-        environments_per_episode: CEM's shared environments per episode (more than the
-            per-scenario study's: they are drawn from the mixture).
-        certification: The calibration of the learned threshold.
-        rules: The peers' rules.
-        signal: The switching signal: the policy's uncertainty combined with the expert
-            model's one-step surprise (``systems.model_surprise``), or ``null`` for the policy's
-            uncertainty alone (the paper's).
-        detection_trials: Learner-only trials per family that measure how well each signal
-            detects it (AUROC of its peak after ``t'`` against its peak before).
-        trials: Fresh trials per family and arm.
-        seed: Seed of those trials.
-    """
-
-    enabled: bool = True
-    families: list[FamilyConfig] = dataclasses.field(default_factory=_default_families)
-    objective: ObjectiveConfig = dataclasses.field(
-        default_factory=lambda: ObjectiveConfig(name="constrained")
-    )
-    environments_per_episode: int = 8  # about two per family of the mixture
-    certification: CertificationConfig = dataclasses.field(default_factory=CertificationConfig)
-    rules: SwitchingRulesConfig = dataclasses.field(default_factory=SwitchingRulesConfig)
-    signal: ModelSurpriseConfig | None = dataclasses.field(default_factory=ModelSurpriseConfig)
-    detection_trials: int = 50
-    trials: int = 100
-    seed: int = 8675309
-
-    def validate(self, parameter_names: Sequence[str]) -> None:
-        """Raises ValueError naming the bad field."""
-        if not self.families:
-            raise ValueError("DeployableConfig.families must name at least one family")
-        labels = [family.label for family in self.families]
-        if len(set(labels)) != len(labels) or "" in labels:
-            raise ValueError(f"DeployableConfig.families labels must be unique, got {labels}")
-        for index, family in enumerate(self.families):
-            family.validate(f"DeployableConfig.families[{index}]", parameter_names)
-        if not any(family.weight > 0 for family in self.families):
-            raise ValueError("DeployableConfig.families: at least one weight must be > 0")
-        check_count(
-            "DeployableConfig",
-            environments_per_episode=self.environments_per_episode,
-            trials=self.trials,
-            detection_trials=self.detection_trials,
-        )
-        if self.signal is not None:
-            self.signal.validate()
-        self.objective.validate()
-        self.certification.validate()
-        self.rules.validate()
-
-    def mixture(self, expert_knows: bool) -> DisturbanceMixture:
-        """The families with a positive weight, drawn by weight."""
-        return DisturbanceMixture(
-            tuple((f.weight, f.family(expert_knows)) for f in self.families if f.weight > 0)
-        )
 
 
 @dataclasses.dataclass(frozen=True)
@@ -222,6 +78,8 @@ class StudyContext:
         expert_knows: The expert's model is told of the change.
         checkpoint: CEM's resumable history.
         progress: Show progress bars.
+        novel_objects: Where the novel-object families draw their objects from (the camera
+            job's ``novel_objects``; ``None`` where no family is one).
     """
 
     pool: RolloutPool
@@ -233,6 +91,7 @@ class StudyContext:
     expert_knows: bool
     checkpoint: Path | None
     progress: bool
+    novel_objects: NovelObjectConfig | None = None
 
 
 def _label(context: StudyContext, name: str) -> str | None:
@@ -243,7 +102,7 @@ def _label(context: StudyContext, name: str) -> str | None:
 def learn_over_mixture(config: DeployableConfig, context: StudyContext) -> dict:
     """CEM over the mixture under ``config.objective``; the history as ``run_cem`` returns it."""
     cem = dataclasses.replace(context.cem, environments_per_episode=config.environments_per_episode)
-    mixture = config.mixture(context.expert_knows)
+    mixture = config.mixture(context.expert_knows, context.novel_objects)
     score = rollout_score(
         context.signal_pool,
         mixture,
@@ -263,6 +122,9 @@ def learn_over_mixture(config: DeployableConfig, context: StudyContext) -> dict:
             "mixture": [dataclasses.asdict(f) for f in config.families if f.weight > 0],
             "objective": dataclasses.asdict(config.objective),
             "expert_knows": context.expert_knows,
+            "novel_objects": None
+            if context.novel_objects is None
+            else dataclasses.asdict(context.novel_objects),
         },
     )
 
@@ -289,7 +151,11 @@ def detection(config: DeployableConfig, context: StudyContext) -> dict:
     result = {}
     for family in config.families:
         window = family.disturbance_time_range or context.cem.disturbance_time_range
-        trials = Trials(family.family(context.expert_knows), tuple(window), context.cem.duration)
+        trials = Trials(
+            family.family(context.expert_knows, context.novel_objects),
+            tuple(window),
+            context.cem.duration,
+        )
         seeds = [(config.seed, DETECTION_TAG, trial) for trial in range(config.detection_trials)]
         desc = _label(context, f"detection {family.label}")
         outcomes = run_trials(
@@ -318,26 +184,6 @@ def _paper_threshold(label: str, paper: Mapping[str, float]) -> tuple[float, boo
     if label in paper:
         return float(paper[label]), True
     return float(np.median(list(paper.values()))), False
-
-
-ARMS = (
-    "expert_only",
-    "learner_only",
-    "fixed",
-    "thrifty",
-    "conformal",
-    "paper_cem",
-    "mixture_cem",
-    "deployable",
-)
-"""The arms of the per-family comparison, in table order (``deployable``: ours, certified)."""
-
-SIGNAL_ARMS = ("mixture_cem", "deployable")
-"""The arms whose switch compares the deployable signal (``StudyContext.signal_pool``); the
-others compare the policy's uncertainty, as their rules were made for."""
-
-PEER_ARMS = tuple(arm for arm in ARMS if arm not in SIGNAL_ARMS)
-"""The arms on ``StudyContext.pool``."""
 
 
 def _arm_entry(summary: dict) -> dict:
@@ -371,7 +217,7 @@ def evaluate_families(
         evaluate = functools.partial(
             evaluate_thresholds,
             trials=config.trials,
-            disturbance=family.family(context.expert_knows),
+            disturbance=family.family(context.expert_knows, context.novel_objects),
             disturbance_time_range=window,
             duration=context.cem.duration,
             seed=config.seed,  # the same trials in both pools: common random numbers
@@ -386,7 +232,7 @@ def evaluate_families(
             )
             arms |= {arm: _arm_entry(s) for arm, s in zip(names, summaries, strict=True)}
         families[family.label] = {
-            "values": dict(family.values),
+            **family.description(),
             "learned_on": family.weight > 0,
             "disturbance_time_range_s": list(window),
             "paper_threshold_is_its_own": own,
@@ -414,7 +260,7 @@ def study_deployable(config: DeployableConfig, context: StudyContext) -> dict:
     cem = learn_over_mixture(config, context)
     learned = cem["learned_threshold"]
     trials = Trials(
-        config.mixture(context.expert_knows),
+        config.mixture(context.expert_knows, context.novel_objects),
         tuple(context.cem.disturbance_time_range),
         context.cem.duration,
     )
@@ -441,7 +287,7 @@ def study_deployable(config: DeployableConfig, context: StudyContext) -> dict:
     summary_keys = ("mu0", "sigma0", "mu", "sigma", "converged_episode", "sigma_shrink")
     return {
         "mixture": [
-            {"label": f.label, "weight": f.weight, "values": dict(f.values)}
+            {"label": f.label, "weight": f.weight, **f.description()}
             for f in config.families
             if f.weight > 0
         ],
@@ -458,142 +304,35 @@ def study_deployable(config: DeployableConfig, context: StudyContext) -> dict:
     }
 
 
-ARM_LABELS = {
-    "expert_only": "expert only",
-    "learner_only": "learner only",
-    "fixed": "fixed (DropoutDAgger)",
-    "thrifty": "quantile (ThriftyDAgger)",
-    "conformal": "split conformal",
-    "paper_cem": "per-scenario CEM (paper)",
-    "mixture_cem": "mixture CEM",
-    "deployable": "mixture CEM, certified (ours)",
-}
-"""Table names of the arms."""
+def run_deployable_stage(
+    config: DeployableConfig,
+    pool: RolloutPool,
+    signal_factory: Callable[[], object],
+    workers: int,
+    output: Path,
+    **context,
+) -> dict:
+    """A job's deployable stage: the peers' arms on ``pool``, the switch's own on a second pool
+    of ``signal_factory``'s loops (which carry its signal box; ``pool`` itself when
+    ``config.signal`` is ``None``); writes ``deployable.png`` and returns the metrics.
 
-
-def family_rows(family: dict) -> list[list[str]]:
-    """Report rows of one family: ``[arm, threshold, success, share, switches, expert solves,
-    failure bound]``."""
-    rows = []
-    for arm in ARMS:
-        entry = family["arms"][arm]
-        rows.append(
-            [
-                ARM_LABELS[arm],
-                fmt(entry["threshold"], ".4g"),
-                fmt(entry["success_rate"], ".3f"),
-                fmt(entry["learner_share"], ".3f"),
-                fmt(entry["context_switches"], ".2f"),
-                fmt(entry["mean_expert_solves"], ".0f"),
-                fmt(entry["failure_rate_upper_bound"], ".3f"),
-            ]
+    Args:
+        config: The study's settings.
+        pool: Rollout workers whose switch compares the policy's uncertainty.
+        signal_factory: Builds a worker's rollout with the signal box (picklable).
+        workers: Processes of the second pool.
+        output: The job's output folder (CEM's history and the figure go there).
+        **context: The other ``StudyContext`` fields (``cem``, ``start``, ``heldout_signal``,
+            ``paper_thresholds``, ``expert_knows``, ``progress``, ``novel_objects``).
+    """
+    if config.signal is None:
+        signal_pool = contextlib.nullcontext(pool)
+    else:
+        signal_pool = RolloutPool(signal_factory, workers)
+    with signal_pool as signals:
+        study = StudyContext(
+            pool=pool, signal_pool=signals, checkpoint=output / "cem_deployable.json", **context
         )
-    return rows
-
-
-FAMILY_HEADER = (
-    "arm",
-    "threshold",
-    "success",
-    "learner share",
-    "switches / episode",
-    "expert solves / episode",
-    "failure bound (95%)",
-)
-
-
-def deployable_report(metrics: dict, level: int = 2) -> list[str]:
-    """The report's section on the deployable switch, its heading at markdown ``level``."""
-    certification, safety = metrics["certification"], metrics["safety"]
-    confirmation = certification["confirmation"]
-    objective = metrics["objective"]
-    lines = [
-        "#" * level + " One deployable switch",
-        "",
-        f"CEM learned {fmt(metrics['learned_threshold'], '.4g')} over the mixture"
-        f" {', '.join(m['label'] for m in metrics['mixture'])} with the `{objective['name']}`"
-        f" objective (tolerance {objective['tolerance']:g}). Certification on"
-        f" {certification['calibration_trials']} fresh mixture trials: the expert failed"
-        f" {certification['expert_failures']}, risk {certification['risk']:.3f},"
-        f" delta {certification['delta']:g}; chosen threshold"
-        f" {fmt(certification['chosen_threshold'], '.4g')}, certified failure-rate bound"
-        f" {certification['failure_rate_bound']:.3f}; on a second fresh set"
-        f" {confirmation['failures']}/{confirmation['trials']} failed"
-        f" ({'within' if confirmation['within_bound'] else 'OUTSIDE'} the bound).",
-        "",
-        *table(
-            ("candidate", "failures", "p-value", "failure bound", "certified"),
-            ladder_rows(certification),
-        ),
-        "",
-        f"Worst success gap to the expert over the families: {safety['worst_gap']:+.3f}"
-        f" ({'within' if safety['within_tolerance_on_every_family'] else 'beyond'} the"
-        f" tolerance {safety['tolerance']:g}).",
-    ]
-    lines += ["", *detection_lines(metrics)]
-    for label in _family_order(metrics):
-        family = metrics["families"][label]
-        learned = "learned on" if family["learned_on"] else "held out"
-        lines += [
-            "",
-            "#" * (level + 1) + f" {label} ({learned}; t' in"
-            f" {family['disturbance_time_range_s']} s)",
-            "",
-        ]
-        lines += table(FAMILY_HEADER, family_rows(family))
-    return lines
-
-
-def detection_lines(metrics: dict) -> list[str]:
-    """Which signal detects which disturbance: AUROC of each signal's peak after ``t'``
-    against its peak before, per family (learner-only trials)."""
-    detected = metrics.get("detection") or {}
-    names = sorted({name for family in detected.values() for name in family})
-    signal = metrics.get("signal")
-    compared = "the policy's uncertainty" if signal is None else f"`{signal['compare']}`"
-    lines = [
-        f"Detection (AUROC after t' against before, learner only; the switch compares {compared}):",
-        "",
-    ]
-    rows = [
-        [label, *(fmt((detected[label].get(name) or {}).get("auroc"), ".3f") for name in names)]
-        for label in _family_order(metrics)
-        if label in detected
-    ]
-    return lines + table(["family", *names], rows)
-
-
-def plot_deployable(metrics: dict, path: Path) -> None:
-    """Success and learner share per family for every arm (grouped bars)."""
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    labels = _family_order(metrics)
-    figure, axes = plt.subplots(2, 1, figsize=(max(8, 1.6 * len(labels)), 8), sharex=True)
-    width = 0.8 / len(ARMS)
-    positions = np.arange(len(labels))
-    for index, arm in enumerate(ARMS):
-        arms = [metrics["families"][label]["arms"][arm] for label in labels]
-        offset = positions + (index - (len(ARMS) - 1) / 2) * width
-        axes[0].bar(offset, [a["success_rate"] for a in arms], width, label=ARM_LABELS[arm])
-        axes[1].bar(offset, [a["learner_share"] for a in arms], width)
-    axes[0].set_ylabel("success rate")
-    axes[0].set_ylim(0, 1.05)
-    axes[0].set_title("One deployable switch against the peers' rules, per disturbance family")
-    axes[1].set_ylabel("learner share after t'")
-    axes[1].set_xticks(positions, [_tick(label, metrics) for label in labels], fontsize=8)
-    handles, names = axes[0].get_legend_handles_labels()
-    figure.legend(handles, names, loc="lower center", ncol=4, fontsize=8)
-    figure.tight_layout(rect=(0, 0.07, 1, 1))  # the legend below the panels, off the bars
-    save_figure(figure, path)
-
-
-def _family_order(metrics: dict) -> list[str]:
-    """The families in the config's order (``metrics.json`` sorts its keys)."""
-    return list(metrics.get("family_order") or metrics["families"])
-
-
-def _tick(label: str, metrics: dict) -> str:
-    return label + ("" if metrics["families"][label]["learned_on"] else "\n(held out)")
+        metrics = study_deployable(config, study)
+    plot_deployable(metrics, output / "deployable.png")
+    return metrics

@@ -19,6 +19,7 @@ from collections.abc import Callable, Mapping, Sequence
 from pathlib import Path
 from typing import Any
 
+from diagrams.study.deployable_report import deployable_report
 from diagrams.study.markdown import MISSING, fmt, table
 from diagrams.study.outputs import write_text
 
@@ -245,14 +246,15 @@ def state_section(metrics: Mapping) -> list[str]:
     lines += ["", "Every arm:", ""]
     rows = [r for mass, s in scenarios.items() for r in arms_table(s.get("arms") or {}, [mass])]
     lines += table(["cart mass", *ARM_COLUMNS], rows)
-    if "deployable" in metrics:
-        from diagrams.study.deployable import deployable_report
+    return lines + deployable_lines(metrics)
 
-        lines += [
-            "",
-            *(line.replace("## ", "### ", 1) for line in deployable_report(metrics["deployable"])),
-        ]
-    return lines
+
+def deployable_lines(metrics: Mapping) -> list[str]:
+    """The deployable switch's tables, one heading level down (none without its study)."""
+    if "deployable" not in metrics:
+        return []
+    report = deployable_report(metrics["deployable"])
+    return ["", *(line.replace("## ", "### ", 1) for line in report)]
 
 
 def size_lines(size: Mapping | None) -> list[str]:
@@ -324,7 +326,8 @@ def vision_section(metrics: Mapping) -> list[str]:
     lines += ["", "CEM:", ""]
     lines += table(CEM_COLUMNS, [cem_row(scenario)])
     lines += ["", "Every arm (the novel object appears at t'):", ""]
-    return lines + table(ARM_COLUMNS, arms_table(scenario.get("arms") or {}))
+    lines += table(ARM_COLUMNS, arms_table(scenario.get("arms") or {}))
+    return lines + deployable_lines(metrics)
 
 
 def _uncertainty_order(name: str) -> tuple[int, str]:

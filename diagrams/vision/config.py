@@ -10,10 +10,11 @@ from pydrake.systems.analysis import SimulatorConfig
 from diagrams.loop_settings import share_loop_settings
 from diagrams.study.cem import CemConfig
 from diagrams.study.demonstrations import DemonstrationConfig
+from diagrams.study.deployable_config import DeployableConfig, FamilyConfig
 from diagrams.study.threshold import (
     ThresholdEvaluationConfig,
 )
-from diagrams.tasks.cartpole import gym_simulator_config
+from diagrams.tasks.cartpole import CartPoleTask, gym_simulator_config
 from systems.control.mpc import MpcConfig
 from systems.learning import (
     TrainingConfig,
@@ -303,6 +304,21 @@ class PerceptionLearnerConfig:
             training.validate()
 
 
+def vision_deployable() -> DeployableConfig:
+    """The camera job's deployable switch: learned over the novel object and a cart-mass
+    change, evaluated on those and on a pole-mass change and a late object it was not learned
+    on; fewer trials than the state job's (each camera rollout renders every tick)."""
+    families = [
+        FamilyConfig("novel object", novel_object=True, weight=1.0),  # the paper's scenario
+        FamilyConfig("cart_mass=0.1", {"cart_mass": 0.1}, weight=1.0),  # the state job's hardest
+        FamilyConfig("pole_mass=0.3", {"pole_mass": 0.3}),  # another parameter, held out
+        FamilyConfig(  # another time: the object appears while balancing
+            "novel object late", novel_object=True, disturbance_time_range=[2.0, 3.0]
+        ),
+    ]
+    return DeployableConfig(families=families, trials=50, detection_trials=20)
+
+
 @dataclasses.dataclass
 class CartPoleVisionConfig:
     """The whole vision reproduction. Defaults are the experiment's embedded config.
@@ -333,6 +349,9 @@ class CartPoleVisionConfig:
         evaluation: The arms (trials, grid, sweep) as in the fully observable job; the grid
             in the switching signal's unit.
         checks: Learner alone, AUROC.
+        deployable: One switch learned over the object and a mass change, certified and
+            compared with the peers' rules (``diagrams.study.deployable``).
+        expert_knows_disturbance: The expert's model gets a changed plant parameter at ``t'``.
         workers: Rollout and rendering processes (results do not depend on it).
         training_threads: Torch threads for training (a config value, not ``workers``:
             floating-point reductions depend on the thread count, results must not).
@@ -390,6 +409,8 @@ class CartPoleVisionConfig:
     )  # the state job's arms; its grid (0.3 / 3 / 30 N^2) moved to the decades of the
     # switching signal, the state's epistemic variance (held-out quantiles: mu0 0.16)
     checks: VisionEvaluationConfig = dataclasses.field(default_factory=VisionEvaluationConfig)
+    deployable: DeployableConfig = dataclasses.field(default_factory=vision_deployable)
+    expert_knows_disturbance: bool = True  # as the state job: the expert has the plant's model
     workers: int = 2  # this machine's cores
     training_threads: int = 2  # this machine's cores
     reuse: bool = True
@@ -431,3 +452,5 @@ class CartPoleVisionConfig:
         self.cem.validate()
         self.plant.validate()
         self.mpc.validate()
+        if self.deployable.enabled:
+            self.deployable.validate(CartPoleTask.parameter_names)

@@ -40,6 +40,7 @@ from systems.learning import (
     save_checkpoint,
     train_bayesian_policy,
 )
+from systems.model_surprise import ModelSurpriseSignal
 
 _LOG = logging.getLogger(__name__)
 
@@ -99,10 +100,13 @@ def untrained_learner(config: CartPoleVisionConfig) -> torch.nn.Module:
     return PerceptionControlPolicy(perception, controller).eval()
 
 
-def build_vision_rollout(checkpoint: str, config_yaml: str, sampling: str | None = None):
+def build_vision_rollout(
+    checkpoint: str, config_yaml: str, sampling: str | None = None, with_signal: bool = False
+):
     """Worker-side factory: the hybrid loop with the camera observation (picklable args).
 
-    ``sampling`` overrides ``policy.sampling`` (to run full MC beside the fast scheme).
+    ``sampling`` overrides ``policy.sampling`` (to run full MC beside the fast scheme);
+    ``with_signal`` puts the deployable study's signal box between the policy and the switch.
     """
     from diagrams.tasks.cartpole_camera import CartPoleCameraObservation
 
@@ -112,8 +116,14 @@ def build_vision_rollout(checkpoint: str, config_yaml: str, sampling: str | None
         policy = dataclasses.replace(policy, sampling=sampling)
     model, _ = load_checkpoint(checkpoint)
     observation = CartPoleCameraObservation(config.camera, config.plant, with_novel_object=True)
+    task = CartPoleTask(config.plant)
+    signal = None
+    if with_signal and config.deployable.signal is not None:
+        signal = ModelSurpriseSignal(
+            task.expert_model(), config.control_period, config.deployable.signal
+        )
     return MakeHybridRollout(
-        CartPoleTask(config.plant),
+        task,
         model,
         policy,
         config.mpc,
@@ -121,6 +131,7 @@ def build_vision_rollout(checkpoint: str, config_yaml: str, sampling: str | None
         observation=observation,
         observation_shape=observation.observation_shape,
         simulator_config=config.simulator,
+        signal=signal,
     )
 
 

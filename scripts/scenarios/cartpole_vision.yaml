@@ -16,6 +16,15 @@ tiny: &tiny
   checks: {learner_alone_trials: 2, learner_alone_duration: 1.0, auroc_runs: 2}
   dagger: {episodes: 2, duration: 0.5}
   workers: 1
+  deployable:
+    families:
+      - {label: novel object, novel_object: true, weight: 1.0}
+      - {label: cart_mass=0.1, values: {cart_mass: 0.1}, disturbance_time_range: [0.3, 0.6]}
+    environments_per_episode: 1
+    certification: {trials: 2, confirmation_trials: 2, ladder_factors: [0.5, 1.0]}
+    rules: {conformal_episodes: 2}
+    detection_trials: 2
+    trials: 2
   learner: !PerceptionLearnerConfig
     training: {max_epochs: 1, patience: 1, batch_size: 64, observation_normalization: global}
     controller_hidden_sizes: [16]

@@ -260,3 +260,20 @@ def test_perception_learner_runs_the_whole_job(tmp_path):
     assert 0.0 <= metrics["learner_alone_success_rate"] <= 1.0
     assert set(metrics["uncertainty_separation"]) == {"full", "head"}
     assert not [p for p in output.iterdir() if p.name.startswith(".")]
+    # The deployable switch: learned over the object and a mass change, the peers beside it.
+    from diagrams.study.deployable_config import ARMS
+
+    deployable = metrics["deployable"]
+    assert deployable["family_order"] == ["novel object", "cart_mass=0.1"]
+    assert deployable["mixture"] == [
+        {"label": "novel object", "weight": 1.0, "values": {}, "novel_object": True}
+    ]
+    for label, family in deployable["families"].items():
+        assert set(family["arms"]) == set(ARMS), label
+        assert family["arms"]["expert_only"]["learner_share"] == 0.0
+        assert family["arms"]["paper_cem"]["threshold"] == metrics["scenario"]["learned_threshold"]
+    assert deployable["families"]["novel object"]["paper_threshold_is_its_own"]
+    assert not deployable["families"]["cart_mass=0.1"]["paper_threshold_is_its_own"]
+    assert set(deployable["detection"]) == {"novel object", "cart_mass=0.1"}
+    assert (output / "deployable.png").stat().st_size > 5_000
+    assert "mixture CEM, certified (ours)" in (output / "report.md").read_text()

@@ -5,13 +5,9 @@ import numpy as np
 import pytest
 
 from diagrams.disturbances import DisturbanceMixture, ParameterChangeFamily
-from diagrams.study.deployable import (
-    ARMS,
-    DeployableConfig,
-    FamilyConfig,
-    _safety,
-    family_rows,
-)
+from diagrams.study.deployable import _safety
+from diagrams.study.deployable_config import ARMS, DeployableConfig, FamilyConfig
+from diagrams.study.deployable_report import family_rows
 from systems.plants.cartpole import PARAMETER_NAMES
 
 
@@ -103,7 +99,8 @@ class _FailingWorker(_FixedOutcomeWorker):
 
 def test_the_peers_arms_run_on_the_policy_signal_and_ours_on_the_signal_box():
     from diagrams.study.cem import CemConfig
-    from diagrams.study.deployable import PEER_ARMS, SIGNAL_ARMS, StudyContext, evaluate_families
+    from diagrams.study.deployable import StudyContext, evaluate_families
+    from diagrams.study.deployable_config import PEER_ARMS, SIGNAL_ARMS
     from diagrams.study.pool import RolloutPool
 
     config = DeployableConfig(families=[FamilyConfig("m", {"cart_mass": 0.1}, 1.0)], trials=3)
@@ -123,3 +120,23 @@ def test_the_peers_arms_run_on_the_policy_signal_and_ours_on_the_signal_box():
     assert {arm for arm in ARMS if arms[arm]["success_rate"] == 1.0} == set(PEER_ARMS)
     assert {arm for arm in ARMS if arms[arm]["success_rate"] == 0.0} == set(SIGNAL_ARMS)
     assert arms["paper_cem"]["threshold"] == 5.0
+
+
+def test_a_novel_object_family_draws_the_jobs_objects_and_refuses_parameter_values_too():
+    from diagrams.disturbances import NovelObjectAppears, NovelObjectFamily
+    from systems.perception.novel_object import NovelObjectConfig
+
+    objects = NovelObjectConfig()
+    family = FamilyConfig("object", novel_object=True, weight=1.0)
+    drawn = family.family(True, objects)
+    assert isinstance(drawn, NovelObjectFamily) and drawn.objects is objects
+    assert isinstance(drawn.draw(0.5, np.random.default_rng(0)), NovelObjectAppears)
+    assert family.description() == {"values": {}, "novel_object": True}
+    assert FamilyConfig("m", {"cart_mass": 0.1}).description() == {"values": {"cart_mass": 0.1}}
+    with pytest.raises(ValueError, match="novel object"):
+        family.family(True)
+    mixture = DeployableConfig(families=[family]).mixture(True, objects)
+    assert isinstance(mixture.members[0][1], NovelObjectFamily)
+    both = FamilyConfig("both", {"cart_mass": 0.1}, 1.0, novel_object=True)
+    with pytest.raises(ValueError, match=r"families\[0\]: a family is a novel object"):
+        DeployableConfig(families=[both]).validate(PARAMETER_NAMES)
