@@ -37,7 +37,7 @@ from diagrams.study.cloning import (
     heldout_metrics,
     training_stage,
 )
-from diagrams.study.deployable import run_deployable_stage
+from diagrams.study.deployable import run_deployable_stage, signal_box
 from diagrams.study.deployable_config import DeployableConfig
 from diagrams.study.deployable_report import deployable_report
 from diagrams.study.outputs import write_job_outputs, write_json
@@ -56,7 +56,6 @@ from diagrams.study.threshold import (
 )
 from diagrams.tasks.cartpole import CartPoleTask, cart_mass_change
 from systems.learning import load_checkpoint, mc_predict
-from systems.model_surprise import ModelSurpriseSignal
 from systems.switch import SwitchConfig
 
 
@@ -132,11 +131,7 @@ def build_rollout(checkpoint: str, config_yaml: str, with_signal: bool = False):
     model, _ = load_checkpoint(checkpoint)
     imitation = config.imitation
     task = CartPoleTask(imitation.plant)
-    signal = None
-    if with_signal and config.deployable.signal is not None:
-        signal = ModelSurpriseSignal(
-            task.expert_model(), imitation.control_period, config.deployable.signal
-        )
+    signal = signal_box(task, imitation.control_period, config.deployable, with_signal)
     return MakeHybridRollout(
         task,
         model,

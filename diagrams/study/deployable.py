@@ -45,6 +45,8 @@ from diagrams.study.pool import RolloutPool
 from diagrams.study.statistics import auroc, clopper_pearson_upper
 from diagrams.study.switching_rules import episode_scores, split_conformal, thrifty_quantile
 from diagrams.study.threshold import evaluate_thresholds, rollout_score
+from diagrams.tasks.base import Task
+from systems.model_surprise import ModelSurpriseSignal
 from systems.perception.novel_object import NovelObjectConfig
 
 CONFORMAL_TAG = 155921
@@ -302,6 +304,14 @@ def study_deployable(config: DeployableConfig, context: StudyContext) -> dict:
         "detection": detected,
         "safety": _safety(families, config.objective.tolerance),
     }
+
+
+def signal_box(task: Task, period: float, config: DeployableConfig, wanted: bool):
+    """The study's signal box for a worker's loop: the expert model's surprise combined with
+    the policy's uncertainty (``None`` when not ``wanted`` or the config has no signal)."""
+    if not wanted or config.signal is None:
+        return None
+    return ModelSurpriseSignal(task.expert_model(), period, config.signal)
 
 
 def run_deployable_stage(

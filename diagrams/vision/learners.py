@@ -21,6 +21,7 @@ from diagrams.study.cloning import (
     training_summary,
 )
 from diagrams.study.dagger import Rounds, run_rounds
+from diagrams.study.deployable import signal_box
 from diagrams.study.pool import RolloutPool
 from diagrams.study.threshold import (
     evaluate_thresholds,
@@ -40,7 +41,6 @@ from systems.learning import (
     save_checkpoint,
     train_bayesian_policy,
 )
-from systems.model_surprise import ModelSurpriseSignal
 
 _LOG = logging.getLogger(__name__)
 
@@ -117,11 +117,7 @@ def build_vision_rollout(
     model, _ = load_checkpoint(checkpoint)
     observation = CartPoleCameraObservation(config.camera, config.plant, with_novel_object=True)
     task = CartPoleTask(config.plant)
-    signal = None
-    if with_signal and config.deployable.signal is not None:
-        signal = ModelSurpriseSignal(
-            task.expert_model(), config.control_period, config.deployable.signal
-        )
+    signal = signal_box(task, config.control_period, config.deployable, with_signal)
     return MakeHybridRollout(
         task,
         model,
