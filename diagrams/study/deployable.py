@@ -58,6 +58,10 @@ DETECTION_TAG = 175447
 _TRACE, _PEAKS = ("uncertainty_trace",), ("signal_peaks",)
 """The probes split conformal and the detection study ask for."""
 
+DETECTION_FLOOR = 1e-6
+"""Scaled signal values below this count as 0 in the detection AUROCs (numerical noise; the
+policy's scaled uncertainties are far above it)."""
+
 DEPLOYABLE_STREAM = 999_983
 """CEM's random stream for the mixture (the per-scenario streams are the masses in grams)."""
 
@@ -172,9 +176,12 @@ def detection(config: DeployableConfig, context: StudyContext) -> dict:
 
 def _detection_entry(peaks: np.ndarray) -> dict:
     """``peaks``: ``(trials, 2)`` of ``[before, after]`` (``inf``: a non-finite signal,
-    ``-inf``: an empty window)."""
+    ``-inf``: an empty window). Peaks below ``DETECTION_FLOOR`` are ties at 0 in the AUROC:
+    an exact model's surprise is rounding (about 1e-11 scaled), and a larger rounding after
+    ``t'`` is no detection."""
+    floored = np.where(np.abs(peaks) < DETECTION_FLOOR, 0.0, peaks)
     return {
-        "auroc": auroc(peaks[:, 0], peaks[:, 1]),
+        "auroc": auroc(floored[:, 0], floored[:, 1]),
         "median_peak_before": float(np.median(peaks[:, 0])),
         "median_peak_after": float(np.median(peaks[:, 1])),
     }

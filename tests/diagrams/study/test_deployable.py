@@ -140,3 +140,14 @@ def test_a_novel_object_family_draws_the_jobs_objects_and_refuses_parameter_valu
     both = FamilyConfig("both", {"cart_mass": 0.1}, 1.0, novel_object=True)
     with pytest.raises(ValueError, match=r"families\[0\]: a family is a novel object"):
         DeployableConfig(families=[both]).validate(PARAMETER_NAMES)
+
+
+def test_detection_counts_rounding_noise_as_no_detection():
+    from diagrams.study.deployable import _detection_entry
+
+    # An exact model's surprise: rounding before and (a little larger) after t'.
+    noise = np.array([[1e-11, 3e-11], [2e-11, 2.5e-11], [1e-11, 4e-11]])
+    assert _detection_entry(noise)["auroc"] == 0.5
+    assert _detection_entry(noise)["median_peak_after"] == 3e-11  # the raw peaks are reported
+    real = np.array([[1e-11, 2e4], [2e-11, 3e4], [1e-11, 1e4]])
+    assert _detection_entry(real)["auroc"] == 1.0
