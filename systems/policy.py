@@ -25,6 +25,7 @@ feeds its ``observation`` input.
 """
 
 import dataclasses
+import functools
 import math
 import time
 
@@ -32,11 +33,26 @@ import numpy as np
 import torch
 from pydrake.systems.framework import BasicVector, EventStatus, LeafSystem
 
-from systems.learning import MCPrediction, NormalizedPolicy, mc_predict, mc_predict_head
+from systems.learning import (
+    MCPrediction,
+    MonteCarloDropout,
+    NormalizedPolicy,
+    mc_predict,
+    mc_predict_head,
+)
 from systems.learning.protocols import StateEstimate, TrunkAndHead
 
 SAMPLING_SCHEMES = {"full": mc_predict, "head": mc_predict_head}
 """The Monte-Carlo schemes ``PolicyConfig.sampling`` selects."""
+
+
+def _bound_scheme(sampling: str, model: torch.nn.Module):
+    """``SAMPLING_SCHEMES[sampling]`` bound to ``model``: ``(x, num_samples) -> MCPrediction``
+    (the full scheme looks the model's layers up once, not at every decision)."""
+    if sampling == "full":
+        return MonteCarloDropout(model)
+    return functools.partial(SAMPLING_SCHEMES[sampling], model)
+
 
 UNCERTAINTY_SOURCES = ("control", "state")
 """What ``PolicyConfig.uncertainty_of`` may name: the force, or the perception's state estimate."""
@@ -148,7 +164,7 @@ class BayesianPolicy(LeafSystem):
         self.config.validate()
         self.model = model
         self.model.eval()
-        self._predict = SAMPLING_SCHEMES[self.config.sampling]
+        self._predict = _bound_scheme(self.config.sampling, model)
         if self.config.sampling == "head" and not _has_trunk_and_head(model):
             raise ValueError(
                 "PolicyConfig.sampling 'head' needs a model with a convolutional trunk and a "
@@ -197,7 +213,7 @@ class BayesianPolicy(LeafSystem):
         if not np.all(np.isfinite(observation)):
             return math.nan, np.full(3, math.inf)
         batch = torch.from_numpy(observation).reshape((1,) + self.observation_shape)
-        prediction = self._predict(self.model, batch, int(self.config.num_samples))
+        prediction = self._predict(batch, int(self.config.num_samples))
         mean = float(prediction.mean[0, 0])
         uncertainty = uncertainty_columns(prediction, self.config.uncertainty_of)[0]
         if not math.isfinite(mean):

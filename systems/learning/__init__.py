@@ -45,6 +45,7 @@ from systems.learning.models import (
 )
 from systems.learning.prediction import (
     MCPrediction,
+    MonteCarloDropout,
     mc_predict,
     mc_predict_head,
     mc_predict_sequential,
@@ -65,6 +66,7 @@ __all__ = [
     "DropoutVGG",
     "DropoutVGGConfig",
     "MCPrediction",
+    "MonteCarloDropout",
     "NormalizedPolicy",
     "PerceptionControlPolicy",
     "PerceptionEnsemble",

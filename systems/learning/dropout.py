@@ -2,7 +2,7 @@
 and the helpers that switch their sampling and set their regularisers."""
 
 import math
-from collections.abc import Iterator
+from collections.abc import Iterator, Sequence
 from contextlib import contextmanager
 
 import torch
@@ -83,6 +83,7 @@ class ConcreteDropout(nn.Module):
         self.in_features = int(in_features)
         self.sample: bool = True
         self.p_logit = nn.Parameter(torch.tensor(_logit(float(init_p))))
+        self._inference_rates: tuple | None = None
 
     @staticmethod
     def _infer_in_features(layer: nn.Module) -> int:
@@ -115,16 +116,27 @@ class ConcreteDropout(nn.Module):
         Returns:
             Mask broadcastable to ``x`` (shape ``x.shape`` for the dense layer).
         """
-        p = self.p.to(x.dtype)
+        p, prior_logit = self._rates(x.dtype)
         u = torch.rand(self._noise_shape(x), dtype=x.dtype, device=x.device)
-        drop_logit = (
-            torch.log(p + _EPS)
-            - torch.log(1.0 - p + _EPS)
-            + torch.log(u + _EPS)
-            - torch.log(1.0 - u + _EPS)
-        )
+        drop_logit = prior_logit + torch.log(u + _EPS) - torch.log(1.0 - u + _EPS)
         z = torch.sigmoid(drop_logit / self.temperature)
         return (1.0 - z) / (1.0 - p)
+
+    def _rates(self, dtype: torch.dtype) -> tuple[torch.Tensor, torch.Tensor]:
+        """``(p, log p - log(1 - p))`` in ``dtype``. Under ``torch.inference_mode`` (a
+        rollout's decisions) they are computed once per value of ``p_logit`` (its version
+        counter moves with every optimiser step and every ``load_state_dict``); otherwise
+        afresh, with their gradient."""
+        inference = torch.is_inference_mode_enabled()
+        logit, cached = self.p_logit, self._inference_rates
+        key = (logit._version, dtype)
+        if inference and cached is not None and cached[0] is logit and cached[1] == key:
+            return cached[2]
+        p = self.p.to(dtype)
+        rates = p, torch.log(p + _EPS) - torch.log(1.0 - p + _EPS)
+        if inference:
+            self._inference_rates = (logit, key, rates)
+        return rates
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         """Apply the dropout mask (if sampling) to ``x`` and call the layer.
@@ -241,17 +253,20 @@ def set_dropout_sampling(model: nn.Module, enabled: bool) -> None:
 
 
 @contextmanager
-def dropout_sampling(model: nn.Module, enabled: bool) -> Iterator[nn.Module]:
+def dropout_sampling(
+    model: nn.Module | Sequence[ConcreteDropout], enabled: bool
+) -> Iterator[nn.Module | Sequence[ConcreteDropout]]:
     """Context manager that sets dropout sampling and restores each layer's flag.
 
     Args:
-        model: Any module.
+        model: Any module (its concrete dropout layers), or the layers themselves (looked up
+            once by a caller that samples often).
         enabled: Sampling state inside the context.
 
     Returns:
         A context manager yielding ``model``.
     """
-    layers = concrete_dropout_layers(model)
+    layers = concrete_dropout_layers(model) if isinstance(model, nn.Module) else list(model)
     previous = [layer.sample for layer in layers]
     try:
         for layer in layers:

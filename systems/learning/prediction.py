@@ -58,8 +58,18 @@ class MCPrediction:
         )
 
 
+def _input_shape_of(model: nn.Module) -> tuple[int, ...] | None:
+    """``model.input_shape`` where it declares one."""
+    if isinstance(model, FixedInputShape) and model.input_shape is not None:
+        return tuple(model.input_shape)
+    return None
+
+
+_LOOK_UP = object()
+
+
 def _prepare_mc_input(
-    model: nn.Module, x: torch.Tensor | np.ndarray, num_samples: int
+    model: nn.Module, x: torch.Tensor | np.ndarray, num_samples: int, input_shape=_LOOK_UP
 ) -> tuple[torch.Tensor, int]:
     if (
         isinstance(num_samples, bool)
@@ -73,8 +83,9 @@ def _prepare_mc_input(
         dtype = param.dtype if param is not None else torch.float32
         device = param.device if param is not None else None
         x = torch.as_tensor(np.asarray(x), dtype=dtype, device=device)
-    if isinstance(model, FixedInputShape) and model.input_shape is not None:
-        input_shape = tuple(model.input_shape)
+    if input_shape is _LOOK_UP:
+        input_shape = _input_shape_of(model)
+    if input_shape is not None:
         if x.ndim != len(input_shape) + 1 or tuple(x.shape[1:]) != input_shape:
             expected = ", ".join(["batch", *map(str, input_shape)])
             raise ValueError(f"x must have shape ({expected}), got {tuple(x.shape)}")
@@ -129,13 +140,15 @@ def _forward_of(model: nn.Module):
 
 
 @contextmanager
-def _mc_mode(model: nn.Module, force_sampling: bool) -> Iterator[None]:
+def _mc_mode(model: nn.Module, sampled_layers: Sequence[nn.Module] | None) -> Iterator[None]:
+    """Eval mode and ``torch.inference_mode``, with sampling forced on in ``sampled_layers``
+    (``None``: the layers' own flags)."""
     was_training = model.training
     if was_training:  # eval()/train() walk every module: skip them when already in eval mode
         model.eval()  # e.g. batch norm uses running statistics; dropout is governed by `sample`
     try:
-        if force_sampling:
-            with dropout_sampling(model, True), torch.inference_mode():
+        if sampled_layers is not None:
+            with dropout_sampling(sampled_layers, True), torch.inference_mode():
                 yield
         else:
             with torch.inference_mode():
@@ -160,6 +173,8 @@ def mc_predict(
     model in eval mode (restored afterwards) and, by default, dropout sampling
     forced on in every concrete dropout layer (restored afterwards). Works for
     any model mapping ``(batch, ...)`` to ``(mean, log_var)`` of shape ``(batch, D)``.
+    A caller that predicts with one model many times binds it once
+    (:class:`MonteCarloDropout`, the same computation).
 
     Args:
         model: The network (e.g. :class:`BayesianMLP`, :class:`NormalizedPolicy`).
@@ -176,12 +191,35 @@ def mc_predict(
     Raises:
         ValueError: If ``num_samples < 1`` or ``x``/the outputs have wrong shapes.
     """
-    x, num_samples = _prepare_mc_input(model, x, num_samples)
-    batch = x.shape[0]
-    with _mc_mode(model, force_sampling):
-        repeated = x.repeat(num_samples, *([1] * (x.ndim - 1)))
-        mean, log_var, state = _sampled_outputs(_forward_of(model), repeated, num_samples * batch)
-        return _moments(*_by_sample(num_samples, batch, mean, log_var, state, model))
+    return MonteCarloDropout(model, force_sampling)(x, num_samples)
+
+
+class MonteCarloDropout:
+    """:func:`mc_predict` bound to one model: its dropout layers, its forward and its input
+    shape are looked up once, so a policy's thousands of decisions per rollout pay only for
+    the batched pass (the layers' weights and drop rates are still read at every call).
+
+    Args:
+        model: The network.
+        force_sampling: See :func:`mc_predict`.
+    """
+
+    def __init__(self, model: nn.Module, force_sampling: bool = True) -> None:
+        self.model = model
+        self.force_sampling = force_sampling
+        self._layers = concrete_dropout_layers(model)
+        self._forward = _forward_of(model)
+        self._input_shape = _input_shape_of(model)
+
+    def __call__(self, x: torch.Tensor | np.ndarray, num_samples: int) -> MCPrediction:
+        """``mc_predict(model, x, num_samples)``."""
+        model = self.model
+        x, num_samples = _prepare_mc_input(model, x, num_samples, self._input_shape)
+        batch = x.shape[0]
+        with _mc_mode(model, self._layers if self.force_sampling else None):
+            repeated = x.repeat(num_samples, *([1] * (x.ndim - 1)))
+            mean, log_var, state = _sampled_outputs(self._forward, repeated, num_samples * batch)
+            return _moments(*_by_sample(num_samples, batch, mean, log_var, state, model))
 
 
 def _by_sample(
@@ -223,7 +261,7 @@ def mc_predict_sequential(
     """
     x, num_samples = _prepare_mc_input(model, x, num_samples)
     batch = x.shape[0]
-    with _mc_mode(model, force_sampling):
+    with _mc_mode(model, concrete_dropout_layers(model) if force_sampling else None):
         samples = [_sampled_outputs(_forward_of(model), x, batch) for _ in range(num_samples)]
         # Joined sample-major, the layout of mc_predict's one batched pass.
         mean, log_var = (torch.cat([sample[i] for sample in samples]) for i in (0, 1))
@@ -283,7 +321,7 @@ def mc_predict_head(
             for layer in concrete_dropout_layers(core)
             if isinstance(layer, SpatialConcreteDropout)
         ]
-    with _mc_mode(model, force_sampling=True):
+    with _mc_mode(model, concrete_dropout_layers(model)):
         previous = [layer.sample for layer in trunk_layers]
         try:
             for layer in trunk_layers:

@@ -17,6 +17,7 @@ from systems.learning import (
     CheckpointError,
     ConcreteDropout,
     MCPrediction,
+    MonteCarloDropout,
     NormalizedPolicy,
     SpatialConcreteDropout,
     TrainingConfig,
@@ -428,6 +429,33 @@ def test_mc_predict_moments_exact_given_same_noise() -> None:
     np.testing.assert_allclose(
         pred.total.numpy(), means.var(axis=0) + variances.mean(axis=0), rtol=1e-4
     )
+
+
+def _reference_predict(model: nn.Module, x: torch.Tensor, k: int, seed: int) -> torch.Tensor:
+    """The MC moments from a freshly built copy of ``model`` (no cached rates)."""
+    fresh = BayesianMLP(2, 2, hidden_sizes=(16,))
+    fresh.load_state_dict(model.state_dict())
+    torch.manual_seed(seed)
+    return mc_predict(fresh, x, k).total
+
+
+def test_a_bound_predictor_reads_the_model_live_and_matches_mc_predict() -> None:
+    model = BayesianMLP(2, 2, hidden_sizes=(16,), init_dropout_p=0.3)
+    x = torch.tensor([[-2.0, 1.0], [0.5, 0.5]])
+    bound = MonteCarloDropout(model)
+    for _ in range(2):  # the second call uses the layers' cached rates
+        torch.manual_seed(5)
+        expected = mc_predict(model, x, 20).total
+        torch.manual_seed(5)
+        assert torch.equal(bound(x, 20).total, expected)
+    for layer in concrete_dropout_layers(model):  # an optimiser step moves p in place
+        with torch.no_grad():
+            layer.p_logit.add_(1.5)
+            layer.layer.weight.mul_(0.5)
+    torch.manual_seed(5)
+    assert torch.equal(bound(x, 20).total, _reference_predict(model, x, 20, 5))
+    model(x)[0].sum().backward()  # a training pass after inference has its gradient
+    assert all(layer.p_logit.grad is not None for layer in concrete_dropout_layers(model))
 
 
 def test_mc_batched_matches_sequential_statistically() -> None:
