@@ -61,12 +61,12 @@ from systems.switch import SwitchConfig
 
 
 def _deployable_defaults() -> DeployableConfig:
-    """The deployable study at the size that keeps ``make run`` within 15 minutes on two
-    cores: 100 calibration and 100 confirmation trials (no failure certifies a 3% risk at
-    delta 0.05), 25 fresh trials per family and arm (``deployable_full``: 200)."""
+    """The deployable study at the size of ``make run``: 150 calibration and 150 confirmation
+    trials (the fewest with which no failure certifies a 2% risk at delta 0.05:
+    0.98^150 < 0.05), 25 fresh trials per family and arm (``deployable_full``: 200)."""
     return DeployableConfig(
         environments_per_episode=6,
-        certification=CertificationConfig(trials=100, confirmation_trials=100),
+        certification=CertificationConfig(trials=150, confirmation_trials=150),
         rules=SwitchingRulesConfig(conformal_episodes=30),
         detection_trials=20,
         trials=25,
