@@ -110,36 +110,30 @@ class ConcreteDropout(nn.Module):
     def sample_mask(self, x: torch.Tensor) -> torch.Tensor:
         """Draw the rescaled multiplicative mask ``(1 - z) / (1 - p)``.
 
-        ``1 - z`` is computed as ``sigmoid(-(log p - log(1-p) + logit u) / t)`` in few tensor
-        operations (a rollout draws masks at every decision); ``logit u`` clamps ``u`` to
-        ``[eps, 1 - eps]``.
-
         Args:
             x: Input the mask is meant for (its shape, dtype and device are used).
 
         Returns:
             Mask broadcastable to ``x`` (shape ``x.shape`` for the dense layer).
         """
-        keep_offset, keep_scale = self._rates(x.dtype)
+        p, prior_logit = self._rates(x.dtype)
         u = torch.rand(self._noise_shape(x), dtype=x.dtype, device=x.device)
-        noise = torch.logit(u, eps=_EPS)
-        return torch.sigmoid(torch.add(keep_offset, noise, alpha=-1.0 / self.temperature)) * (
-            keep_scale
-        )
+        drop_logit = prior_logit + torch.log(u + _EPS) - torch.log(1.0 - u + _EPS)
+        z = torch.sigmoid(drop_logit / self.temperature)
+        return (1.0 - z) / (1.0 - p)
 
     def _rates(self, dtype: torch.dtype) -> tuple[torch.Tensor, torch.Tensor]:
-        """``(-(log p - log(1 - p)) / t, 1 / (1 - p))`` in ``dtype``. Under
-        ``torch.inference_mode`` (a rollout's decisions) they are computed once per value of
-        ``p_logit`` (its version counter moves with every optimiser step and every
-        ``load_state_dict``); otherwise afresh, with their gradient."""
+        """``(p, log p - log(1 - p))`` in ``dtype``. Under ``torch.inference_mode`` (a
+        rollout's decisions) they are computed once per value of ``p_logit`` (its version
+        counter moves with every optimiser step and every ``load_state_dict``); otherwise
+        afresh, with their gradient."""
         inference = torch.is_inference_mode_enabled()
         logit, cached = self.p_logit, self._inference_rates
-        key = (logit._version, dtype, self.temperature)
+        key = (logit._version, dtype)
         if inference and cached is not None and cached[0] is logit and cached[1] == key:
             return cached[2]
         p = self.p.to(dtype)
-        prior_logit = torch.log(p + _EPS) - torch.log(1.0 - p + _EPS)
-        rates = -prior_logit / self.temperature, 1.0 / (1.0 - p)
+        rates = p, torch.log(p + _EPS) - torch.log(1.0 - p + _EPS)
         if inference:
             self._inference_rates = (logit, key, rates)
         return rates
