@@ -96,3 +96,26 @@ def test_bad_certification_config_names_the_field():
         CertificationConfig(ladder_factors=[]).validate()
     with pytest.raises(ValueError, match="delta"):
         CertificationConfig(delta=1.5).validate()
+
+
+@pytest.mark.parametrize(
+    ("job", "name"),
+    [
+        ("cartpole_state", "default"),
+        ("cartpole_state", "deployable_full"),
+        ("cartpole_vision", "default"),
+    ],
+)
+def test_the_shipped_configs_calibrate_on_enough_trials_to_certify(job, name):
+    """With no failure at all, the calibration set must reject "the failure rate exceeds the
+    tolerance" at ``delta``; with fewer trials every threshold falls back to the expert."""
+    from diagrams.experiments.cartpole_state import CartPoleStateConfig
+    from diagrams.study.cli import load_config, scenarios_file
+    from diagrams.study.statistics import failure_p_value
+    from diagrams.vision.config import CartPoleVisionConfig
+
+    schema = {"cartpole_state": CartPoleStateConfig, "cartpole_vision": CartPoleVisionConfig}[job]
+    deployable = load_config(schema, scenarios_file(job), name).deployable
+    tolerance = deployable.objective.tolerance
+    certification = deployable.certification
+    assert failure_p_value(0, certification.trials, tolerance) <= certification.delta
