@@ -33,6 +33,8 @@ Each section adds its keys to the file (existing keys from other sections are ke
   batched pass, the default 2 x 256 BayesianMLP), observation to (control, uncertainty).
 * ``mc_batched_speedup``: K = 50 sequential forward passes over one batched pass, same model,
   same process (``mc_predict_sequential`` / ``mc_predict``).
+* ``mc_bound_ms`` / ``mc_unbound_vs_bound_ratio``: the batched pass bound to its model once
+  (``MonteCarloDropout``, what the policy runs) and ``mc_predict``'s per-call lookups over it.
 * ``learner_episode_realtime_factor``: simulated over wall seconds of an 8 s learner-only episode
   of the full hybrid diagram (the expert idles).
 
@@ -248,7 +250,7 @@ def benchmark_policy(checkpoint: str | None = None, repeats: int = 300) -> dict:
     import torch
 
     from diagrams.hybrid import MakeHybridRollout
-    from systems.learning import mc_predict, mc_predict_sequential
+    from systems.learning import MonteCarloDropout, mc_predict, mc_predict_sequential
     from systems.policy import BayesianPolicy, PolicyConfig
 
     model = _policy_model(checkpoint)
@@ -264,6 +266,8 @@ def benchmark_policy(checkpoint: str | None = None, repeats: int = 300) -> dict:
         decision.append((time.perf_counter() - start) * 1e3)
     batch = torch.as_tensor(observations[:1], dtype=torch.float32)
     batched = _median_time_ms(lambda: mc_predict(model, batch, 50), repeats)
+    bound_predictor = MonteCarloDropout(model)
+    bound = _median_time_ms(lambda: bound_predictor(batch, 50), repeats)
     sequential = _median_time_ms(lambda: mc_predict_sequential(model, batch, 50), repeats // 5)
     rollout = MakeHybridRollout(CartPoleTask(), model)
     walls = [
@@ -275,6 +279,8 @@ def benchmark_policy(checkpoint: str | None = None, repeats: int = 300) -> dict:
         "mc_batched_ms": batched,
         "mc_sequential_ms": sequential,
         "mc_batched_speedup": sequential / batched,
+        "mc_bound_ms": bound,
+        "mc_unbound_vs_bound_ratio": batched / bound,
         "learner_episode_realtime_factor": float(8.0 / np.median(walls)),
     }
 
