@@ -38,6 +38,7 @@ def test_policy_benchmark_reports_its_keys():
     # A ratio of two timings: positive and finite here; its size is benchmark.json's business
     # (a loaded machine once measured 0.1 in this test).
     assert 0 < results["mc_batched_speedup"] < float("inf")
+    assert 0 < results["mc_unbound_vs_bound_ratio"] < float("inf")
     assert results["learner_episode_realtime_factor"] > 0
 
 
