@@ -30,7 +30,6 @@ from pydrake.common.yaml import yaml_dump_typed, yaml_load_typed
 from diagrams.hybrid import MakeHybridRollout
 from diagrams.loop_settings import share_loop_settings
 from diagrams.study.cem import CemConfig
-from diagrams.study.certification import CertificationConfig
 from diagrams.study.cli import arms_summary, run_job
 from diagrams.study.cloning import (
     ImitationConfig,
@@ -39,7 +38,7 @@ from diagrams.study.cloning import (
     training_stage,
 )
 from diagrams.study.deployable import run_deployable_stage, signal_box
-from diagrams.study.deployable_config import DeployableConfig, SwitchingRulesConfig
+from diagrams.study.deployable_config import DeployableConfig
 from diagrams.study.deployable_report import deployable_report
 from diagrams.study.outputs import write_job_outputs, write_json
 from diagrams.study.pool import RolloutPool
@@ -58,19 +57,6 @@ from diagrams.study.threshold import (
 from diagrams.tasks.cartpole import CartPoleTask, cart_mass_change
 from systems.learning import load_checkpoint, mc_predict
 from systems.switch import SwitchConfig
-
-
-def _deployable_defaults() -> DeployableConfig:
-    """The deployable study at the size of ``make run``: 150 calibration and 150 confirmation
-    trials (the fewest with which no failure certifies a 2% risk at delta 0.05:
-    0.98^150 < 0.05), 25 fresh trials per family and arm (``deployable_full``: 200)."""
-    return DeployableConfig(
-        environments_per_episode=6,
-        certification=CertificationConfig(trials=150, confirmation_trials=150),
-        rules=SwitchingRulesConfig(conformal_episodes=30),
-        detection_trials=20,
-        trials=25,
-    )
 
 
 @dataclasses.dataclass
@@ -103,9 +89,9 @@ class CartPoleStateConfig:
     cart_masses: list[float] = dataclasses.field(default_factory=lambda: [0.1, 0.2, 0.3])
     cem: CemConfig = dataclasses.field(default_factory=CemConfig)
     evaluation: ThresholdEvaluationConfig = dataclasses.field(
-        default_factory=lambda: ThresholdEvaluationConfig(trials=50, sweep_trials=8)
-    )  # a success rate of 0.95 to +-3 points; `deployable_full` runs 100
-    deployable: DeployableConfig = dataclasses.field(default_factory=_deployable_defaults)
+        default_factory=ThresholdEvaluationConfig
+    )
+    deployable: DeployableConfig = dataclasses.field(default_factory=DeployableConfig)
     training_seeds: int = 1  # one training run; 3 measure each arm's spread
     workers: int = 2  # this machine's cores
     expert_knows_disturbance: bool = True  # the paper's expert has the simulator's model

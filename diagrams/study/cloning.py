@@ -153,14 +153,8 @@ class ImitationConfig:
     )  # 6000 held-out samples: the coverage's standard error is ~0.3%
     network: NetworkConfig = dataclasses.field(default_factory=NetworkConfig)
     training: TrainingConfig = dataclasses.field(
-        default_factory=lambda: TrainingConfig(
-            batch_size=1024,
-            learning_rate=4e-3,
-            max_epochs=80,
-            patience=80,
-            learning_rate_schedule="cosine",
-        )
-    )  # large batches and a cosine anneal: 80 epochs, the best validation NLL returned
+        default_factory=lambda: TrainingConfig(learning_rate=2e-3, max_epochs=250, patience=40)
+    )  # a higher rate converges in ~170 epochs; patience rides out dropout noise
     training_seed: int = 0
     control_period: float = 0.02  # 50 Hz: the paper's 40-60 Hz band, and Gym's tau
     policy: PolicyConfig = dataclasses.field(default_factory=PolicyConfig)

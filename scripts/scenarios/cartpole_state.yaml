@@ -5,17 +5,10 @@
 default: {}
 
 # The deployable switch measured in full: three training seeds, 200 fresh trials per family and
-# arm, 200 calibration and 200 confirmation trials, 100 per arm of the paper's study (several
-# hours on two cores).
+# arm (about three times `make run`'s time, and more).
 deployable_full:
   training_seeds: 3
-  evaluation: {trials: 100, sweep_trials: 16}
-  deployable:
-    environments_per_episode: 8
-    certification: {trials: 200, confirmation_trials: 200}
-    rules: {conformal_episodes: 50}
-    detection_trials: 50
-    trials: 200
+  deployable: {trials: 200}
 
 # A few seconds of everything (the test suite's smoke run).
 tiny:
