@@ -65,11 +65,11 @@ def _input_shape_of(model: nn.Module) -> tuple[int, ...] | None:
     return None
 
 
-_LOOK_UP = object()
-
-
 def _prepare_mc_input(
-    model: nn.Module, x: torch.Tensor | np.ndarray, num_samples: int, input_shape=_LOOK_UP
+    model: nn.Module,
+    x: torch.Tensor | np.ndarray,
+    num_samples: int,
+    input_shape: tuple[int, ...] | None,
 ) -> tuple[torch.Tensor, int]:
     if (
         isinstance(num_samples, bool)
@@ -83,8 +83,6 @@ def _prepare_mc_input(
         dtype = param.dtype if param is not None else torch.float32
         device = param.device if param is not None else None
         x = torch.as_tensor(np.asarray(x), dtype=dtype, device=device)
-    if input_shape is _LOOK_UP:
-        input_shape = _input_shape_of(model)
     if input_shape is not None:
         if x.ndim != len(input_shape) + 1 or tuple(x.shape[1:]) != input_shape:
             expected = ", ".join(["batch", *map(str, input_shape)])
@@ -259,7 +257,7 @@ def mc_predict_sequential(
     Raises:
         ValueError: If ``num_samples < 1`` or ``x``/the outputs have wrong shapes.
     """
-    x, num_samples = _prepare_mc_input(model, x, num_samples)
+    x, num_samples = _prepare_mc_input(model, x, num_samples, _input_shape_of(model))
     batch = x.shape[0]
     with _mc_mode(model, concrete_dropout_layers(model) if force_sampling else None):
         samples = [_sampled_outputs(_forward_of(model), x, batch) for _ in range(num_samples)]
@@ -310,7 +308,7 @@ def mc_predict_head(
         x: Inputs ``(batch, *input_shape)``.
         num_samples: ``K >= 1``.
     """
-    x, num_samples = _prepare_mc_input(model, x, num_samples)
+    x, num_samples = _prepare_mc_input(model, x, num_samples, _input_shape_of(model))
     features, head, core = _split_model(model)
     batch = x.shape[0]
     if isinstance(core, TrunkDropout):  # e.g. PerceptionControlPolicy
