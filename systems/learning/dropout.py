@@ -125,11 +125,12 @@ class ConcreteDropout(nn.Module):
     def _rates(self, dtype: torch.dtype) -> tuple[torch.Tensor, torch.Tensor]:
         """``(p, log p - log(1 - p))`` in ``dtype``. Under ``torch.inference_mode`` (a
         rollout's decisions) they are computed once per value of ``p_logit`` (its version
-        counter moves with every optimiser step and every ``load_state_dict``); otherwise
-        afresh, with their gradient."""
+        counter moves with every optimiser step and every ``load_state_dict``; its storage
+        changes when ``.to()`` or ``.data =`` replaces it); otherwise afresh, with their
+        gradient."""
         inference = torch.is_inference_mode_enabled()
         logit, cached = self.p_logit, self._inference_rates
-        key = (logit._version, dtype)
+        key = (logit._version, logit.data_ptr(), logit.device, dtype)
         if inference and cached is not None and cached[0] is logit and cached[1] == key:
             return cached[2]
         p = self.p.to(dtype)

@@ -454,6 +454,10 @@ def test_a_bound_predictor_reads_the_model_live_and_matches_mc_predict() -> None
             layer.layer.weight.mul_(0.5)
     torch.manual_seed(5)
     assert torch.equal(bound(x, 20).total, _reference_predict(model, x, 20, 5))
+    for layer in concrete_dropout_layers(model):  # a conversion replaces the storage
+        layer.p_logit.data = layer.p_logit.data - 2.0
+    torch.manual_seed(5)
+    assert torch.equal(bound(x, 20).total, _reference_predict(model, x, 20, 5))
     model(x)[0].sum().backward()  # a training pass after inference has its gradient
     assert all(layer.p_logit.grad is not None for layer in concrete_dropout_layers(model))
 
