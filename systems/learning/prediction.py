@@ -16,6 +16,7 @@ from systems.learning.dropout import (
     concrete_dropout_layers,
     dropout_sampling,
 )
+from systems.learning.mlp_sampling import fused_sampler
 from systems.learning.models.mlp import NormalizedPolicy
 from systems.learning.protocols import FixedInputShape, StateEstimate, StateHead, TrunkDropout
 
@@ -195,25 +196,33 @@ def mc_predict(
 class MonteCarloDropout:
     """:func:`mc_predict` bound to one model: its dropout layers, its forward and its input
     shape are looked up once, so a policy's thousands of decisions per rollout pay only for
-    the batched pass (the layers' weights and drop rates are still read at every call).
+    the batched pass (the layers' weights and drop rates are still read at every call). A
+    :class:`BayesianMLP` gets :class:`FusedMLPSampler`: the same pass with every layer's
+    mask drawn and formed at once, bit-identical and about 1.5x faster at ``K = 50``.
 
     Args:
         model: The network.
         force_sampling: See :func:`mc_predict`.
+        fused: Use :class:`FusedMLPSampler` where the model allows it (false: the
+            layer-by-layer pass, the reference the fused one is tested against).
     """
 
-    def __init__(self, model: nn.Module, force_sampling: bool = True) -> None:
+    def __init__(self, model: nn.Module, force_sampling: bool = True, fused: bool = True) -> None:
         self.model = model
         self.force_sampling = force_sampling
         self._layers = concrete_dropout_layers(model)
         self._forward = _forward_of(model)
         self._input_shape = _input_shape_of(model)
+        self._fused = fused_sampler(model) if force_sampling and fused else None
 
     def __call__(self, x: torch.Tensor | np.ndarray, num_samples: int) -> MCPrediction:
         """``mc_predict(model, x, num_samples)``."""
         model = self.model
         x, num_samples = _prepare_mc_input(model, x, num_samples, self._input_shape)
         batch = x.shape[0]
+        if self._fused is not None:  # a BayesianMLP: every mask in one draw, the same numbers
+            with torch.inference_mode():
+                return _moments(*self._fused(x, num_samples))
         with _mc_mode(model, self._layers if self.force_sampling else None):
             repeated = x.repeat(num_samples, *([1] * (x.ndim - 1)))
             mean, log_var, state = _sampled_outputs(self._forward, repeated, num_samples * batch)

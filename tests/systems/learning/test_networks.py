@@ -436,7 +436,7 @@ def _reference_predict(model: nn.Module, x: torch.Tensor, k: int, seed: int) -> 
     fresh = BayesianMLP(2, 2, hidden_sizes=(16,))
     fresh.load_state_dict(model.state_dict())
     torch.manual_seed(seed)
-    return mc_predict(fresh, x, k).total
+    return MonteCarloDropout(fresh, fused=False)(x, k).total
 
 
 def test_a_bound_predictor_reads_the_model_live_and_matches_mc_predict() -> None:
@@ -445,7 +445,7 @@ def test_a_bound_predictor_reads_the_model_live_and_matches_mc_predict() -> None
     bound = MonteCarloDropout(model)
     for _ in range(2):  # the second call uses the layers' cached rates
         torch.manual_seed(5)
-        expected = mc_predict(model, x, 20).total
+        expected = MonteCarloDropout(model, fused=False)(x, 20).total
         torch.manual_seed(5)
         assert torch.equal(bound(x, 20).total, expected)
     for layer in concrete_dropout_layers(model):  # an optimiser step moves p in place
@@ -460,6 +460,41 @@ def test_a_bound_predictor_reads_the_model_live_and_matches_mc_predict() -> None
     assert torch.equal(bound(x, 20).total, _reference_predict(model, x, 20, 5))
     model(x)[0].sum().backward()  # a training pass after inference has its gradient
     assert all(layer.p_logit.grad is not None for layer in concrete_dropout_layers(model))
+
+
+@pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
+def test_the_fused_mlp_pass_equals_the_layer_by_layer_pass_bit_for_bit(dtype) -> None:
+    core = BayesianMLP(5, 1, hidden_sizes=(64, 32), init_dropout_p=0.2).to(dtype)
+    with torch.no_grad():
+        for index, layer in enumerate(concrete_dropout_layers(core)):
+            layer.p_logit.fill_(-2.0 + index)  # a different rate per layer
+    stats = (torch.randn(5), torch.rand(5) + 0.5, torch.tensor([0.3]), torch.tensor([2.0]))
+    policy = NormalizedPolicy(core, *stats).to(dtype)
+    generator = torch.Generator().manual_seed(0)
+    for model in (policy, core):
+        fused, layered = MonteCarloDropout(model), MonteCarloDropout(model, fused=False)
+        assert fused._fused is not None and layered._fused is None
+        for batch, k in ((1, 50), (3, 7), (2, 1)):
+            x = torch.randn(batch, 5, generator=generator, dtype=dtype) * 3.0
+            torch.manual_seed(batch + k)
+            expected, after_layered = layered(x, k), torch.get_rng_state()
+            torch.manual_seed(batch + k)
+            got, after_fused = fused(x, k), torch.get_rng_state()
+            for name in ("mean", "epistemic", "aleatoric", "total"):
+                assert torch.equal(getattr(got, name), getattr(expected, name)), name
+            assert torch.equal(after_fused, after_layered)  # the same draws were consumed
+
+
+def test_models_other_than_a_plain_bayesian_mlp_keep_the_layer_by_layer_pass() -> None:
+    class Subclassed(BayesianMLP):
+        def forward(self, x):
+            mean, log_var = super().forward(x)
+            return 2.0 * mean, log_var
+
+    assert MonteCarloDropout(Subclassed(2, 1, hidden_sizes=(8,)))._fused is None
+    assert (
+        MonteCarloDropout(BayesianMLP(2, 1, hidden_sizes=(8,)), force_sampling=False)._fused is None
+    )
 
 
 def test_mc_batched_matches_sequential_statistically() -> None:
