@@ -2,7 +2,46 @@
 
 from collections.abc import Sequence
 
+import numba
 import numpy as np
+
+
+@numba.njit(cache=True)
+def _compiled_state_terms(states, target, is_angle, weights, limits, limit_weight, limited):
+    """The elementwise part of :meth:`AngleAwareQuadraticCost._state_terms` on ``(rows, n)``
+    float64 states: ``(value_terms, gradient, hessian_diag, limit_value)``, each entry by the
+    same operations in the same order as the numpy expressions (the weighted sum of
+    ``value_terms`` stays numpy's, whose summation order is its own)."""
+    rows, n = states.shape
+    value_terms = np.empty((rows, n))
+    gradient = np.empty((rows, n))
+    hessian = np.empty((rows, n))
+    limit_value = np.zeros(rows)
+    excess = np.empty(n)
+    for r in range(rows):
+        for j in range(n):
+            error = states[r, j] - target[j]
+            if is_angle[j]:
+                value_terms[r, j] = 1.0 - np.cos(error)
+                gradient[r, j] = np.sin(error) * weights[j]
+            else:
+                value_terms[r, j] = 0.5 * error * error
+                gradient[r, j] = error * weights[j]
+            hessian[r, j] = weights[j]
+        if not limited:
+            continue
+        squares = 0.0
+        for j in range(n):
+            beyond = np.abs(states[r, j]) - limits[j]
+            excess[j] = beyond if beyond > 0.0 else 0.0
+            squares += excess[j] * excess[j]
+        limit_value[r] = 0.5 * limit_weight * squares
+        for j in range(n):
+            state = states[r, j]
+            sign = 1.0 if state > 0.0 else (-1.0 if state < 0.0 else 0.0)
+            gradient[r, j] = gradient[r, j] + limit_weight * excess[j] * sign
+            hessian[r, j] = hessian[r, j] + limit_weight * (1.0 if excess[j] > 0.0 else 0.0)
+    return value_terms, gradient, hessian, limit_value
 
 
 class AngleAwareQuadraticCost:
@@ -81,6 +120,30 @@ class AngleAwareQuadraticCost:
 
     def _state_terms(self, states: np.ndarray, weights: np.ndarray):
         """Value, gradient and Gauss-Newton Hessian diagonal of the state part, per row."""
+        if states.dtype == np.float64 and states.ndim >= 1:
+            return self._compiled_terms(states, weights)
+        return self._numpy_terms(states, weights)
+
+    def _compiled_terms(self, states: np.ndarray, weights: np.ndarray):
+        """:meth:`_numpy_terms` on float64 rows, compiled (the same values bit for bit)."""
+        rows = np.ascontiguousarray(states.reshape(-1, states.shape[-1]))
+        value_terms, gradient, hessian, limit_value = _compiled_state_terms(
+            rows,
+            self.target_state,
+            self._is_angle,
+            np.ascontiguousarray(weights, dtype=np.float64),
+            self.state_limits,
+            self.limit_weight,
+            self._limited,
+        )
+        shape = states.shape
+        value = value_terms.reshape(shape) @ weights  # numpy's product, as in _numpy_terms
+        if self._limited:
+            value = value + limit_value.reshape(shape[:-1])
+        return value, gradient.reshape(shape), hessian.reshape(shape)
+
+    def _numpy_terms(self, states: np.ndarray, weights: np.ndarray):
+        """:meth:`_state_terms` in numpy, for any dtype (symbolic states among them)."""
         error = states - self.target_state
         sin_e, cos_e = np.sin(error), np.cos(error)
         value_terms = np.where(self._is_angle, 1.0 - cos_e, 0.5 * error * error)

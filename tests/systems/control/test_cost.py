@@ -63,3 +63,18 @@ def test_the_symbolic_cost_equals_the_numeric_one():
 def test_bad_bounds_name_their_field(kwargs, field):
     with pytest.raises(ValueError, match=field):
         MpcConfig(**kwargs).validate()
+
+
+@pytest.mark.parametrize("weight", [100.0, 37.3, 0.0])
+def test_the_compiled_terms_equal_the_numpy_terms_bit_for_bit(weight):
+    cost = bounded_cost(weight)
+    rng = np.random.default_rng(0)
+    for index, shape in enumerate([(51, 4), (4,), (3, 7, 4)] * 40):
+        states = rng.normal(size=shape) * [0.1, 1.0, 3.0, 30.0][index % 4]
+        states[..., 1] = 0.0 if index % 5 == 0 else states[..., 1]  # exact zeros: sign(0)
+        for weights in (cost.state_weights, cost.terminal_weights):
+            numpy_terms = cost._numpy_terms(states, weights)
+            compiled = cost._compiled_terms(states, weights)
+            for expected, got in zip(numpy_terms, compiled, strict=True):
+                assert np.shape(got) == np.shape(expected)
+                assert np.array_equal(got, expected)
