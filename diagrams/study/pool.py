@@ -14,13 +14,15 @@ signal's peak before and after ``t'``, for detection AUROCs).
 
 ``RolloutPool`` runs specs over ``multiprocessing`` workers that each build their own diagram
 once from a picklable factory (``RolloutWorker``); ``workers=1`` runs in-process. Results come
-back in the specs' order.
+back in the specs' order. Since an outcome depends on its spec alone, specs that are equal in one
+``map`` call (two arms whose thresholds coincide, say) run once and share the outcome.
 """
 
 import dataclasses
 import math
 import multiprocessing
 import os
+import pickle
 from collections.abc import Callable, Sequence
 
 import numpy as np
@@ -250,15 +252,24 @@ class RolloutPool:
             self._pool = context.Pool(workers, _initialize_worker, (factory, worker))
 
     def map(self, specs: Sequence[RolloutSpec], desc: str | None = None) -> list:
-        """Outcomes of ``specs``, in their order; with ``desc``, a progress bar so labelled."""
+        """Outcomes of ``specs``, in their order (equal specs run once); with ``desc``, a
+        progress bar so labelled."""
+        keys = [pickle.dumps(spec) for spec in specs]
+        first: dict[bytes, int] = {}
+        unique = []
+        for key, spec in zip(keys, specs, strict=True):
+            if key not in first:
+                first[key] = len(unique)
+                unique.append(spec)
         if self._pool is not None:
-            results = self._pool.imap(_run_in_worker, specs, chunksize=1)
+            results = self._pool.imap(_run_in_worker, unique, chunksize=1)
         else:
             if self._local is None:
                 self._local = self._worker(self._factory)
-            results = map(self._local, specs)
-        bar = tqdm(results, total=len(specs), desc=desc, disable=desc is None, leave=False)
-        return list(bar)
+            results = map(self._local, unique)
+        bar = tqdm(results, total=len(unique), desc=desc, disable=desc is None, leave=False)
+        outcomes = list(bar)
+        return [outcomes[first[key]] for key in keys]
 
     def close(self) -> None:
         """Stops the worker processes."""
