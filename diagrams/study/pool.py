@@ -14,8 +14,9 @@ signal's peak before and after ``t'``, for detection AUROCs).
 
 ``RolloutPool`` runs specs over ``multiprocessing`` workers that each build their own diagram
 once from a picklable factory (``RolloutWorker``); ``workers=1`` runs in-process. Results come
-back in the specs' order. Since an outcome depends on its spec alone, specs that are equal in one
-``map`` call (two arms whose thresholds coincide, say) run once and share the outcome.
+back in the specs' order. Since an outcome depends on its spec alone, equal specs run once: within
+one ``map`` call (two arms whose thresholds coincide, say) and, for specs without probes, across
+the pool's calls (two studies that evaluate the same arm on the same seeded trials).
 """
 
 import dataclasses
@@ -247,6 +248,7 @@ class RolloutPool:
         self._worker = worker
         self._local = None
         self._pool = None
+        self._known: dict[bytes, object] = {}  # outcomes of specs without probes, by spec
         if workers > 1:
             context = multiprocessing.get_context("forkserver" if os.name != "nt" else "spawn")
             self._pool = context.Pool(workers, _initialize_worker, (factory, worker))
@@ -255,21 +257,23 @@ class RolloutPool:
         """Outcomes of ``specs``, in their order (equal specs run once); with ``desc``, a
         progress bar so labelled."""
         keys = [pickle.dumps(spec) for spec in specs]
-        first: dict[bytes, int] = {}
-        unique = []
+        known = dict(self._known)
+        unique: dict[bytes, RolloutSpec] = {}
         for key, spec in zip(keys, specs, strict=True):
-            if key not in first:
-                first[key] = len(unique)
-                unique.append(spec)
+            if key not in known:
+                unique.setdefault(key, spec)
         if self._pool is not None:
-            results = self._pool.imap(_run_in_worker, unique, chunksize=1)
+            results = self._pool.imap(_run_in_worker, list(unique.values()), chunksize=1)
         else:
             if self._local is None:
                 self._local = self._worker(self._factory)
-            results = map(self._local, unique)
+            results = map(self._local, unique.values())
         bar = tqdm(results, total=len(unique), desc=desc, disable=desc is None, leave=False)
-        outcomes = list(bar)
-        return [outcomes[first[key]] for key in keys]
+        for (key, spec), outcome in zip(unique.items(), bar, strict=True):
+            known[key] = outcome
+            if not getattr(spec, "probes", ()):
+                self._known[key] = outcome
+        return [known[key] for key in keys]
 
     def close(self) -> None:
         """Stops the worker processes."""

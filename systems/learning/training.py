@@ -420,7 +420,9 @@ class Trainer:
 
     def _optimizer(self):
         config = self.config
-        optimizer = torch.optim.Adam(self.core.parameters(), lr=config.learning_rate)
+        # The multi-tensor ("foreach") step: the same arithmetic per parameter as the per-tensor
+        # loop (bit-identical weights, checked over a training run), in fewer tensor operations.
+        optimizer = torch.optim.Adam(self.core.parameters(), lr=config.learning_rate, foreach=True)
         total_steps = config.max_epochs * -(-self.x_train.shape[0] // config.batch_size)
         scheduler = None
         if config.learning_rate_schedule == "cosine":

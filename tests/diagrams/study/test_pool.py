@@ -1,6 +1,8 @@
 """The rollout pool's bookkeeping: order, and equal specs run once (an outcome depends on its
 spec alone), in-process and over worker processes."""
 
+import dataclasses
+
 import pytest
 
 from diagrams.study.pool import RolloutOutcome, RolloutPool, RolloutSpec
@@ -46,3 +48,14 @@ def test_equal_specs_run_once_and_every_spec_gets_its_outcome_in_order(workers):
     assert outcomes[3] is not outcomes[0]  # armed from the start: another rollout
     if workers == 1:  # one worker ran the four distinct specs, each once
         assert [o.learner_share for o in outcomes] == [1.0, 2.0, 1.0, 3.0, 2.0, 4.0]
+
+
+def test_a_later_call_reuses_the_outcomes_of_equal_specs_without_probes():
+    with RolloutPool(_no_diagram, 1, worker=CountingWorker) as pool:
+        first = pool.map([_spec(3.0, 0), _spec(4.0, 0)])
+        probed = dataclasses.replace(_spec(3.0, 0), probes=("uncertainty_trace",))
+        again = pool.map([_spec(4.0, 0), _spec(3.0, 1), probed])
+        once_more = pool.map([probed])
+    assert again[0] is first[1]  # the same arm on the same trial: not run again
+    assert [o.learner_share for o in again] == [2.0, 3.0, 4.0]
+    assert once_more[0].learner_share == 5.0  # outcomes with probes are not kept
