@@ -30,6 +30,7 @@ from pydrake.common.yaml import yaml_dump_typed, yaml_load_typed
 from diagrams.hybrid import MakeHybridRollout
 from diagrams.loop_settings import share_loop_settings
 from diagrams.study.cem import CemConfig
+from diagrams.study.certification import CertificationConfig
 from diagrams.study.cli import arms_summary, run_job
 from diagrams.study.cloning import (
     ImitationConfig,
@@ -38,7 +39,7 @@ from diagrams.study.cloning import (
     training_stage,
 )
 from diagrams.study.deployable import run_deployable_stage, signal_box
-from diagrams.study.deployable_config import DeployableConfig
+from diagrams.study.deployable_config import DeployableConfig, SwitchingRulesConfig
 from diagrams.study.deployable_report import deployable_report
 from diagrams.study.outputs import write_job_outputs, write_json
 from diagrams.study.pool import RolloutPool
@@ -59,9 +60,34 @@ from systems.learning import load_checkpoint, mc_predict
 from systems.switch import SwitchConfig
 
 
+def _main_job_imitation() -> ImitationConfig:
+    """The imitation stages of the main job: 100 training epochs (``full``: 250)."""
+    imitation = ImitationConfig()
+    imitation.training.max_epochs = 100
+    return imitation
+
+
+def _main_job_deployable() -> DeployableConfig:
+    """The deployable study of the main job: 30 trials per family and arm on the paper study's
+    trial seeds (its arms on the three cart masses are the same rollouts, run once), 150 + 150
+    calibration trials (the fewest that can certify a 2 % risk at delta 0.05)."""
+    return DeployableConfig(
+        trials=30,
+        seed=ThresholdEvaluationConfig.seed,
+        environments_per_episode=4,
+        certification=CertificationConfig(
+            trials=150, confirmation_trials=150, ladder_factors=[0.5, 1.0, 2.0]
+        ),
+        detection_trials=20,
+        rules=SwitchingRulesConfig(conformal_episodes=30),
+    )
+
+
 @dataclasses.dataclass
 class CartPoleStateConfig:
-    """The whole reproduction. Defaults are the main job's embedded config.
+    """The whole reproduction. Defaults are the main job's embedded config, sized to run from
+    nothing in about 15 minutes on two cores; the named config ``full`` (in
+    ``scripts/scenarios/cartpole_state.yaml``) has the full-size studies.
 
     Attributes:
         output_dir: Where everything is written.
@@ -84,14 +110,16 @@ class CartPoleStateConfig:
     """
 
     output_dir: str = "results/cartpole_state"
-    imitation: ImitationConfig = dataclasses.field(default_factory=ImitationConfig)
+    imitation: ImitationConfig = dataclasses.field(default_factory=_main_job_imitation)
     switch: SwitchConfig = dataclasses.field(default_factory=SwitchConfig)
     cart_masses: list[float] = dataclasses.field(default_factory=lambda: [0.1, 0.2, 0.3])
-    cem: CemConfig = dataclasses.field(default_factory=CemConfig)
-    evaluation: ThresholdEvaluationConfig = dataclasses.field(
-        default_factory=ThresholdEvaluationConfig
+    cem: CemConfig = dataclasses.field(
+        default_factory=lambda: CemConfig(environments_per_episode=2)
     )
-    deployable: DeployableConfig = dataclasses.field(default_factory=DeployableConfig)
+    evaluation: ThresholdEvaluationConfig = dataclasses.field(
+        default_factory=lambda: ThresholdEvaluationConfig(trials=30, sweep_points=4, sweep_trials=8)
+    )
+    deployable: DeployableConfig = dataclasses.field(default_factory=_main_job_deployable)
     training_seeds: int = 1  # one training run; 3 measure each arm's spread
     workers: int = 2  # this machine's cores
     expert_knows_disturbance: bool = True  # the paper's expert has the simulator's model

@@ -451,6 +451,14 @@ def recovery_section(metrics: Mapping) -> list[str]:
 
 SECTIONS: dict[str, tuple[str, Callable[[Mapping], list[str]]]] = {
     "cartpole_state": ("Fully observable cart-pole (the main job)", state_section),
+    "cartpole_state_full": (
+        "Fully observable cart-pole at full size (`--config_name full`)",
+        state_section,
+    ),
+    "cartpole_state_deployable_full": (
+        "Fully observable cart-pole, three training seeds (`--config_name deployable_full`)",
+        state_section,
+    ),
     "cartpole_vision": ("Partially observable cart-pole (camera images)", vision_section),
     "imitation": ("Imitation checks", imitation_section),
     "swingup": ("Expert swing-up", swingup_section),

@@ -1,14 +1,38 @@
 # Named configs of the fully observable cart-pole job (safe-mpc-cartpole-state --config_name NAME).
 # Each entry overrides the job's defaults (diagrams.experiments.cartpole_state.CartPoleStateConfig).
 
-# The paper's reproduction, as `make run` runs it.
+# The paper's reproduction, as `make run` runs it (about 15 minutes on two cores).
 default: {}
 
-# The deployable switch measured in full: three training seeds, 200 fresh trials per family and
-# arm (about three times `make run`'s time, and more).
+# The full-size studies (about 40 minutes on two cores): 250 training epochs, CEM over 4 shared
+# environments per threshold, 100 fresh trials per arm, the deployable study on its own trial
+# seeds with 200 + 200 calibration trials.
+full: &full
+  output_dir: results/cartpole_state_full
+  imitation: {training: {max_epochs: 250}}
+  cem: {environments_per_episode: 4}
+  evaluation: {trials: 100, sweep_points: 8, sweep_trials: 16}
+  deployable:
+    trials: 100
+    seed: 8675309
+    environments_per_episode: 8
+    certification: {trials: 200, confirmation_trials: 200, ladder_factors: [0.25, 0.5, 1.0, 2.0]}
+    detection_trials: 50
+    rules: {conformal_episodes: 50}
+
+# The deployable switch measured in full: the full-size studies for three training seeds, 200
+# fresh trials per family and arm.
 deployable_full:
+  <<: *full
+  output_dir: results/cartpole_state_deployable_full
   training_seeds: 3
-  deployable: {trials: 200}
+  deployable:
+    trials: 200
+    seed: 8675309
+    environments_per_episode: 8
+    certification: {trials: 200, confirmation_trials: 200, ladder_factors: [0.25, 0.5, 1.0, 2.0]}
+    detection_trials: 50
+    rules: {conformal_episodes: 50}
 
 # A few seconds of everything (the test suite's smoke run).
 tiny:

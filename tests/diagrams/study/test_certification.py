@@ -102,6 +102,7 @@ def test_bad_certification_config_names_the_field():
     ("job", "name"),
     [
         ("cartpole_state", "default"),
+        ("cartpole_state", "full"),
         ("cartpole_state", "deployable_full"),
         ("cartpole_vision", "default"),
     ],

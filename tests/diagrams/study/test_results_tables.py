@@ -3,7 +3,7 @@
 import hashlib
 import json
 
-from diagrams.study.results_tables import main, results_markdown
+from diagrams.study.results_tables import SECTIONS, main, results_markdown
 
 
 def _arm(threshold, success, share, reward, delay):
@@ -164,7 +164,7 @@ def test_a_job_without_metrics_is_listed_as_not_run(tmp_path):
         assert f"not run (no `results/{job}/metrics.json`)" in section
         assert "sha256 `" not in section
     empty = results_markdown(tmp_path / "nothing")
-    assert empty.count("not run") == 5
+    assert empty.count("not run") == len(SECTIONS)
 
 
 def test_each_section_names_the_sha256_of_the_file_it_read(tmp_path):
