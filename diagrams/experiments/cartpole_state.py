@@ -2,9 +2,9 @@
 
 From nothing: expert demonstrations -> Bayesian MLP training -> for each scenario (the cart mass
 drops from 1.0 to 0.1, 0.2 or 0.3 at a random time ``t'`` during the swing-up) CEM learns the
-switching threshold (Algorithm 2) -> 100 fresh seeded trials compare the learned threshold with
-learner only, expert only, a grid of hand-picked thresholds (as DropoutDAgger sweeps) and the
-best threshold of a dense sweep.
+switching threshold (Algorithm 2) -> fresh seeded trials (30 per arm; 100 with ``--config_name
+full``) compare the learned threshold with learner only, expert only, a grid of hand-picked
+thresholds (as DropoutDAgger sweeps) and the best threshold of a dense sweep.
 
 Writes ``results/cartpole_state/``: ``metrics.json``, ``report.md``, per-scenario figures like
 the paper's (reward per CEM episode, threshold per CEM episode, success/failure per sampled
