@@ -28,6 +28,10 @@ Each section adds its keys to the file (existing keys from other sections are ke
   ``ddp_jacobians_compiled_vs_autodiff_iteration_ratio`` is compiled over autodiff.
 * ``ddp_jacobians_compile_s``: what deriving and compiling the cart-pole kernel took, once per
   process.
+* ``expert_cost_us``: one DDP iteration's cost calls on an N = 50 plan (the trajectory's total,
+  the running and the terminal derivatives), with the compiled state terms (``compiled``, what
+  the expert runs) and the numpy expressions they equal bit for bit (``numpy``), interleaved;
+  ``expert_cost_numpy_vs_compiled_ratio`` is their ratio.
 
 * ``policy_decision_ms``: median of one ``BayesianPolicy`` decision (K = 50 MC samples in one
   batched pass, the default 2 x 256 BayesianMLP), observation to (control, uncertainty).
@@ -35,6 +39,9 @@ Each section adds its keys to the file (existing keys from other sections are ke
   same process (``mc_predict_sequential`` / ``mc_predict``).
 * ``mc_bound_ms`` / ``mc_unbound_vs_bound_ratio``: the batched pass bound to its model once
   (``MonteCarloDropout``, what the policy runs) and ``mc_predict``'s per-call lookups over it.
+* ``mc_layered_ms`` / ``mc_layered_vs_fused_ratio``: the bound pass layer by layer
+  (``MonteCarloDropout(model, fused=False)``) and over the fused one the policy runs
+  (``FusedMLPSampler``: every mask drawn and formed at once; the same numbers), interleaved.
 * ``learner_episode_realtime_factor``: simulated over wall seconds of an 8 s learner-only episode
   of the full hybrid diagram (the expert idles).
 
@@ -103,6 +110,18 @@ def pin_to_one_core() -> None:
         torch.set_num_threads(1)
     except ImportError:
         pass
+
+
+def _interleaved_ms(functions, repeats: int) -> list[float]:
+    """Each function's median wall time (ms), the functions called in turn ``repeats`` times
+    (so a change of machine load falls on all of them alike)."""
+    times = [[] for _ in functions]
+    for _ in range(repeats):
+        for function, record in zip(functions, times, strict=True):
+            start = time.perf_counter()
+            function()
+            record.append((time.perf_counter() - start) * 1e3)
+    return [float(np.median(record)) for record in times]
 
 
 def _median_time_ms(function, repeats: int) -> float:
@@ -195,6 +214,29 @@ def benchmark_mpc(episodes: int = 3, duration: float = 4.0) -> dict:
     return results
 
 
+def _cost_calls(cost, plan, time_step: float, repeats: int) -> dict:
+    """One iteration's cost calls, compiled and in numpy (the same values), interleaved."""
+    states, controls = plan.states, plan.controls
+
+    def iteration() -> None:
+        cost.total(states, controls, time_step)
+        cost.running_derivatives(states[:-1], controls)
+        cost.terminal_derivatives(states[-1])
+
+    def with_numpy() -> None:
+        cost._state_terms = cost._numpy_terms  # shadows the method on this instance
+        try:
+            iteration()
+        finally:
+            del cost._state_terms
+
+    compiled_ms, numpy_ms = _interleaved_ms([iteration, with_numpy], 5 * repeats)
+    return {
+        "expert_cost_us": {"compiled": 1e3 * compiled_ms, "numpy": 1e3 * numpy_ms},
+        "expert_cost_numpy_vs_compiled_ratio": numpy_ms / compiled_ms,
+    }
+
+
 def benchmark_jacobians(repeats: int = 200) -> dict:
     """Autodiff against compiled symbolic Jacobians: the call alone and one DDP iteration."""
     expert = DdpMpcController(CartPoleModel(), MpcConfig())
@@ -229,6 +271,7 @@ def benchmark_jacobians(repeats: int = 200) -> dict:
             solve_ms["compiled"] / solve_ms["autodiff"]
         ),
         "ddp_jacobians_compile_s": build_s,
+        **_cost_calls(solver.cost, plan, dynamics.time_step, repeats),
     }
 
 
@@ -268,6 +311,10 @@ def benchmark_policy(checkpoint: str | None = None, repeats: int = 300) -> dict:
     batched = _median_time_ms(lambda: mc_predict(model, batch, 50), repeats)
     bound_predictor = MonteCarloDropout(model)
     bound = _median_time_ms(lambda: bound_predictor(batch, 50), repeats)
+    layered_predictor = MonteCarloDropout(model, fused=False)
+    fused_ms, layered_ms = _interleaved_ms(
+        [lambda: bound_predictor(batch, 50), lambda: layered_predictor(batch, 50)], repeats
+    )
     sequential = _median_time_ms(lambda: mc_predict_sequential(model, batch, 50), repeats // 5)
     rollout = MakeHybridRollout(CartPoleTask(), model)
     walls = [
@@ -281,6 +328,8 @@ def benchmark_policy(checkpoint: str | None = None, repeats: int = 300) -> dict:
         "mc_batched_speedup": sequential / batched,
         "mc_bound_ms": bound,
         "mc_unbound_vs_bound_ratio": batched / bound,
+        "mc_layered_ms": layered_ms,
+        "mc_layered_vs_fused_ratio": layered_ms / fused_ms,
         "learner_episode_realtime_factor": float(8.0 / np.median(walls)),
     }
 

@@ -39,6 +39,7 @@ def test_policy_benchmark_reports_its_keys():
     # (a loaded machine once measured 0.1 in this test).
     assert 0 < results["mc_batched_speedup"] < float("inf")
     assert 0 < results["mc_unbound_vs_bound_ratio"] < float("inf")
+    assert 0 < results["mc_layered_vs_fused_ratio"] < float("inf")
     assert results["learner_episode_realtime_factor"] > 0
 
 
@@ -135,3 +136,17 @@ def test_cartpole_state_repeats_the_pipeline_per_training_seed(tmp_path):
     assert metrics["training"] != second["training"]
     assert "Spread over training seeds 0, 1" in (output / "report.md").read_text()
     assert len(json.loads((output / "timings.json").read_text())["per_seed_wall_seconds"]) == 2
+
+
+def test_the_cost_benchmark_times_both_paths_and_leaves_the_cost_compiled():
+    from systems.control.mpc import DdpMpcController, MpcConfig
+    from systems.plants.cartpole import CartPoleModel
+
+    expert = DdpMpcController(CartPoleModel(), MpcConfig())
+    x0 = np.array([0.0, 0.0, np.pi, 0.0])
+    plan = expert.solver.solve(x0, expert.config.initial_guess(), max_iterations=3)
+    cost = expert.solver.cost
+    results = benchmark._cost_calls(cost, plan, expert.solver.dynamics.time_step, repeats=4)
+    assert set(results["expert_cost_us"]) == {"compiled", "numpy"}
+    assert 0 < results["expert_cost_numpy_vs_compiled_ratio"] < float("inf")
+    assert "_state_terms" not in vars(cost)  # the numpy path was borrowed, then given back
