@@ -2,7 +2,7 @@
 
 From nothing: expert demonstrations -> Bayesian MLP training -> for each scenario (the cart mass
 drops from 1.0 to 0.1, 0.2 or 0.3 at a random time ``t'`` during the swing-up) CEM learns the
-switching threshold (Algorithm 2) -> fresh seeded trials (30 per arm; 100 with ``--config_name
+switching threshold (Algorithm 2) -> fresh seeded trials (25 per arm; 100 with ``--config_name
 full``) compare the learned threshold with learner only, expert only, a grid of hand-picked
 thresholds (as DropoutDAgger sweeps) and the best threshold of a dense sweep.
 
@@ -61,24 +61,24 @@ from systems.switch import SwitchConfig
 
 
 def _main_job_imitation() -> ImitationConfig:
-    """The imitation stages of the main job: 100 training epochs (``full``: 250)."""
+    """The imitation stages of the main job: 90 training epochs (``full``: 250)."""
     imitation = ImitationConfig()
-    imitation.training.max_epochs = 100
+    imitation.training.max_epochs = 90
     return imitation
 
 
 def _main_job_deployable() -> DeployableConfig:
-    """The deployable study of the main job: 30 trials per family and arm on the paper study's
+    """The deployable study of the main job: 25 trials per family and arm on the paper study's
     trial seeds (its arms on the three cart masses are the same rollouts, run once), 150 + 150
     calibration trials (the fewest that can certify a 2 % risk at delta 0.05)."""
     return DeployableConfig(
-        trials=30,
+        trials=25,
         seed=ThresholdEvaluationConfig.seed,
-        environments_per_episode=4,
+        environments_per_episode=3,
         certification=CertificationConfig(
             trials=150, confirmation_trials=150, ladder_factors=[0.5, 1.0, 2.0]
         ),
-        detection_trials=20,
+        detection_trials=15,
         rules=SwitchingRulesConfig(conformal_episodes=30),
     )
 
@@ -117,7 +117,7 @@ class CartPoleStateConfig:
         default_factory=lambda: CemConfig(environments_per_episode=2)
     )
     evaluation: ThresholdEvaluationConfig = dataclasses.field(
-        default_factory=lambda: ThresholdEvaluationConfig(trials=30, sweep_points=4, sweep_trials=8)
+        default_factory=lambda: ThresholdEvaluationConfig(trials=25, sweep_points=4, sweep_trials=8)
     )
     deployable: DeployableConfig = dataclasses.field(default_factory=_main_job_deployable)
     training_seeds: int = 1  # one training run; 3 measure each arm's spread

@@ -38,7 +38,13 @@ from diagrams.study.certification import (
     certify,
     run_trials,
 )
-from diagrams.study.deployable_config import ARMS, PEER_ARMS, SIGNAL_ARMS, DeployableConfig
+from diagrams.study.deployable_config import (
+    ARMS,
+    PEER_ARMS,
+    SAFETY_ARMS,
+    SIGNAL_ARMS,
+    DeployableConfig,
+)
 from diagrams.study.deployable_report import plot_deployable
 from diagrams.study.objectives import make_objective
 from diagrams.study.pool import RolloutPool
@@ -225,21 +231,22 @@ def evaluate_families(
         window = family.disturbance_time_range or context.cem.disturbance_time_range
         evaluate = functools.partial(
             evaluate_thresholds,
-            trials=config.trials,
             disturbance=family.family(context.expert_knows, context.novel_objects),
             disturbance_time_range=window,
             duration=context.cem.duration,
             seed=config.seed,  # the same trials in both pools: common random numbers
         )
         arms = {}
-        for pool, names in ((context.pool, PEER_ARMS), (context.signal_pool, SIGNAL_ARMS)):
-            summaries, _ = evaluate(
-                pool,
-                [named[arm] for arm in names],
-                armed_from_start=[arm in expert_arms for arm in names],
-                desc=_label(context, f"arms {family.label}"),
-            )
-            arms |= {arm: _arm_entry(s) for arm, s in zip(names, summaries, strict=True)}
+        for pool, group in ((context.pool, PEER_ARMS), (context.signal_pool, SIGNAL_ARMS)):
+            for names, trials in _by_trial_count(group, config):
+                summaries, _ = evaluate(
+                    pool,
+                    [named[arm] for arm in names],
+                    trials,
+                    armed_from_start=[arm in expert_arms for arm in names],
+                    desc=_label(context, f"arms {family.label}"),
+                )
+                arms |= {arm: _arm_entry(s) for arm, s in zip(names, summaries, strict=True)}
         families[family.label] = {
             **family.description(),
             "learned_on": family.weight > 0,
@@ -248,6 +255,19 @@ def evaluate_families(
             "arms": {arm: arms[arm] for arm in ARMS},
         }
     return families
+
+
+def _by_trial_count(names: tuple[str, ...], config: DeployableConfig) -> list[tuple]:
+    """``names`` grouped by their trial count: ``[(arms, trials), ...]`` (the safety arms run
+    ``safety_trials`` when it is set, the others ``trials``; one group when they agree)."""
+    safety = config.trials if config.safety_trials is None else config.safety_trials
+    groups = [
+        (tuple(arm for arm in names if arm not in SAFETY_ARMS), config.trials),
+        (tuple(arm for arm in names if arm in SAFETY_ARMS), safety),
+    ]
+    if safety == config.trials:
+        return [(names, config.trials)]
+    return [(arms, trials) for arms, trials in groups if arms]
 
 
 def _safety(families: dict, tolerance: float) -> dict:

@@ -134,6 +134,9 @@ class DeployableConfig:
         detection_trials: Learner-only trials per family that measure how well each signal
             detects it (AUROC of its peak after ``t'`` against its peak before).
         trials: Fresh trials per family and arm.
+        safety_trials: Fresh trials per family of the two arms the safety verdict compares
+            (``SAFETY_ARMS``: the expert alone and the deployable switch); ``None``: ``trials``.
+            The other arms run the first ``trials`` of them (the same seeds).
         seed: Seed of those trials.
     """
 
@@ -148,6 +151,7 @@ class DeployableConfig:
     signal: ModelSurpriseConfig | None = dataclasses.field(default_factory=ModelSurpriseConfig)
     detection_trials: int = 50
     trials: int = 100
+    safety_trials: int | None = None
     seed: int = 8675309
 
     def validate(self, parameter_names: Sequence[str]) -> None:
@@ -167,6 +171,13 @@ class DeployableConfig:
             trials=self.trials,
             detection_trials=self.detection_trials,
         )
+        if self.safety_trials is not None and not (
+            isinstance(self.safety_trials, int) and self.safety_trials >= self.trials
+        ):
+            raise ValueError(
+                f"DeployableConfig.safety_trials must be null or an integer >= trials "
+                f"({self.trials}), got {self.safety_trials!r}"
+            )
         if self.signal is not None:
             self.signal.validate()
         self.objective.validate()
@@ -204,3 +215,6 @@ others compare the policy's uncertainty, as their rules were made for."""
 
 PEER_ARMS = tuple(arm for arm in ARMS if arm not in SIGNAL_ARMS)
 """The arms on ``StudyContext.pool``."""
+
+SAFETY_ARMS = ("expert_only", "deployable")
+"""The arms whose success the safety verdict compares (``DeployableConfig.safety_trials``)."""

@@ -7,7 +7,7 @@ default: {}
 # The full-size studies (about 40 minutes on two cores): 250 training epochs, CEM over 4 shared
 # environments per threshold, 100 fresh trials per arm, the deployable study on its own trial
 # seeds with 200 + 200 calibration trials.
-full: &full
+full:
   output_dir: results/cartpole_state_full
   imitation: {training: {max_epochs: 250}}
   cem: {environments_per_episode: 4}
@@ -20,19 +20,13 @@ full: &full
     detection_trials: 50
     rules: {conformal_episodes: 50}
 
-# The deployable switch measured in full: the full-size studies for three training seeds, 200
-# fresh trials per family and arm.
+# The deployable switch measured in full: the main job's pipeline for three training seeds, the
+# expert alone and the deployable switch on 200 fresh trials per family (the other arms on the
+# first 25 of them).
 deployable_full:
-  <<: *full
   output_dir: results/cartpole_state_deployable_full
   training_seeds: 3
-  deployable:
-    trials: 200
-    seed: 8675309
-    environments_per_episode: 8
-    certification: {trials: 200, confirmation_trials: 200, ladder_factors: [0.25, 0.5, 1.0, 2.0]}
-    detection_trials: 50
-    rules: {conformal_episodes: 50}
+  deployable: {safety_trials: 200}
 
 # A few seconds of everything (the test suite's smoke run).
 tiny:
@@ -55,3 +49,4 @@ tiny:
     rules: {conformal_episodes: 2}
     detection_trials: 2
     trials: 2
+    safety_trials: 3

@@ -23,6 +23,26 @@ def test_the_default_mixture_is_the_papers_three_masses_and_the_rest_is_held_out
     assert config.objective.name == "constrained"
 
 
+@pytest.mark.parametrize("safety_trials", [29, 2.5, -1])
+def test_safety_trials_below_the_arms_trials_name_the_field(safety_trials):
+    config = DeployableConfig(trials=30, safety_trials=safety_trials)
+    with pytest.raises(ValueError, match=r"DeployableConfig.safety_trials .*>= trials \(30\)"):
+        config.validate(PARAMETER_NAMES)
+
+
+def test_the_safety_arms_get_their_own_trial_count_and_the_others_keep_theirs():
+    from diagrams.study.deployable import _by_trial_count
+    from diagrams.study.deployable_config import PEER_ARMS, SIGNAL_ARMS
+
+    same = DeployableConfig(trials=30)
+    assert _by_trial_count(PEER_ARMS, same) == [(PEER_ARMS, 30)]
+    more = DeployableConfig(trials=30, safety_trials=200)
+    groups = _by_trial_count(PEER_ARMS, more) + _by_trial_count(SIGNAL_ARMS, more)
+    counts = {arm: trials for arms, trials in groups for arm in arms}
+    assert sorted(counts) == sorted(ARMS)
+    assert {arm for arm, trials in counts.items() if trials == 200} == {"expert_only", "deployable"}
+
+
 def test_a_family_without_values_changes_nothing():
     assert FamilyConfig("nominal", {}).family(True) is None
     family = FamilyConfig("g", {"gravity": 12.0, "cart_mass": 0.5}).family(False)
