@@ -22,6 +22,7 @@ from typing import Any
 from diagrams.study.deployable_report import deployable_report
 from diagrams.study.markdown import MISSING, fmt, table
 from diagrams.study.outputs import write_text
+from diagrams.study.seed_spread import spread_lines
 
 METRICS_FILE = "metrics.json"
 
@@ -246,7 +247,41 @@ def state_section(metrics: Mapping) -> list[str]:
     lines += ["", "Every arm:", ""]
     rows = [r for mass, s in scenarios.items() for r in arms_table(s.get("arms") or {}, [mass])]
     lines += table(["cart mass", *ARM_COLUMNS], rows)
-    return lines + deployable_lines(metrics)
+    return lines + deployable_lines(metrics) + seed_safety_lines(metrics)
+
+
+def seed_safety_lines(metrics: Mapping) -> list[str]:
+    """With several training seeds: per family and seed, the deployable switch's success minus
+    the expert's and its learner share, then every arm's spread (none for one seed)."""
+    spread = metrics.get("seed_spread")
+    if not spread or "deployable" not in spread:
+        return []
+    seeds = spread["training_seeds"]
+    families = spread["deployable"]["families"]
+    first = get(metrics, "deployable", "families") or {}
+    rows = []
+    for label, arms in families.items():
+        ours, expert = arms["deployable"], arms["expert_only"]
+        gaps = [
+            d - e
+            for d, e in zip(
+                ours["success_rate"]["values"], expert["success_rate"]["values"], strict=True
+            )
+        ]
+        rows.append(
+            [
+                label,
+                fmt(get(first, label, "arms", "deployable", "trials")),
+                " / ".join(fmt(gap, "+.3f") for gap in gaps),
+                " / ".join(fmt(v, ".3f") for v in ours["success_rate"]["values"]),
+                " / ".join(fmt(v, ".3f") for v in ours["learner_share"]["values"]),
+            ]
+        )
+    header = ["family", "trials", "success minus expert's", "success", "learner share"]
+    seed_list = ", ".join(str(seed) for seed in seeds)
+    lines = ["", f"### The deployable switch per training seed ({seed_list})", ""]
+    lines += table(header, rows)
+    return lines + [""] + spread_lines(spread, level=3)
 
 
 def deployable_lines(metrics: Mapping) -> list[str]:

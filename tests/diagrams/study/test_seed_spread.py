@@ -43,3 +43,15 @@ def test_runs_over_other_scenarios_are_refused():
     other["scenarios"] = {"0.2": other["scenarios"]["0.1"]}
     with pytest.raises(ValueError, match="scenarios differ"):
         seed_spread([0, 1], [_run(1.0, 0.0), other])
+
+
+def test_the_results_file_lists_the_safety_gap_per_seed():
+    from diagrams.study.results_tables import seed_safety_lines
+
+    runs = [_run(0.99, -0.01), _run(1.0, 0.0), _run(0.97, -0.03)]
+    metrics = {"deployable": runs[0]["deployable"], "seed_spread": seed_spread([4, 5, 6], runs)}
+    metrics["deployable"]["families"]["cart_mass=0.1"]["arms"]["deployable"]["trials"] = 200
+    text = "\n".join(seed_safety_lines(metrics))
+    assert "per training seed (4, 5, 6)" in text
+    assert "| cart_mass=0.1 | 200 | -0.010 / +0.000 / -0.030 | 0.990 / 1.000 / 0.970 |" in text
+    assert seed_safety_lines({"deployable": runs[0]["deployable"]}) == []  # one seed: nothing
