@@ -261,13 +261,11 @@ def _by_trial_count(names: tuple[str, ...], config: DeployableConfig) -> list[tu
     """``names`` grouped by their trial count: ``[(arms, trials), ...]`` (the safety arms run
     ``safety_trials`` when it is set, the others ``trials``; one group when they agree)."""
     safety = config.trials if config.safety_trials is None else config.safety_trials
-    groups = [
-        (tuple(arm for arm in names if arm not in SAFETY_ARMS), config.trials),
-        (tuple(arm for arm in names if arm in SAFETY_ARMS), safety),
-    ]
     if safety == config.trials:
         return [(names, config.trials)]
-    return [(arms, trials) for arms, trials in groups if arms]
+    others = tuple(arm for arm in names if arm not in SAFETY_ARMS)
+    verdict = tuple(arm for arm in names if arm in SAFETY_ARMS)
+    return [(arms, n) for arms, n in ((others, config.trials), (verdict, safety)) if arms]
 
 
 def _safety(families: dict, tolerance: float) -> dict:

@@ -257,10 +257,9 @@ class RolloutPool:
         """Outcomes of ``specs``, in their order (equal specs run once); with ``desc``, a
         progress bar so labelled."""
         keys = [pickle.dumps(spec) for spec in specs]
-        known = dict(self._known)
         unique: dict[bytes, RolloutSpec] = {}
         for key, spec in zip(keys, specs, strict=True):
-            if key not in known:
+            if key not in self._known:
                 unique.setdefault(key, spec)
         if self._pool is not None:
             results = self._pool.imap(_run_in_worker, list(unique.values()), chunksize=1)
@@ -269,11 +268,12 @@ class RolloutPool:
                 self._local = self._worker(self._factory)
             results = map(self._local, unique.values())
         bar = tqdm(results, total=len(unique), desc=desc, disable=desc is None, leave=False)
+        ran = {}
         for (key, spec), outcome in zip(unique.items(), bar, strict=True):
-            known[key] = outcome
+            ran[key] = outcome
             if not getattr(spec, "probes", ()):
                 self._known[key] = outcome
-        return [known[key] for key in keys]
+        return [ran[key] if key in ran else self._known[key] for key in keys]
 
     def close(self) -> None:
         """Stops the worker processes."""
