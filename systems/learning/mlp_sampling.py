@@ -52,14 +52,14 @@ class FusedMLPSampler:
         self.widths = [layer.layer.in_features for layer in layers]
         self._constants: tuple | None = None
 
-    def _per_element(self, rows: int, dtype: torch.dtype) -> tuple:
+    def _per_element(self, rows: int, dtype: torch.dtype, device) -> tuple:
         """``(sizes, prior_logit, temperature, keep)`` laid out over one draw for ``rows``
-        input rows, rebuilt when a layer's rates change."""
+        input rows on ``device``, rebuilt when a layer's rates change."""
         rates = [layer._rates(dtype) for layer in self.layers]
         cached = self._constants
         if (
             cached is not None
-            and cached[0] == (rows, dtype)
+            and cached[0] == (rows, dtype, device)
             and all(a is b for a, b in zip(cached[1], rates, strict=True))
         ):
             return cached[2]
@@ -67,17 +67,17 @@ class FusedMLPSampler:
         prior = torch.cat([r[1].expand(n) for r, n in zip(rates, sizes, strict=True)])
         temperature = torch.cat(
             [
-                torch.full((n,), layer.temperature, dtype=dtype)
+                torch.full((n,), layer.temperature, dtype=dtype, device=device)
                 for layer, n in zip(self.layers, sizes, strict=True)
             ]
         )
         keep = torch.cat([(1.0 - r[0]).expand(n) for r, n in zip(rates, sizes, strict=True)])
         constants = (sizes, prior, temperature, keep)
-        self._constants = ((rows, dtype), rates, constants)
+        self._constants = ((rows, dtype, device), rates, constants)
         return constants
 
     def _masks(self, rows: int, dtype: torch.dtype, device) -> tuple[torch.Tensor, ...]:
-        sizes, prior, temperature, keep = self._per_element(rows, dtype)
+        sizes, prior, temperature, keep = self._per_element(rows, dtype, device)
         u = torch.rand(sum(sizes), dtype=dtype, device=device)
         drop_logit = prior + torch.log(u + _EPS) - torch.log(1.0 - u + _EPS)
         z = torch.sigmoid(drop_logit / temperature)
@@ -88,9 +88,9 @@ class FusedMLPSampler:
         normalizer = self.normalizer
         if normalizer is not None:
             x = (x - normalizer.obs_mean) / normalizer.obs_std
-        masks = self._masks(num_samples * batch, x.dtype, x.device)
-        core = self.core
         rows = num_samples * batch
+        masks = self._masks(rows, x.dtype, x.device)
+        core = self.core
         h = (masks[0].view(num_samples, batch, -1) * x).reshape(rows, -1)
         for index, layer in enumerate(self.layers):
             if index:
