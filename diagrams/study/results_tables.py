@@ -495,6 +495,10 @@ SECTIONS: dict[str, tuple[str, Callable[[Mapping], list[str]]]] = {
         state_section,
     ),
     "cartpole_vision": ("Partially observable cart-pole (camera images)", vision_section),
+    "cartpole_vision_full": (
+        "Partially observable cart-pole at full size (`--config_name full`)",
+        vision_section,
+    ),
     "imitation": ("Imitation checks", imitation_section),
     "swingup": ("Expert swing-up", swingup_section),
     "expert_recovery": ("The expert alone after a plant change", recovery_section),

@@ -10,7 +10,13 @@ from pydrake.systems.analysis import SimulatorConfig
 from diagrams.loop_settings import share_loop_settings
 from diagrams.study.cem import CemConfig
 from diagrams.study.demonstrations import DemonstrationConfig
-from diagrams.study.deployable_config import DeployableConfig, FamilyConfig
+from diagrams.study.certification import CertificationConfig
+from diagrams.study.deployable_config import (
+    DeployableConfig,
+    FamilyConfig,
+    SwitchingRulesConfig,
+)
+from diagrams.study.objectives import ObjectiveConfig
 from diagrams.study.threshold import (
     ThresholdEvaluationConfig,
 )
@@ -307,7 +313,11 @@ class PerceptionLearnerConfig:
 def vision_deployable() -> DeployableConfig:
     """The camera job's deployable switch: learned over the novel object and a cart-mass
     change, evaluated on those and on a pole-mass change and a late object it was not learned
-    on; fewer trials than the state job's (each camera rollout renders every tick)."""
+    on. Sized for the job's default run (each camera rollout renders every tick): 20 trials per
+    family and arm on the paper study's trial seeds (its arms on the novel object are the same
+    rollouts, run once), 60 + 60 calibration trials, and a 0.05 tolerance (the smallest risk
+    that 60 failure-free trials certify at delta 0.05: 0.95^60 = 0.046). The named config
+    ``full`` has 50 trials, 200 + 200 calibration trials and the 0.02 tolerance."""
     families = [
         FamilyConfig("novel object", novel_object=True, weight=1.0),  # the paper's scenario
         FamilyConfig("cart_mass=0.1", {"cart_mass": 0.1}, weight=1.0),  # the state job's hardest
@@ -316,12 +326,35 @@ def vision_deployable() -> DeployableConfig:
             "novel object late", novel_object=True, disturbance_time_range=[2.0, 3.0]
         ),
     ]
-    return DeployableConfig(families=families, trials=50, detection_trials=20)
+    return DeployableConfig(
+        families=families,
+        objective=ObjectiveConfig(name="constrained", tolerance=0.05),
+        trials=20,
+        seed=ThresholdEvaluationConfig.seed,
+        environments_per_episode=3,
+        certification=CertificationConfig(
+            trials=60, confirmation_trials=60, ladder_factors=[0.5, 1.0]
+        ),
+        detection_trials=8,
+        rules=SwitchingRulesConfig(fixed_threshold=0.3, conformal_episodes=20),
+    )  # DropoutDAgger's fixed threshold: the middle of this job's grid (0.03 / 0.3 / 3)
+
+
+def vision_learner() -> PerceptionLearnerConfig:
+    """The camera job's default learner: the perception recipe with 3 ensemble members, 4
+    one-cycle epochs and 2 perception-DAgger rounds of 2 epochs (``full``: 5 members, 6
+    epochs, 3 rounds of 3 epochs)."""
+    learner = PerceptionLearnerConfig(ensemble_size=3, dagger_rounds=2)
+    learner.training.max_epochs = 4
+    learner.dagger_training.max_epochs = 2
+    return learner
 
 
 @dataclasses.dataclass
 class CartPoleVisionConfig:
-    """The whole vision reproduction. Defaults are the experiment's embedded config.
+    """The whole vision reproduction. Defaults are the experiment's embedded config, sized to
+    run from nothing in under an hour on two cores; the named config ``full`` (in
+    ``scripts/scenarios/cartpole_vision.yaml``) has the full-size training and studies.
 
     Attributes:
         output_dir: Where everything is written.
@@ -374,11 +407,13 @@ class CartPoleVisionConfig:
     # with the pivot, +-2.75 m of rail (the track's +-2.4 m and the cart) fill the 64 px, and
     # the pole is drawn 0.16 m thick (~2 px): held-out NLL 2.09 after 14 epochs against 2.15
     # with the default view and a 0.08 m pole
-    training_subsample: int = 2  # ticks 0.02 s apart are near duplicates: half the cost
+    training_subsample: int = 4  # ticks 0.02 s apart are near duplicates (full: 2)
     learner: PerceptionLearnerConfig | EndToEndLearnerConfig = dataclasses.field(
-        default_factory=PerceptionLearnerConfig
+        default_factory=vision_learner
     )  # the perception learner drives alone far more reliably than the end-to-end one
-    dagger: DaggerConfig = dataclasses.field(default_factory=DaggerConfig)
+    dagger: DaggerConfig = dataclasses.field(
+        default_factory=lambda: DaggerConfig(episodes=20)
+    )  # 8k visited states per round (full: 40 episodes)
     training_seed: int = 0
     policy: PolicyConfig = dataclasses.field(
         default_factory=lambda: PolicyConfig(
@@ -398,17 +433,20 @@ class CartPoleVisionConfig:
     novel_objects: NovelObjectConfig = dataclasses.field(default_factory=NovelObjectConfig)
     cem: CemConfig = dataclasses.field(
         default_factory=lambda: CemConfig(
-            disturbance_time_range=[0.5, 2.0], environments_per_episode=8
+            disturbance_time_range=[0.5, 2.0], environments_per_episode=4
         )
-    )  # the object may appear during the swing-up or once balancing. 8 shared environments
-    # per threshold, not the state job's 4: with 4, CEM settled at 18.7, whose mean reward
-    # over the 100 evaluation trials (189) was below expert-only's (200): the 4-environment
-    # estimate of the reward was too noisy for the object's failure rate at that threshold
+    )  # the object may appear during the swing-up or once balancing. 4 shared environments
+    # per threshold (full: 8; with 4 and an earlier learner, CEM once settled where the
+    # evaluation's mean reward was below expert-only's: the paper's reward is noisy here)
     evaluation: ThresholdEvaluationConfig = dataclasses.field(
-        default_factory=lambda: ThresholdEvaluationConfig(grid=[0.03, 0.3, 3.0])
+        default_factory=lambda: ThresholdEvaluationConfig(
+            grid=[0.03, 0.3, 3.0], trials=25, sweep_points=4, sweep_trials=8
+        )
     )  # the state job's arms; its grid (0.3 / 3 / 30 N^2) moved to the decades of the
     # switching signal, the state's epistemic variance (held-out quantiles: mu0 0.16)
-    checks: VisionEvaluationConfig = dataclasses.field(default_factory=VisionEvaluationConfig)
+    checks: VisionEvaluationConfig = dataclasses.field(
+        default_factory=lambda: VisionEvaluationConfig(learner_alone_trials=25, auroc_runs=12)
+    )
     deployable: DeployableConfig = dataclasses.field(default_factory=vision_deployable)
     expert_knows_disturbance: bool = True  # as the state job: the expert has the plant's model
     workers: int = 2  # this machine's cores

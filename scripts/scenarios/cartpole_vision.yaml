@@ -2,8 +2,34 @@
 # Each entry overrides the job's defaults (diagrams.vision.config.CartPoleVisionConfig); the
 # learner is a typed variant, tagged with its config's name.
 
-# The paper's camera experiment, as `make vision` runs it (the perception learner).
+# The paper's camera experiment, as `make vision` runs it (the perception learner; under an
+# hour on two cores).
 default: {}
+
+# The full-size training and studies (about three hours on two cores): 5 ensemble members,
+# 6 + 3 x 3 epochs on every other tick, 40 DAgger episodes per round, CEM over 8 shared
+# environments, 100 fresh trials per arm, the deployable study on its own trial seeds with
+# 50 trials per family and arm and 200 + 200 calibration trials at a 0.02 tolerance.
+full:
+  output_dir: results/cartpole_vision_full
+  training_subsample: 2
+  learner: !PerceptionLearnerConfig
+    ensemble_size: 5
+    dagger_rounds: 3
+    training: {max_epochs: 6}
+    dagger_training: {max_epochs: 3}
+  dagger: {episodes: 40}
+  cem: {environments_per_episode: 8}
+  evaluation: {trials: 100, sweep_points: 8, sweep_trials: 16}
+  checks: {learner_alone_trials: 100, auroc_runs: 24}
+  deployable:
+    objective: {tolerance: 0.02}
+    trials: 50
+    seed: 8675309
+    environments_per_episode: 8
+    certification: {trials: 200, confirmation_trials: 200, ladder_factors: [0.25, 0.5, 1.0, 2.0]}
+    detection_trials: 20
+    rules: {conformal_episodes: 50}
 
 # The perception learner in a few seconds: 2-member ensemble, one perception DAgger round.
 tiny: &tiny
