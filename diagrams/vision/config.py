@@ -9,8 +9,8 @@ from pydrake.systems.analysis import SimulatorConfig
 
 from diagrams.loop_settings import share_loop_settings
 from diagrams.study.cem import CemConfig
-from diagrams.study.demonstrations import DemonstrationConfig
 from diagrams.study.certification import CertificationConfig
+from diagrams.study.demonstrations import DemonstrationConfig
 from diagrams.study.deployable_config import (
     DeployableConfig,
     FamilyConfig,
