@@ -358,6 +358,19 @@ class DdpSolver:
                 f, lz, lzz, np.ascontiguousarray(vx), np.ascontiguousarray(vxx), lower, upper, mu
             )
             return (feedforward, gains, dv1, dv2) if positive else None
+        if m > 1 and self.options.compiled:
+            feedforward, gains, dv1, dv2, positive = ddp_compiled.backward_general(
+                np.ascontiguousarray(f),
+                np.ascontiguousarray(lz),
+                np.ascontiguousarray(lzz),
+                np.ascontiguousarray(vx, dtype=float),
+                np.ascontiguousarray(vxx, dtype=float),
+                np.ascontiguousarray(lower),
+                np.ascontiguousarray(upper),
+                mu,
+                self.options.boxqp_iterations,
+            )
+            return (feedforward, gains, dv1, dv2) if positive else None
         recursion = self._backward_scalar_control if m == 1 else self._backward_general
         return recursion(f, ft, lz, lzz, vx, vxx, lower, upper, mu)
 

@@ -248,6 +248,13 @@ class SolveStatistics:
         }
 
 
+def _jacobian_kernel(model: DynamicsModel, model_vector: np.ndarray):
+    """The model's own Euler Jacobian kernel (``jacobian_kernel``, e.g. a learned model's
+    closed-form derivatives) or the one compiled from its symbolic dynamics."""
+    own = getattr(model, "jacobian_kernel", None)
+    return own if own is not None else compile_jacobians(model, model_vector)
+
+
 class DdpMpcController(LeafSystem):
     """MPC-DDP expert: input ``state`` (n), output ``control`` (m), periodic discrete update.
 
@@ -257,6 +264,9 @@ class DdpMpcController(LeafSystem):
         model_parameters: The internal model's parameter vector (default the model's nominal
             one); it becomes the default value of this system's numeric parameter, changeable
             per context with ``set_model_parameters``.
+        cost: The plan's cost (``running``, ``terminal``, their ``*_derivatives``, ``total``,
+            ``num_states``, ``num_controls``, as ``AngleAwareQuadraticCost``); default the
+            quadratic cost ``config``'s weights describe.
     """
 
     def __init__(
@@ -264,6 +274,7 @@ class DdpMpcController(LeafSystem):
         model: DynamicsModel,
         config: MpcConfig | None = None,
         model_parameters: np.ndarray | None = None,
+        cost=None,
     ) -> None:
         super().__init__()
         if not isinstance(model, DynamicsModel):
@@ -293,11 +304,11 @@ class DdpMpcController(LeafSystem):
             float_dynamics=float_dynamics,
             compiled_dynamics=model.compiled_dynamics,
             parameters=model_vector,
-            compiled_jacobians=compile_jacobians(model, model_vector) if cfg.ddp.compiled else None,
+            compiled_jacobians=_jacobian_kernel(model, model_vector) if cfg.ddp.compiled else None,
         )
         self._solver = DdpSolver(
             self._dynamics,
-            cfg.make_cost(model.angle_indices, m),
+            cfg.make_cost(model.angle_indices, m) if cost is None else cost,
             [-cfg.force_limit] * m,
             [cfg.force_limit] * m,
             cfg.ddp,

@@ -38,13 +38,14 @@ import dataclasses
 import math
 from typing import Any
 
+import numba
 import numpy as np
 from pydrake.math import max as drake_max
 from pydrake.math import min as drake_min
 from pydrake.systems.framework import BasicVector_, LeafSystem_
 from pydrake.systems.scalar_conversion import TemplateSystem
 
-from systems.plants.model import check_named_values
+from systems.plants.model import COMPILED_DYNAMICS_SIGNATURE, check_named_values
 
 STATE_NAMES = ("x", "y", "yaw", "vx", "vy", "yaw_rate")
 """Names of the six state coordinates, in order."""
@@ -195,6 +196,90 @@ def bicycle_dynamics(state: Any, control: Any, parameters: Any) -> np.ndarray:
     )
 
 
+@numba.cfunc(COMPILED_DYNAMICS_SIGNATURE, cache=True)
+def bicycle_dynamics_compiled(
+    state: np.ndarray, control: np.ndarray, parameters: np.ndarray, out: np.ndarray
+) -> None:
+    """``bicycle_dynamics`` for one state, compiled (the expert's rollouts): a ``numba.cfunc``
+    of ``systems.plants.model.COMPILED_DYNAMICS_SIGNATURE`` writing ``xdot`` into ``out``
+    (a test checks it against the generic formula to 1e-12)."""
+    mass, inertia, l_front, l_rear = parameters[0], parameters[1], parameters[2], parameters[3]
+    mu, b_front, b_rear, shape = parameters[4], parameters[5], parameters[6], parameters[7]
+    steer_limit, drive, roll, aero, g = (
+        parameters[8],
+        parameters[9],
+        parameters[10],
+        parameters[11],
+        parameters[12],
+    )
+    yaw, vx, vy, yaw_rate = state[2], state[3], state[4], state[5]
+    delta = control[0] * steer_limit
+    speed = math.sqrt(vx * vx + STANDSTILL_SPEED * STANDSTILL_SPEED)
+    alpha_front = math.atan((vy + l_front * yaw_rate) / speed) - delta
+    alpha_rear = math.atan((vy - l_rear * yaw_rate) / speed)
+    wheelbase = l_front + l_rear
+    force_front = (
+        -mu * (mass * g * l_rear / wheelbase) * math.sin(shape * math.atan(b_front * alpha_front))
+    )
+    force_rear = (
+        -mu * (mass * g * l_front / wheelbase) * math.sin(shape * math.atan(b_rear * alpha_rear))
+    )
+    drag = roll * mass * g * math.tanh(vx / 0.1) + aero * vx * math.sqrt(vx * vx + 1e-6)
+    cos_delta, sin_delta = math.cos(delta), math.sin(delta)
+    cos_yaw, sin_yaw = math.cos(yaw), math.sin(yaw)
+    out[0] = vx * cos_yaw - vy * sin_yaw
+    out[1] = vx * sin_yaw + vy * cos_yaw
+    out[2] = yaw_rate
+    out[3] = (control[1] * drive - force_front * sin_delta - drag) / mass + vy * yaw_rate
+    out[4] = (force_rear + force_front * cos_delta) / mass - vx * yaw_rate
+    out[5] = (l_front * force_front * cos_delta - l_rear * force_rear) / inertia
+
+
+class BicycleModel:
+    """The dynamic bicycle as the expert's model (``systems.plants.model.DynamicsModel``): the
+    true model, beside which the learned one (``systems.plants.ssgp_bicycle``) is measured.
+
+    Args:
+        params: The nominal physical parameters (default ``BicycleParams()``); a model with
+            mis-set tyre constants is this class with other ``params``.
+    """
+
+    num_states = 6
+    num_controls = 2
+    parameter_names = PARAMETER_NAMES
+    angle_indices = (2,)
+
+    def __init__(self, params: BicycleParams | None = None) -> None:
+        self.params = BicycleParams() if params is None else dataclasses.replace(params)
+        self.params.validate()
+        self.compiled_dynamics = bicycle_dynamics_compiled
+
+    def default_parameters(self) -> np.ndarray:
+        """The ``PARAMETER_NAMES`` vector of ``params``."""
+        return self.params.as_vector()
+
+    def check_parameters(self, values) -> None:
+        """``check_bicycle_parameters``."""
+        check_bicycle_parameters("bicycle model", values)
+
+    @staticmethod
+    def dynamics(state: Any, control: Any, parameters: Any) -> np.ndarray:
+        """``bicycle_dynamics`` (the expert's box keeps the controls within ``[-1, 1]``)."""
+        return bicycle_dynamics(state, control, parameters)
+
+    @staticmethod
+    def float_dynamics(state: list, control: list, parameters: list) -> list:
+        """``bicycle_dynamics`` on one state, as floats (the compiled formula)."""
+        out = np.empty(6)
+        bicycle_dynamics_compiled(
+            np.array(state, dtype=float),
+            np.array(control, dtype=float),
+            np.array(parameters, dtype=float),
+            out,
+        )
+        return out.tolist()
+
+
 @TemplateSystem.define("BicyclePlant_")
 def BicyclePlant_(T):  # noqa: N802 (Drake's template naming)
     """Template over the scalar type; use ``BicyclePlant`` for ``float``."""
@@ -265,6 +350,7 @@ def kinematic_turn_radius(params: BicycleParams, steering: float) -> float:
 
 
 __all__ = [
+    "BicycleModel",
     "BicycleParams",
     "BicyclePlant",
     "BicyclePlant_",
@@ -272,6 +358,7 @@ __all__ = [
     "PARAMETER_NAMES",
     "STATE_NAMES",
     "bicycle_dynamics",
+    "bicycle_dynamics_compiled",
     "body_accelerations",
     "check_bicycle_parameters",
     "kinematic_turn_radius",

@@ -60,7 +60,9 @@ class DynamicsModel(Protocol):
     # Optional fast paths (``None`` where a model has none):
     # float_dynamics(x: list[n], u: list[m], parameters: list[p]) -> n floats, bit-identical to
     # ``dynamics`` on one state; compiled_dynamics: a ``numba.cfunc`` of
-    # ``COMPILED_DYNAMICS_SIGNATURE``.
+    # ``COMPILED_DYNAMICS_SIGNATURE``. A model may also offer ``jacobian_kernel(states,
+    # controls, parameters, time_step, a_out, b_out)`` (the Euler Jacobians, equal to autodiff
+    # through ``dynamics``): the expert then uses it instead of compiling the symbolic ones.
     float_dynamics: Callable[[list, list, list], Sequence[float]] | None
     compiled_dynamics: Callable[..., None] | None
 

@@ -331,3 +331,54 @@ def test_scalar_control_recursion_matches_the_general_one():
         # A Q_uu that regularisation cannot make positive: both report it.
         assert solver._backward_scalar_control(*args, -1e9) is None
         assert not ddp_compiled.backward_scalar_control(*args[:1], *args[2:], -1e9)[-1]
+
+
+def test_compiled_box_qp_matches_the_interpreted_one():
+    rng = np.random.default_rng(4)
+    for _ in range(30):
+        m = int(rng.integers(2, 4))
+        root = rng.normal(size=(m, m))
+        hessian = root @ root.T + 0.1 * np.eye(m)
+        gradient = rng.normal(size=m) * 5
+        lower, upper = -np.ones(m), np.ones(m)
+        start = rng.uniform(-1, 1, m)
+        want, want_free = _box_qp(hessian, gradient, lower, upper, start, 100)
+        got, got_free = ddp_compiled.box_qp(hessian, gradient, lower, upper, start, 100)
+        np.testing.assert_allclose(got, want, rtol=1e-12, atol=1e-12)
+        np.testing.assert_array_equal(got_free, want_free)
+
+
+def test_compiled_general_recursion_matches_the_interpreted_one():
+    # Two bounded inputs (a planar double integrator): the m > 1 box-QP recursion compiled
+    # against DdpSolver._backward_general, with knots where the bounds bind and where not.
+    def dynamics(x, u):
+        return np.array([x[2], x[3], u[0], u[1]])
+
+    model = EulerDiscretization(dynamics, 4, 2, 0.05)
+    cost = AngleAwareQuadraticCost([1, 1, 0.1, 0.1], [0.01, 0.01], [100, 100, 10, 10])
+    solver = DdpSolver(model, cost, [-1.0, -1.0], [1.0, 1.0])
+    rng = np.random.default_rng(12)
+    clamped_rows = []
+    for scale in (0.1, 0.3, 1.0, 3.0, 10.0):
+        controls = np.clip(rng.normal(size=(40, 2)) * 0.5, -1, 1)
+        states = solver.rollout(rng.normal(size=4) * scale, controls)
+        a, b = model.jacobians(states[:-1], controls)
+        lx, lu, lxx, luu = cost.running_derivatives(states[:-1], controls)
+        vx, vxx = cost.terminal_derivatives(states[-1])
+        f = np.concatenate([a, b], axis=2)
+        lz = np.concatenate([lx, lu], axis=1) * 0.05
+        lzz = np.zeros((40, 6, 6))
+        lzz[:, :4, :4], lzz[:, 4:, 4:] = lxx * 0.05, luu * 0.05
+        bounds = (-1.0 - controls, 1.0 - controls)
+        want = solver._backward_general(
+            f, np.transpose(f, (0, 2, 1)), lz, lzz, vx, vxx, *bounds, 1e-3
+        )
+        *got, positive = ddp_compiled.backward_general(
+            f, lz, lzz, np.ascontiguousarray(vx), np.ascontiguousarray(vxx), *bounds, 1e-3, 100
+        )
+        assert positive
+        clamped_rows.append((want[1] == 0).all(axis=2))
+        for value, reference in zip(got, want, strict=True):
+            np.testing.assert_allclose(value, reference, rtol=1e-9, atol=1e-9)
+    clamped = np.concatenate(clamped_rows)
+    assert clamped.any() and not clamped.all()  # both branches are exercised
