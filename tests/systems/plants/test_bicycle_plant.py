@@ -110,3 +110,19 @@ def test_bad_parameters_name_the_field():
     with pytest.raises(ValueError, match="unknown"):
         BicyclePlant().set_parameters(BicyclePlant().CreateDefaultContext(), grip=1.0)
     assert len(BicycleParams().as_vector()) == len(PARAMETER_NAMES)
+
+
+def test_compiled_dynamics_equal_the_generic_formula():
+    from systems.plants.bicycle import BicycleModel
+
+    rng = np.random.default_rng(7)
+    model = BicycleModel()
+    for _ in range(20):
+        state = np.concatenate([rng.normal(0, 3, 3), [rng.uniform(0, 7)], rng.normal(0, 0.5, 2)])
+        control = rng.uniform(-1, 1, 2)
+        np.testing.assert_allclose(
+            model.float_dynamics(list(state), list(control), list(model.default_parameters())),
+            bicycle_dynamics(state, control, model.default_parameters()),
+            rtol=1e-12,
+            atol=1e-12,
+        )
