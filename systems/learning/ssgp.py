@@ -73,6 +73,11 @@ class SsgpConfig:
             check_positive(owner, initial_signal_std=self.initial_signal_std)
 
 
+LOG_BOUNDS = (-7.0, 7.0)
+"""Bounds of the log hyperparameters in the marginal likelihood (``sn`` >= 1e-3 ``sf`` at
+worst, lengthscales within ``e^+-7`` standard deviations)."""
+
+
 @numba.njit(cache=True)
 def _rank_one_update(lower: np.ndarray, x: np.ndarray) -> None:
     n = x.shape[0]
@@ -235,7 +240,7 @@ class SparseSpectrumGP:
             start_value = float(-_torch_log_marginal_likelihood(z, y, omega, parameters) / len(y))
         best = (start_value, start)
         optimizer.step(closure)
-        found = parameters.detach().numpy().copy()
+        found = np.clip(parameters.detach().numpy(), *LOG_BOUNDS)
         with torch.no_grad():
             value = float(-_torch_log_marginal_likelihood(z, y, omega, parameters) / len(y))
         if np.all(np.isfinite(found)) and value < best[0]:
@@ -288,7 +293,12 @@ class SparseSpectrumGP:
 
 
 def _torch_log_marginal_likelihood(z, y, omega, parameters) -> torch.Tensor:
-    """``log N(y | 0, Phi Phi' + sn^2 I)`` through ``A = Phi' Phi + sn^2 I`` (Woodbury)."""
+    """``log N(y | 0, Phi Phi' + sn^2 I)`` through ``A = Phi' Phi + sn^2 I`` (Woodbury).
+
+    The log hyperparameters are clamped into ``LOG_BOUNDS`` (an L-BFGS trial step can reach
+    absurd values; the clamp keeps ``A`` positive definite there, and the fit never ends
+    outside it on data with any spread)."""
+    parameters = torch.clamp(parameters, *LOG_BOUNDS)
     dim = omega.shape[1]
     lengthscales = torch.exp(parameters[:dim])
     signal_std, noise_std = torch.exp(parameters[dim]), torch.exp(parameters[dim + 1])

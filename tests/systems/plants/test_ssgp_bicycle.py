@@ -8,7 +8,7 @@ from pydrake.autodiffutils import ExtractGradient, InitializeAutoDiff
 from systems.control.discretization import EulerDiscretization
 from systems.learning.ssgp import SsgpConfig
 from systems.plants.bicycle import BicycleParams, body_accelerations
-from systems.plants.ssgp_bicycle import SsgpBicycleModel
+from systems.plants.ssgp_bicycle import SsgpBicycleModel, pack_layout
 
 PARAMETERS = BicycleParams().as_vector()
 
@@ -94,10 +94,21 @@ def test_the_model_learns_the_accelerations(model):
     assert np.all(rmse < 0.25 * accelerations.std(axis=0))
 
 
-def test_errors_are_named():
+def test_the_packed_vector_is_the_expert_s_parameters(model):
+    packed = model.default_parameters()
+    assert len(model.parameter_names) == len(packed)
+    states, controls = _knots(5, 6)
+    changed = packed.copy()
+    changed[pack_layout(int(packed[0]))["cosine"]] *= 2.0  # the cosine weights doubled
+    for state, control in zip(states, controls, strict=True):
+        base = np.array(model.float_dynamics(list(state), list(control), packed))
+        assert not np.allclose(model.float_dynamics(list(state), list(control), changed), base)
+
+
+def test_errors_are_named(model):
     with pytest.raises(RuntimeError, match="not fitted"):
         SsgpBicycleModel().float_dynamics([0.0] * 6, [0.0, 0.0])
-    with pytest.raises(ValueError, match="no parameters"):
-        SsgpBicycleModel().check_parameters({"friction": 0.5})
+    with pytest.raises(ValueError, match="no parameter 'friction'"):
+        model.check_parameters({"friction": 0.5})
     with pytest.raises(ValueError, match=r"\(n, 3\)"):
         SsgpBicycleModel().fit(np.zeros((4, 5)), np.zeros((4, 2)))
