@@ -4,7 +4,7 @@ VENV := .venv
 PY := $(VENV)/bin/python
 STAMP := $(VENV)/.installed
 
-.PHONY: venv run vision test benchmark swingup imitation recovery results format clean
+.PHONY: venv run vision test benchmark swingup imitation recovery drive-expert results format clean
 
 $(STAMP): requirements.lock pyproject.toml
 	test -x $(PY) || $(PYTHON) -m venv $(VENV)
@@ -32,6 +32,10 @@ swingup: $(STAMP)
 ## The expert alone after told plant changes: does the safety net hold?
 recovery: $(STAMP)
 	$(VENV)/bin/safe-mpc-expert-recovery
+
+## The driving expert: SSGP identification, then MPC-DDP laps of the oval (results/driving/expert).
+drive-expert: $(STAMP)
+	$(PY) -m diagrams.experiments.drive_expert
 
 ## The test suite (what CI runs).
 test: $(STAMP)

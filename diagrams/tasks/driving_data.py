@@ -5,8 +5,9 @@
 a system-identification step: the GP inputs ``z_k = [vx, vy, yaw_rate, steering, throttle]``
 at each control tick and the accelerations ``(v_{k+1} - v_k) / dt`` over the tick (forward
 differences of the logged body velocities, the control held over the tick, plus the sensors'
-noise), i.e. what the expert's Euler model must predict. ``identification_metrics`` fits the SSGP and two baselines
-(linear regression on ``[z, 1]``, and the bicycle with hand-tuned, mis-set tyre constants) and
+noise), i.e. what the expert's Euler model must predict. ``identification_metrics`` fits the
+SSGP and two baselines (linear regression on ``[z, 1]``, and the bicycle with hand-tuned,
+mis-set tyre constants) and
 reports their held-out RMSE, the SSGP's held-out log likelihood before and after the
 marginal-likelihood fit, and how far its incremental update is from a batch refit.
 """

@@ -86,12 +86,17 @@ class EulerDiscretization:
             raise ValueError("EulerDiscretization.compiled_jacobians needs its parameters array")
         self.compiled_dynamics = compiled_dynamics
         self.compiled_jacobians = compiled_jacobians
-        self.parameters = None if parameters is None else np.asarray(parameters, dtype=float)
-        if self.parameters is not None and self.parameters is not parameters:
+        # Shared, never copied: a float64 array as given (numpy may hand back a new view of an
+        # equal dtype, e.g. for an unpickled array, so the array itself is checked and kept).
+        if parameters is not None and not (
+            isinstance(parameters, np.ndarray) and parameters.dtype == np.float64
+        ):
             raise ValueError(
                 "EulerDiscretization.parameters must be a float64 numpy array (it is shared, "
                 f"not copied), got {type(parameters).__name__}"
+                + (f" of {parameters.dtype}" if isinstance(parameters, np.ndarray) else "")
             )
+        self.parameters = parameters
         self.num_states = num_states
         self.num_controls = num_controls
         self.time_step = float(time_step)

@@ -1,0 +1,234 @@
+"""The driving expert: identify an SSGP model of the rally car, then lap the oval with MPC-DDP
+on it (and on the true model beside it), with and without a parked obstacle.
+
+Stages: excited identification laps with the true-model expert (``diagrams.tasks.driving_data``);
+the SSGP fit against a linear-regression baseline and a mis-set bicycle on held-out laps; the
+expert on each model from ``trials`` seeded starts (position and heading perturbed) for
+``laps`` laps, then again with an obstacle parked on the centreline; figures of one run, camera
+frames from the car, and a Meshcat replay. Outputs go to ``results/driving/expert/``.
+"""
+
+import dataclasses
+import math
+import multiprocessing
+import time
+from concurrent.futures import ProcessPoolExecutor
+from pathlib import Path
+
+import numpy as np
+from pydrake.common.yaml import yaml_dump_typed
+from tqdm import tqdm
+
+from diagrams.expert_rollout import ExpertRollout
+from diagrams.study.cli import run_job
+from diagrams.study.outputs import write_job_outputs
+from diagrams.tasks.driving import DrivingStartConfig, DrivingTask, driving_mpc_config
+from diagrams.tasks.driving_cost import TrackCostConfig
+from diagrams.tasks.driving_data import (
+    DrivingDataConfig,
+    collect_driving_data,
+    identification_metrics,
+)
+from diagrams.tasks.driving_report import driving_figures, driving_report
+from systems.learning.ssgp import SsgpConfig
+from systems.plants.bicycle import BicycleParams
+from systems.validation import check_count, check_positive
+from systems.world.track import OvalTrackConfig
+
+MODELS = ("ssgp", "true")
+"""The expert's two models: the learned one and the simulator's own."""
+
+
+@dataclasses.dataclass
+class DriveExpertConfig:
+    """The driving expert job. Defaults are the job's embedded config.
+
+    Attributes:
+        output_dir: Where everything is written.
+        track: The oval.
+        car: The simulated car's physical constants.
+        start: Where the trials start.
+        data: The identification laps.
+        heldout: Held-out laps (another seed) for the models' comparison.
+        ssgp: The learned model's settings.
+        cost: The expert's cost.
+        horizon: The expert's horizon (knots of 0.02 s).
+        trials: Seeded starts per model and condition.
+        laps: Laps each trial must drive.
+        obstacle_arc_length: Where the obstacle is parked on the centreline (m from the start
+            line; the top straight's middle by default).
+        collision_distance: A trial with the obstacle fails when the car's centre comes closer
+            to the obstacle's centre than this (m): half the car's length plus the obstacle's
+            radius.
+        seed: Seed of the trials' starts.
+        workers: Trial processes (results do not depend on it).
+    """
+
+    output_dir: str = "results/driving/expert"
+    track: OvalTrackConfig = dataclasses.field(default_factory=OvalTrackConfig)
+    car: BicycleParams = dataclasses.field(default_factory=BicycleParams)
+    start: DrivingStartConfig = dataclasses.field(default_factory=DrivingStartConfig)
+    data: DrivingDataConfig = dataclasses.field(default_factory=DrivingDataConfig)
+    heldout: DrivingDataConfig = dataclasses.field(
+        default_factory=lambda: DrivingDataConfig(runs=1, seed=1)
+    )
+    ssgp: SsgpConfig = dataclasses.field(
+        default_factory=lambda: SsgpConfig(frequencies=60, fit_iterations=60)
+    )  # 120 features per acceleration: held-out RMSE at the sensors' noise level
+    cost: TrackCostConfig = dataclasses.field(default_factory=TrackCostConfig)
+    horizon: int = 75  # 1.5 s
+    trials: int = 100
+    laps: float = 3.0  # the paper's test: three laps without leaving the track
+    obstacle_arc_length: float = 26.84  # half + pi R + half the top straight: its middle
+    collision_distance: float = 0.65  # 0.45 m half car + 0.2 m cone
+    seed: int = 2024
+    workers: int = 2  # this machine's cores
+
+    def validate(self) -> None:
+        """Raises ValueError naming the bad field."""
+        owner = "DriveExpertConfig"
+        check_count(owner, trials=self.trials, workers=self.workers)
+        check_count(owner, minimum=2, horizon=self.horizon)
+        check_positive(owner, laps=self.laps, collision_distance=self.collision_distance)
+        for part in (
+            self.track,
+            self.car,
+            self.start,
+            self.data,
+            self.heldout,
+            self.ssgp,
+            self.cost,
+        ):
+            part.validate()
+
+    def task(self) -> DrivingTask:
+        """The driving task these settings describe."""
+        return DrivingTask(self.track, self.car, self.start)
+
+    def duration(self) -> float:
+        """A trial's length (s): ``laps`` laps at the target speed and half a second more."""
+        return self.laps * self.task().track.length / self.cost.target_speed + 0.5
+
+
+def _obstacle(config: DriveExpertConfig) -> list[list[float]]:
+    x, y, _ = config.task().track.centreline(config.obstacle_arc_length)
+    return [[float(x), float(y)]]
+
+
+def _trial(arguments) -> dict:
+    """One seeded trial (a worker's unit): ``(config, model or None, seed, obstacles)``."""
+    config, model, seed, obstacles = arguments
+    task = config.task()
+    expert = task.make_expert(model, obstacles, config.cost, driving_mpc_config(config.horizon))
+    rollout = ExpertRollout(task, expert, 0.02, task.simulator_config())
+    start = task.draw_start(np.random.default_rng((config.seed, seed)))
+    episode = rollout.run(start, config.duration())
+    states = episode.logs["state"]
+    laps = task.laps(states)
+    closest = task.closest_approach(states, obstacles)
+    lateral = np.abs(task.track.lateral(states[:, 0], states[:, 1]))
+    success = episode.success and laps >= config.laps - 0.01 and closest > config.collision_distance
+    return {
+        "success": bool(success),
+        "laps": laps,
+        "left_track": bool(episode.ended_early),
+        "max_lateral_m": float(np.max(lateral)),
+        "closest_approach_m": closest if math.isfinite(closest) else None,
+        "tick_ms": list(episode.solve_ms),
+    }
+
+
+def _summary(outcomes: list[dict]) -> dict:
+    ticks = np.concatenate([o.pop("tick_ms") for o in outcomes])
+    successes = sum(o["success"] for o in outcomes)
+    closest = [o["closest_approach_m"] for o in outcomes if o["closest_approach_m"] is not None]
+    return {
+        "successes": int(successes),
+        "trials": len(outcomes),
+        "left_track": int(sum(o["left_track"] for o in outcomes)),
+        "worst_max_lateral_m": float(max(o["max_lateral_m"] for o in outcomes)),
+        "smallest_closest_approach_m": float(min(closest)) if closest else None,
+        "tick_ms": {"median": float(np.median(ticks)), "p90": float(np.percentile(ticks, 90))},
+    }
+
+
+def _drive_trials(config: DriveExpertConfig, model, progress: bool) -> dict:
+    """Every model on every condition: ``{model: {condition: summary}}``."""
+    conditions = {"free": [], "obstacle": _obstacle(config)}
+    jobs = [
+        (name, condition, (config, model if name == "ssgp" else None, k, obstacles))
+        for name in MODELS
+        for condition, obstacles in conditions.items()
+        for k in range(config.trials)
+    ]
+    context = multiprocessing.get_context("spawn")
+    with ProcessPoolExecutor(config.workers, mp_context=context) as pool:
+        outcomes = list(
+            tqdm(
+                pool.map(_trial, [job[2] for job in jobs]),
+                total=len(jobs),
+                desc="drive trials",
+                disable=not progress,
+            )
+        )
+    results: dict = {name: {} for name in MODELS}
+    for name in MODELS:
+        for condition in conditions:
+            picked = [
+                o for job, o in zip(jobs, outcomes, strict=True) if job[:2] == (name, condition)
+            ]
+            results[name][condition] = _summary(picked)
+    return results
+
+
+def run_drive_expert(config: DriveExpertConfig, progress: bool = True) -> dict:
+    """The whole job; writes the outputs and returns the metrics."""
+    config.validate()
+    started = time.perf_counter()
+    output = Path(config.output_dir)
+    output.mkdir(parents=True, exist_ok=True)
+    task = config.task()
+    timings: dict = {"workers": config.workers}
+    stage = time.perf_counter()
+    train = collect_driving_data(task, config.data, stream=0)
+    heldout = collect_driving_data(task, config.heldout, stream=1)
+    timings["data_seconds"] = time.perf_counter() - stage
+    stage = time.perf_counter()
+    model, identification = identification_metrics(train, heldout, config.ssgp)
+    timings["fit_seconds"] = time.perf_counter() - stage
+    stage = time.perf_counter()
+    driving = _drive_trials(config, model, progress)
+    timings["trials_seconds"] = time.perf_counter() - stage
+    metrics = {
+        "identification": identification,
+        "driving": driving,
+        "laps": config.laps,
+        "trials": config.trials,
+        "obstacle": _obstacle(config)[0],
+        "track_length_m": task.track.length,
+    }
+    driving_figures(config, task, model, heldout, _obstacle(config), output)
+    timings["wall_seconds"] = time.perf_counter() - started
+    report = driving_report(metrics)
+    return write_job_outputs(output, metrics, timings, yaml_dump_typed(config), report)
+
+
+def _lines(metrics: dict) -> list[str]:
+    lines = []
+    for name in MODELS:
+        for condition, summary in metrics["driving"][name].items():
+            lines.append(
+                f"{name} model, {condition}: {summary['successes']}/{summary['trials']} trials"
+                f" drove {metrics['laps']} laps, median tick {summary['tick_ms']['median']:.1f} ms"
+            )
+    return lines
+
+
+def main(argv: list[str] | None = None) -> None:
+    """Command-line entry point."""
+    description = __doc__.splitlines()[0]
+    run_job(argv, description, DriveExpertConfig, "drive_expert", run_drive_expert, _lines)
+
+
+if __name__ == "__main__":
+    main()

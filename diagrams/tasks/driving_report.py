@@ -1,0 +1,154 @@
+"""The driving expert job's pictures and report: one logged lap over the track, its lateral
+error and steering, the SSGP's prediction error over held-out laps, frames from the car's
+camera, and a standalone Meshcat replay."""
+
+import matplotlib.pyplot as plt
+import numpy as np
+from pydrake.geometry import Meshcat, SceneGraph
+from pydrake.systems.framework import DiagramBuilder
+from pydrake.systems.primitives import ConstantVectorSource
+
+from diagrams.builders import MakeClosedLoopDiagram
+from diagrams.study.outputs import write_text
+from diagrams.tasks.driving import CONTROL_PERIOD, driving_mpc_config
+from systems.plants.ssgp_bicycle import OUTPUT_NAMES
+from systems.world.track_scene import AddOnboardCamera, add_track_scene
+
+
+def _lap(config, task, model, obstacles, meshcat=None):
+    """One logged lap (at most the trials' length) of the SSGP expert with the obstacle, from
+    the first trial's start (a Meshcat recording if given)."""
+    expert = task.make_expert(model, obstacles, config.cost, driving_mpc_config(config.horizon))
+    loop = MakeClosedLoopDiagram(task, expert, CONTROL_PERIOD, meshcat=meshcat)
+    start = task.draw_start(np.random.default_rng((config.seed, 0)))
+    simulator = loop.create_simulator(start, initialize=False)
+    expert.GetInputPort("enable").FixValue(
+        expert.GetMyMutableContextFromRoot(simulator.get_mutable_context()), [1.0]
+    )
+    if loop.visualizer is not None:
+        loop.visualizer.StartRecording()
+    simulator.Initialize()
+    simulator.AdvanceTo(min(task.track.length / config.cost.target_speed + 0.5, config.duration()))
+    if loop.visualizer is not None:
+        loop.visualizer.StopRecording()
+        loop.visualizer.PublishRecording()
+    return loop.logs(simulator.get_context())
+
+
+def _plot_track(task, logs, obstacles, path) -> None:
+    track = task.track
+    s = np.linspace(0, track.length, 400)
+    figure, axis = plt.subplots(figsize=(8, 4.5))
+    for offset, style in ((-track.half_width, "k-"), (track.half_width, "k-"), (0.0, "k:")):
+        x, y, _ = track.centreline(s, offset)
+        axis.plot(np.append(x, x[0]), np.append(y, y[0]), style, linewidth=1)
+    axis.plot(logs["state"][:, 0], logs["state"][:, 1], "C3", label="SSGP-DDP expert")
+    for ox, oy in obstacles:
+        axis.plot(ox, oy, "o", color="C1", markersize=8, label="obstacle")
+    axis.set_aspect("equal")
+    axis.set_xlabel("x (m)")
+    axis.set_ylabel("y (m)")
+    axis.legend(loc="upper right")
+    figure.tight_layout()
+    figure.savefig(path, dpi=120)
+    plt.close(figure)
+
+
+def _plot_traces(task, logs, path) -> None:
+    states, time = logs["state"], logs["time"]
+    figure, axes = plt.subplots(2, 1, figsize=(8, 5), sharex=True)
+    axes[0].plot(time, task.track.lateral(states[:, 0], states[:, 1]))
+    axes[0].axhline(task.track.half_width, color="k", linewidth=0.8)
+    axes[0].axhline(-task.track.half_width, color="k", linewidth=0.8)
+    axes[0].set_ylabel("lateral error (m)")
+    axes[1].plot(time[:-1], logs["control"][:, 0], label="steering")
+    axes[1].plot(time[:-1], logs["control"][:, 1], label="throttle")
+    axes[1].set_ylabel("command")
+    axes[1].set_xlabel("t (s)")
+    axes[1].legend()
+    figure.tight_layout()
+    figure.savefig(path, dpi=120)
+    plt.close(figure)
+
+
+def _plot_prediction_error(model, heldout, path) -> None:
+    errors = model.accelerations(heldout["inputs"].T).T - heldout["accelerations"]
+    time = np.arange(len(errors)) * CONTROL_PERIOD
+    figure, axes = plt.subplots(3, 1, figsize=(8, 6), sharex=True)
+    for k, name in enumerate(OUTPUT_NAMES):
+        axes[k].plot(time, errors[:, k], linewidth=0.6)
+        axes[k].set_ylabel(f"{name} error")
+    axes[-1].set_xlabel("held-out time (s)")
+    figure.tight_layout()
+    figure.savefig(path, dpi=120)
+    plt.close(figure)
+
+
+def camera_frames(task, states: np.ndarray) -> list[np.ndarray]:
+    """The car's left-camera RGB frames ``(80, 160, 3)`` at each of ``states``."""
+    builder = DiagramBuilder()
+    scene_graph = builder.AddSystem(SceneGraph())
+    source = builder.AddSystem(ConstantVectorSource(np.zeros(6)))
+    geometry = add_track_scene(builder, source.get_output_port(), scene_graph, task.track)
+    camera = AddOnboardCamera(builder, scene_graph, geometry)
+    diagram = builder.Build()
+    context = diagram.CreateDefaultContext()
+    source_context = source.GetMyMutableContextFromRoot(context)
+    frames = []
+    for state in states:
+        source.get_mutable_source_value(source_context).SetFromVector(state)
+        image = camera.color_image_output_port().Eval(camera.GetMyContextFromRoot(context))
+        frames.append(np.array(image.data)[:, :, :3].copy())
+    return frames
+
+
+def _plot_frames(frames, path) -> None:
+    figure, axes = plt.subplots(2, 3, figsize=(9, 3.2))
+    for axis, frame in zip(axes.flat, frames, strict=False):
+        axis.imshow(frame, interpolation="nearest")
+        axis.axis("off")
+    figure.tight_layout()
+    figure.savefig(path, dpi=120)
+    plt.close(figure)
+
+
+def driving_figures(config, task, model, heldout, obstacles, output) -> None:
+    """Writes ``track.png``, ``traces.png``, ``ssgp_prediction_error.png``, ``frames.png``
+    and ``replay.html`` into ``output``."""
+    meshcat = Meshcat()
+    logs = _lap(config, task, model, obstacles, meshcat)
+    write_text(output / "replay.html", meshcat.StaticHtml())
+    _plot_track(task, logs, obstacles, output / "track.png")
+    _plot_traces(task, logs, output / "traces.png")
+    _plot_prediction_error(model, heldout, output / "ssgp_prediction_error.png")
+    picks = np.linspace(0, len(logs["state"]) - 1, 6).astype(int)
+    _plot_frames(camera_frames(task, logs["state"][picks]), output / "frames.png")
+
+
+def driving_report(metrics: dict) -> str:
+    """``report.md``: the models' held-out RMSE and the trials per model and condition."""
+    rmse = metrics["identification"]["heldout_rmse"]
+    lines = ["# Driving expert", "", "Held-out RMSE of the accelerations:", ""]
+    lines += [
+        "| model | " + " | ".join(OUTPUT_NAMES) + " |",
+        "|---" * (len(OUTPUT_NAMES) + 1) + "|",
+    ]
+    for name, values in rmse.items():
+        lines.append(f"| {name} | " + " | ".join(f"{values[k]:.4f}" for k in OUTPUT_NAMES) + " |")
+    lines += [
+        "",
+        f"Trials ({metrics['laps']} laps each):",
+        "",
+        "| model | condition | success | left track | median tick (ms) |",
+        "|---|---|---|---|---|",
+    ]
+    for name, conditions in metrics["driving"].items():
+        for condition, summary in conditions.items():
+            lines.append(
+                f"| {name} | {condition} | {summary['successes']}/{summary['trials']} |"
+                f" {summary['left_track']} | {summary['tick_ms']['median']:.1f} |"
+            )
+    return "\n".join(lines) + "\n"
+
+
+__all__ = ["camera_frames", "driving_figures", "driving_report"]
