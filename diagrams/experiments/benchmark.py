@@ -61,6 +61,10 @@ Each section adds its keys to the file (existing keys from other sections are ke
   ``..._batched_vs_loop_ratio`` is batched over loop, ``..._max_abs_difference`` their largest
   difference.
 
+* ``drive_mpc_update_ms``, ``drive_render_ms``, ``drive_expert_realtime_factor`` (and their
+  baselines): the driving expert's tick, camera frame and loop
+  (``diagrams.tasks.driving_benchmark``).
+
 The policy section times an untrained network of the experiment's architecture (the cost does
 not depend on the weights), or ``--checkpoint`` if given; the vision section uses
 ``results/cartpole_vision/policy.pt`` if it exists, else an untrained learner of the
@@ -90,6 +94,7 @@ from diagrams.study.expert_trials import (
 from diagrams.study.outputs import write_json
 from diagrams.study.pool import RolloutSpec
 from diagrams.tasks.cartpole import CartPoleTask
+from diagrams.tasks.driving_benchmark import benchmark_driving
 from systems.control.ddp import DdpSolver
 from systems.control.discretization import EulerDiscretization, SystemEulerDiscretization
 from systems.control.mpc import DdpMpcController, MpcConfig
@@ -520,6 +525,7 @@ SECTIONS = {
     "policy": benchmark_policy,
     "vision": benchmark_vision,
     "ensemble": benchmark_ensemble_trunk,
+    "driving": benchmark_driving,
 }
 
 

@@ -84,22 +84,35 @@ def _plot_prediction_error(model, heldout, path) -> None:
     plt.close(figure)
 
 
+class FrameRenderer:
+    """The onboard camera over the track with the car at a given state (the scene built once).
+
+    Args:
+        task: The driving task (its track).
+    """
+
+    def __init__(self, task) -> None:
+        builder = DiagramBuilder()
+        scene_graph = builder.AddSystem(SceneGraph())
+        self._source = builder.AddSystem(ConstantVectorSource(np.zeros(6)))
+        geometry = add_track_scene(builder, self._source.get_output_port(), scene_graph, task.track)
+        self._camera = AddOnboardCamera(builder, scene_graph, geometry)
+        self._diagram = builder.Build()
+        self._context = self._diagram.CreateDefaultContext()
+
+    def render(self, state: np.ndarray) -> np.ndarray:
+        """The RGB frame ``(80, 160, 3)`` with the car at ``state``."""
+        source_context = self._source.GetMyMutableContextFromRoot(self._context)
+        self._source.get_mutable_source_value(source_context).SetFromVector(state)
+        camera_context = self._camera.GetMyContextFromRoot(self._context)
+        image = self._camera.color_image_output_port().Eval(camera_context)
+        return np.array(image.data)[:, :, :3].copy()
+
+
 def camera_frames(task, states: np.ndarray) -> list[np.ndarray]:
     """The car's left-camera RGB frames ``(80, 160, 3)`` at each of ``states``."""
-    builder = DiagramBuilder()
-    scene_graph = builder.AddSystem(SceneGraph())
-    source = builder.AddSystem(ConstantVectorSource(np.zeros(6)))
-    geometry = add_track_scene(builder, source.get_output_port(), scene_graph, task.track)
-    camera = AddOnboardCamera(builder, scene_graph, geometry)
-    diagram = builder.Build()
-    context = diagram.CreateDefaultContext()
-    source_context = source.GetMyMutableContextFromRoot(context)
-    frames = []
-    for state in states:
-        source.get_mutable_source_value(source_context).SetFromVector(state)
-        image = camera.color_image_output_port().Eval(camera.GetMyContextFromRoot(context))
-        frames.append(np.array(image.data)[:, :, :3].copy())
-    return frames
+    renderer = FrameRenderer(task)
+    return [renderer.render(state) for state in states]
 
 
 def _plot_frames(frames, path) -> None:
@@ -151,4 +164,4 @@ def driving_report(metrics: dict) -> str:
     return "\n".join(lines) + "\n"
 
 
-__all__ = ["camera_frames", "driving_figures", "driving_report"]
+__all__ = ["FrameRenderer", "camera_frames", "driving_figures", "driving_report"]

@@ -264,6 +264,28 @@ def box_qp(hessian, gradient, lower, upper, initial, iterations):
 
 
 @numba.njit(cache=True)
+def _q_expansion(f_t, lz_t, lzz_t, vx, vxx, vf, qz, qzz) -> None:
+    """``Qz = lz + [A B]' Vx`` and ``Qzz = lzz + [A B]' Vxx [A B]`` into ``qz``, ``qzz``."""
+    n, width = f_t.shape
+    for i in range(n):
+        for j in range(width):
+            total = 0.0
+            for k in range(n):
+                total += vxx[i, k] * f_t[k, j]
+            vf[i, j] = total
+    for i in range(width):
+        total = 0.0
+        for k in range(n):
+            total += f_t[k, i] * vx[k]
+        qz[i] = lz_t[i] + total
+        for j in range(width):
+            total = 0.0
+            for k in range(n):
+                total += f_t[k, i] * vf[k, j]
+            qzz[i, j] = lzz_t[i, j] + total
+
+
+@numba.njit(cache=True)
 def backward_general(f, lz, lzz, terminal_vx, terminal_vxx, lower, upper, mu, iterations):
     """``DdpSolver._backward_general`` compiled (any number of controls, a box QP per knot).
 
@@ -285,22 +307,7 @@ def backward_general(f, lz, lzz, terminal_vx, terminal_vxx, lower, upper, mu, it
     dv1 = 0.0
     dv2 = 0.0
     for t in range(horizon - 1, -1, -1):
-        for i in range(n):
-            for j in range(width):
-                total = 0.0
-                for k in range(n):
-                    total += vxx[i, k] * f[t, k, j]
-                vf[i, j] = total
-        for i in range(width):
-            total = 0.0
-            for k in range(n):
-                total += f[t, k, i] * vx[k]
-            qz[i] = lz[t, i] + total
-            for j in range(width):
-                total = 0.0
-                for k in range(n):
-                    total += f[t, k, i] * vf[k, j]
-                qzz[i, j] = lzz[t, i, j] + total
+        _q_expansion(f[t], lz[t], lzz[t], vx, vxx, vf, qz, qzz)
         for i in range(m):
             for j in range(m):
                 h[i, j] = qzz[n + i, n + j] + (mu if i == j else 0.0)
