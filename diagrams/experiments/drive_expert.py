@@ -56,7 +56,7 @@ class DriveExpertConfig:
         trials: Seeded starts per model and condition.
         laps: Laps each trial must drive.
         obstacle_arc_length: Where the obstacle is parked on the centreline (m from the start
-            line; the top straight's middle by default).
+            line; ``None``: the top straight's middle, opposite the start line).
         collision_distance: A trial with the obstacle fails when the car's centre comes closer
             to the obstacle's centre than this (m): half the car's length plus the obstacle's
             radius.
@@ -79,7 +79,7 @@ class DriveExpertConfig:
     horizon: int = 75  # 1.5 s
     trials: int = 100
     laps: float = 3.0  # the paper's test: three laps without leaving the track
-    obstacle_arc_length: float = 26.84  # half + pi R + half the top straight: its middle
+    obstacle_arc_length: float | None = None
     collision_distance: float = 0.65  # 0.45 m half car + 0.2 m cone
     seed: int = 2024
     workers: int = 2  # this machine's cores
@@ -111,7 +111,11 @@ class DriveExpertConfig:
 
 
 def _obstacle(config: DriveExpertConfig) -> list[list[float]]:
-    x, y, _ = config.task().track.centreline(config.obstacle_arc_length)
+    track = config.task().track
+    s = config.obstacle_arc_length
+    if s is None:
+        s = track.length / 2.0  # the top straight's middle: half-way round from the start line
+    x, y, _ = track.centreline(s)
     return [[float(x), float(y)]]
 
 

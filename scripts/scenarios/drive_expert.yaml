@@ -5,7 +5,7 @@
 default: {}
 
 # Seconds of everything (the test suite's smoke run): short identification runs, a small SSGP,
-# one trial per model and condition over a fifth of a lap (the obstacle 4 m ahead of it).
+# one trial per model and condition over a fifth of a lap.
 tiny:
   data: {runs: 1, duration: 6.0}
   heldout: {runs: 1, duration: 3.0, seed: 1}
