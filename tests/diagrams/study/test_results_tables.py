@@ -243,3 +243,57 @@ def test_recovery_tables_put_each_expert_in_its_column(tmp_path):
     assert experts["expert"]["cases passed"] == "2/2"
     assert experts["fixed_one_iteration"]["worst success"] == "0.930"
     assert experts["expert"]["restarts"] == "410"
+
+
+DRIVING = {
+    "identification": {
+        "heldout_rmse": {
+            "ssgp": {"vx_dot": 0.0493, "vy_dot": 0.0511, "yaw_acceleration": 0.0553},
+            "linear_regression": {"vx_dot": 0.1246, "vy_dot": 0.3642, "yaw_acceleration": 1.6449},
+        },
+        "heldout_log_likelihood": {
+            "vx_dot": {"initial_hyperparameters": -5.47, "fitted": 1.59},
+        },
+        "incremental_vs_batch": {"samples": 400, "max_mean_gap": 8.2e-12},
+    },
+    "driving": {
+        "ssgp": {
+            "free": {
+                "successes": 97,
+                "trials": 100,
+                "left_track": 3,
+                "worst_max_lateral_m": 1.7,
+                "smallest_closest_approach_m": None,
+                "tick_ms": {"median": 12.3, "p90": 20.0},
+            },
+        },
+        "true": {
+            "obstacle": {
+                "successes": 100,
+                "trials": 100,
+                "left_track": 0,
+                "worst_max_lateral_m": 0.9,
+                "smallest_closest_approach_m": 0.81,
+                "tick_ms": {"median": 4.5, "p90": 9.0},
+            },
+        },
+    },
+    "laps": 3.0,
+    "obstacle": [0.0, 6.155],
+}
+
+
+def test_driving_tables_put_each_figure_in_its_column(tmp_path):
+    _write(tmp_path, "driving/expert", DRIVING)
+    section = _section(results_markdown(tmp_path), "The driving expert")
+    rmse, likelihood, trials = _tables(section)
+    by_model = {row["model"]: row for row in rmse}
+    assert by_model["ssgp"]["yaw_acceleration"] == "0.0553"
+    assert by_model["linear_regression"]["vy_dot"] == "0.3642"
+    assert likelihood[0] == {"output": "vx_dot", "initial": "-5.470", "fitted": "1.590"}
+    rows = {(row["model"], row["condition"]): row for row in trials}
+    assert rows[("ssgp", "free")]["success"] == "97/100"
+    assert rows[("ssgp", "free")]["left track"] == "3"
+    assert rows[("true", "obstacle")]["closest to obstacle (m)"] == "0.81"
+    assert rows[("true", "obstacle")]["median tick (ms, loaded)"] == "4.5"
+    assert "8.2e-12" in section and "(0.00, 6.16) m" in section
