@@ -194,8 +194,8 @@ def run_drive_expert(config: DriveExpertConfig, progress: bool = True) -> dict:
     task = config.task()
     timings: dict = {"workers": config.workers}
     stage = time.perf_counter()
-    train = collect_driving_data(task, config.data, stream=0)
-    heldout = collect_driving_data(task, config.heldout, stream=1)
+    train = collect_driving_data(task, config.data, stream=0, progress=progress)
+    heldout = collect_driving_data(task, config.heldout, stream=1, progress=progress)
     timings["data_seconds"] = time.perf_counter() - stage
     stage = time.perf_counter()
     model, identification = identification_metrics(train, heldout, config.ssgp)

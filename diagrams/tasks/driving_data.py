@@ -18,6 +18,7 @@ import numpy as np
 from pydrake.systems.analysis import ApplySimulatorConfig, Simulator
 from pydrake.systems.framework import DiagramBuilder
 from pydrake.systems.primitives import LogVectorOutput
+from tqdm import tqdm
 
 from diagrams.tasks.driving import CONTROL_PERIOD, DrivingTask
 from systems.control.excitation import ControlExcitation
@@ -85,12 +86,14 @@ def _excited_loop(task: DrivingTask, config: DrivingDataConfig, seed: int):
     return builder.Build(), plant, expert, states, controls
 
 
-def collect_driving_data(task: DrivingTask, config: DrivingDataConfig, stream: int = 0) -> dict:
+def collect_driving_data(
+    task: DrivingTask, config: DrivingDataConfig, stream: int = 0, progress: bool = False
+) -> dict:
     """Runs ``config.runs`` excited laps; returns ``inputs (n, 5)``, ``accelerations (n, 3)``
     and the runs' ``states`` (a list of ``(T, 6)``). ``stream`` separates data sets."""
     config.validate()
     inputs, accelerations, runs = [], [], []
-    for run in range(config.runs):
+    for run in tqdm(range(config.runs), desc=f"driving data {stream}", disable=not progress):
         seed = int(np.random.default_rng((config.seed, stream, run)).integers(2**31))
         diagram, plant, expert, state_log, control_log = _excited_loop(task, config, seed)
         simulator = Simulator(diagram)
