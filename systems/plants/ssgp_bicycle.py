@@ -198,16 +198,22 @@ class SsgpBicycleModel:
         """``(3, ...)`` means for inputs ``(5, ...)`` of any scalar type."""
         return np.stack([process.mean(inputs) for process in self.processes])
 
-    def dynamics(self, state: Any, control: Any, parameters: Any = ()) -> np.ndarray:
-        """``xdot`` ``(6, ...)`` for ``state`` ``(6, ...)``, ``control`` ``(2, ...)``."""
+    def dynamics(self, state: Any, control: Any, parameters: Any = None) -> np.ndarray:
+        """``xdot`` ``(6, ...)`` for ``state`` ``(6, ...)``, ``control`` ``(2, ...)``.
+
+        Float inputs use the packed ``parameters`` (``None``: the current fit's), as the
+        expert's rollouts do; object entries (autodiff, symbolic) go through the GPs' generic
+        means of the current fit."""
         state, control = np.asarray(state), np.asarray(control)
         if state.dtype != object and control.dtype != object and self._stacked is not None:
-            return self._float_dynamics_array(state, control)
+            packed = self._packed if parameters is None else np.asarray(parameters, float)
+            return self._float_dynamics_array(state, control, _unpack(packed))
         inputs = np.concatenate([state[3:6], np.broadcast_to(control, (2, *state.shape[1:]))])
         return np.concatenate([pose_rates(state), self.accelerations(inputs)])
 
-    def _float_dynamics_array(self, state: np.ndarray, control: np.ndarray) -> np.ndarray:
-        frequencies, offsets, cosine_weights, sine_weights = self._require_stacked()
+    @staticmethod
+    def _float_dynamics_array(state: np.ndarray, control: np.ndarray, stacked) -> np.ndarray:
+        frequencies, offsets, cosine_weights, sine_weights = stacked
         inputs = np.concatenate([state[3:6], np.broadcast_to(control, (2, *state.shape[1:]))])
         flat = inputs.reshape(5, -1)
         angles = frequencies @ flat - offsets[:, None]
