@@ -106,8 +106,9 @@ class DriveExpertConfig:
         return DrivingTask(self.track, self.car, self.start)
 
     def duration(self) -> float:
-        """A trial's length (s): ``laps`` laps at the target speed and half a second more."""
-        return self.laps * self.task().track.length / self.cost.target_speed + 0.5
+        """A trial's length (s): ``laps`` laps at the target speed, 5 % more (a detour round
+        the obstacle is longer than the centreline) and a second."""
+        return 1.05 * self.laps * self.task().track.length / self.cost.target_speed + 1.0
 
 
 def _obstacle(config: DriveExpertConfig) -> list[list[float]]:
@@ -151,6 +152,7 @@ def _summary(outcomes: list[dict]) -> dict:
         "trials": len(outcomes),
         "left_track": int(sum(o["left_track"] for o in outcomes)),
         "worst_max_lateral_m": float(max(o["max_lateral_m"] for o in outcomes)),
+        "fewest_laps": float(min(o["laps"] for o in outcomes)),
         "smallest_closest_approach_m": float(min(closest)) if closest else None,
         "tick_ms": {"median": float(np.median(ticks)), "p90": float(np.percentile(ticks, 90))},
     }

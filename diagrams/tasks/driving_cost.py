@@ -56,7 +56,7 @@ class TrackCostConfig:
     steering: float = 0.5  # keeps the plan's steering smooth and small
     throttle: float = 0.2
     obstacle: float = 200.0  # 100x the lateral weight at the obstacle's centre
-    obstacle_radius: float = 0.6  # the car's half length plus a margin
+    obstacle_radius: float = 0.4  # the bump is 0.08 of its peak 0.9 m from the centre
     terminal_scale: float = 2.0
 
     def validate(self) -> None:
