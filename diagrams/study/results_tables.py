@@ -528,6 +528,7 @@ def driving_section(metrics: Mapping) -> list[str]:
             condition,
             f"{fmt(v.get('successes'), 'd')}/{fmt(v.get('trials'), 'd')}",
             fmt(v.get("left_track"), "d"),
+            fmt(v.get("fewest_laps"), ".2f"),
             fmt(v.get("worst_max_lateral_m"), ".2f"),
             fmt(v.get("smallest_closest_approach_m"), ".2f"),
             fmt(get(v, "tick_ms", "median"), ".1f"),
