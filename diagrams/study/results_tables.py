@@ -542,6 +542,7 @@ def driving_section(metrics: Mapping) -> list[str]:
             "condition",
             "success",
             "left track",
+            "fewest laps",
             "worst lateral (m)",
             "closest to obstacle (m)",
             "median tick (ms, loaded)",
