@@ -1,6 +1,6 @@
 """Markdown cells and tables for the reports and ``docs/results.md``."""
 
-from collections.abc import Iterable, Sequence
+from collections.abc import Iterable, Mapping, Sequence
 from typing import Any
 
 MISSING = "-"
@@ -35,3 +35,21 @@ def table(header: Sequence[str], rows: Iterable[Sequence[str]]) -> list[str]:
     lines = ["| " + " | ".join(header) + " |", "|" + "---|" * len(header)]
     lines += ["| " + " | ".join(row) + " |" for row in rows]
     return lines
+
+
+def get(mapping: Any, *keys: str | int) -> Any:
+    """``mapping[k0][k1]...``, or ``None`` where a level is missing.
+
+    Args:
+        mapping: Nested dicts (and lists, indexed by int keys).
+        *keys: The path of keys.
+    """
+    value = mapping
+    for key in keys:
+        if isinstance(value, Mapping) and key in value:
+            value = value[key]
+        elif isinstance(value, list) and isinstance(key, int) and -len(value) <= key < len(value):
+            value = value[key]
+        else:
+            return None
+    return value

@@ -17,10 +17,10 @@ import hashlib
 import json
 from collections.abc import Callable, Mapping, Sequence
 from pathlib import Path
-from typing import Any
 
 from diagrams.study.deployable_report import deployable_report
-from diagrams.study.markdown import MISSING, fmt, table
+from diagrams.study.driving_tables import driving_section
+from diagrams.study.markdown import MISSING, fmt, get, table
 from diagrams.study.outputs import write_text
 from diagrams.study.seed_spread import spread_lines
 
@@ -74,24 +74,6 @@ def read_job(results_dir: Path, name: str) -> JobMetrics:
 
 
 # -- formatting helpers ---------------------------------------------------------------------
-
-
-def get(mapping: Any, *keys: str | int) -> Any:
-    """``mapping[k0][k1]...``, or ``None`` where a level is missing.
-
-    Args:
-        mapping: Nested dicts (and lists, indexed by int keys).
-        *keys: The path of keys.
-    """
-    value = mapping
-    for key in keys:
-        if isinstance(value, Mapping) and key in value:
-            value = value[key]
-        elif isinstance(value, list) and isinstance(key, int) and -len(value) <= key < len(value):
-            value = value[key]
-        else:
-            return None
-    return value
 
 
 def named_arms(arms: Mapping) -> list[tuple[str, Mapping]]:
@@ -482,74 +464,6 @@ def recovery_section(metrics: Mapping) -> list[str]:
         for name in names
     ]
     return lines + [""] + table(["expert", "cases passed", "worst success", "restarts"], summary)
-
-
-def driving_section(metrics: Mapping) -> list[str]:
-    """The driving expert: the learned model against its baselines, then the laps.
-
-    Args:
-        metrics: ``results/driving/expert/metrics.json``.
-    """
-    identification = metrics.get("identification") or {}
-    rmse = identification.get("heldout_rmse") or {}
-    outputs = ["vx_dot", "vy_dot", "yaw_acceleration"]
-    lines = ["Held-out RMSE of the accelerations (m/s^2, rad/s^2):", ""]
-    lines += table(
-        ["model", *outputs],
-        [[n, *(fmt(get(v, o), ".4f") for o in outputs)] for n, v in rmse.items()],
-    )
-    likelihood = identification.get("heldout_log_likelihood") or {}
-    lines += [
-        "",
-        "SSGP held-out log likelihood per sample, initial against fitted hyperparameters:",
-        "",
-    ]
-    lines += table(
-        ["output", "initial", "fitted"],
-        [
-            [n, fmt(get(v, "initial_hyperparameters"), ".3f"), fmt(get(v, "fitted"), ".3f")]
-            for n, v in likelihood.items()
-        ],
-    )
-    gap = identification.get("incremental_vs_batch") or {}
-    lines += [
-        "",
-        f"Rank-1 updates against a batch refit on {fmt(gap.get('samples'), 'd')} samples: largest"
-        f" mean difference {fmt(gap.get('max_mean_gap'), '.2g')}.",
-        "",
-        f"Trials from seeded starts ({fmt(metrics.get('laps'), 'g')} laps each; obstacle at"
-        f" ({fmt(get(metrics, 'obstacle', 0), '.2f')}, {fmt(get(metrics, 'obstacle', 1), '.2f')})"
-        " m):",
-        "",
-    ]
-    rows = [
-        [
-            name,
-            condition,
-            f"{fmt(v.get('successes'), 'd')}/{fmt(v.get('trials'), 'd')}",
-            fmt(v.get("left_track"), "d"),
-            fmt(v.get("fewest_laps"), ".2f"),
-            fmt(v.get("worst_max_lateral_m"), ".2f"),
-            fmt(v.get("smallest_closest_approach_m"), ".2f"),
-            fmt(get(v, "tick_ms", "median"), ".1f"),
-        ]
-        for name, conditions in (metrics.get("driving") or {}).items()
-        for condition, v in conditions.items()
-    ]
-    lines += table(
-        [
-            "model",
-            "condition",
-            "success",
-            "left track",
-            "fewest laps",
-            "worst lateral (m)",
-            "closest to obstacle (m)",
-            "median tick (ms, loaded)",
-        ],
-        rows,
-    )
-    return lines
 
 
 SECTIONS: dict[str, tuple[str, Callable[[Mapping], list[str]]]] = {

@@ -1,0 +1,76 @@
+"""The driving expert's section of the results file (``diagrams.study.results_tables``)."""
+
+from collections.abc import Mapping
+
+from diagrams.study.markdown import fmt, get, table
+
+
+def driving_section(metrics: Mapping) -> list[str]:
+    """The driving expert: the learned model against its baselines, then the laps.
+
+    Args:
+        metrics: ``results/driving/expert/metrics.json``.
+    """
+    identification = metrics.get("identification") or {}
+    rmse = identification.get("heldout_rmse") or {}
+    outputs = ["vx_dot", "vy_dot", "yaw_acceleration"]
+    lines = ["Held-out RMSE of the accelerations (m/s^2, rad/s^2):", ""]
+    lines += table(
+        ["model", *outputs],
+        [[n, *(fmt(get(v, o), ".4f") for o in outputs)] for n, v in rmse.items()],
+    )
+    likelihood = identification.get("heldout_log_likelihood") or {}
+    lines += [
+        "",
+        "SSGP held-out log likelihood per sample, initial against fitted hyperparameters:",
+        "",
+    ]
+    lines += table(
+        ["output", "initial", "fitted"],
+        [
+            [n, fmt(get(v, "initial_hyperparameters"), ".3f"), fmt(get(v, "fitted"), ".3f")]
+            for n, v in likelihood.items()
+        ],
+    )
+    gap = identification.get("incremental_vs_batch") or {}
+    lines += [
+        "",
+        f"Rank-1 updates against a batch refit on {fmt(gap.get('samples'), 'd')} samples: largest"
+        f" mean difference {fmt(gap.get('max_mean_gap'), '.2g')}.",
+        "",
+        f"Trials from seeded starts ({fmt(metrics.get('laps'), 'g')} laps each; obstacle at"
+        f" ({fmt(get(metrics, 'obstacle', 0), '.2f')}, {fmt(get(metrics, 'obstacle', 1), '.2f')})"
+        " m):",
+        "",
+    ]
+    rows = [
+        [
+            name,
+            condition,
+            f"{fmt(v.get('successes'), 'd')}/{fmt(v.get('trials'), 'd')}",
+            fmt(v.get("left_track"), "d"),
+            fmt(v.get("fewest_laps"), ".2f"),
+            fmt(v.get("worst_max_lateral_m"), ".2f"),
+            fmt(v.get("smallest_closest_approach_m"), ".2f"),
+            fmt(get(v, "tick_ms", "median"), ".1f"),
+        ]
+        for name, conditions in (metrics.get("driving") or {}).items()
+        for condition, v in conditions.items()
+    ]
+    lines += table(
+        [
+            "model",
+            "condition",
+            "success",
+            "left track",
+            "fewest laps",
+            "worst lateral (m)",
+            "closest to obstacle (m)",
+            "median tick (ms, loaded)",
+        ],
+        rows,
+    )
+    return lines
+
+
+__all__ = ["driving_section"]
