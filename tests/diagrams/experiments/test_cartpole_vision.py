@@ -182,10 +182,10 @@ def test_cartpole_vision_cli_writes_the_contracted_outputs(tmp_path):
     assert metrics["training_frames_with_object"] == 0
     assert metrics["training_frames"] == 3 * 100 + 100
     # One DAgger round: 2 learner episodes of 0.5 s (25 ticks each, or fewer off the rail),
-    # labelled by the expert and added to the 150 subsampled demonstration frames.
+    # labelled by the expert and added to the 75 demonstration frames (every fourth tick).
     (dagger_round,) = metrics["dagger"]
     assert 0 < dagger_round["states_added"] <= 2 * 25
-    assert dagger_round["training_samples"] == 150 + dagger_round["states_added"]
+    assert dagger_round["training_samples"] == 300 // 4 + dagger_round["states_added"]
     assert 0.0 <= dagger_round["learner_success_rate_before_refit"] <= 1.0
     assert (output / "policy_dagger_0.pt").exists()
     # Closed-loop selection: the fit's epochs (snapshots every 2, and the best NLL) compete on
@@ -234,9 +234,9 @@ def test_perception_learner_runs_the_whole_job(tmp_path):
     assert metrics["training"]["perception"]["best_epoch"] == 1
     (round_0,) = metrics["dagger"]
     # 2 learner episodes of 0.5 s (25 ticks each, or fewer off the rail), rendered and added
-    # to the 150 subsampled demonstration frames with their states as targets.
+    # to the 75 demonstration frames (every fourth tick) with their states as targets.
     assert 0 < round_0["states_added"] <= 2 * 25
-    assert round_0["training_samples"] == 150 + round_0["states_added"]
+    assert round_0["training_samples"] == 300 // 4 + round_0["states_added"]
     assert metrics["training_frames_with_object"] == 0
     model, _ = load_checkpoint(output / "policy.pt")
     assert isinstance(model, PerceptionControlPolicy)
