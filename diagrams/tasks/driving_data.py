@@ -24,7 +24,7 @@ from diagrams.tasks.driving import CONTROL_PERIOD, DrivingTask
 from systems.control.excitation import ControlExcitation
 from systems.learning.ssgp import SparseSpectrumGP, SsgpConfig
 from systems.plants.bicycle import BicycleParams, body_accelerations
-from systems.plants.ssgp_bicycle import OUTPUT_NAMES, SsgpBicycleModel
+from systems.plants.ssgp_bicycle import OUTPUT_NAMES, SsgpBicycleModel, learning_inputs
 from systems.validation import check_count, check_non_negative, check_positive
 
 
@@ -108,7 +108,7 @@ def collect_driving_data(
         controls = control_log.FindLog(simulator.get_context()).data().T[1:]
         count = min(len(states) - 1, len(controls))
         velocity = states[: count + 1, 3:6]
-        inputs.append(np.concatenate([velocity[:-1], controls[:count]], axis=1))
+        inputs.append(learning_inputs(states[:count], controls[:count]))
         noise = np.random.default_rng((seed, 1)).normal(
             0.0, config.acceleration_noise_std, (count, 3)
         )

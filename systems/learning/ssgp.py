@@ -136,7 +136,7 @@ class SparseSpectrumGP:
         """``sn^2``."""
         return math.exp(2.0 * self.log_noise_std)
 
-    def _frequency_matrix(self) -> np.ndarray:
+    def frequency_matrix(self) -> np.ndarray:
         """``W`` in the raw input units: ``Omega diag(1 / (lengthscales * input_scale))``."""
         return self.omega / (np.exp(self.log_lengthscales) * self.input_scale)
 
@@ -151,7 +151,7 @@ class SparseSpectrumGP:
         trailing = inputs.shape[1:]
         flat = inputs.reshape(self.input_dim, -1)
         centred = flat - self.input_mean[:, None]
-        angles = self._frequency_matrix() @ centred
+        angles = self.frequency_matrix() @ centred
         scale = math.exp(self.log_signal_std) / math.sqrt(self.config.frequencies)
         phi = np.concatenate([np.cos(angles), np.sin(angles)]) * scale
         return phi.reshape(self.num_features, *trailing)

@@ -150,7 +150,7 @@ class SsgpBicycleModel:
         """Stacks the GPs' current features and weights for the fast paths."""
         rows, offsets, blocks = [], [], []
         for process in self.processes:
-            frequencies = process._frequency_matrix()
+            frequencies = process.frequency_matrix()
             amplitude = math.exp(process.log_signal_std) / math.sqrt(process.config.frequencies)
             rows.append(frequencies)
             offsets.append(frequencies @ process.input_mean)
