@@ -21,15 +21,21 @@ from tqdm import tqdm
 
 from diagrams.expert_rollout import ExpertRollout
 from diagrams.study.cli import run_job
+from diagrams.study.driving_tables import driving_section
 from diagrams.study.outputs import write_job_outputs
-from diagrams.tasks.driving import DrivingStartConfig, DrivingTask, driving_mpc_config
+from diagrams.tasks.driving import (
+    CONTROL_PERIOD,
+    DrivingStartConfig,
+    DrivingTask,
+    driving_mpc_config,
+)
 from diagrams.tasks.driving_cost import TrackCostConfig
 from diagrams.tasks.driving_data import (
     DrivingDataConfig,
     collect_driving_data,
     identification_metrics,
 )
-from diagrams.tasks.driving_report import driving_figures, driving_report
+from diagrams.tasks.driving_report import driving_figures
 from systems.learning.ssgp import SsgpConfig
 from systems.plants.bicycle import BicycleParams
 from systems.validation import check_count, check_positive
@@ -125,13 +131,14 @@ def _trial(arguments) -> dict:
     config, model, seed, obstacles = arguments
     task = config.task()
     expert = task.make_expert(model, obstacles, config.cost, driving_mpc_config(config.horizon))
-    rollout = ExpertRollout(task, expert, 0.02, task.simulator_config())
+    rollout = ExpertRollout(task, expert, CONTROL_PERIOD, task.simulator_config())
     start = task.draw_start(np.random.default_rng((config.seed, seed)))
     episode = rollout.run(start, config.duration())
     states = episode.logs["state"]
     laps = task.laps(states)
     closest = task.closest_approach(states, obstacles)
     lateral = np.abs(task.track.lateral(states[:, 0], states[:, 1]))
+    steering_rate = np.diff(episode.logs["control"][:, 0]) / CONTROL_PERIOD
     success = episode.success and laps >= config.laps - 0.01 and closest > config.collision_distance
     return {
         "success": bool(success),
@@ -139,6 +146,7 @@ def _trial(arguments) -> dict:
         "left_track": bool(episode.ended_early),
         "max_lateral_m": float(np.max(lateral)),
         "closest_approach_m": closest if math.isfinite(closest) else None,
+        "steering_rate_rms": float(np.sqrt(np.mean(steering_rate**2))),
         "tick_ms": list(episode.solve_ms),
     }
 
@@ -154,6 +162,7 @@ def _summary(outcomes: list[dict]) -> dict:
         "worst_max_lateral_m": float(max(o["max_lateral_m"] for o in outcomes)),
         "fewest_laps": float(min(o["laps"] for o in outcomes)),
         "smallest_closest_approach_m": float(min(closest)) if closest else None,
+        "median_steering_rate_rms": float(np.median([o["steering_rate_rms"] for o in outcomes])),
         "tick_ms": {"median": float(np.median(ticks)), "p90": float(np.percentile(ticks, 90))},
     }
 
@@ -215,7 +224,7 @@ def run_drive_expert(config: DriveExpertConfig, progress: bool = True) -> dict:
     }
     driving_figures(config, task, model, heldout, _obstacle(config), output)
     timings["wall_seconds"] = time.perf_counter() - started
-    report = driving_report(metrics)
+    report = "\n".join(["# Driving expert", "", *driving_section(metrics)]) + "\n"
     return write_job_outputs(output, metrics, timings, yaml_dump_typed(config), report)
 
 

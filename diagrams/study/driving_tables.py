@@ -52,6 +52,7 @@ def driving_section(metrics: Mapping) -> list[str]:
             fmt(v.get("fewest_laps"), ".2f"),
             fmt(v.get("worst_max_lateral_m"), ".2f"),
             fmt(v.get("smallest_closest_approach_m"), ".2f"),
+            fmt(v.get("median_steering_rate_rms"), ".2f"),
             fmt(get(v, "tick_ms", "median"), ".1f"),
         ]
         for name, conditions in (metrics.get("driving") or {}).items()
@@ -66,6 +67,7 @@ def driving_section(metrics: Mapping) -> list[str]:
             "fewest laps",
             "worst lateral (m)",
             "closest to obstacle (m)",
+            "steering rate RMS (1/s)",
             "median tick (ms, loaded)",
         ],
         rows,

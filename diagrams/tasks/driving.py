@@ -140,7 +140,8 @@ class DrivingTask:
         """The MPC-DDP expert on ``model`` (default ``expert_model()``) with the track cost."""
         model = self.expert_model() if model is None else model
         config = driving_mpc_config() if config is None else config
-        return DdpMpcController(model, config, cost=TrackCost(self.track, cost, obstacles))
+        track_cost = TrackCost(self.track, cost, obstacles, config.period)
+        return DdpMpcController(model, config, cost=track_cost)
 
     def simulator_config(self) -> SimulatorConfig:
         """Second-order Runge-Kutta at 5 ms, fixed steps (a quarter of the control period)."""

@@ -10,14 +10,21 @@ Per knot, with the track's geometry (``systems.world.track``: ``lateral``, the h
 - ``sqrt(w_steering) * steering`` and ``sqrt(w_throttle) * (throttle - cruise_throttle)``,
 - per obstacle ``sqrt(w_obstacle) * exp(-d^2 / (4 sigma^2))`` (``d``: the distance from the
   car to its centre, so the squared residual is ``w exp(-d^2 / (2 sigma^2))``),
+- between knots, the steering rate ``sqrt(w_steering_rate) * (u_t - u_{t-1}) / dt`` (the first
+  knot's against the control applied last, which the MPC hands over with
+  ``set_previous_control``),
 
 and the running cost is half their squared sum per second; the terminal cost takes the state
 residuals with ``terminal_scale`` times the weights. The solver gets the gradient ``J' r`` and
 the Gauss-Newton Hessian ``J' J`` (positive semi-definite), the residuals' Jacobian ``J``
-written out (a test checks it against Drake autodiff through ``residuals``).
+written out (a test checks it against central differences). The steering rate couples
+neighbouring knots; DDP's per-knot expansion takes its exact gradient and the diagonal of its
+Hessian (the coupling is left out, and the line search on the exact total keeps every step a
+descent).
 """
 
 import dataclasses
+import math
 from collections.abc import Sequence
 
 import numpy as np
@@ -44,6 +51,7 @@ class TrackCostConfig:
         throttle: Weight on the throttle's distance from ``cruise_throttle``.
         obstacle: Weight of each obstacle's bump.
         obstacle_radius: ``sigma`` of the bump (m): the car keeps about 2 sigma away.
+        steering_rate: Weight on the steering command's rate (s^2).
         terminal_scale: The terminal cost's weights over the running ones (per second).
     """
 
@@ -51,12 +59,15 @@ class TrackCostConfig:
     cruise_throttle: float = 0.11  # rolling resistance and drag at 5 m/s over the drive force
     lateral: float = 2.0  # 1 m off costs as much as 2 m/s of speed error
     heading: float = 4.0
-    speed: float = 0.5
+    # Slowing down must cost more than going round an obstacle: with 0.5 a 1.5 s plan kept
+    # the obstacle out of its horizon by braking, tick after tick, and stopped before it.
+    speed: float = 5.0
     sideslip: float = 0.1
     steering: float = 0.5  # keeps the plan's steering smooth and small
     throttle: float = 0.2
     obstacle: float = 200.0  # 100x the lateral weight at the obstacle's centre
     obstacle_radius: float = 0.4  # the bump is 0.08 of its peak 0.9 m from the centre
+    steering_rate: float = 0.01  # a full-lock swing in 0.2 s costs as much as 1 m off the line
     terminal_scale: float = 2.0
 
     def validate(self) -> None:
@@ -73,6 +84,7 @@ class TrackCostConfig:
                 "steering",
                 "throttle",
                 "obstacle",
+                "steering_rate",
                 "terminal_scale",
             )
         }
@@ -87,6 +99,7 @@ class TrackCost:
         track: The track's geometry.
         config: The weights.
         obstacles: Obstacle centres ``(k, 2)`` in the world (m) the expert is given.
+        time_step: The knots' spacing (s), for the steering rate.
     """
 
     num_states = 6
@@ -97,7 +110,11 @@ class TrackCost:
         track: OvalTrack,
         config: TrackCostConfig | None = None,
         obstacles: Sequence[Sequence[float]] = (),
+        time_step: float = 0.02,
     ) -> None:
+        check_positive("TrackCost", time_step=time_step)
+        self.time_step = float(time_step)
+        self.previous_control: np.ndarray | None = None
         self.track = track
         self.config = TrackCostConfig() if config is None else config
         self.config.validate()
@@ -166,6 +183,34 @@ class TrackCost:
         offset = np.array([0.0, self.config.cruise_throttle])
         return (controls - offset) * self._control_roots
 
+    def set_previous_control(self, control: np.ndarray) -> None:
+        """The control applied last: the first knot's steering rate is against it."""
+        self.previous_control = np.array(control, dtype=float).reshape(self.num_controls)
+
+    def _steering_steps(self, controls: np.ndarray) -> np.ndarray:
+        """``(N,)``: each knot's steering change from the knot before (the first knot's from
+        ``previous_control``, zero without one)."""
+        steering = controls[:, 0]
+        before = steering[0] if self.previous_control is None else self.previous_control[0]
+        return np.diff(steering, prepend=before)
+
+    def rate_cost(self, controls: np.ndarray) -> float:
+        """``sum_t dt * w / 2 * ((u_t - u_{t-1}) / dt)^2`` of a plan's steering ``(N, 2)``."""
+        steps = self._steering_steps(np.asarray(controls, dtype=float))
+        return 0.5 * self.config.steering_rate * float(np.sum(steps * steps)) / self.time_step
+
+    def _rate_derivatives(self, controls: np.ndarray):
+        """Per knot (per second, as the running terms): the rate cost's gradient in the
+        steering and its Hessian's diagonal."""
+        steps = self._steering_steps(controls)
+        scale = self.config.steering_rate / self.time_step**2
+        gradient = scale * (steps - np.append(steps[1:], 0.0))
+        curvature = np.full(len(steps), 2.0 * scale)
+        curvature[-1] = scale
+        if self.previous_control is None:
+            curvature[0] = scale
+        return gradient, curvature
+
     # -- the cost interface ---------------------------------------------------------------
 
     def running(self, states: np.ndarray, controls: np.ndarray) -> np.ndarray:
@@ -185,7 +230,11 @@ class TrackCost:
         lx = np.einsum("nr,nri->ni", residuals, jacobian)
         lxx = np.einsum("nri,nrj->nij", jacobian, jacobian)
         lu = self.control_residuals(controls) * self._control_roots
-        luu = np.broadcast_to(np.diag(self._control_roots**2), (len(states), 2, 2))
+        luu = np.repeat(np.diag(self._control_roots**2)[None], len(states), axis=0)
+        if self.config.steering_rate > 0.0:
+            gradient, curvature = self._rate_derivatives(np.asarray(controls, dtype=float))
+            lu[:, 0] += gradient
+            luu[:, 0, 0] += curvature
         return lx, lu, lxx, luu
 
     def terminal_derivatives(self, state: np.ndarray):
@@ -194,10 +243,14 @@ class TrackCost:
         return jacobian.T @ residuals, jacobian.T @ jacobian
 
     def total(self, states: np.ndarray, controls: np.ndarray, time_step: float) -> np.ndarray:
-        """``sum_t dt l(x_t, u_t) + phi_T(x_N)``; ``states`` ``(N + 1, ..., 6)``."""
-        return time_step * self.running(states[:-1], controls).sum(axis=0) + self.terminal(
-            states[-1]
-        )
+        """``sum_t dt l(x_t, u_t) + phi_T(x_N)`` with the steering rate's terms; ``states``
+        ``(N + 1, 6)``, ``controls`` ``(N, 2)``, ``time_step`` the knots' spacing."""
+        if not math.isclose(time_step, self.time_step):
+            raise ValueError(
+                f"TrackCost.total: time_step {time_step} differs from the cost's {self.time_step}"
+            )
+        knots = time_step * self.running(states[:-1], controls).sum(axis=0)
+        return knots + self.terminal(states[-1]) + self.rate_cost(controls)
 
 
 __all__ = ["TrackCost", "TrackCostConfig"]

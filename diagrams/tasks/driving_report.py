@@ -138,30 +138,4 @@ def driving_figures(config, task, model, heldout, obstacles, output) -> None:
     _plot_frames(camera_frames(task, logs["state"][picks]), output / "frames.png")
 
 
-def driving_report(metrics: dict) -> str:
-    """``report.md``: the models' held-out RMSE and the trials per model and condition."""
-    rmse = metrics["identification"]["heldout_rmse"]
-    lines = ["# Driving expert", "", "Held-out RMSE of the accelerations:", ""]
-    lines += [
-        "| model | " + " | ".join(OUTPUT_NAMES) + " |",
-        "|---" * (len(OUTPUT_NAMES) + 1) + "|",
-    ]
-    for name, values in rmse.items():
-        lines.append(f"| {name} | " + " | ".join(f"{values[k]:.4f}" for k in OUTPUT_NAMES) + " |")
-    lines += [
-        "",
-        f"Trials ({metrics['laps']} laps each):",
-        "",
-        "| model | condition | success | left track | median tick (ms) |",
-        "|---|---|---|---|---|",
-    ]
-    for name, conditions in metrics["driving"].items():
-        for condition, summary in conditions.items():
-            lines.append(
-                f"| {name} | {condition} | {summary['successes']}/{summary['trials']} |"
-                f" {summary['left_track']} | {summary['tick_ms']['median']:.1f} |"
-            )
-    return "\n".join(lines) + "\n"
-
-
-__all__ = ["FrameRenderer", "camera_frames", "driving_figures", "driving_report"]
+__all__ = ["FrameRenderer", "camera_frames", "driving_figures"]

@@ -266,7 +266,9 @@ class DdpMpcController(LeafSystem):
             per context with ``set_model_parameters``.
         cost: The plan's cost (``running``, ``terminal``, their ``*_derivatives``, ``total``,
             ``num_states``, ``num_controls``, as ``AngleAwareQuadraticCost``); default the
-            quadratic cost ``config``'s weights describe.
+            quadratic cost ``config``'s weights describe. A cost with a
+            ``set_previous_control(u)`` method (one that prices the control's rate) is handed
+            the control applied last before every solve.
     """
 
     def __init__(
@@ -446,6 +448,9 @@ class DdpMpcController(LeafSystem):
             return EventStatus.Succeeded()
         self._model_vector[:] = context.get_numeric_parameter(self._parameter_index).value()
         self._model_floats[:] = self._model_vector.tolist()
+        cost = self._solver.cost
+        if hasattr(cost, "set_previous_control"):
+            cost.set_previous_control(context.get_discrete_state(self._control_index).value())
         start = time.perf_counter()
         self._tick_iterations, self._tick_cap_hit = 0, False
         result, fresh = self._plan(context, state, start)
