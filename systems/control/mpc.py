@@ -213,6 +213,7 @@ class SolveStatistics:
     iterations: list[int] = dataclasses.field(default_factory=list)
     costs: list[float] = dataclasses.field(default_factory=list)
     nonfinite_state_ticks: int = 0
+    nonfinite_model_ticks: int = 0  # ticks whose ``model_parameters`` input was not finite
     failed_solves: int = 0
     idle_ticks: int = 0
     restarts: int = 0  # ticks that re-solved from candidate guesses
@@ -225,6 +226,7 @@ class SolveStatistics:
         counts = {
             "solves": int(times.size),
             "nonfinite_state_ticks": self.nonfinite_state_ticks,
+            "nonfinite_model_ticks": self.nonfinite_model_ticks,
             "failed_solves": self.failed_solves,
             "idle_ticks": self.idle_ticks,
             "restarts": self.restarts,
@@ -324,6 +326,7 @@ class DdpMpcController(LeafSystem):
 
         self._state_port = self.DeclareVectorInputPort("state", n)
         self._enable_port = self.DeclareVectorInputPort("enable", 1)
+        self._model_port = self.DeclareVectorInputPort("model_parameters", len(model_vector))
         self._parameter_index = self.DeclareNumericParameter(BasicVector(model_vector))
         self._control_index = self.DeclareDiscreteState(m)
         self._plan_index = self.DeclareDiscreteState(cfg.horizon * m)
@@ -348,6 +351,12 @@ class DdpMpcController(LeafSystem):
         ``cold_start_iterations`` (the stale plan is dropped). Unconnected means always on.
         """
         return self._enable_port
+
+    def get_model_parameters_input_port(self):
+        """Optional: while connected, the internal model's parameter vector each tick (e.g.
+        an online learner's, ``systems.learning.online_ssgp``) in place of the context's
+        numeric parameter. A tick whose vector is not finite holds the last control."""
+        return self._model_port
 
     def get_control_output_port(self):
         """The control output port (the model's ``num_controls``, held between ticks)."""
@@ -446,7 +455,14 @@ class DdpMpcController(LeafSystem):
                     context.get_time(),
                 )
             return EventStatus.Succeeded()
-        self._model_vector[:] = context.get_numeric_parameter(self._parameter_index).value()
+        if self._model_port.HasValue(context):
+            vector = self._model_port.Eval(context)
+            if not np.all(np.isfinite(vector)):
+                self.statistics.nonfinite_model_ticks += 1
+                return EventStatus.Succeeded()
+            self._model_vector[:] = vector
+        else:
+            self._model_vector[:] = context.get_numeric_parameter(self._parameter_index).value()
         self._model_floats[:] = self._model_vector.tolist()
         cost = self._solver.cost
         if hasattr(cost, "set_previous_control"):

@@ -211,13 +211,14 @@ class SparseSpectrumGP:
         self.samples += 1
         self._solve()
 
+    def posterior(self) -> tuple[np.ndarray, np.ndarray]:
+        """Copies of ``(L, Phi' y)``: ``A``'s lower Cholesky factor and the projected outputs
+        (what an online learner carries on from)."""
+        self._require_posterior()
+        return self._lower.copy(), self._projected.copy()
+
     def _solve(self) -> None:
-        """``alpha = A^-1 Phi' y`` by two triangular solves (O(m^2))."""
-        half = _lower_solve(self._lower, self._projected[:, None])
-        lower = torch.from_numpy(self._lower)
-        self.weights = torch.linalg.solve_triangular(
-            lower.T, torch.from_numpy(half), upper=True
-        ).numpy()[:, 0]
+        self.weights = posterior_weights(self._lower, self._projected)
 
     def fit_hyperparameters(self, inputs: np.ndarray, outputs: np.ndarray, iterations: int) -> None:
         """Maximises the log marginal likelihood with L-BFGS (float64 torch autograd)."""
@@ -292,6 +293,15 @@ class SparseSpectrumGP:
             raise RuntimeError("SparseSpectrumGP has no samples yet: call fit, condition or update")
 
 
+def posterior_weights(lower: np.ndarray, projected: np.ndarray) -> np.ndarray:
+    """``alpha = A^-1 Phi' y`` from ``A = L L'`` by two triangular solves (O(m^2))."""
+    lower = np.array(lower, dtype=float)  # a copy: torch wants writable memory
+    half = _lower_solve(lower, np.array(projected, dtype=float)[:, None])
+    return torch.linalg.solve_triangular(
+        torch.from_numpy(lower).T, torch.from_numpy(half), upper=True
+    ).numpy()[:, 0]
+
+
 def _torch_log_marginal_likelihood(z, y, omega, parameters) -> torch.Tensor:
     """``log N(y | 0, Phi Phi' + sn^2 I)`` through ``A = Phi' Phi + sn^2 I`` (Woodbury).
 
@@ -339,4 +349,4 @@ def _checked_data(inputs, outputs, input_dim: int) -> tuple[np.ndarray, np.ndarr
     return inputs, outputs
 
 
-__all__ = ["SparseSpectrumGP", "SsgpConfig", "cholesky_rank_one_update"]
+__all__ = ["SparseSpectrumGP", "SsgpConfig", "cholesky_rank_one_update", "posterior_weights"]

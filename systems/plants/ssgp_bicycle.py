@@ -22,7 +22,7 @@ the expert is given (``DdpMpcController.set_model_parameters``).
 
 import dataclasses
 import math
-from collections.abc import Mapping
+from collections.abc import Mapping, Sequence
 from typing import Any
 
 import numba
@@ -148,14 +148,25 @@ class SsgpBicycleModel:
 
     def refresh(self) -> None:
         """Stacks the GPs' current features and weights for the fast paths."""
+        self._stacked = self._stack([process.weights for process in self.processes])
+        self._packed = _pack(self._stacked)
+
+    def packed_parameters(self, weights: Sequence[np.ndarray]) -> np.ndarray:
+        """The packed vector (``pack_layout``) with ``weights`` (each GP's ``alpha``, ``(2m,)``)
+        in place of the fitted ones; the features are the fitted model's."""
+        if len(weights) != len(self.processes):
+            raise ValueError(f"packed_parameters needs {len(self.processes)} weight vectors")
+        return _pack(self._stack(weights))
+
+    def _stack(self, weights: Sequence[np.ndarray]) -> tuple:
         rows, offsets, blocks = [], [], []
-        for process in self.processes:
+        for process, alpha in zip(self.processes, weights, strict=True):
             frequencies = process.frequency_matrix()
             amplitude = math.exp(process.log_signal_std) / math.sqrt(process.config.frequencies)
             rows.append(frequencies)
             offsets.append(frequencies @ process.input_mean)
             half = process.config.frequencies
-            blocks.append((amplitude * process.weights[:half], amplitude * process.weights[half:]))
+            blocks.append((amplitude * alpha[:half], amplitude * alpha[half:]))
         frequencies = np.concatenate(rows)  # (M, 5), M = sum of m
         cosine_weights = np.zeros((frequencies.shape[0], len(OUTPUT_NAMES)))
         sine_weights = np.zeros_like(cosine_weights)
@@ -164,10 +175,7 @@ class SsgpBicycleModel:
             cosine_weights[start : start + len(cosine), k] = cosine
             sine_weights[start : start + len(sine), k] = sine
             start += len(cosine)
-        self._stacked = (frequencies, np.concatenate(offsets), cosine_weights, sine_weights)
-        self._packed = np.concatenate(
-            [[float(len(frequencies))], *(array.reshape(-1) for array in self._stacked)]
-        )
+        return frequencies, np.concatenate(offsets), cosine_weights, sine_weights
 
     # -- DynamicsModel --------------------------------------------------------------------
 
@@ -264,6 +272,10 @@ class SsgpBicycleModel:
     def _require_packed(self) -> np.ndarray:
         self._require_stacked()
         return self._packed
+
+
+def _pack(stacked: tuple) -> np.ndarray:
+    return np.concatenate([[float(len(stacked[0]))], *(array.reshape(-1) for array in stacked)])
 
 
 def _seeded(config: SsgpConfig, k: int) -> SsgpConfig:
