@@ -35,9 +35,16 @@ from diagrams.tasks.driving_data import (
     collect_driving_data,
     identification_metrics,
 )
-from diagrams.tasks.driving_report import driving_figures
+from diagrams.tasks.driving_online import (
+    OnlineStudyConfig,
+    make_adaptive_expert,
+    prequential_errors,
+    samples,
+)
+from diagrams.tasks.driving_report import driving_figures, plot_online_errors
 from systems.learning.ssgp import SsgpConfig
 from systems.plants.bicycle import BicycleParams
+from systems.plants.ssgp_bicycle import OUTPUT_NAMES
 from systems.validation import check_count, check_positive
 from systems.world.track import OvalTrackConfig
 
@@ -66,6 +73,8 @@ class DriveExpertConfig:
         collision_distance: A trial with the obstacle fails when the car's centre comes closer
             to the obstacle's centre than this (m): half the car's length plus the obstacle's
             radius.
+        online: The online-learning study (the SSGP expert on a car with other tyres, its model
+            frozen or learning as it drives).
         seed: Seed of the trials' starts.
         workers: Trial processes (results do not depend on it).
     """
@@ -87,6 +96,7 @@ class DriveExpertConfig:
     laps: float = 3.0  # the paper's test: three laps without leaving the track
     obstacle_arc_length: float | None = None
     collision_distance: float = 0.65  # 0.45 m half car + 0.2 m cone
+    online: OnlineStudyConfig = dataclasses.field(default_factory=OnlineStudyConfig)
     seed: int = 2024
     workers: int = 2  # this machine's cores
 
@@ -104,6 +114,7 @@ class DriveExpertConfig:
             self.heldout,
             self.ssgp,
             self.cost,
+            self.online,
         ):
             part.validate()
 
@@ -151,6 +162,59 @@ def _trial(arguments) -> dict:
     }
 
 
+ONLINE_ARMS = ("frozen", "online")
+"""The online study's arms: the SSGP model fixed, and learning as the car drives."""
+
+
+def _online_trial(arguments) -> dict:
+    """One seeded drive of the online study: ``(config, model, seed, arm)``."""
+    config, model, seed, arm = arguments
+    car = dataclasses.replace(config.car, friction=config.online.friction)
+    task = DrivingTask(config.track, car, config.start)
+    mpc = driving_mpc_config(config.horizon)
+    if arm == "online":
+        expert = make_adaptive_expert(task, model, config.cost, mpc)
+    else:
+        expert = task.make_expert(model, (), config.cost, mpc)
+    rollout = ExpertRollout(task, expert, CONTROL_PERIOD, task.simulator_config())
+    start = task.draw_start(np.random.default_rng((config.seed, seed)))
+    episode = rollout.run(start, config.duration())
+    states = episode.logs["state"]
+    inputs, outputs = samples(states, episode.logs["control"])
+    errors = prequential_errors(model, inputs, outputs, learn=arm == "online")
+    lap = max(1, int(len(errors) / max(config.laps, 1.0)))
+    lateral = task.track.lateral(states[:, 0], states[:, 1])
+    laps = task.laps(states)
+    return {
+        "success": bool(episode.success and laps >= config.laps - 0.01),
+        "laps": laps,
+        "left_track": bool(episode.ended_early),
+        "lateral_rms_m": float(np.sqrt(np.mean(lateral**2))),
+        "first_lap_rmse": np.sqrt(np.mean(errors[:lap] ** 2, axis=0)).tolist(),
+        "last_lap_rmse": np.sqrt(np.mean(errors[-lap:] ** 2, axis=0)).tolist(),
+        "errors": errors,
+        "tick_ms": list(episode.solve_ms),
+    }
+
+
+def _online_summary(outcomes: list[dict]) -> dict:
+    ticks = np.concatenate([o.pop("tick_ms") for o in outcomes])
+    rmse = {
+        key: dict(
+            zip(OUTPUT_NAMES, np.median([o[key] for o in outcomes], axis=0).tolist(), strict=True)
+        )
+        for key in ("first_lap_rmse", "last_lap_rmse")
+    }
+    return {
+        "successes": int(sum(o["success"] for o in outcomes)),
+        "trials": len(outcomes),
+        "left_track": int(sum(o["left_track"] for o in outcomes)),
+        "median_lateral_rms_m": float(np.median([o["lateral_rms_m"] for o in outcomes])),
+        **{f"median_{key}": value for key, value in rmse.items()},
+        "tick_ms": {"median": float(np.median(ticks)), "p90": float(np.percentile(ticks, 90))},
+    }
+
+
 def _summary(outcomes: list[dict]) -> dict:
     ticks = np.concatenate([o.pop("tick_ms") for o in outcomes])
     successes = sum(o["success"] for o in outcomes)
@@ -176,6 +240,9 @@ def _drive_trials(config: DriveExpertConfig, model, progress: bool) -> dict:
         for condition, obstacles in conditions.items()
         for k in range(config.trials)
     ]
+    online_jobs = [
+        (config, model, k, arm) for arm in ONLINE_ARMS for k in range(config.online.trials)
+    ]
     context = multiprocessing.get_context("spawn")
     with ProcessPoolExecutor(config.workers, mp_context=context) as pool:
         outcomes = list(
@@ -186,6 +253,14 @@ def _drive_trials(config: DriveExpertConfig, model, progress: bool) -> dict:
                 disable=not progress,
             )
         )
+        online = list(
+            tqdm(
+                pool.map(_online_trial, online_jobs),
+                total=len(online_jobs),
+                desc="online trials",
+                disable=not progress,
+            )
+        )
     results: dict = {name: {} for name in MODELS}
     for name in MODELS:
         for condition in conditions:
@@ -193,7 +268,18 @@ def _drive_trials(config: DriveExpertConfig, model, progress: bool) -> dict:
                 o for job, o in zip(jobs, outcomes, strict=True) if job[:2] == (name, condition)
             ]
             results[name][condition] = _summary(picked)
-    return results
+    first = {
+        arm: online[index * config.online.trials]["errors"] for index, arm in enumerate(ONLINE_ARMS)
+    }
+    for outcome in online:
+        outcome.pop("errors")
+    results["online"] = {
+        arm: _online_summary(
+            online[index * config.online.trials : (index + 1) * config.online.trials]
+        )
+        for index, arm in enumerate(ONLINE_ARMS)
+    }
+    return results, first
 
 
 def run_drive_expert(config: DriveExpertConfig, progress: bool = True) -> dict:
@@ -212,17 +298,26 @@ def run_drive_expert(config: DriveExpertConfig, progress: bool = True) -> dict:
     model, identification = identification_metrics(train, heldout, config.ssgp)
     timings["fit_seconds"] = time.perf_counter() - stage
     stage = time.perf_counter()
-    driving = _drive_trials(config, model, progress)
+    driving, online_errors = _drive_trials(config, model, progress)
+    online = driving.pop("online")
     timings["trials_seconds"] = time.perf_counter() - stage
     metrics = {
         "identification": identification,
         "driving": driving,
+        "online": {"friction": config.online.friction, **online},
         "laps": config.laps,
         "trials": config.trials,
         "obstacle": _obstacle(config)[0],
         "track_length_m": task.track.length,
     }
-    driving_figures(config, task, model, heldout, _obstacle(config), output)
+    scene = DrivingTask(config.track, config.car, config.start, _obstacle(config))
+    driving_figures(config, scene, model, heldout, _obstacle(config), output)
+    plot_online_errors(
+        online_errors,
+        config.online.friction,
+        config.car.friction,
+        output / "ssgp_online_error.png",
+    )
     timings["wall_seconds"] = time.perf_counter() - started
     report = "\n".join(["# Driving expert", "", *driving_section(metrics)]) + "\n"
     return write_job_outputs(output, metrics, timings, yaml_dump_typed(config), report)

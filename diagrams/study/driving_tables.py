@@ -72,7 +72,37 @@ def driving_section(metrics: Mapping) -> list[str]:
         ],
         rows,
     )
-    return lines
+    return lines + _online_section(metrics.get("online") or {})
+
+
+def _online_section(online: Mapping) -> list[str]:
+    """The online study: the frozen and the learning model on a car with other tyres."""
+    if not online:
+        return []
+    outputs = ["vx_dot", "vy_dot", "yaw_acceleration"]
+    lines = [
+        "",
+        f"The SSGP expert on a car with friction {fmt(online.get('friction'), 'g')}, its model"
+        " frozen or learning as it drives (one-step prediction RMSE, median over trials, each"
+        " sample predicted before it is learned):",
+        "",
+    ]
+    rows = []
+    for arm in ("frozen", "online"):
+        v = online.get(arm) or {}
+        rows.append(
+            [
+                arm,
+                f"{fmt(v.get('successes'), 'd')}/{fmt(v.get('trials'), 'd')}",
+                fmt(v.get("median_lateral_rms_m"), ".3f"),
+                *(fmt(get(v, "median_first_lap_rmse", o), ".3f") for o in outputs),
+                *(fmt(get(v, "median_last_lap_rmse", o), ".3f") for o in outputs),
+                fmt(get(v, "tick_ms", "median"), ".1f"),
+            ]
+        )
+    header = ["model", "success", "lateral RMS (m)"]
+    header += [f"first lap {o}" for o in outputs] + [f"last lap {o}" for o in outputs]
+    return lines + table([*header, "median tick (ms, loaded)"], rows)
 
 
 __all__ = ["driving_section"]

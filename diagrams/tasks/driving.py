@@ -84,6 +84,8 @@ class DrivingTask:
         track: The oval's dimensions.
         params: The car's nominal physical parameters.
         start: The start distribution.
+        obstacles: Obstacles parked on the track, centres ``(k, 2)`` (m): in the world's
+            geometry (the camera sees them); the expert is told of them in ``make_expert``.
     """
 
     name = "driving"
@@ -96,8 +98,12 @@ class DrivingTask:
         track: OvalTrackConfig | None = None,
         params: BicycleParams | None = None,
         start: DrivingStartConfig | None = None,
+        obstacles: Sequence[Sequence[float]] = (),
     ) -> None:
         self.track = OvalTrack(track)
+        self.obstacles = np.asarray(obstacles, dtype=float).reshape(-1, 2)
+        if not np.all(np.isfinite(self.obstacles)):
+            raise ValueError("DrivingTask.obstacles must be finite (k, 2) positions")
         self.params = BicycleParams() if params is None else dataclasses.replace(params)
         self.params.validate()
         self.start = DrivingStartConfig() if start is None else start
@@ -121,10 +127,10 @@ class DrivingTask:
         plant.set_parameters(context, **values)
 
     def add_geometry(self, builder, state, scene) -> None:
-        """The oval and the car (``systems.world.track_scene``)."""
+        """The oval, its obstacles and the car (``systems.world.track_scene``)."""
         from systems.world.track_scene import add_track_scene
 
-        add_track_scene(builder, state, scene, self.track)
+        add_track_scene(builder, state, scene, self.track, self.obstacles)
 
     def expert_model(self) -> BicycleModel:
         """The true bicycle with the nominal parameters (the learned model is the job's)."""

@@ -95,7 +95,9 @@ class FrameRenderer:
         builder = DiagramBuilder()
         scene_graph = builder.AddSystem(SceneGraph())
         self._source = builder.AddSystem(ConstantVectorSource(np.zeros(6)))
-        geometry = add_track_scene(builder, self._source.get_output_port(), scene_graph, task.track)
+        geometry = add_track_scene(
+            builder, self._source.get_output_port(), scene_graph, task.track, task.obstacles
+        )
         self._camera = AddOnboardCamera(builder, scene_graph, geometry)
         self._diagram = builder.Build()
         self._context = self._diagram.CreateDefaultContext()
@@ -135,7 +137,41 @@ def driving_figures(config, task, model, heldout, obstacles, output) -> None:
     _plot_traces(task, logs, output / "traces.png")
     _plot_prediction_error(model, heldout, output / "ssgp_prediction_error.png")
     picks = np.linspace(0, len(logs["state"]) - 1, 6).astype(int)
+    if len(obstacles):
+        picks[-1] = _approach_index(logs["state"], obstacles[0])
     _plot_frames(camera_frames(task, logs["state"][picks]), output / "frames.png")
 
 
-__all__ = ["FrameRenderer", "camera_frames", "driving_figures"]
+def _approach_index(states: np.ndarray, obstacle, distance: float = 4.0) -> int:
+    """The tick, before the closest pass, nearest to ``distance`` m from ``obstacle``."""
+    gaps = np.hypot(states[:, 0] - obstacle[0], states[:, 1] - obstacle[1])
+    before = gaps[: int(np.argmin(gaps)) + 1]
+    return int(np.argmin(np.abs(before - distance)))
+
+
+def plot_online_errors(errors: dict, friction: float, fitted_friction: float, path) -> None:
+    """The first online-study trial's prediction error over time (a 1 s moving RMS), the
+    frozen model against the learning one: ``errors`` maps each arm to ``(n, 3)`` errors."""
+    window = int(round(1.0 / CONTROL_PERIOD))
+    figure, axes = plt.subplots(len(OUTPUT_NAMES), 1, figsize=(8, 6), sharex=True)
+    for arm, values in errors.items():
+        squared = np.asarray(values) ** 2
+        width = max(1, min(window, len(squared)))
+        kernel = np.ones(width) / width
+        time = np.arange(len(squared)) * CONTROL_PERIOD
+        for k, axis in enumerate(axes):
+            moving = np.sqrt(np.convolve(squared[:, k], kernel, mode="same"))
+            axis.plot(time, moving, label=f"{arm} model")
+    for axis, name in zip(axes, OUTPUT_NAMES, strict=True):
+        axis.set_ylabel(f"{name} RMS error")
+    axes[0].set_title(
+        f"One-step prediction error, car friction {friction:g} (fitted at {fitted_friction:g})"
+    )
+    axes[0].legend(loc="upper right")
+    axes[-1].set_xlabel("time (s)")
+    figure.tight_layout()
+    figure.savefig(path, dpi=120)
+    plt.close(figure)
+
+
+__all__ = ["FrameRenderer", "camera_frames", "driving_figures", "plot_online_errors"]

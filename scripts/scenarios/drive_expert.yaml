@@ -5,7 +5,7 @@
 default: {}
 
 # Seconds of everything (the test suite's smoke run): short identification runs, a small SSGP,
-# one trial per model and condition over a fifth of a lap.
+# one trial per model and condition (and per arm of the online study) over a fifth of a lap.
 tiny:
   data: {runs: 1, duration: 6.0}
   heldout: {runs: 1, duration: 3.0, seed: 1}
@@ -14,3 +14,4 @@ tiny:
   trials: 1
   laps: 0.2
   workers: 1
+  online: {trials: 1}

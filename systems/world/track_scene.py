@@ -24,6 +24,7 @@ from pydrake.geometry import (
     Box,
     ClippingRange,
     ColorRenderCamera,
+    Cylinder,
     DepthRange,
     DepthRenderCamera,
     FramePoseVector,
@@ -52,6 +53,10 @@ RENDERER_NAME = "driving_renderer"
 TRACK_LABEL = RenderLabel(10)
 BORDER_LABEL = RenderLabel(11)
 GROUND_LABEL = RenderLabel(12)
+OBSTACLE_LABEL = RenderLabel(13)
+
+OBSTACLE_SHAPE = (0.2, 0.5)
+"""A parked obstacle's cylinder (m): radius and height, a traffic cone's size."""
 
 CAR_BODY = (0.9, 0.25, 0.25)
 """The car body's box (m): length, width, height."""
@@ -197,9 +202,11 @@ class TrackGeometry(LeafSystem):
     Args:
         scene_graph: The SceneGraph to register a source with.
         track: The oval.
+        obstacles: Parked obstacles' centres ``(k, 2)`` (m): orange cylinders
+            (``OBSTACLE_SHAPE``) the camera sees.
     """
 
-    def __init__(self, scene_graph: SceneGraph, track: OvalTrack) -> None:
+    def __init__(self, scene_graph: SceneGraph, track: OvalTrack, obstacles=()) -> None:
         super().__init__()
         self._source_id = scene_graph.RegisterSource("driving")
         world = scene_graph.world_frame_id()
@@ -221,6 +228,18 @@ class TrackGeometry(LeafSystem):
                 colours[name],
                 labels[name],
                 texture,
+            )
+        radius, height = OBSTACLE_SHAPE
+        for index, (x, y) in enumerate(np.asarray(obstacles, dtype=float).reshape(-1, 2)):
+            _register(
+                scene_graph,
+                self._source_id,
+                world,
+                Cylinder(radius, height),
+                RigidTransform([x, y, height / 2]),
+                f"obstacle_{index}",
+                [1.0, 0.45, 0.05, 1.0],
+                OBSTACLE_LABEL,
             )
         self.car_frame_id = scene_graph.RegisterFrame(self._source_id, GeometryFrame("car"))
         length, width, height = CAR_BODY
@@ -258,10 +277,12 @@ class TrackGeometry(LeafSystem):
 
 
 def add_track_scene(
-    builder: DiagramBuilder, state, scene_graph: SceneGraph, track: OvalTrack
+    builder: DiagramBuilder, state, scene_graph: SceneGraph, track: OvalTrack, obstacles=()
 ) -> TrackGeometry:
     """Adds ``TrackGeometry`` (named ``track_geometry``) wired to ``state`` and the SceneGraph."""
-    geometry = builder.AddNamedSystem("track_geometry", TrackGeometry(scene_graph, track))
+    geometry = builder.AddNamedSystem(
+        "track_geometry", TrackGeometry(scene_graph, track, obstacles)
+    )
     builder.Connect(state, geometry.get_state_input_port())
     builder.Connect(
         geometry.get_output_port(0), scene_graph.get_source_pose_port(geometry.source_id)
@@ -279,14 +300,19 @@ def onboard_camera_pose() -> RigidTransform:
 def AddOnboardCamera(  # noqa: N802 (Drake naming)
     builder: DiagramBuilder, scene_graph: SceneGraph, geometry: TrackGeometry, backend: str = "EGL"
 ) -> RgbdSensor:
-    """Adds the renderer (with a directional light from above) and the car's left camera
+    """Adds the renderer (a directional sun from above and a fill light) and the car's left camera
     (named ``onboard_camera``; port ``color_image``, 160 x 80)."""
     if not scene_graph.HasRenderer(RENDERER_NAME):
-        light = LightParameter(
-            type="directional", direction=[0.3, 0.2, -1.0], frame="world", intensity=1.0
+        # A sun well above the horizon and a weaker fill from the other side, so that upright
+        # faces (the border tubes, obstacles) are lit from any heading.
+        sun = LightParameter(
+            type="directional", direction=[0.3, 0.2, -1.0], frame="world", intensity=0.9
+        )
+        fill = LightParameter(
+            type="directional", direction=[-0.5, -0.4, -0.5], frame="world", intensity=0.5
         )
         params = RenderEngineVtkParams(
-            backend=backend, default_clear_color=[0.65, 0.75, 0.9], lights=[light]
+            backend=backend, default_clear_color=[0.65, 0.75, 0.9], lights=[sun, fill]
         )
         scene_graph.AddRenderer(RENDERER_NAME, MakeRenderEngineVtk(params))
     c = CAMERA_INTRINSICS

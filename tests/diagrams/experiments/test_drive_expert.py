@@ -20,6 +20,8 @@ DRIVING_FILES = (
     "diagrams/tasks/driving_cost.py",
     "diagrams/tasks/driving_data.py",
     "diagrams/tasks/driving_report.py",
+    "diagrams/tasks/driving_online.py",
+    "systems/learning/online_ssgp.py",
     "diagrams/experiments/drive_expert.py",
     "scripts/scenarios/drive_expert.yaml",
 )
@@ -66,6 +68,7 @@ def test_tiny_job_writes_its_outputs(tiny_run):
         "ssgp_prediction_error.png",
         "frames.png",
         "replay.html",
+        "ssgp_online_error.png",
     ):
         assert (tiny_run / name).stat().st_size > 0, name
     metrics = json.loads((tiny_run / "metrics.json").read_text())
@@ -77,6 +80,13 @@ def test_tiny_job_writes_its_outputs(tiny_run):
     rmse = metrics["identification"]["heldout_rmse"]
     assert set(rmse) == {"ssgp", "linear_regression", "mis_set_bicycle"}
     assert metrics["identification"]["incremental_vs_batch"]["max_mean_gap"] < 1e-8
+    for arm in ("frozen", "online"):
+        assert metrics["online"][arm]["trials"] == 1
+        assert set(metrics["online"][arm]["median_last_lap_rmse"]) == {
+            "vx_dot",
+            "vy_dot",
+            "yaw_acceleration",
+        }
 
 
 def test_the_true_model_expert_drives_the_tiny_trial(tiny_run):
