@@ -231,8 +231,9 @@ def _summary(outcomes: list[dict]) -> dict:
     }
 
 
-def _drive_trials(config: DriveExpertConfig, model, progress: bool) -> dict:
-    """Every model on every condition: ``{model: {condition: summary}}``."""
+def _drive_trials(config: DriveExpertConfig, model, progress: bool) -> tuple[dict, dict]:
+    """Every model on every condition, and the online study's arms: ``({model: {condition:
+    summary}, "online": {arm: summary}}, {arm: the first online trial's errors (n, 3)})``."""
     conditions = {"free": [], "obstacle": _obstacle(config)}
     jobs = [
         (name, condition, (config, model if name == "ssgp" else None, k, obstacles))
@@ -245,22 +246,13 @@ def _drive_trials(config: DriveExpertConfig, model, progress: bool) -> dict:
     ]
     context = multiprocessing.get_context("spawn")
     with ProcessPoolExecutor(config.workers, mp_context=context) as pool:
-        outcomes = list(
-            tqdm(
-                pool.map(_trial, [job[2] for job in jobs]),
-                total=len(jobs),
-                desc="drive trials",
-                disable=not progress,
-            )
-        )
-        online = list(
-            tqdm(
-                pool.map(_online_trial, online_jobs),
-                total=len(online_jobs),
-                desc="online trials",
-                disable=not progress,
-            )
-        )
+
+        def mapped(function, arguments: list, description: str) -> list:
+            results = pool.map(function, arguments)
+            return list(tqdm(results, total=len(arguments), desc=description, disable=not progress))
+
+        outcomes = mapped(_trial, [job[2] for job in jobs], "drive trials")
+        online = mapped(_online_trial, online_jobs, "online trials")
     results: dict = {name: {} for name in MODELS}
     for name in MODELS:
         for condition in conditions:
@@ -268,18 +260,21 @@ def _drive_trials(config: DriveExpertConfig, model, progress: bool) -> dict:
                 o for job, o in zip(jobs, outcomes, strict=True) if job[:2] == (name, condition)
             ]
             results[name][condition] = _summary(picked)
-    first = {
-        arm: online[index * config.online.trials]["errors"] for index, arm in enumerate(ONLINE_ARMS)
+    results["online"], first = _online_results(config, online)
+    return results, first
+
+
+def _online_results(config: DriveExpertConfig, online: list[dict]) -> tuple[dict, dict]:
+    """The online study's outcomes (``ONLINE_ARMS`` in turn, ``online.trials`` each) as
+    ``({arm: summary}, {arm: the first trial's errors})``."""
+    count = config.online.trials
+    per_arm = {
+        arm: online[index * count : (index + 1) * count] for index, arm in enumerate(ONLINE_ARMS)
     }
+    first = {arm: outcomes[0]["errors"] for arm, outcomes in per_arm.items()}
     for outcome in online:
         outcome.pop("errors")
-    results["online"] = {
-        arm: _online_summary(
-            online[index * config.online.trials : (index + 1) * config.online.trials]
-        )
-        for index, arm in enumerate(ONLINE_ARMS)
-    }
-    return results, first
+    return {arm: _online_summary(outcomes) for arm, outcomes in per_arm.items()}, first
 
 
 def run_drive_expert(config: DriveExpertConfig, progress: bool = True) -> dict:

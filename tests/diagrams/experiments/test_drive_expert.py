@@ -100,3 +100,13 @@ def test_bad_config_names_the_field():
         drive_expert.DriveExpertConfig(laps=0.0).validate()
     with pytest.raises(ValueError, match="trials"):
         drive_expert.DriveExpertConfig(trials=0).validate()
+
+
+def test_the_readme_lists_every_file_the_driving_task_needed():
+    from pathlib import Path
+
+    root = Path(__file__).resolve().parents[3]
+    readme = (root / "README.md").read_text()
+    for path in DRIVING_FILES:
+        assert (root / path).is_file(), path
+        assert Path(path).name in readme, path

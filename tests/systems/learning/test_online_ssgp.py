@@ -16,19 +16,9 @@ PERIOD = 0.02
 PARAMETERS = BicycleParams().as_vector()
 
 
-def _samples(count, seed):
-    rng = np.random.default_rng(seed)
-    velocity = np.stack(
-        [rng.uniform(3, 7, count), rng.normal(0, 0.3, count), rng.normal(0, 1.0, count)]
-    )
-    controls = np.stack([rng.uniform(-1, 1, count), rng.uniform(-0.5, 0.8, count)])
-    accelerations = body_accelerations(velocity, controls, PARAMETERS).T
-    return np.vstack([velocity, controls]).T, accelerations
-
-
 @pytest.fixture(scope="module")
-def fitted():
-    inputs, accelerations = _samples(300, 0)
+def fitted(bicycle_samples):
+    inputs, accelerations = bicycle_samples(300, 0)
     model = SsgpBicycleModel(SsgpConfig(frequencies=20, fit_iterations=10))
     outputs = accelerations + 0.02 * np.random.default_rng(1).standard_normal((300, 3))
     model.fit(inputs, outputs)

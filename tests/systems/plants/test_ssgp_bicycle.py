@@ -7,24 +7,15 @@ from pydrake.autodiffutils import ExtractGradient, InitializeAutoDiff
 
 from systems.control.discretization import EulerDiscretization
 from systems.learning.ssgp import SsgpConfig
-from systems.plants.bicycle import BicycleParams, body_accelerations
+from systems.plants.bicycle import BicycleParams
 from systems.plants.ssgp_bicycle import SsgpBicycleModel, pack_layout
 
 PARAMETERS = BicycleParams().as_vector()
 
 
-def _samples(count, seed):
-    rng = np.random.default_rng(seed)
-    velocity = np.stack(
-        [rng.uniform(3, 7, count), rng.normal(0, 0.3, count), rng.normal(0, 1.0, count)]
-    )
-    controls = np.stack([rng.uniform(-1, 1, count), rng.uniform(-0.5, 0.8, count)])
-    return np.vstack([velocity, controls]).T, body_accelerations(velocity, controls, PARAMETERS).T
-
-
 @pytest.fixture(scope="module")
-def model():
-    inputs, accelerations = _samples(600, 0)
+def model(bicycle_samples):
+    inputs, accelerations = bicycle_samples(600, 0)
     fitted = SsgpBicycleModel(SsgpConfig(frequencies=30, fit_iterations=15))
     fitted.fit(inputs, accelerations + 0.02 * np.random.default_rng(1).standard_normal((600, 3)))
     return fitted
@@ -87,8 +78,8 @@ def test_float_paths_equal_the_generic_mean(model):
         )
 
 
-def test_the_model_learns_the_accelerations(model):
-    inputs, accelerations = _samples(300, 5)
+def test_the_model_learns_the_accelerations(model, bicycle_samples):
+    inputs, accelerations = bicycle_samples(300, 5)
     predicted = model.accelerations(inputs.T).T
     rmse = np.sqrt(np.mean((predicted - accelerations) ** 2, axis=0))
     assert np.all(rmse < 0.25 * accelerations.std(axis=0))
