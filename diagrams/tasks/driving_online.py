@@ -94,11 +94,11 @@ def samples(states: np.ndarray, controls: np.ndarray) -> tuple[np.ndarray, np.nd
     """A logged drive's learning samples: inputs ``(n, 5)`` at each tick with the command held
     over the next period, and the velocities' forward differences ``(n, 3)``.
 
-    ``controls`` is the control log, whose row ``k`` (logged at ``t_k`` before the tick's
-    update) is the command held over the period before ``t_k``.
+    ``states`` and ``controls`` are a closed loop's aligned logs (``ClosedLoopDiagram.logs``:
+    ``controls[k]`` acted on ``[t_k, t_(k+1))``), the pairs the in-loop learner sees.
     """
-    count = min(len(states) - 1, len(controls) - 1)
-    inputs = learning_inputs(states[:count], controls[1 : count + 1])
+    count = min(len(states) - 1, len(controls))
+    inputs = learning_inputs(states[:count], controls[:count])
     outputs = np.diff(states[: count + 1, 3:6], axis=0) / CONTROL_PERIOD
     return inputs, outputs
 

@@ -1,6 +1,7 @@
 """The adaptive driving expert: the learner inside it learns from every tick of a drive, and on a
 car with other tyres the learning model predicts better than the frozen one."""
 
+import copy
 import dataclasses
 
 import numpy as np
@@ -59,3 +60,11 @@ def test_the_learner_in_the_loop_adds_a_sample_per_tick(fitted):
     # ticks at 0, 0.02, ..., 0.98 (the one at 1.0 waits for the next step); the first has no
     # previous tick to difference against
     assert adaptive.learner.samples_added(context) == 49
+    # the logged drive's samples, replayed through the model's own updates, are the learner's
+    logs = rollout.loop.logs(simulator.get_context())
+    inputs, outputs = samples(logs["state"], logs["control"])
+    replayed = copy.deepcopy(fitted)
+    for row, value in zip(inputs[:49], outputs[:49], strict=True):
+        replayed.update(row, value)
+    learned = adaptive.learner.get_model_parameters_output_port().Eval(context)
+    assert np.max(np.abs(learned - replayed.default_parameters())) < 1e-8
