@@ -4,7 +4,7 @@ VENV := .venv
 PY := $(VENV)/bin/python
 STAMP := $(VENV)/.installed
 
-.PHONY: venv run vision test benchmark swingup imitation recovery drive-expert results format clean
+.PHONY: venv run vision test benchmark picture swingup imitation recovery drive-expert results format clean
 
 $(STAMP): requirements.lock pyproject.toml
 	test -x $(PY) || $(PYTHON) -m venv $(VENV)
@@ -49,6 +49,10 @@ results: $(STAMP)
 
 benchmark: $(STAMP)
 	$(VENV)/bin/safe-mpc-benchmark
+
+# The README's picture of the hybrid loop (the SVG needs Graphviz's dot: apt-get install graphviz).
+picture: $(STAMP)
+	$(VENV)/bin/safe-mpc-cartpole-state --graphviz docs/images/hybrid_loop.dot
 
 format: $(STAMP)
 	$(PY) -m ruff format .

@@ -157,6 +157,11 @@ def build_rollout(checkpoint: str, config_yaml: str, with_signal: bool = False):
     ``with_signal`` puts the deployable study's signal box between the policy and the switch."""
     config = yaml_load_typed(schema=CartPoleStateConfig, data=config_yaml)
     model, _ = load_checkpoint(checkpoint)
+    return assemble_rollout(config, model, with_signal)
+
+
+def assemble_rollout(config: CartPoleStateConfig, model, with_signal: bool = False):
+    """The job's hybrid loop around ``model`` (``build_rollout`` without the checkpoint)."""
     imitation = config.imitation
     task = CartPoleTask(imitation.plant)
     signal = signal_box(task, imitation.control_period, config.deployable, with_signal)
@@ -169,6 +174,15 @@ def build_rollout(checkpoint: str, config_yaml: str, with_signal: bool = False):
         simulator_config=imitation.simulator,
         signal=signal,
     )
+
+
+def loop_picture(config: CartPoleStateConfig):
+    """The hybrid loop's ``Diagram`` (with the deployable study's signal box when it has one),
+    around an untrained network of the configured architecture (``--graphviz``)."""
+    from systems.learning import BayesianMLP
+
+    network = BayesianMLP(5, 1, hidden_sizes=tuple(config.imitation.network.hidden_sizes))
+    return assemble_rollout(config, network.eval(), with_signal=True).loop.diagram
 
 
 def heldout_uncertainty(model, heldout, num_samples: int, seed: int) -> np.ndarray:
@@ -373,7 +387,15 @@ def _summary(metrics: dict) -> list[str]:
 def main(argv: list[str] | None = None) -> None:
     """Command-line entry point."""
     description = __doc__.splitlines()[0]
-    run_job(argv, description, CartPoleStateConfig, "cartpole_state", run_cartpole_state, _summary)
+    run_job(
+        argv,
+        description,
+        CartPoleStateConfig,
+        "cartpole_state",
+        run_cartpole_state,
+        _summary,
+        loop_picture,
+    )
 
 
 if __name__ == "__main__":

@@ -75,6 +75,7 @@ from diagrams.vision.learners import (
     dagger_stage,
     image_observations,
     train_vision_policy,
+    vision_loop_picture,
 )
 from diagrams.vision.perception import perception_stage
 from systems.policy import SAMPLING_SCHEMES, uncertainty_columns
@@ -385,7 +386,15 @@ def main(argv: list[str] | None = None) -> None:
     """Command-line entry point."""
     description = __doc__.splitlines()[0]
     job = "cartpole_vision"
-    run_job(argv, description, CartPoleVisionConfig, job, run_cartpole_vision, _summary)
+    run_job(
+        argv,
+        description,
+        CartPoleVisionConfig,
+        job,
+        run_cartpole_vision,
+        _summary,
+        vision_loop_picture,
+    )
 
 
 if __name__ == "__main__":

@@ -4,7 +4,8 @@ A job's typed config starts from its defaults, then a YAML file (``--config``; w
 ``--config_name`` one named entry of it, by default of the job's shipped scenarios in
 ``scripts/scenarios/<job>.yaml``), then inline YAML (``--config_text``), each loaded with
 ``yaml_load_typed``, so an unknown key or a value of the wrong type is an error that names it.
-``--output``, ``--workers`` and ``--quiet`` are the everyday overrides.
+``--output``, ``--workers`` and ``--quiet`` are the everyday overrides; ``--graphviz FILE``
+writes the job's loop as Graphviz (and SVG where ``dot`` exists) and exits.
 """
 
 import argparse
@@ -55,7 +56,14 @@ def load_config(
 
 
 def experiment_cli(argv: list[str] | None, description: str, schema: type[Config], job: str):
-    """Parses the shared options; returns ``(config, progress)`` and sets up logging.
+    """Parses the shared options; returns ``(config, progress)`` and sets up logging (see
+    ``parse_job_arguments``)."""
+    config, args = parse_job_arguments(argv, description, schema, job)
+    return config, not args.quiet
+
+
+def parse_job_arguments(argv, description: str, schema: type[Config], job: str):
+    """Parses the shared options; returns ``(config, arguments)`` and sets up logging.
 
     Args:
         argv: The arguments (default ``sys.argv[1:]``).
@@ -74,6 +82,12 @@ def experiment_cli(argv: list[str] | None, description: str, schema: type[Config
     parser.add_argument("--output", help="output folder (overrides output_dir)")
     parser.add_argument("--workers", type=int, help="rollout processes (default: config)")
     parser.add_argument("--quiet", action="store_true", help="no progress bars")
+    parser.add_argument(
+        "--graphviz",
+        metavar="FILE",
+        help="write the job's loop diagram as Graphviz to FILE (and FILE.svg where dot exists) "
+        "and exit",
+    )
     args = parser.parse_args(argv)
     logging.basicConfig(level=logging.INFO, format="%(levelname)s %(name)s: %(message)s")
     path = args.config
@@ -84,13 +98,28 @@ def experiment_cli(argv: list[str] | None, description: str, schema: type[Config
         config.output_dir = args.output
     if args.workers:
         config.workers = args.workers
-    return config, not args.quiet
+    return config, args
 
 
-def run_job(argv, description: str, schema: type[Config], job: str, run, summary) -> dict:
+def run_job(
+    argv, description: str, schema: type[Config], job: str, run, summary, picture=None
+) -> dict:
     """A job's ``main``: parse the command line, ``run(config, progress)``, print ``summary``'s
-    lines, the wall time and where the outputs went; returns the metrics."""
-    config, progress = experiment_cli(argv, description, schema, job)
+    lines, the wall time and where the outputs went; returns the metrics.
+
+    ``picture(config)`` builds the job's loop ``Diagram`` for ``--graphviz`` (the job then
+    writes it and does not run); a job without one refuses the option.
+    """
+    config, args = parse_job_arguments(argv, description, schema, job)
+    progress, graphviz = not args.quiet, args.graphviz
+    if graphviz:
+        if picture is None:
+            raise SystemExit(f"--graphviz: the {job} job has no loop diagram to draw")
+        from diagrams.study.pictures import write_diagram_picture
+
+        for path in write_diagram_picture(picture(config), graphviz):
+            print(f"wrote {path.resolve()}")
+        return {}
     metrics = run(config, progress=progress)
     for line in summary(metrics):
         print(line)

@@ -108,13 +108,19 @@ def build_vision_rollout(
     ``sampling`` overrides ``policy.sampling`` (to run full MC beside the fast scheme);
     ``with_signal`` puts the deployable study's signal box between the policy and the switch.
     """
-    from diagrams.tasks.cartpole_camera import CartPoleCameraObservation
-
     config = yaml_load_typed(schema=CartPoleVisionConfig, data=config_yaml)
     policy = config.policy
     if sampling is not None:
         policy = dataclasses.replace(policy, sampling=sampling)
     model, _ = load_checkpoint(checkpoint)
+    return assemble_vision_rollout(config, model, policy, with_signal)
+
+
+def assemble_vision_rollout(config: CartPoleVisionConfig, model, policy, with_signal: bool):
+    """The camera job's hybrid loop around ``model`` (``build_vision_rollout`` without the
+    checkpoint)."""
+    from diagrams.tasks.cartpole_camera import CartPoleCameraObservation
+
     observation = CartPoleCameraObservation(config.camera, config.plant, with_novel_object=True)
     task = CartPoleTask(config.plant)
     signal = signal_box(task, config.control_period, config.deployable, with_signal)
@@ -129,6 +135,12 @@ def build_vision_rollout(
         simulator_config=config.simulator,
         signal=signal,
     )
+
+
+def vision_loop_picture(config: CartPoleVisionConfig):
+    """The camera job's hybrid loop ``Diagram`` around an untrained learner (``--graphviz``)."""
+    rollout = assemble_vision_rollout(config, untrained_learner(config), config.policy, True)
+    return rollout.loop.diagram
 
 
 def image_observations(demonstrations, config: CartPoleVisionConfig, progress: bool):
