@@ -18,7 +18,7 @@ import dataclasses
 import numpy as np
 from pydrake.systems.framework import Diagram, DiagramBuilder
 
-from diagrams.tasks.driving import CONTROL_PERIOD
+from diagrams.tasks.driving import CONTROL_PERIOD, driving_mpc_config
 from systems.control.mpc import DdpMpcController
 from systems.learning.online_ssgp import OnlineSsgpLearner
 from systems.plants.ssgp_bicycle import SsgpBicycleModel, learning_inputs
@@ -85,9 +85,9 @@ def make_adaptive_expert(task, model: SsgpBicycleModel, cost=None, config=None) 
     (``MpcConfig.restart_on_model_change``); one rank-1 step is a small change, so the expert
     warm-starts from its shifted plan as usual.
     """
-    expert = task.make_expert(model, (), cost, config)
-    expert.config.restart_on_model_change = False
-    return AdaptiveExpert(expert, model, CONTROL_PERIOD)
+    config = driving_mpc_config() if config is None else config
+    config = dataclasses.replace(config, restart_on_model_change=False)
+    return AdaptiveExpert(task.make_expert(model, (), cost, config), model, CONTROL_PERIOD)
 
 
 def samples(states: np.ndarray, controls: np.ndarray) -> tuple[np.ndarray, np.ndarray]:

@@ -68,3 +68,12 @@ def test_the_learner_in_the_loop_adds_a_sample_per_tick(fitted):
         replayed.update(row, value)
     learned = adaptive.learner.get_model_parameters_output_port().Eval(context)
     assert np.max(np.abs(learned - replayed.default_parameters())) < 1e-8
+
+
+def test_the_adaptive_expert_does_not_restart_on_its_own_updates_nor_touch_the_caller_s_config(
+    fitted,
+):
+    config = driving_mpc_config()
+    adaptive = make_adaptive_expert(DrivingTask(), fitted, config=config)
+    assert config.restart_on_model_change
+    assert not adaptive.expert.config.restart_on_model_change
