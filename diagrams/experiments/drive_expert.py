@@ -10,15 +10,13 @@ frames from the car, and a Meshcat replay. Outputs go to ``results/driving/exper
 
 import dataclasses
 import math
-import multiprocessing
 import time
-from concurrent.futures import ProcessPoolExecutor
 from pathlib import Path
 
 import numpy as np
 from pydrake.common.yaml import yaml_dump_typed
-from tqdm import tqdm
 
+from diagrams.backends import CallEach, run_ordered
 from diagrams.expert_rollout import ExpertRollout
 from diagrams.study.cli import run_job
 from diagrams.study.driving_tables import driving_section
@@ -244,15 +242,13 @@ def _drive_trials(config: DriveExpertConfig, model, progress: bool) -> tuple[dic
     online_jobs = [
         (config, model, k, arm) for arm in ONLINE_ARMS for k in range(config.online.trials)
     ]
-    context = multiprocessing.get_context("spawn")
-    with ProcessPoolExecutor(config.workers, mp_context=context) as pool:
 
-        def mapped(function, arguments: list, description: str) -> list:
-            results = pool.map(function, arguments)
-            return list(tqdm(results, total=len(arguments), desc=description, disable=not progress))
+    def mapped(function, arguments: list, description: str) -> list:
+        label = description if progress else None
+        return run_ordered(CallEach(function), arguments, config.workers, label, "spawn")
 
-        outcomes = mapped(_trial, [job[2] for job in jobs], "drive trials")
-        online = mapped(_online_trial, online_jobs, "online trials")
+    outcomes = mapped(_trial, [job[2] for job in jobs], "drive trials")
+    online = mapped(_online_trial, online_jobs, "online trials")
     results: dict = {name: {} for name in MODELS}
     for name in MODELS:
         for condition in conditions:

@@ -4,7 +4,8 @@ A job's typed config starts from its defaults, then a YAML file (``--config``; w
 ``--config_name`` one named entry of it, by default of the job's shipped scenarios in
 ``scripts/scenarios/<job>.yaml``), then inline YAML (``--config_text``), each loaded with
 ``yaml_load_typed``, so an unknown key or a value of the wrong type is an error that names it.
-``--output``, ``--workers`` and ``--quiet`` are the everyday overrides; ``--graphviz FILE``
+``--output``, ``--workers`` and ``--quiet`` are the everyday overrides; ``--backend ray
+[--address ADDRESS]`` runs the workers as Ray actors (``diagrams.backends``); ``--graphviz FILE``
 writes the job's loop as Graphviz (and SVG where ``dot`` exists) and exits.
 """
 
@@ -14,6 +15,8 @@ from pathlib import Path
 from typing import TypeVar
 
 from pydrake.common.yaml import yaml_load_typed
+
+from diagrams.backends import BACKENDS, make_backend, use_backend
 
 Config = TypeVar("Config")
 
@@ -83,12 +86,26 @@ def parse_job_arguments(argv, description: str, schema: type[Config], job: str):
     parser.add_argument("--workers", type=int, help="rollout processes (default: config)")
     parser.add_argument("--quiet", action="store_true", help="no progress bars")
     parser.add_argument(
+        "--backend",
+        choices=BACKENDS,
+        default="process",
+        help="where the workers run: local processes (default) or Ray actors",
+    )
+    parser.add_argument(
+        "--address",
+        help="with --backend ray: the cluster's address (e.g. auto, ray://head:10001; "
+        "default: a local Ray instance)",
+    )
+    parser.add_argument(
         "--graphviz",
         metavar="FILE",
         help="write the job's loop diagram as Graphviz to FILE (and FILE.svg where dot exists) "
         "and exit",
     )
     args = parser.parse_args(argv)
+    if args.address and args.backend != "ray":
+        parser.error("--address needs --backend ray")
+    use_backend(make_backend(args.backend, args.address))
     logging.basicConfig(level=logging.INFO, format="%(levelname)s %(name)s: %(message)s")
     path = args.config
     if path is None and args.config_name is not None:

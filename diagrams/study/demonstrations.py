@@ -11,6 +11,7 @@ the expert's command computed from ``x(t_k)``. Saved as ``.npz`` with the config
 """
 
 import dataclasses
+import functools
 import io
 import math
 from pathlib import Path
@@ -18,8 +19,8 @@ from pathlib import Path
 import numpy as np
 from pydrake.common.yaml import yaml_dump_typed, yaml_load_typed
 from pydrake.systems.analysis import SimulatorConfig
-from tqdm import tqdm
 
+from diagrams.backends import check_workers, run_ordered
 from diagrams.builders import MakeClosedLoopDiagram
 from diagrams.study.outputs import atomic_path
 from diagrams.tasks.cartpole import CartPoleTask, gym_simulator_config, state_to_observation
@@ -182,19 +183,6 @@ class _EpisodeRunner:
         }
 
 
-_RUNNER: _EpisodeRunner | None = None
-
-
-def _initialize_runner(config_yaml: str) -> None:
-    global _RUNNER
-    _RUNNER = _EpisodeRunner(config_yaml)
-
-
-def _run_episode(episode) -> dict[str, np.ndarray]:
-    assert _RUNNER is not None
-    return _RUNNER(episode)
-
-
 def collect_demonstrations(
     config: DemonstrationConfig,
     progress: bool = True,
@@ -211,13 +199,12 @@ def collect_demonstrations(
     Args:
         config: How the episodes are drawn.
         progress: Show a progress bar.
-        workers: Processes.
+        workers: Workers (processes, or Ray actors with ``--backend ray``).
         plant, mpc, simulator: The closed loop (defaults: Gym's cart-pole, the default expert,
             Gym's explicit Euler).
     """
     config.validate()
-    if workers < 1:
-        raise ValueError(f"workers must be >= 1, got {workers}")
+    check_workers(workers)
     setup = DemonstrationSetup(
         config,
         CartPoleParams() if plant is None else plant,
@@ -231,23 +218,9 @@ def collect_demonstrations(
         noise_std = float(rng.uniform(0.0, config.noise_std_max))
         episodes.append((index, start, noise_std, int(rng.integers(2**31))))
     config_yaml = yaml_dump_typed(setup)
-    if workers == 1:
-        runner = _EpisodeRunner(config_yaml)
-        results = [runner(e) for e in tqdm(episodes, desc="demonstrations", disable=not progress)]
-    else:
-        import multiprocessing
-
-        with multiprocessing.get_context("forkserver").Pool(
-            workers, _initialize_runner, (config_yaml,)
-        ) as pool:
-            results = list(
-                tqdm(
-                    pool.imap(_run_episode, episodes),
-                    total=len(episodes),
-                    desc="demonstrations",
-                    disable=not progress,
-                )
-            )
+    make_runner = functools.partial(_EpisodeRunner, config_yaml)
+    description = "demonstrations" if progress else None
+    results = run_ordered(make_runner, episodes, workers, description)
     arrays = {key: np.concatenate([r[key] for r in results]) for key in results[0]}
     return Demonstrations(config_yaml=config_yaml, **arrays)
 

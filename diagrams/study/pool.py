@@ -12,23 +12,24 @@ name (``PROBES``): ``"uncertainty_trace"`` (the switching signal over time), ``"
 (the visited states and the expert's labels, for DAgger) and ``"signal_peaks"`` (each
 signal's peak before and after ``t'``, for detection AUROCs).
 
-``RolloutPool`` runs specs over ``multiprocessing`` workers that each build their own diagram
-once from a picklable factory (``RolloutWorker``); ``workers=1`` runs in-process. Results come
+``RolloutPool`` runs specs over the workers of a backend (``diagrams.backends``: local
+processes by default, ``workers=1`` in-process, or Ray actors), each of which builds its own
+diagram once from a picklable factory (``RolloutWorker``). Results come
 back in the specs' order. Since an outcome depends on its spec alone, equal specs run once: within
 one ``map`` call (two arms whose thresholds coincide, say) and, for specs without probes, across
 the pool's calls (two studies that evaluate the same arm on the same seeded trials).
 """
 
 import dataclasses
+import functools
 import math
-import multiprocessing
-import os
 import pickle
 from collections.abc import Callable, Sequence
 
 import numpy as np
 from tqdm import tqdm
 
+from diagrams.backends import check_workers, current_backend
 from diagrams.disturbances import DisturbanceFamily, NoDisturbance, NovelObjectAppears
 
 
@@ -210,48 +211,32 @@ class RolloutWorker:
         )
 
 
-_WORKER = None  # this process's worker (RolloutPool's ``worker``)
-
-
-def _initialize_worker(factory, worker: type) -> None:
-    global _WORKER
-    import torch
-
-    torch.set_num_threads(1)
-    _WORKER = worker(factory)
-
-
-def _run_in_worker(spec: RolloutSpec):
-    assert _WORKER is not None
-    return _WORKER(spec)
-
-
 class RolloutPool:
-    """Maps rollout specs to outcomes, in order, over ``workers`` processes (1: in-process).
+    """Maps rollout specs to outcomes, in order, over ``workers`` workers of a backend.
 
     Args:
         factory: A picklable callable building the rollout (e.g. a ``functools.partial``
             building a ``HybridRollout``); each worker calls it once.
-        workers: Number of processes.
+        workers: Number of workers.
+        backend: Where the workers run (default: ``diagrams.backends.current_backend()``,
+            local processes unless the job's ``--backend`` chose Ray).
         worker: What runs the specs on the built rollout: ``worker(factory)`` is called once
             per process, then with each spec (default ``RolloutWorker``; the expert-alone
             trials use ``diagrams.study.expert_trials.ExpertWorker``).
     """
 
     def __init__(
-        self, factory: Callable[[], object], workers: int = 1, worker: type = RolloutWorker
+        self,
+        factory: Callable[[], object],
+        workers: int = 1,
+        worker: type = RolloutWorker,
+        backend=None,
     ) -> None:
-        if workers < 1:
-            raise ValueError(f"workers must be >= 1, got {workers}")
+        check_workers(workers)
         self.workers = workers
-        self._factory = factory
-        self._worker = worker
-        self._local = None
-        self._pool = None
         self._known: dict[bytes, object] = {}  # outcomes of specs without probes, by spec
-        if workers > 1:
-            context = multiprocessing.get_context("forkserver" if os.name != "nt" else "spawn")
-            self._pool = context.Pool(workers, _initialize_worker, (factory, worker))
+        chosen = current_backend() if backend is None else backend
+        self._runner = chosen.start(functools.partial(worker, factory), workers)
 
     def map(self, specs: Sequence[RolloutSpec], desc: str | None = None) -> list:
         """Outcomes of ``specs``, in their order (equal specs run once); with ``desc``, a
@@ -261,12 +246,7 @@ class RolloutPool:
         for key, spec in zip(keys, specs, strict=True):
             if key not in self._known:
                 unique.setdefault(key, spec)
-        if self._pool is not None:
-            results = self._pool.imap(_run_in_worker, list(unique.values()), chunksize=1)
-        else:
-            if self._local is None:
-                self._local = self._worker(self._factory)
-            results = map(self._local, unique.values())
+        results = self._runner.imap(list(unique.values()))
         bar = tqdm(results, total=len(unique), desc=desc, disable=desc is None, leave=False)
         ran = {}
         for (key, spec), outcome in zip(unique.items(), bar, strict=True):
@@ -276,11 +256,10 @@ class RolloutPool:
         return [ran[key] if key in ran else self._known[key] for key in keys]
 
     def close(self) -> None:
-        """Stops the worker processes."""
-        if self._pool is not None:
-            self._pool.close()
-            self._pool.join()
-            self._pool = None
+        """Stops the workers."""
+        if self._runner is not None:
+            self._runner.close()
+            self._runner = None
 
     def __enter__(self) -> "RolloutPool":
         return self

@@ -15,14 +15,14 @@ of every rendered frame can be checked for novel-object pixels at the same time.
 """
 
 import dataclasses
-import multiprocessing
+import functools
 
 import numpy as np
 from pydrake.geometry import SceneGraph
 from pydrake.systems.framework import Diagram, DiagramBuilder
 from pydrake.systems.primitives import PassThrough
-from tqdm import tqdm
 
+from diagrams.backends import run_ordered
 from systems.perception.camera import AddCartPoleCamera, CameraObservationConfig, ImageStack
 from systems.perception.novel_object import NOVEL_OBJECT_LABEL, NovelObject, NovelObjectSpec
 from systems.plants.cartpole import CartPoleGeometry, CartPoleParams
@@ -128,7 +128,9 @@ class _FrameRenderer:
         if novel_object is not None:  # visible from t = 0, the context's time
             self.observation.configure_novel_object(self.context, novel_object, 0.0)
 
-    def __call__(self, states: np.ndarray, check_labels: bool) -> tuple[np.ndarray, np.ndarray]:
+    def __call__(self, job: tuple[np.ndarray, bool]) -> tuple[np.ndarray, np.ndarray]:
+        """The frames and novel-object pixel counts of ``(states, check_labels)``."""
+        states, check_labels = job
         height, width = self.observation.camera_config.frame_shape
         frames = np.empty((len(states), height, width), dtype=np.float32)
         pixels = np.full(len(states), -1, dtype=np.int64)
@@ -138,21 +140,6 @@ class _FrameRenderer:
             if check_labels:
                 pixels[index] = self.observation.novel_object_pixels(self.context)
         return frames, pixels
-
-
-_RENDERER: _FrameRenderer | None = None
-
-
-def _initialize_renderer(
-    camera: CameraObservationConfig, plant_params: CartPoleParams | None, novel_object
-) -> None:
-    global _RENDERER
-    _RENDERER = _FrameRenderer(camera, plant_params, novel_object)
-
-
-def _render_chunk(job: tuple[np.ndarray, bool]) -> tuple[np.ndarray, np.ndarray]:
-    assert _RENDERER is not None
-    return _RENDERER(*job)
 
 
 def render_frames(
@@ -170,22 +157,17 @@ def render_frames(
     With ``check_labels`` the label image is rendered too and its novel-object pixels counted
     (the object is in the scene, parked out of view, as in every rollout before ``t'``).
     ``novel_object`` renders that object in view in every frame (for figures and tests).
-    ``workers`` processes render chunks of ``chunk`` states; the result does not depend on it.
+    ``workers`` workers (``diagrams.backends``) render chunks of ``chunk`` states; the result
+    does not depend on it.
     """
     camera = CameraObservationConfig() if camera is None else camera
     states = np.asarray(states, dtype=float)
     if states.ndim != 2 or states.shape[1] != 4:
         raise ValueError(f"render_frames: states must have shape (S, 4), got {states.shape}")
     jobs = [(states[i : i + chunk], check_labels) for i in range(0, len(states), chunk)]
-    bar = dict(total=len(jobs), desc="render frames", disable=not progress)
-    if workers <= 1:
-        renderer = _FrameRenderer(camera, plant_params, novel_object)
-        results = [renderer(*job) for job in tqdm(jobs, **bar)]
-    else:
-        with multiprocessing.get_context("forkserver").Pool(
-            workers, _initialize_renderer, (camera, plant_params, novel_object)
-        ) as pool:
-            results = list(tqdm(pool.imap(_render_chunk, jobs), **bar))
+    make_renderer = functools.partial(_FrameRenderer, camera, plant_params, novel_object)
+    description = "render frames" if progress else None
+    results = run_ordered(make_renderer, jobs, max(1, workers), description)
     if not results:
         height, width = camera.frame_shape
         return RenderedFrames(np.empty((0, height, width), np.float32), np.empty(0, np.int64))
