@@ -43,12 +43,10 @@ def test_policy_benchmark_reports_its_keys():
     assert results["learner_episode_realtime_factor"] > 0
 
 
-def test_cartpole_state_cli_writes_the_contracted_metrics_and_figures(tmp_path):
+def test_cartpole_state_cli_writes_the_contracted_metrics_and_figures(tiny_state_run):
     from diagrams.experiments import cartpole_state
 
-    output = tmp_path / "state"
-    arguments = ["--config_name", "tiny", "--output", str(output), "--quiet"]
-    cartpole_state.main(arguments)
+    output, arguments = tiny_state_run
     metrics = json.loads((output / "metrics.json").read_text())
     assert set(metrics["scenarios"]) == {"0.1", "0.2", "0.3"}
     for scenario in metrics["scenarios"].values():
