@@ -43,6 +43,7 @@ from diagrams.study.deployable_config import DeployableConfig, SwitchingRulesCon
 from diagrams.study.deployable_report import deployable_report
 from diagrams.study.outputs import write_job_outputs, write_json
 from diagrams.study.pool import RolloutPool
+from diagrams.study.replays import replay_section, representative_specs, write_replays
 from diagrams.study.seed_spread import seed_spread, spread_lines
 from diagrams.study.threshold import (
     Scenario,
@@ -107,6 +108,8 @@ class CartPoleStateConfig:
         expert_knows_disturbance: The expert's model gets the new cart mass at ``t'`` (the
             paper's expert has the simulator's own model); with the nominal model the expert
             cannot recover from a 0.1 kg cart.
+        replays: Write ``replay_<name>.html`` (``diagrams.study.replays``) for three of the
+            last cart mass's evaluation trials.
     """
 
     output_dir: str = "results/cartpole_state"
@@ -123,6 +126,7 @@ class CartPoleStateConfig:
     training_seeds: int = 1  # one training run; 3 measure each arm's spread
     workers: int = 2  # this machine's cores
     expert_knows_disturbance: bool = True  # the paper's expert has the simulator's model
+    replays: bool = True  # Meshcat replays of a hand-over, the learner alone, the expert alone
 
     def validate(self) -> None:
         """Writes the loop's period and force limit into the boxes, then raises ValueError
@@ -253,8 +257,10 @@ def _learner(config: CartPoleStateConfig, output: Path, progress: bool):
     return model, training, heldout
 
 
-def _scenarios(pool, config, start, sweep, output, metrics, timings, progress) -> None:
-    """CEM and the arms for every cart mass; metrics written after each scenario."""
+def _scenarios(pool, config, start, sweep, output, metrics, timings, progress) -> list:
+    """CEM and the arms for every cart mass; metrics written after each scenario. Returns the
+    replays' ``(name, caption, spec)`` from the last cart mass's evaluation trials."""
+    chosen = []
     for cart_mass in config.cart_masses:
         scenario = Scenario(
             label=f"m={cart_mass:g}",
@@ -263,8 +269,15 @@ def _scenarios(pool, config, start, sweep, output, metrics, timings, progress) -
             checkpoint=output / f"cem_mass_{cart_mass:g}.json",
             description={"cart_mass": cart_mass},
         )
-        timings[f"{cart_mass:g}"], result, _ = study_scenario(
+        timings[f"{cart_mass:g}"], result, outcomes = study_scenario(
             pool, config.cem, config.evaluation, start, sweep, scenario, progress
+        )
+        chosen = representative_specs(
+            outcomes,
+            config.evaluation.seed,
+            scenario.disturbance,
+            config.cem.disturbance_time_range,
+            config.cem.duration,
         )
         metrics["scenarios"][f"{cart_mass:g}"] = result
         plot_scenario(
@@ -273,6 +286,7 @@ def _scenarios(pool, config, start, sweep, output, metrics, timings, progress) -
             f"Fully observable cart-pole, cart mass 1.0 -> {cart_mass:g}",
         )
         write_json(output / "metrics.json", metrics)  # partial results survive a crash
+    return chosen
 
 
 def run_cartpole_state(config: CartPoleStateConfig, progress: bool = True) -> dict:
@@ -354,7 +368,7 @@ def _run_once(config: CartPoleStateConfig, progress: bool) -> dict:
             config.evaluation.seed,
         )
         metrics["learner_alone_nominal"] = success_count(nominal)
-        _scenarios(pool, config, (mu0, sigma0), sweep, output, metrics, timings, progress)
+        chosen = _scenarios(pool, config, (mu0, sigma0), sweep, output, metrics, timings, progress)
         if config.deployable.enabled:
             began = time.perf_counter()
             start = (mu0, sigma0)
@@ -372,8 +386,9 @@ def _run_once(config: CartPoleStateConfig, progress: bool) -> dict:
                 progress=progress,
             )
             timings["deployable_seconds"] = time.perf_counter() - began
+    replays = write_replays(factory(), chosen, output) if config.replays else []
     timings["wall_seconds"] = time.perf_counter() - started
-    report = _report(metrics, timings)
+    report = _report(metrics, timings) + "\n" + replay_section(replays)
     return write_job_outputs(output, metrics, timings, yaml_dump_typed(config), report)
 
 

@@ -60,6 +60,7 @@ from diagrams.study.outputs import (
     write_json,
 )
 from diagrams.study.pool import RolloutPool
+from diagrams.study.replays import replay_section, representative_specs, write_replays
 from diagrams.vision.checks import (
     plot_auroc,
     plot_frames,
@@ -211,7 +212,8 @@ def _calibration(config: CartPoleVisionConfig, model, heldout_observations, held
 
 
 def _threshold_study(pool, config: CartPoleVisionConfig, start, sweep, metrics, timings, progress):
-    """Learner alone without objects, then CEM and the arms with a novel object at ``t'``."""
+    """Learner alone without objects, then CEM and the arms with a novel object at ``t'``;
+    returns the replays' ``(name, caption, spec)``."""
     checks = config.checks
     (nominal,), _ = threshold.evaluate_thresholds(
         pool,
@@ -237,6 +239,9 @@ def _threshold_study(pool, config: CartPoleVisionConfig, start, sweep, metrics, 
     )
     metrics["scenario"] = result | {"novel_objects": dataclasses.asdict(config.novel_objects)}
     metrics["uncertainty_vs_object_size"] = size_relation(outcomes["learner_only"])
+    window, duration = config.cem.disturbance_time_range, config.cem.duration
+    seed = config.evaluation.seed
+    return representative_specs(outcomes, seed, scenario.disturbance, window, duration)
 
 
 def _deployable(pool, factory, config: CartPoleVisionConfig, start, uncertainty, metrics, progress):
@@ -260,12 +265,13 @@ def _deployable(pool, factory, config: CartPoleVisionConfig, start, uncertainty,
 
 def _closed_loop(config, checkpoint, start, sweep, uncertainty, metrics, timings, progress):
     """The AUROC under each sampling scheme; the threshold study (and the deployable switch's)
-    under the configured one. Returns the configured scheme's runs with an object."""
+    under the configured one. Returns the configured scheme's runs with an object and the
+    replays written."""
     config_yaml = yaml_dump_typed(config)
     timings["decision_ms"] = {}
     schemes = [config.policy.sampling]
     schemes += [s for s in SAMPLING_SCHEMES if s != config.policy.sampling]
-    object_runs = None
+    object_runs, replays = None, []
     for scheme in schemes:
         factory = functools.partial(build_vision_rollout, str(checkpoint), config_yaml, scheme)
         with RolloutPool(factory, config.workers) as pool:
@@ -279,8 +285,10 @@ def _closed_loop(config, checkpoint, start, sweep, uncertainty, metrics, timings
             if scheme != config.policy.sampling:
                 continue
             object_runs = runs
-            _threshold_study(pool, config, start, sweep, metrics, timings, progress)
+            chosen = _threshold_study(pool, config, start, sweep, metrics, timings, progress)
             write_json(Path(config.output_dir) / "metrics.json", metrics)  # survives a crash
+            if config.replays:
+                replays = write_replays(factory(), chosen, Path(config.output_dir))
             if config.deployable.enabled:
                 stage = time.perf_counter()
                 metrics["deployable"] = _deployable(
@@ -290,7 +298,7 @@ def _closed_loop(config, checkpoint, start, sweep, uncertainty, metrics, timings
     separation = metrics["uncertainty_separation"]
     gap = abs(separation["full"]["auroc"] - separation["head"]["auroc"])
     metrics["fast_scheme_auroc_gap"] = gap
-    return object_runs
+    return object_runs, replays
 
 
 def _figures(config: CartPoleVisionConfig, metrics: dict, object_runs, heldout) -> None:
@@ -363,12 +371,12 @@ def run_cartpole_vision(config: CartPoleVisionConfig, progress: bool = True) -> 
         "switching_uncertainty": uncertainty_label(config),
     }
     start = (mu0, sigma0)
-    object_runs = _closed_loop(
+    object_runs, replays = _closed_loop(
         config, checkpoint, start, sweep, uncertainty, metrics, timings, progress
     )
     _figures(config, metrics, object_runs, heldout)
     timings["wall_seconds"] = time.perf_counter() - started
-    report = _report(metrics, timings)
+    report = _report(metrics, timings) + "\n" + replay_section(replays)
     return write_job_outputs(output, metrics, timings, yaml_dump_typed(config), report)
 
 

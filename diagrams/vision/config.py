@@ -389,6 +389,8 @@ class CartPoleVisionConfig:
         training_threads: Torch threads for training (a config value, not ``workers``:
             floating-point reductions depend on the thread count, results must not).
         reuse: Reuse the demonstrations and the trained network when their configs match.
+        replays: Write ``replay_<name>.html`` (``diagrams.study.replays``) for three of the
+            novel-object scenario's evaluation trials, the object shown.
     """
 
     output_dir: str = "results/cartpole_vision"
@@ -452,6 +454,7 @@ class CartPoleVisionConfig:
     workers: int = 2  # this machine's cores
     training_threads: int = 2  # this machine's cores
     reuse: bool = True
+    replays: bool = True  # Meshcat replays of a hand-over, the learner alone, the expert alone
 
     def validate(self) -> None:
         """Writes the loop's period and force limit into the boxes, then raises ValueError

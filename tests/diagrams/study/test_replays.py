@@ -1,0 +1,94 @@
+"""Meshcat replays: the rerun is the rollout the pool scored, the driver shell turns from the
+learner's colour to the expert's at the hand-over tick, and a novel object is in the scene."""
+
+import base64
+import math
+import re
+
+import numpy as np
+import pytest
+from pydrake.geometry import Meshcat, Role
+
+from diagrams.disturbances import NovelObjectAppears
+from diagrams.experiments.cartpole_state import (
+    CartPoleStateConfig,
+    assemble_rollout,
+    cart_mass_change,
+)
+from diagrams.study.cli import load_config, scenarios_file
+from diagrams.study.pool import RolloutSpec, RolloutWorker
+from diagrams.study.replays import _scene, replay_section, write_replay
+from diagrams.tasks.cartpole import CartPoleTask
+from systems.perception.novel_object import NovelObjectSpec
+
+msgpack = pytest.importorskip("msgpack")  # comes with the cluster extra (ray)
+
+
+@pytest.fixture(scope="module")
+def rollout():
+    from systems.learning import BayesianMLP
+
+    config = load_config(CartPoleStateConfig, scenarios_file("cartpole_state"), "tiny")
+    config.validate()
+    network = BayesianMLP(5, 1, hidden_sizes=(8, 8)).eval()
+    return assemble_rollout(config, network)
+
+
+@pytest.fixture(scope="module")
+def meshcat():
+    return Meshcat()
+
+
+def _driver_tracks(html: str) -> dict[str, list[bool]]:
+    """The animation's ``visible`` keys of the driver shell, by child, from the HTML."""
+    for encoded in re.findall(r'base64,([A-Za-z0-9+/=]+)"', html):
+        data = base64.b64decode(encoded)
+        if b"set_animation" not in data[:40]:
+            continue
+        command = msgpack.unpackb(data, raw=False, strict_map_key=False)
+        return {
+            animation["path"].rsplit("/", 1)[-1]: [
+                key["value"] for key in animation["clip"]["tracks"][0]["keys"]
+            ]
+            for animation in command["animations"]
+            if animation["path"] in ("/driver/learner", "/driver/expert")
+        }
+    raise AssertionError("no animation in the replay")
+
+
+def _spec(threshold: float) -> RolloutSpec:
+    return RolloutSpec(threshold, (3, 1), cart_mass_change(0.3, True), (0.3, 0.5), 1.0)
+
+
+def test_the_shell_turns_to_the_experts_colour_at_the_hand_over(rollout, meshcat, tmp_path):
+    replay = write_replay(rollout, _spec(0.0), tmp_path / "r.html", "handover", "", meshcat=meshcat)
+    outcome = RolloutWorker(lambda: rollout)(_spec(0.0))
+    assert replay.handover_time == outcome.handover_delay + outcome.disturbance_time
+    assert replay.success == outcome.success  # the rerun is the rollout the pool scored
+    tracks = _driver_tracks((tmp_path / "r.html").read_text())
+    handover_tick = int(round(replay.handover_time / rollout.period))
+    expert = tracks["expert"]
+    assert not any(expert[:handover_tick]) and all(expert[handover_tick:])
+    assert tracks["learner"] == [not e for e in expert]
+    assert len(expert) == int(round(1.0 / rollout.period))
+
+
+def test_the_learner_alone_keeps_the_learners_colour(rollout, meshcat, tmp_path):
+    replay = write_replay(
+        rollout, _spec(math.inf), tmp_path / "r.html", "alone", "", meshcat=meshcat
+    )
+    assert math.isnan(replay.handover_time) or math.isinf(replay.handover_time)
+    tracks = _driver_tracks((tmp_path / "r.html").read_text())
+    assert not any(tracks["expert"]) and all(tracks["learner"])
+    assert "never hands over" in replay_section([replay])
+
+
+def test_the_novel_object_is_in_the_replay_scene(meshcat):
+    meshcat.Delete()
+    spec = NovelObjectSpec("box", 0.3, 0.2, np.array([0.5, 0.0, 0.4]))
+    diagram, context, _ = _scene(
+        CartPoleTask(), meshcat, NovelObjectAppears(0.5, spec), Role.kPerception
+    )
+    diagram.ForcedPublish(context)
+    names = ("novel_object", "cart", "pole")
+    assert [n for n in names if meshcat.HasPath(f"/drake/visualizer/{n}")] == list(names)
