@@ -118,15 +118,10 @@ def write_replay(
     """
     shell = DriverShell() if shell is None else shell
     result, disturbance = rerun(rollout, spec)
-    meshcat = Meshcat() if meshcat is None else meshcat
-    meshcat.Delete()
-    meshcat.DeleteRecording()
-    role = Role.kPerception if isinstance(disturbance, NovelObjectAppears) else Role.kIllustration
-    diagram, context, state = _scene(rollout.task, meshcat, disturbance, role)
+    meshcat = _fresh(Meshcat() if meshcat is None else meshcat)
+    diagram, context, state = _scene(rollout.task, meshcat, disturbance, _role(disturbance))
     _record(meshcat, diagram, context, state, result.logs, rollout.period, shell)
-    meshcat.SetProperty("/Grid", "visible", False)  # the pole hangs below the grid's plane
-    meshcat.SetProperty("/Axes", "visible", False)
-    meshcat.SetCameraPose([0.0, -4.5, 0.8], [0.0, 0.0, 0.0])
+    _frame_view(meshcat)
     write_text(path, meshcat.StaticHtml())
     return Replay(
         name=name,
@@ -136,6 +131,24 @@ def write_replay(
         handover_time=float(result.handover_time),
         disturbance_time=float(disturbance.time),
     )
+
+
+def _fresh(meshcat: Meshcat) -> Meshcat:
+    meshcat.Delete()
+    meshcat.DeleteRecording()
+    return meshcat
+
+
+def _role(disturbance) -> Role:
+    """Perception geometry where a novel object comes (it has no illustration role)."""
+    return Role.kPerception if isinstance(disturbance, NovelObjectAppears) else Role.kIllustration
+
+
+def _frame_view(meshcat: Meshcat) -> None:
+    """The camera in front of the rail; no grid (the pole hangs below its plane) or axes."""
+    meshcat.SetProperty("/Grid", "visible", False)
+    meshcat.SetProperty("/Axes", "visible", False)
+    meshcat.SetCameraPose([0.0, -4.5, 0.8], [0.0, 0.0, 0.0])
 
 
 def _record(meshcat, diagram, context, state, logs, period: float, shell: DriverShell) -> None:
@@ -173,6 +186,9 @@ def representative_specs(
     learned, alone = outcomes["learned"], outcomes["learner_only"]
     handovers = [k for k, o in enumerate(learned) if o.handover_delay >= 0]
     handover = next((k for k in handovers if learned[k].success), handovers[0] if handovers else 0)
+    caption = "the learned threshold hands over after the disturbance"
+    if not handovers:
+        caption = "the learned threshold (no evaluation trial handed over)"
     failure = next((k for k, o in enumerate(alone) if not o.success), 0)
 
     def spec(arm: str, trial: int) -> RolloutSpec:
@@ -186,11 +202,7 @@ def representative_specs(
         )
 
     return [
-        (
-            "handover",
-            "the learned threshold hands over after the disturbance",
-            spec("learned", handover),
-        ),
+        ("handover", caption, spec("learned", handover)),
         ("learner_only", "the learner alone (threshold inf)", spec("learner_only", failure)),
         ("expert_only", "the expert alone on the hand-over's trial", spec("expert_only", handover)),
     ]
