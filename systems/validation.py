@@ -5,6 +5,7 @@ architectures that code constructs) raises ``ValueError`` through these, so a ba
 YAML names the class and the field, and the range it must lie in.
 """
 
+import dataclasses
 import math
 import numbers
 from collections.abc import Sequence
@@ -67,3 +68,39 @@ def check_window(
         raise ValueError(
             f"{owner}.{name} must be [a, b] with {low:g} <= a <= b <= {high:g}, got {window!r}"
         )
+
+
+def check_simulator_config(owner: str, config) -> None:
+    """Raises ValueError for a Drake ``SimulatorConfig`` the Simulator cannot run, naming the
+    field (``<owner>.max_step_size`` etc.)."""
+    check_positive(owner, max_step_size=config.max_step_size, accuracy=config.accuracy)
+    check_non_negative(owner, target_realtime_rate=config.target_realtime_rate)
+    if not (_is_real(config.start_time) and math.isfinite(config.start_time)):
+        raise ValueError(f"{owner}.start_time must be finite, got {config.start_time!r}")
+
+
+def _children(config) -> list[tuple[str, object]]:
+    if dataclasses.is_dataclass(config) and not isinstance(config, type):
+        return [(f.name, getattr(config, f.name)) for f in dataclasses.fields(config)]
+    if isinstance(config, dict):
+        return [(f"[{key!r}]", value) for key, value in config.items()]
+    return []
+
+
+def check_config_tree(config, owner: str) -> None:
+    """The conventions every job config follows, checked at any depth of its tree: a field
+    named ``seed`` or ``*_seed`` is an integer >= 0 (numpy refuses negative seeds), ``workers``
+    and ``*_threads`` integers >= 1, and every Drake ``SimulatorConfig`` runnable. Errors name
+    the field's path from ``owner``."""
+    from pydrake.systems.analysis import SimulatorConfig
+
+    for name, value in _children(config):
+        path = f"{owner}.{name}" if not name.startswith("[") else f"{owner}{name}"
+        if isinstance(value, SimulatorConfig):
+            check_simulator_config(path, value)
+        elif name == "seed" or name.endswith("_seed"):
+            check_count(owner, minimum=0, **{name: value})
+        elif name == "workers" or name.endswith("_threads"):
+            check_count(owner, **{name: value})
+        else:
+            check_config_tree(value, path)

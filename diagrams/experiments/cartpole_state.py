@@ -59,6 +59,7 @@ from diagrams.study.threshold import (
 from diagrams.tasks.cartpole import CartPoleTask, cart_mass_change
 from systems.learning import load_checkpoint, mc_predict
 from systems.switch import SwitchConfig
+from systems.validation import check_config_tree
 
 
 def _main_job_imitation() -> ImitationConfig:
@@ -131,6 +132,7 @@ class CartPoleStateConfig:
     def validate(self) -> None:
         """Writes the loop's period and force limit into the boxes, then raises ValueError
         naming the bad field."""
+        check_config_tree(self, "CartPoleStateConfig")
         self.imitation.validate()
         share_loop_settings(
             self,

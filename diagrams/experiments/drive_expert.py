@@ -43,7 +43,7 @@ from diagrams.tasks.driving_report import driving_figures, plot_online_errors
 from systems.learning.ssgp import SsgpConfig
 from systems.plants.bicycle import BicycleParams
 from systems.plants.ssgp_bicycle import OUTPUT_NAMES
-from systems.validation import check_count, check_positive
+from systems.validation import check_config_tree, check_count, check_positive
 from systems.world.track import OvalTrackConfig
 
 MODELS = ("ssgp", "true")
@@ -101,6 +101,7 @@ class DriveExpertConfig:
     def validate(self) -> None:
         """Raises ValueError naming the bad field."""
         owner = "DriveExpertConfig"
+        check_config_tree(self, owner)
         check_count(owner, trials=self.trials, workers=self.workers)
         check_count(owner, minimum=2, horizon=self.horizon)
         check_positive(owner, laps=self.laps, collision_distance=self.collision_distance)

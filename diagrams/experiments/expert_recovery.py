@@ -46,6 +46,7 @@ from diagrams.study.statistics import clopper_pearson_lower
 from diagrams.tasks.cartpole import CartPoleTask
 from systems.control.mpc import MpcConfig
 from systems.plants.cartpole import PARAMETER_NAMES, CartPoleParams
+from systems.validation import check_config_tree, check_positive
 
 _LOG = logging.getLogger(__name__)
 
@@ -107,6 +108,9 @@ class ExpertRecoveryConfig:
         """Raises ValueError naming the bad field."""
         if not self.experts:
             raise ValueError("ExpertRecoveryConfig.experts must name at least one expert")
+        owner = "ExpertRecoveryConfig"
+        check_positive(owner, control_period=self.control_period, duration=self.duration)
+        check_config_tree(self, owner)
         share_loop_settings(
             self,
             "ExpertRecoveryConfig",

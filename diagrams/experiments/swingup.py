@@ -24,7 +24,7 @@ from diagrams.study.outputs import save_figure, write_json, write_text
 from diagrams.tasks.cartpole import CartPoleTask, gym_simulator_config, is_success, wrap_angle
 from systems.control.mpc import DdpMpcController, MpcConfig
 from systems.plants.cartpole import CartPoleParams
-from systems.validation import check_positive
+from systems.validation import check_config_tree, check_positive
 
 _LOG = logging.getLogger(__name__)
 
@@ -60,6 +60,13 @@ class SwingUpConfig:
     def validate(self) -> None:
         """Writes the loop's period and force limit into the expert's settings, then raises
         ValueError naming the first bad field."""
+        owner = "SwingUpConfig"
+        check_positive(owner, control_period=self.control_period)
+        check_positive(owner, upright_tolerance=self.upright_tolerance)
+        check_config_tree(self, owner)
+        state = self.initial_state
+        if len(state) != 4 or not all(math.isfinite(v) for v in state):
+            raise ValueError(f"{owner}.initial_state must be 4 finite values, got {state}")
         share_loop_settings(
             self,
             "SwingUpConfig",

@@ -35,6 +35,7 @@ from tqdm import tqdm
 
 from diagrams.study.cache import KEY_ENTRY, settings_key
 from diagrams.study.outputs import write_json
+from systems.validation import check_between, check_positive
 
 # -- CEM ------------------------------------------------------------------------------------
 
@@ -112,6 +113,8 @@ class CemConfig:
         low, high = self.initial_quantiles
         if not 0 <= low < high <= 1:
             raise ValueError("CemConfig.initial_quantiles must be 0 <= low < high <= 1")
+        check_positive("CemConfig", duration=self.duration)
+        check_between("CemConfig", 0.0, 1.0, sigma_floor_fraction=self.sigma_floor_fraction)
         low, high = self.disturbance_time_range
         if not 0 <= low <= high < self.duration:
             raise ValueError("CemConfig.disturbance_time_range must lie inside [0, duration)")

@@ -10,6 +10,8 @@ writes the job's loop as Graphviz (and SVG where ``dot`` exists) and exits.
 """
 
 import argparse
+import contextlib
+import dataclasses
 import logging
 from pathlib import Path
 from typing import TypeVar
@@ -31,13 +33,7 @@ def scenarios_file(job: str) -> Path:
 
 def scenario_names(job: str) -> list[str]:
     """The names of ``job``'s shipped configs (typed variants' tags are read as plain maps)."""
-    import yaml
-
-    class _Loader(yaml.SafeLoader):
-        pass
-
-    _Loader.add_multi_constructor("!", lambda loader, _, node: loader.construct_mapping(node))
-    return list(yaml.load(scenarios_file(job).read_text(), Loader=_Loader))
+    return list(_plain_yaml(scenarios_file(job).read_text()))
 
 
 def load_config(
@@ -47,15 +43,98 @@ def load_config(
     text: str | None = None,
 ) -> Config:
     """``schema``'s defaults, overridden by the YAML file ``path`` (its entry ``name`` if
-    given), then by the YAML ``text``."""
+    given), then by the YAML ``text``.
+
+    Raises:
+        RuntimeError: An unknown key (Drake's loader names it).
+        ValueError: A value of the wrong type, naming the field (``<Class>.<path> must be
+            ...``).
+    """
     config = schema()
     if path is not None:
-        config = yaml_load_typed(
-            schema=schema, filename=str(path), child_name=name, defaults=config
-        )
+        with _named_type_errors(schema, Path(path).read_text(), name):
+            config = yaml_load_typed(
+                schema=schema, filename=str(path), child_name=name, defaults=config
+            )
     if text:
-        config = yaml_load_typed(schema=schema, data=text, defaults=config)
+        with _named_type_errors(schema, text, None):
+            config = yaml_load_typed(schema=schema, data=text, defaults=config)
     return config
+
+
+def _plain_yaml(text: str):
+    """``text`` parsed as plain maps and lists (typed variants' tags read as plain maps)."""
+    import yaml
+
+    class _Loader(yaml.SafeLoader):
+        pass
+
+    _Loader.add_multi_constructor("!", lambda loader, _, node: loader.construct_mapping(node))
+    return yaml.load(text, Loader=_Loader)
+
+
+_KINDS = {bool: "true or false", int: "an integer", float: "a number", str: "a string"}
+
+
+def _wrong_type(default, value) -> str | None:
+    """What ``value`` should have been, if its type cannot stand for ``default``'s."""
+    if dataclasses.is_dataclass(default):
+        return None if isinstance(value, dict) else f"a map of {type(default).__name__} fields"
+    if isinstance(default, bool):
+        return None if isinstance(value, bool) else _KINDS[bool]
+    if isinstance(default, int):
+        ok = isinstance(value, int) and not isinstance(value, bool)
+        return None if ok else _KINDS[int]
+    if isinstance(default, float):
+        ok = isinstance(value, int | float) and not isinstance(value, bool)
+        return None if ok else _KINDS[float]
+    if isinstance(default, str):
+        return None if isinstance(value, str) else _KINDS[str]
+    if isinstance(default, list):
+        if not isinstance(value, list):
+            return "a list"
+        if default and value and not isinstance(default[0], dict | list):
+            kinds = [_wrong_type(default[0], item) for item in value]
+            kind = next((k for k in kinds if k is not None), None)
+            return None if kind is None else f"a list of {kind.split(' ', 1)[-1]}s"
+    return None
+
+
+def _first_wrong_type(default, data, path: str) -> str | None:
+    """``"<path> must be <kind>, got <value>"`` for the first mistyped value in ``data``."""
+    if not isinstance(data, dict):
+        return None
+    for key, value in data.items():
+        if isinstance(default, dict):  # configs by name (the recovery's experts): any name
+            current = default.get(key, next(iter(default.values()), None))
+        else:
+            current = getattr(default, str(key), None)
+        if current is None:
+            continue
+        where = f"{path}.{key}"
+        if isinstance(value, dict) and not isinstance(current, list | str | int | float):
+            found = _first_wrong_type(current, value, where)
+        else:
+            kind = _wrong_type(current, value)
+            found = None if kind is None else f"{where} must be {kind}, got {value!r}"
+        if found:
+            return found
+    return None
+
+
+@contextlib.contextmanager
+def _named_type_errors(schema: type, text: str, name: str | None):
+    """Re-raises a loader's type error as a ``ValueError`` naming the field."""
+    try:
+        yield
+    except (ValueError, TypeError, RuntimeError, AttributeError, AssertionError) as error:
+        data = _plain_yaml(text)
+        if name is not None and isinstance(data, dict):
+            data = data.get(name)
+        found = _first_wrong_type(schema(), data, schema.__name__)
+        if found is None:
+            raise
+        raise ValueError(found) from error
 
 
 def experiment_cli(argv: list[str] | None, description: str, schema: type[Config], job: str):

@@ -35,6 +35,7 @@ from systems.plants.cartpole import CartPoleParams
 from systems.policy import PolicyConfig
 from systems.validation import (
     check_between,
+    check_config_tree,
     check_count,
     check_positive,
     check_probability,
@@ -170,8 +171,9 @@ class ImitationConfig:
     def validate(self) -> None:
         """Writes the loop's period and force limit into the boxes, then raises ValueError
         naming the first bad field."""
-        share_loop_settings(self, "ImitationConfig", self.loop_fields())
         check_positive("ImitationConfig", control_period=self.control_period)
+        check_config_tree(self, "ImitationConfig")
+        share_loop_settings(self, "ImitationConfig", self.loop_fields())
         self.plant.validate()
         self.demonstrations.validate()
         self.heldout.validate()

@@ -29,7 +29,7 @@ from collections.abc import Sequence
 
 import numpy as np
 
-from systems.validation import check_non_negative, check_positive
+from systems.validation import check_between, check_non_negative, check_positive
 from systems.world.track import OvalTrack
 
 MIN_RADIUS = 1e-6
@@ -73,6 +73,7 @@ class TrackCostConfig:
     def validate(self) -> None:
         """Raises ValueError naming the bad field."""
         owner = "TrackCostConfig"
+        check_between(owner, -1.0, 1.0, cruise_throttle=self.cruise_throttle)
         check_positive(owner, target_speed=self.target_speed, obstacle_radius=self.obstacle_radius)
         weights = {
             name: getattr(self, name)

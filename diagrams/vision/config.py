@@ -30,7 +30,7 @@ from systems.perception.novel_object import NovelObjectConfig
 from systems.plants.cartpole import CartPoleParams
 from systems.policy import PolicyConfig
 from systems.switch import SwitchConfig
-from systems.validation import check_count, check_positive, check_probability
+from systems.validation import check_config_tree, check_count, check_positive, check_probability
 
 _LOG = logging.getLogger(__name__)
 
@@ -459,6 +459,12 @@ class CartPoleVisionConfig:
     def validate(self) -> None:
         """Writes the loop's period and force limit into the boxes, then raises ValueError
         naming the first bad field (this config's and its parts')."""
+        owner = "CartPoleVisionConfig"
+        check_positive(owner, control_period=self.control_period)
+        check_config_tree(self, owner)
+        self.demonstrations.validate()
+        self.heldout.validate()
+        self.novel_objects.validate()
         share_loop_settings(
             self,
             "CartPoleVisionConfig",

@@ -48,6 +48,7 @@ import numpy as np
 from systems.control import ddp_compiled
 from systems.control.cost import AngleAwareQuadraticCost
 from systems.control.discretization import DiscreteDynamics
+from systems.validation import check_count, check_non_negative, check_positive, check_probability
 
 
 @dataclasses.dataclass
@@ -87,14 +88,28 @@ class DdpOptions:
 
     def validate(self) -> None:
         """Raises ValueError naming the offending field."""
-        if self.max_iterations < 1:
-            raise ValueError(f"DdpOptions.max_iterations must be >= 1, got {self.max_iterations}")
-        if not self.tolerance > 0:
-            raise ValueError(f"DdpOptions.tolerance must be > 0, got {self.tolerance}")
-        if not self.regularization_factor > 1:
-            raise ValueError("DdpOptions.regularization_factor must be > 1")
-        if not self.line_search_steps or any(not 0 < a <= 1 for a in self.line_search_steps):
-            raise ValueError("DdpOptions.line_search_steps must be values in (0, 1]")
+        owner = "DdpOptions"
+        check_count(owner, max_iterations=self.max_iterations)
+        check_count(owner, boxqp_iterations=self.boxqp_iterations)
+        check_positive(
+            owner,
+            tolerance=self.tolerance,
+            regularization_min=self.regularization_min,
+            regularization_max=self.regularization_max,
+        )
+        check_non_negative(owner, regularization_initial=self.regularization_initial)
+        if not self.regularization_min < self.regularization_max:
+            raise ValueError(
+                f"{owner}.regularization_min must be < regularization_max, got "
+                f"{self.regularization_min} and {self.regularization_max}"
+            )
+        factor = self.regularization_factor
+        if not (math.isfinite(factor) and factor > 1):
+            raise ValueError(f"{owner}.regularization_factor must be finite and > 1, got {factor}")
+        check_probability(owner, armijo=self.armijo)
+        steps = self.line_search_steps
+        if not steps or any(not 0 < a <= 1 for a in steps):
+            raise ValueError(f"{owner}.line_search_steps must be values in (0, 1], got {steps}")
 
 
 @dataclasses.dataclass

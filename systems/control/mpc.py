@@ -46,6 +46,7 @@ from systems.control.ddp import DdpOptions, DdpSolver
 from systems.control.discretization import EulerDiscretization
 from systems.control.symbolic_jacobians import compile_jacobians
 from systems.plants.model import DynamicsModel
+from systems.validation import check_non_negative, check_positive
 
 _LOG = logging.getLogger(__name__)
 
@@ -175,6 +176,8 @@ class MpcConfig:
             )
         if not (math.isfinite(self.control_weight) and self.control_weight > 0):
             raise ValueError("MpcConfig.control_weight must be finite and > 0")
+        check_non_negative("MpcConfig", initial_guess_amplitude=self.initial_guess_amplitude)
+        check_positive("MpcConfig", initial_guess_cycles=self.initial_guess_cycles)
         self.ddp.validate()
 
     def make_cost(

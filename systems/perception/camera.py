@@ -31,6 +31,8 @@ from pydrake.math import RigidTransform, RotationMatrix
 from pydrake.systems.framework import DiagramBuilder, EventStatus, LeafSystem
 from pydrake.systems.sensors import CameraInfo, ImageRgba8U, RgbdSensor
 
+from systems.validation import check_between, check_positive
+
 RENDERER_NAME = "cartpole_vtk"
 """Name of the renderer the camera uses."""
 
@@ -83,6 +85,9 @@ class CameraObservationConfig:
             raise ValueError("CameraObservationConfig.fov_y_degrees must lie in (1, 170)")
         if not (math.isfinite(self.period) and self.period > 0):
             raise ValueError("CameraObservationConfig.period must be finite and > 0")
+        check_positive("CameraObservationConfig", distance=self.distance)
+        check_between("CameraObservationConfig", -10.0, 10.0, height=self.height)
+        check_between("CameraObservationConfig", 0.0, 1.0, background_grey=self.background_grey)
         if not (math.isfinite(self.pole_radius) and 0 < self.pole_radius < 0.5):
             raise ValueError("CameraObservationConfig.pole_radius must lie in (0, 0.5) m")
 
