@@ -42,3 +42,22 @@ def atomic_path(path: str | os.PathLike, make_parents: bool = True) -> Iterator[
         with contextlib.suppress(FileNotFoundError):
             os.unlink(temporary)
         raise
+
+
+class UnreadableFileError(ValueError):
+    """A file the project wrote earlier cannot be read back (the message names it)."""
+
+
+@contextlib.contextmanager
+def reading(path: str | os.PathLike, what: str) -> Iterator[Path]:
+    """Turns any failure to parse ``path`` inside the block into an ``UnreadableFileError``
+    naming the file, what it should hold, and the remedy."""
+    try:
+        yield Path(path)
+    except UnreadableFileError:
+        raise
+    except Exception as error:
+        detail = f"{type(error).__name__}: {error}"[:300]
+        raise UnreadableFileError(
+            f"{path}: not a readable {what} ({detail}); delete it to recompute it"
+        ) from error

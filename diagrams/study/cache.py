@@ -21,6 +21,7 @@ import numpy as np
 from pydrake.common.yaml import yaml_dump_typed
 
 from diagrams.study.outputs import atomic_path, to_jsonable
+from systems.atomic import reading
 
 KEY_ENTRY = "cache_key"
 """Where an artifact stores its key (checkpoint extra / ``.npz`` entry)."""
@@ -96,7 +97,7 @@ class ArtifactCache:
         """The arrays of ``path`` if its key matches, else ``compute()``'s, saved atomically."""
         path = Path(path)
         if self.reuse and path.exists():
-            with np.load(path, allow_pickle=False) as data:
+            with reading(path, "arrays file (.npz)"), np.load(path, allow_pickle=False) as data:
                 if KEY_ENTRY in data.files and str(data[KEY_ENTRY]) == key:
                     return {name: data[name] for name in data.files if name != KEY_ENTRY}
         arrays = compute()

@@ -35,6 +35,7 @@ from tqdm import tqdm
 
 from diagrams.study.cache import KEY_ENTRY, settings_key
 from diagrams.study.outputs import write_json
+from systems.atomic import reading
 from systems.validation import check_between, check_positive
 
 # -- CEM ------------------------------------------------------------------------------------
@@ -218,10 +219,25 @@ def _load_state(checkpoint: Path | None, key: str, mu0: float, sigma0: float) ->
     """The saved history if ``checkpoint`` holds one with the same key, else a fresh one."""
     state = {KEY_ENTRY: key, "mu": mu0, "sigma": sigma0, "episodes": []}
     if checkpoint is not None and checkpoint.exists():
-        saved = json.loads(checkpoint.read_text())
-        if saved.get(KEY_ENTRY) == key:
-            state = saved
+        with reading(checkpoint, "CEM state (JSON)"):
+            saved = json.loads(checkpoint.read_text(encoding="utf-8"))
+            if not isinstance(saved, dict):
+                raise TypeError(f"holds a {type(saved).__name__}, not a map")
+            if saved.get(KEY_ENTRY) == key:
+                _check_state(saved)
+                state = saved
     return state
+
+
+def _check_state(saved: dict) -> None:
+    """Raises ``TypeError`` unless ``saved`` has the fields a resume reads, of their types."""
+    for name in ("mu", "sigma"):
+        value = saved.get(name)
+        if isinstance(value, bool) or not isinstance(value, int | float):
+            raise TypeError(f"{name} must be a number, got {value!r}")
+    episodes = saved.get("episodes")
+    if not isinstance(episodes, list) or not all(isinstance(e, dict) for e in episodes):
+        raise TypeError("episodes must be a list of maps")
 
 
 def run_cem(

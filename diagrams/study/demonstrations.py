@@ -24,6 +24,7 @@ from diagrams.backends import check_workers, run_ordered
 from diagrams.builders import MakeClosedLoopDiagram
 from diagrams.study.outputs import atomic_path
 from diagrams.tasks.cartpole import CartPoleTask, gym_simulator_config, state_to_observation
+from systems.atomic import reading
 from systems.control.dart_noise import DartNoise
 from systems.control.mpc import DdpMpcController, MpcConfig
 from systems.plants.cartpole import CartPoleParams
@@ -244,7 +245,7 @@ def save_demonstrations(path: str | Path, demonstrations: Demonstrations) -> Pat
 
 def load_demonstrations(path: str | Path) -> Demonstrations:
     """Reads what ``save_demonstrations`` wrote; raises ValueError naming a missing array."""
-    with np.load(path, allow_pickle=False) as data:
+    with reading(path, "demonstrations file (.npz)"), np.load(path, allow_pickle=False) as data:
         missing = {
             "observations",
             "controls",
