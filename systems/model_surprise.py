@@ -129,11 +129,14 @@ class ModelSurpriseSignal(LeafSystem):
         if stored[n] > 0:
             # The control input still holds what the plant received since the last tick.
             control = np.asarray(self._control_port.Eval(context), dtype=float)
-            error = state - self.predict(stored[:n], control)
-            error[self._angles] = wrap_angle(error[self._angles])
-            surprise = float(np.max(np.abs(error))) / self.period
-            if not math.isfinite(surprise):
-                surprise = math.inf
+            surprise = math.inf  # a non-finite state or control: nothing can be predicted
+            if np.all(np.isfinite(state)) and np.all(np.isfinite(control)):
+                with np.errstate(over="ignore", invalid="ignore"):
+                    error = state - self.predict(stored[:n], control)
+                    error[self._angles] = wrap_angle(error[self._angles])
+                    surprise = float(np.max(np.abs(error))) / self.period
+                if not math.isfinite(surprise):
+                    surprise = math.inf
         discrete_state.get_mutable_vector(self._index).SetFromVector(
             np.concatenate([state, [1.0, surprise]])
         )
@@ -141,6 +144,7 @@ class ModelSurpriseSignal(LeafSystem):
 
     def _scaled(self, context) -> tuple[np.ndarray, float]:
         policy = np.asarray(self._uncertainty_port.Eval(context), dtype=float)
+        policy = np.where(policy >= 0, policy, math.inf)  # nan or negative: no variance at all
         surprise = self.surprise(context) / self.config.surprise_scale
         return policy / self.config.policy_scale, surprise
 

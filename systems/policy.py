@@ -209,9 +209,11 @@ class BayesianPolicy(LeafSystem):
         Returns ``(nan, [inf, inf, inf])`` for a non-finite observation or mean; a variance
         that overflows is reported as ``inf``.
         """
-        observation = np.asarray(observation, dtype=np.float32).reshape(-1)
-        if not np.all(np.isfinite(observation)):
+        observation = np.asarray(observation, dtype=np.float64).reshape(-1)
+        # Non-finite, or beyond float32 (the network's type): no decision can come of it.
+        if not np.all(np.abs(observation) <= np.finfo(np.float32).max):
             return math.nan, np.full(3, math.inf)
+        observation = observation.astype(np.float32)
         batch = torch.from_numpy(observation).reshape((1,) + self.observation_shape)
         prediction = self._predict(batch, int(self.config.num_samples))
         mean = float(prediction.mean[0, 0])

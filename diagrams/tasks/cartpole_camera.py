@@ -64,7 +64,10 @@ class CartPoleCameraObservation(Diagram):
             NovelObject.AddToBuilder(builder, scene_graph) if with_novel_object else None
         )
         self.sensor = AddCartPoleCamera(builder, scene_graph, self.camera_config)
-        self.image_stack = builder.AddNamedSystem("image_stack", ImageStack(self.camera_config))
+        self.image_stack = builder.AddNamedSystem(
+            "image_stack", ImageStack(self.camera_config, state_size=4)
+        )
+        builder.Connect(state.get_output_port(), self.image_stack.GetInputPort("state"))
         builder.Connect(
             self.sensor.color_image_output_port(), self.image_stack.get_color_image_input_port()
         )

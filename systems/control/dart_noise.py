@@ -57,4 +57,6 @@ class DartNoise(LeafSystem):
 
     def _calc(self, context, output) -> None:
         value = self._input.Eval(context)[0] + context.get_discrete_state(self._noise_index)[0]
+        if not math.isfinite(value):  # never on to the plant: no force, the actuator's safe state
+            value = 0.0
         output.SetAtIndex(0, min(max(value, -self._force_limit), self._force_limit))

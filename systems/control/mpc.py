@@ -51,6 +51,10 @@ from systems.validation import check_non_negative, check_positive
 _LOG = logging.getLogger(__name__)
 
 
+STATE_MAGNITUDE_LIMIT = 1e9
+"""A state entry beyond this magnitude (or non-finite) is a sensor fault: the expert holds."""
+
+
 @dataclasses.dataclass
 class MpcConfig:
     """Settings of the MPC-DDP expert. Defaults swing up and hold Gym's cart-pole at 50 Hz.
@@ -448,12 +452,14 @@ class DdpMpcController(LeafSystem):
             solver_state.SetAtIndex(1, 0.0)  # the plan goes stale while idle
             return EventStatus.Succeeded()
         state = self._state_port.Eval(context)
-        if not np.all(np.isfinite(state)):
-            # Hold the last finite control (the discrete state is left as it is) and report.
+        if not np.all(np.abs(state) <= STATE_MAGNITUDE_LIMIT):
+            # Non-finite, or beyond any physical state (the Euler rollout would overflow): hold
+            # the last finite control (the discrete state is left as it is) and report.
             self.statistics.nonfinite_state_ticks += 1
             if self.statistics.nonfinite_state_ticks == 1:
                 _LOG.warning(
-                    "DdpMpcController: non-finite state %s at t=%.3f; holding the last control",
+                    "DdpMpcController: non-finite or absurd state %s at t=%.3f; holding the "
+                    "last control",
                     state,
                     context.get_time(),
                 )

@@ -158,9 +158,15 @@ class ImageStack(LeafSystem):
     first: at tick ``k`` the frames of ticks ``k - (frames - 1) * frame_interval, ...,
     k - frame_interval, k``. Ticks before the first repeat the first frame (no black frames at
     t = 0). The discrete state keeps the last ``(frames - 1) * frame_interval`` frames.
+
+    With ``state_size``, an input port ``state`` of that size: while it is non-finite the
+    frame is all NaN (whatever was rendered), so the stack carries the fault for its whole span
+    and the policy reports infinite uncertainty.
     """
 
-    def __init__(self, config: CameraObservationConfig | None = None) -> None:
+    def __init__(
+        self, config: CameraObservationConfig | None = None, state_size: int | None = None
+    ) -> None:
         super().__init__()
         self.config = CameraObservationConfig() if config is None else config
         self.config.validate()
@@ -168,6 +174,9 @@ class ImageStack(LeafSystem):
         self._frame_size = height * width
         self._image_port = self.DeclareAbstractInputPort(
             "color_image", AbstractValue.Make(ImageRgba8U())
+        )
+        self._state_port = (
+            None if state_size is None else self.DeclareVectorInputPort("state", state_size)
         )
         # The previous (frames - 1) * interval frames, oldest first, and a flag "has history".
         self._history_frames = max((self.config.frames - 1) * self.config.frame_interval, 1)
@@ -194,7 +203,10 @@ class ImageStack(LeafSystem):
                 f"ImageStack input color_image is {image.height()}x{image.width()}, "
                 f"expected {expected[0]}x{expected[1]}"
             )
-        return rgba_to_grey(image.data, self.config.downsample)
+        frame = rgba_to_grey(image.data, self.config.downsample)
+        if self._state_port is not None and not np.all(np.isfinite(self._state_port.Eval(context))):
+            frame = np.full_like(frame, np.nan)
+        return frame
 
     def _history(self, context, frame: np.ndarray) -> np.ndarray:
         """The kept frames ``(history_frames, H * W)``, oldest first."""

@@ -139,10 +139,11 @@ def check_bicycle_parameters(owner: str, values) -> None:
 
 
 def _clip(value: Any, limit: float) -> Any:
-    """``value`` clamped to ``[-limit, limit]`` for any scalar type (elementwise)."""
+    """``value`` clamped to ``[-limit, limit]`` for any scalar type (elementwise); a
+    non-finite float entry is 0 (no steering, no drive: the actuator's safe state)."""
     array = np.asarray(value)
     if array.dtype != object:
-        return np.clip(array, -limit, limit)
+        return np.clip(np.where(np.isfinite(array), array, 0.0), -limit, limit)
     return np.vectorize(lambda v: drake_min(drake_max(v, -limit), limit), otypes=[object])(array)
 
 

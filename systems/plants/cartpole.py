@@ -208,7 +208,11 @@ class CartPoleModel:
 
 
 def _saturate(value: Any, limit: float) -> Any:
-    """Clamps ``value`` to ``[-limit, limit]`` for float, AutoDiffXd or Expression scalars."""
+    """Clamps ``value`` to ``[-limit, limit]`` for float, AutoDiffXd or Expression scalars; a
+    non-finite float is no force (the actuator's safe state: nothing upstream should send one,
+    and a NaN force would stall an error-controlled integrator)."""
+    if isinstance(value, float) and not math.isfinite(value):
+        return 0.0
     return drake_min(drake_max(value, -limit), limit)
 
 
@@ -222,7 +226,8 @@ def CartPolePlant_(T):  # noqa: N802 (Drake's template naming)
         The four physical constants are a numeric parameter of the context (see
         ``PARAMETER_NAMES``); ``set_parameters`` / ``get_parameters`` read and write them. The
         force limit is structural (set at construction): the plant saturates its input there,
-        as Gym's actuator only ever applies ``+-force_mag``.
+        as Gym's actuator only ever applies ``+-force_mag``, and applies no force for a
+        non-finite input.
         """
 
         def _construct(self, params: CartPoleParams | None = None, converter=None) -> None:
@@ -375,6 +380,8 @@ class CartPoleGeometry(LeafSystem):
 
     def _calc_poses(self, context, output) -> None:
         x, _, theta, _ = self._state_port.Eval(context)
+        if not (math.isfinite(x) and math.isfinite(theta)):  # SceneGraph refuses such poses
+            x, theta = 0.0, 0.0  # drawn upright at the centre; cameras mark the frame (ImageStack)
         poses = output.get_mutable_value()
         poses.clear()
         poses.set_value(self._cart_frame, RigidTransform([x, 0.0, 0.0]))
