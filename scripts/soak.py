@@ -4,7 +4,9 @@ Builds the main job's tiny loop around an untrained network of its architecture 
 depend on the weights), then maps ``--rollouts`` distinct seeded specs (a cart-mass change at
 ``t'``, a threshold that hands over in some and not in others, so the learner, the switch and
 the expert's DDP all run) in chunks through one ``RolloutPool``, and after each chunk records
-the resident set size (``VmRSS``) of the driver and of each worker. Writes a JSON report::
+the resident set size (``VmRSS``) of the driver and of each worker. The driver keeps every
+outcome (``RolloutPool`` reuses the outcomes of equal specs), so its memory grows by the size
+of the outcomes; the workers' must not grow. Writes a JSON report::
 
     python scripts/soak.py --rollouts 20000 --workers 2 --output results/soak.json
 
@@ -42,9 +44,10 @@ def resident_mb(pid: int) -> float:
 
 def _specs(first: int, count: int) -> list[RolloutSpec]:
     change = cart_mass_change(0.3, True)
+    # Even rollouts hand over at t' (threshold 0: the expert's DDP runs), odd ones never do.
     return [
-        RolloutSpec(threshold=3.0, seed_words=(4242, k), disturbance=change,
-                    disturbance_time_range=(0.2, 0.4), duration=0.6)
+        RolloutSpec(threshold=0.0 if k % 2 == 0 else math.inf, seed_words=(4242, k),
+                    disturbance=change, disturbance_time_range=(0.2, 0.4), duration=0.6)
         for k in range(first, first + count)
     ]  # fmt: skip
 
@@ -77,20 +80,20 @@ def main() -> None:
                     "seconds": time.perf_counter() - started,
                 })  # fmt: skip
                 print(json.dumps(samples[-1]), flush=True)
-    first_total = sum(samples[0]["workers_mb"]) + samples[0]["driver_mb"]
-    last_total = sum(samples[-1]["workers_mb"]) + samples[-1]["driver_mb"]
+    growth = sum(samples[-1]["workers_mb"]) - sum(samples[0]["workers_mb"])
     report = {
         "rollouts": args.rollouts,
         "workers": args.workers,
         "handovers": handovers,
-        "growth_mb_after_first_chunk": last_total - first_total,
+        "workers_growth_mb_after_first_chunk": growth,
+        "driver_growth_mb_after_first_chunk": samples[-1]["driver_mb"] - samples[0]["driver_mb"],
         "bound_mb": args.bound_mb,
-        "within_bound": last_total - first_total < args.bound_mb,
+        "within_bound": growth < args.bound_mb,
         "samples": samples,
     }
     args.output.parent.mkdir(parents=True, exist_ok=True)
     write_json(args.output, report)
-    print(f"growth {last_total - first_total:.1f} MiB (bound {args.bound_mb} MiB)")
+    print(f"workers' growth {growth:.1f} MiB (bound {args.bound_mb} MiB)")
 
 
 if __name__ == "__main__":
