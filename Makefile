@@ -4,7 +4,7 @@ VENV := .venv
 PY := $(VENV)/bin/python
 STAMP := $(VENV)/.installed
 
-.PHONY: venv run vision test benchmark picture swingup imitation recovery drive-expert results format clean
+.PHONY: venv run vision test benchmark picture reliability swingup imitation recovery drive-expert results format clean
 
 $(STAMP): requirements.lock pyproject.toml
 	test -x $(PY) || $(PYTHON) -m venv $(VENV)
@@ -53,6 +53,12 @@ benchmark: $(STAMP)
 # The README's picture of the hybrid loop (the SVG needs Graphviz's dot: apt-get install graphviz).
 picture: $(STAMP)
 	$(VENV)/bin/safe-mpc-cartpole-state --graphviz docs/images/hybrid_loop.dot
+
+# Reliability figures: 20,000 rollouts through one pool with memory sampled (about 10 minutes),
+# and kill -9 at 10 moments of the main job's tiny config, each resumed and compared.
+reliability: $(STAMP)
+	$(PY) scripts/soak.py --rollouts 20000 --output results/reliability/soak.json
+	$(PY) scripts/kill_resume.py --kills 10 --output results/reliability/kill_resume.json
 
 format: $(STAMP)
 	$(PY) -m ruff format .

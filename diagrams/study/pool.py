@@ -114,6 +114,21 @@ def rollout_draws(task, spec: RolloutSpec):
     return start, disturbance, policy_seed
 
 
+def run_spec(rollout, spec: RolloutSpec):
+    """``(EpisodeResult, disturbance)``: ``spec``'s episode on ``rollout`` (a ``HybridRollout``),
+    its draws from its own seed."""
+    start, disturbance, policy_seed = rollout_draws(rollout.task, spec)
+    result = rollout.run(
+        start,
+        spec.duration,
+        threshold=spec.threshold,
+        disturbance=disturbance,
+        arm_time=0.0 if spec.armed_from_start else None,
+        policy_seed=policy_seed,
+    )
+    return result, disturbance
+
+
 def _uncertainty_trace(rollout, result, times: np.ndarray, signal: np.ndarray, windows) -> list:
     return np.stack([times, signal], axis=1).tolist()
 
@@ -171,16 +186,8 @@ class RolloutWorker:
             raise ValueError(
                 f"RolloutSpec.probes: unknown {sorted(unknown)}; known {sorted(PROBES)}"
             )
-        start, disturbance, policy_seed = rollout_draws(self.rollout.task, spec)
         decisions_before = len(self.rollout.policy.decision_ms)
-        result = self.rollout.run(
-            start,
-            spec.duration,
-            threshold=spec.threshold,
-            disturbance=disturbance,
-            arm_time=0.0 if spec.armed_from_start else None,
-            policy_seed=policy_seed,
-        )
+        result, disturbance = run_spec(self.rollout, spec)
         logs = result.logs
         times = logs["time"][: logs["uncertainty"].shape[0]]
         # The entry the switch compares (SwitchConfig.uncertainty: total by default).

@@ -30,7 +30,7 @@ from pydrake.systems.primitives import ConstantVectorSource
 
 from diagrams.disturbances import NovelObjectAppears
 from diagrams.study.outputs import write_text
-from diagrams.study.pool import RolloutSpec, rollout_draws
+from diagrams.study.pool import RolloutSpec, run_spec
 from diagrams.study.threshold import EVALUATION_TAG
 from systems.perception.novel_object import NovelObject
 from systems.switch import EXPERT
@@ -65,20 +65,6 @@ class Replay:
     success: bool
     handover_time: float
     disturbance_time: float
-
-
-def rerun(rollout, spec: RolloutSpec):
-    """``(EpisodeResult, disturbance)`` of ``spec`` on ``rollout`` (as a pool worker runs it)."""
-    start, disturbance, policy_seed = rollout_draws(rollout.task, spec)
-    result = rollout.run(
-        start,
-        spec.duration,
-        threshold=spec.threshold,
-        disturbance=disturbance,
-        arm_time=0.0 if spec.armed_from_start else None,
-        policy_seed=policy_seed,
-    )
-    return result, disturbance
 
 
 def _scene(task, meshcat: Meshcat, disturbance, role: Role):
@@ -117,7 +103,7 @@ def write_replay(
     object has no illustration role: only cameras, and this replay, see it).
     """
     shell = DriverShell() if shell is None else shell
-    result, disturbance = rerun(rollout, spec)
+    result, disturbance = run_spec(rollout, spec)
     meshcat = _fresh(Meshcat() if meshcat is None else meshcat)
     diagram, context, state = _scene(rollout.task, meshcat, disturbance, _role(disturbance))
     _record(meshcat, diagram, context, state, result.logs, rollout.period, shell)
