@@ -8,6 +8,7 @@ written through it.
 
 import contextlib
 import os
+import re
 import tempfile
 from collections.abc import Iterator
 from pathlib import Path
@@ -61,3 +62,21 @@ def reading(path: str | os.PathLike, what: str) -> Iterator[Path]:
         raise UnreadableFileError(
             f"{path}: not a readable {what} ({detail}); delete it to recompute it"
         ) from error
+
+
+_TEMPORARY = re.compile(r"^\..+\.[a-z0-9_]{8}$")
+"""``atomic_path``'s temporary names: ``.<name>.`` and ``mkstemp``'s eight characters."""
+
+
+def remove_stale_temporaries(folder: str | os.PathLike) -> list[Path]:
+    """Removes the temporary files a killed writer left under ``folder`` (a run that dies
+    between ``mkstemp`` and the rename, e.g. by ``kill -9``, cannot clean up); returns them.
+    Call it before a run resumes in ``folder``, never while another writes there."""
+    folder = Path(folder)
+    if not folder.is_dir():
+        return []
+    stale = [p for p in folder.rglob(".*") if p.is_file() and _TEMPORARY.match(p.name)]
+    for path in stale:
+        with contextlib.suppress(FileNotFoundError):
+            path.unlink()
+    return stale

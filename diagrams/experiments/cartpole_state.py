@@ -57,6 +57,7 @@ from diagrams.study.threshold import (
     success_count,
 )
 from diagrams.tasks.cartpole import CartPoleTask, cart_mass_change
+from systems.atomic import remove_stale_temporaries
 from systems.learning import load_checkpoint, mc_predict
 from systems.switch import SwitchConfig
 from systems.validation import check_config_tree
@@ -342,6 +343,7 @@ def _run_once(config: CartPoleStateConfig, progress: bool) -> dict:
     started = time.perf_counter()
     output = Path(config.output_dir)
     output.mkdir(parents=True, exist_ok=True)
+    remove_stale_temporaries(output)  # a killed run's half-written files
     torch.set_num_threads(1)
     model, training, heldout = _learner(config, output, progress)
     imitation = config.imitation

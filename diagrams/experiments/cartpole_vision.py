@@ -79,6 +79,7 @@ from diagrams.vision.learners import (
     vision_loop_picture,
 )
 from diagrams.vision.perception import perception_stage
+from systems.atomic import remove_stale_temporaries
 from systems.policy import SAMPLING_SCHEMES, uncertainty_columns
 from systems.switch import UNCERTAINTY_NAMES
 
@@ -341,6 +342,7 @@ def run_cartpole_vision(config: CartPoleVisionConfig, progress: bool = True) -> 
     started = time.perf_counter()
     output = Path(config.output_dir)
     output.mkdir(parents=True, exist_ok=True)
+    remove_stale_temporaries(output)  # a killed run's half-written files
     torch.set_num_threads(max(1, config.training_threads))
     timings: dict = {"workers": config.workers}
     demonstrations, heldout, frames, heldout_frames = _data(config, timings, progress)

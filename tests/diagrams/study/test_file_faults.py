@@ -133,3 +133,15 @@ def test_a_failing_write_leaves_the_old_file_and_no_partial_one(
     monkeypatch.undo()
     assert path.read_bytes() == b"previous"
     assert sorted(p.name for p in tmp_path.iterdir()) == ["out.file"]
+
+
+def test_a_killed_writers_temporaries_are_swept_before_a_resume(tmp_path):
+    from systems.atomic import remove_stale_temporaries
+
+    (tmp_path / "seeds" / "1").mkdir(parents=True)
+    stale = [tmp_path / ".metrics.json.ab12cd_9", tmp_path / "seeds" / "1" / ".policy.pt.zzzzzzzz"]
+    kept = [tmp_path / ".gitignore", tmp_path / "metrics.json", tmp_path / ".notes.txt.old"]
+    for path in stale + kept:
+        path.write_text("x")
+    assert sorted(remove_stale_temporaries(tmp_path)) == sorted(stale)
+    assert all(p.exists() for p in kept) and not any(p.exists() for p in stale)
