@@ -293,6 +293,7 @@ def run_drive_expert(config: DriveExpertConfig, progress: bool = True) -> dict:
     driving, online_errors = _drive_trials(config, model, progress)
     online = driving.pop("online")
     timings["trials_seconds"] = time.perf_counter() - stage
+    timings["tick_ms"] = _tick_times(driving, online)  # wall clock: out of metrics.json
     metrics = {
         "identification": identification,
         "driving": driving,
@@ -311,25 +312,49 @@ def run_drive_expert(config: DriveExpertConfig, progress: bool = True) -> dict:
         output / "ssgp_online_error.png",
     )
     timings["wall_seconds"] = time.perf_counter() - started
-    report = "\n".join(["# Driving expert", "", *driving_section(metrics)]) + "\n"
+    section = driving_section(metrics | {"timings": timings})
+    report = "\n".join(["# Driving expert", "", *section]) + "\n"
     return write_job_outputs(output, metrics, timings, yaml_dump_typed(config), report)
+
+
+def _tick_times(driving: dict, online: dict) -> dict:
+    """Each summary's ``tick_ms`` taken out: ``{model: {condition: ...}, "online": {arm: ...}}``."""
+    ticks = {
+        name: {c: s.pop("tick_ms") for c, s in conditions.items()}
+        for name, conditions in driving.items()
+    }
+    ticks["online"] = {arm: summary.pop("tick_ms") for arm, summary in online.items()}
+    return ticks
 
 
 def _lines(metrics: dict) -> list[str]:
     lines = []
     for name in MODELS:
         for condition, summary in metrics["driving"][name].items():
+            tick = metrics["timings"]["tick_ms"][name][condition]["median"]
             lines.append(
                 f"{name} model, {condition}: {summary['successes']}/{summary['trials']} trials"
-                f" drove {metrics['laps']} laps, median tick {summary['tick_ms']['median']:.1f} ms"
+                f" drove {metrics['laps']} laps, median tick {tick:.1f} ms"
             )
     return lines
+
+
+def loop_picture(config: DriveExpertConfig):
+    """The expert's closed loop on the true model, with the obstacle (``--graphviz``)."""
+    config.validate()
+    task = config.task()
+    expert = task.make_expert(
+        None, _obstacle(config), config.cost, driving_mpc_config(config.horizon)
+    )
+    return ExpertRollout(task, expert, CONTROL_PERIOD, task.simulator_config()).loop.diagram
 
 
 def main(argv: list[str] | None = None) -> None:
     """Command-line entry point."""
     description = __doc__.splitlines()[0]
-    run_job(argv, description, DriveExpertConfig, "drive_expert", run_drive_expert, _lines)
+    run_job(
+        argv, description, DriveExpertConfig, "drive_expert", run_drive_expert, _lines, loop_picture
+    )
 
 
 if __name__ == "__main__":

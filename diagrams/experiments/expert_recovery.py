@@ -264,6 +264,13 @@ def _summary(metrics: dict) -> list[str]:
     ]
 
 
+def loop_picture(config: ExpertRecoveryConfig):
+    """The first expert's closed loop ``Diagram`` (``--graphviz``)."""
+    config.validate()
+    task = CartPoleTask(config.plant)
+    return make_expert_rollout(task, next(iter(config.experts.values()))).loop.diagram
+
+
 def main(argv: list[str] | None = None) -> None:
     """``safe-mpc-expert-recovery``: the expert-alone recovery study."""
     run_job(
@@ -273,6 +280,7 @@ def main(argv: list[str] | None = None) -> None:
         "expert_recovery",
         run_expert_recovery,
         _summary,
+        loop_picture,
     )
 
 

@@ -59,7 +59,7 @@ def learner_alone(rollout: HybridRollout, evaluation: ImitationEvaluationConfig,
         "trials": evaluation.trials,
         "successes": int(successes),
         "failures": failures,
-        "realtime_factor_median": float(evaluation.duration / np.median(walls)),
+        "realtime_factor_median": float(evaluation.duration / np.median(walls)),  # a timing
     }
 
 
@@ -243,20 +243,32 @@ def run_imitation(config: ImitationConfig, progress: bool = True) -> dict:
     metrics["uncertainty_separation"] = separation
     metrics["expert_compute"] = expert_compute(rollout, config, progress)
     stage_seconds["evaluation"] = time.perf_counter() - start
-    metrics["stage_seconds"] = stage_seconds
+    timings = {
+        "stage_seconds": stage_seconds,
+        "train_seconds": metrics["training"].pop("train_seconds", None),
+        "realtime_factor_median": metrics["learner_alone"].pop("realtime_factor_median"),
+        "expert_compute": {
+            name: metrics["expert_compute"].pop(name)
+            for name in ("hybrid_expert_solve_ms", "expert_only_solve_ms", "ratio")
+        },
+        "workers": config.workers,
+    }
+    # Wall-clock figures go to timings.json: metrics.json depends on the config alone.
     write_json(output / "metrics.json", metrics)
+    write_json(output / "timings.json", timings)
     write_text(output / "config.yaml", yaml_dump_typed(config))
     _plot_training(training, output / "training.png")
     _plot_uncertainty(example, output / "uncertainty.png")
-    write_text(output / "report.md", _report(metrics))
-    return metrics
+    write_text(output / "report.md", _report(metrics, timings))
+    return metrics | {"timings": timings}
 
 
-def _report(metrics: dict) -> str:
+def _report(metrics: dict, timings: dict) -> str:
     heldout = metrics["heldout"]
     alone = metrics["learner_alone"]
     separation = metrics["uncertainty_separation"]
     compute = metrics["expert_compute"]
+    ratio = timings["expert_compute"]["ratio"]
     training = metrics["training"]
     handover = compute["handover_time_requested"]
     probabilities = ", ".join(f"{p:.4f}" for p in training["dropout_probabilities"])
@@ -277,7 +289,7 @@ def _report(metrics: dict) -> str:
 | held-out force RMSE (label std {heldout["label_std"]:.2f} N) | {heldout["rmse"]:.3f} N |
 | held-out labels inside the 95% predictive interval | {heldout["coverage_95"]:.3f} |
 | learned dropout p per layer (init {training["initial_dropout_probability"]}) | {probabilities} |
-| expert solve time, hand-over at {handover} s / expert only | {compute["ratio"]:.2f} |
+| expert solve time, hand-over at {handover} s / expert only | {ratio:.2f} |
 
 Uncertainty, nominal runs vs the {separation["disturbance_time_range"]} s window's
 disturbance (cart mass {separation["disturbance_cart_mass"]}), 1 s after it:
@@ -294,10 +306,25 @@ and without the disturbance).
 """
 
 
+def loop_picture(config: ImitationConfig):
+    """The checks' hybrid loop around an untrained network of the configured architecture
+    (``--graphviz``)."""
+    from systems.learning import BayesianMLP
+
+    config.validate()
+    network = BayesianMLP(5, 1, hidden_sizes=tuple(config.network.hidden_sizes)).eval()
+    task = CartPoleTask(config.plant)
+    return MakeHybridRollout(task, network, config.policy, config.mpc).loop.diagram
+
+
 def main(argv: list[str] | None = None) -> None:
     """Command-line entry point."""
     config, _ = experiment_cli(
-        argv, "Bayesian imitation of the MPC-DDP expert.", ImitationConfig, "imitation"
+        argv,
+        "Bayesian imitation of the MPC-DDP expert.",
+        ImitationConfig,
+        "imitation",
+        loop_picture,
     )
     metrics = run_imitation(config)
     print(

@@ -87,6 +87,14 @@ def _make_meshcat():
         return None
 
 
+def loop_picture(config: SwingUpConfig):
+    """The expert's closed loop ``Diagram`` (``--graphviz``)."""
+    config.validate()
+    task = CartPoleTask(config.plant)
+    controller = DdpMpcController(task.expert_model(), config.mpc)
+    return MakeClosedLoopDiagram(task, controller, config.mpc.period).diagram
+
+
 def run_swingup(config: SwingUpConfig) -> dict:
     """Runs the experiment and writes its outputs; returns the metrics."""
     config.validate()
@@ -183,7 +191,9 @@ def _plot(times, states, controls, config, path) -> None:
 
 def main(argv: list[str] | None = None) -> None:
     """Command-line entry point."""
-    config, _ = experiment_cli(argv, __doc__.splitlines()[0], SwingUpConfig, "swingup")
+    config, _ = experiment_cli(
+        argv, __doc__.splitlines()[0], SwingUpConfig, "swingup", loop_picture
+    )
     metrics = run_swingup(config)
     print(
         f"swing-up success={metrics['success']} time_to_upright={metrics['time_to_upright_s']} s"

@@ -137,11 +137,26 @@ def _named_type_errors(schema: type, text: str, name: str | None):
         raise ValueError(found) from error
 
 
-def experiment_cli(argv: list[str] | None, description: str, schema: type[Config], job: str):
+def experiment_cli(
+    argv: list[str] | None, description: str, schema: type[Config], job: str, picture=None
+):
     """Parses the shared options; returns ``(config, progress)`` and sets up logging (see
-    ``parse_job_arguments``)."""
+    ``parse_job_arguments``). With ``--graphviz`` it writes ``picture(config)``'s diagram and
+    exits (see ``run_job``)."""
     config, args = parse_job_arguments(argv, description, schema, job)
+    if args.graphviz:
+        _write_picture(job, picture, config, args.graphviz)
+        raise SystemExit(0)
     return config, not args.quiet
+
+
+def _write_picture(job: str, picture, config, path: str) -> None:
+    if picture is None:
+        raise SystemExit(f"--graphviz: the {job} job has no loop diagram to draw")
+    from diagrams.study.pictures import write_diagram_picture
+
+    for written in write_diagram_picture(picture(config), path):
+        print(f"wrote {written.resolve()}")
 
 
 def parse_job_arguments(argv, description: str, schema: type[Config], job: str):
@@ -209,12 +224,7 @@ def run_job(
     config, args = parse_job_arguments(argv, description, schema, job)
     progress, graphviz = not args.quiet, args.graphviz
     if graphviz:
-        if picture is None:
-            raise SystemExit(f"--graphviz: the {job} job has no loop diagram to draw")
-        from diagrams.study.pictures import write_diagram_picture
-
-        for path in write_diagram_picture(picture(config), graphviz):
-            print(f"wrote {path.resolve()}")
+        _write_picture(job, picture, config, graphviz)
         return {}
     metrics = run(config, progress=progress)
     for line in summary(metrics):

@@ -53,7 +53,7 @@ def driving_section(metrics: Mapping) -> list[str]:
             fmt(v.get("worst_max_lateral_m"), ".2f"),
             fmt(v.get("smallest_closest_approach_m"), ".2f"),
             fmt(v.get("median_steering_rate_rms"), ".2f"),
-            fmt(get(v, "tick_ms", "median"), ".1f"),
+            fmt(get(metrics, "timings", "tick_ms", name, condition, "median"), ".1f"),
         ]
         for name, conditions in (metrics.get("driving") or {}).items()
         for condition, v in conditions.items()
@@ -72,10 +72,11 @@ def driving_section(metrics: Mapping) -> list[str]:
         ],
         rows,
     )
-    return lines + _online_section(metrics.get("online") or {})
+    ticks = get(metrics, "timings", "tick_ms", "online") or {}
+    return lines + _online_section(metrics.get("online") or {}, ticks)
 
 
-def _online_section(online: Mapping) -> list[str]:
+def _online_section(online: Mapping, ticks: Mapping) -> list[str]:
     """The online study: the frozen and the learning model on a car with other tyres."""
     if not online:
         return []
@@ -97,7 +98,7 @@ def _online_section(online: Mapping) -> list[str]:
                 fmt(v.get("median_lateral_rms_m"), ".3f"),
                 *(fmt(get(v, "median_first_lap_rmse", o), ".3f") for o in outputs),
                 *(fmt(get(v, "median_last_lap_rmse", o), ".3f") for o in outputs),
-                fmt(get(v, "tick_ms", "median"), ".1f"),
+                fmt(get(ticks, arm, "median"), ".1f"),
             ]
         )
     header = ["model", "success", "lateral RMS (m)"]

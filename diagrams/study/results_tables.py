@@ -37,6 +37,7 @@ class JobMetrics:
         sha256: The first 12 hex digits of the sha256 of the bytes read (``None``: not read).
         metrics: The parsed metrics (``None``: missing or unreadable).
         error: Why the file could not be read (``None``: it was read, or it does not exist).
+        timings: The job's ``timings.json`` beside it (wall-clock figures; ``{}`` if absent).
     """
 
     name: str
@@ -44,6 +45,7 @@ class JobMetrics:
     sha256: str | None = None
     metrics: dict | None = None
     error: str | None = None
+    timings: dict = dataclasses.field(default_factory=dict)
 
 
 def read_job(results_dir: Path, name: str) -> JobMetrics:
@@ -70,7 +72,16 @@ def read_job(results_dir: Path, name: str) -> JobMetrics:
         return JobMetrics(name, path, sha, error=f"not valid JSON ({error})")
     if not isinstance(metrics, dict):
         return JobMetrics(name, path, sha, error="not a JSON object")
-    return JobMetrics(name, path, sha, metrics)
+    return JobMetrics(name, path, sha, metrics, timings=_timings(path.parent / "timings.json"))
+
+
+def _timings(path: Path) -> dict:
+    """``timings.json`` parsed (``{}`` if missing or unreadable: the tables show "-")."""
+    try:
+        timings = json.loads(path.read_text(encoding="utf-8"))
+    except (OSError, UnicodeDecodeError, json.JSONDecodeError):
+        return {}
+    return timings if isinstance(timings, dict) else {}
 
 
 # -- formatting helpers ---------------------------------------------------------------------
@@ -362,6 +373,7 @@ def imitation_section(metrics: Mapping) -> list[str]:
     alone = metrics.get("learner_alone") or {}
     separation = metrics.get("uncertainty_separation") or {}
     compute = metrics.get("expert_compute") or {}
+    ratio = get(metrics, "timings", "expert_compute", "ratio")
     rows = [
         [
             "demonstration samples (episodes)",
@@ -382,7 +394,7 @@ def imitation_section(metrics: Mapping) -> list[str]:
         [
             f"expert solve time, hand-over at {fmt(compute.get('handover_time_requested'), 'g')} s"
             " / expert only",
-            fmt(compute.get("ratio"), ".2f"),
+            fmt(ratio, ".2f"),
         ],
     ]
     lines = table(["check", "result"], rows)
@@ -510,7 +522,7 @@ def job_section(job: JobMetrics, results_label: str) -> list[str]:
     if render is None:
         return lines + ["No tables are defined for this job.", ""]
     try:
-        body = render(job.metrics)
+        body = render(job.metrics | {"timings": job.timings})
     except (AttributeError, KeyError, TypeError, ValueError) as error:
         body = [f"Could not be rendered: {type(error).__name__}: {error}."]
     return lines + body + [""]

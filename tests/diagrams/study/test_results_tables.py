@@ -264,7 +264,6 @@ DRIVING = {
                 "left_track": 3,
                 "worst_max_lateral_m": 1.7,
                 "smallest_closest_approach_m": None,
-                "tick_ms": {"median": 12.3, "p90": 20.0},
             },
         },
         "true": {
@@ -274,7 +273,6 @@ DRIVING = {
                 "left_track": 0,
                 "worst_max_lateral_m": 0.9,
                 "smallest_closest_approach_m": 0.81,
-                "tick_ms": {"median": 4.5, "p90": 9.0},
             },
         },
     },
@@ -283,8 +281,17 @@ DRIVING = {
 }
 
 
+DRIVING_TIMINGS = {  # wall clock: timings.json, beside metrics.json
+    "tick_ms": {
+        "ssgp": {"free": {"median": 12.3, "p90": 20.0}},
+        "true": {"obstacle": {"median": 4.5, "p90": 9.0}},
+    }
+}
+
+
 def test_driving_tables_put_each_figure_in_its_column(tmp_path):
     _write(tmp_path, "driving/expert", DRIVING)
+    (tmp_path / "driving/expert/timings.json").write_text(json.dumps(DRIVING_TIMINGS))
     section = _section(results_markdown(tmp_path), "The driving expert")
     rmse, likelihood, trials = _tables(section)
     by_model = {row["model"]: row for row in rmse}
@@ -296,4 +303,20 @@ def test_driving_tables_put_each_figure_in_its_column(tmp_path):
     assert rows[("ssgp", "free")]["left track"] == "3"
     assert rows[("true", "obstacle")]["closest to obstacle (m)"] == "0.81"
     assert rows[("true", "obstacle")]["median tick (ms, loaded)"] == "4.5"
+    assert rows[("ssgp", "free")]["median tick (ms, loaded)"] == "12.3"
     assert "8.2e-12" in section and "(0.00, 6.16) m" in section
+
+
+def test_the_imitation_table_reads_the_compute_ratio_from_the_timings(tmp_path):
+    metrics = {
+        "demonstrations": {"samples": 900, "episodes": 12},
+        "learner_alone": {"successes": 7, "trials": 10},
+        "expert_compute": {"handover_time_requested": 1.0},
+    }
+    _write(tmp_path, "imitation", metrics)
+    timings = {"expert_compute": {"ratio": 0.4321}}
+    (tmp_path / "imitation/timings.json").write_text(json.dumps(timings))
+    section = _section(results_markdown(tmp_path), "Imitation checks")
+    rows = {row["check"]: row["result"] for row in _tables(section)[0]}
+    assert rows["expert solve time, hand-over at 1 s / expert only"] == "0.43"
+    assert rows["learner alone, seeded hanging starts"] == "7 / 10"
