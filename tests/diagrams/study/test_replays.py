@@ -92,3 +92,30 @@ def test_the_novel_object_is_in_the_replay_scene(meshcat):
     diagram.ForcedPublish(context)
     names = ("novel_object", "cart", "pole")
     assert [n for n in names if meshcat.HasPath(f"/drake/visualizer/{n}")] == list(names)
+
+
+def _outcome(threshold: float, success: bool, delay: float):
+    from diagrams.study.pool import RolloutOutcome
+
+    return RolloutOutcome(threshold, 0.0, success, 0.5, 0.4, delay, 0.0)
+
+
+def test_the_representative_trials_are_a_hand_over_a_learner_failure_and_the_expert():
+    from diagrams.study.replays import representative_specs
+
+    outcomes = {
+        "learned": [
+            _outcome(2.0, True, math.nan),
+            _outcome(2.0, False, 0.1),
+            _outcome(2.0, True, 0.2),
+        ],
+        "learner_only": [_outcome(math.inf, True, math.nan), _outcome(math.inf, False, math.nan)],
+        "expert_only": [_outcome(0.0, True, -0.4)] * 3,
+    }
+    chosen = representative_specs(outcomes, 11, None, (0.2, 0.6), 2.0)
+    (_, handover_caption, handover), (_, _, alone), (_, _, expert) = chosen
+    assert handover.seed_words[-1] == 2 and handover.threshold == 2.0  # hands over and succeeds
+    assert "hands over" in handover_caption
+    assert alone.seed_words[-1] == 1 and alone.threshold == math.inf  # the learner's failure
+    assert expert.seed_words == handover.seed_words and expert.armed_from_start
+    assert handover.seed_words[0] == 11 and handover.duration == 2.0
