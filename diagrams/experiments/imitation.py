@@ -13,10 +13,12 @@
 6. the expert's compute in a hybrid run handing over at a fixed time, against expert-only.
 
 Outputs in ``output_dir``: ``demonstrations.npz``, ``policy.pt``, ``metrics.json``,
-``report.md``, ``training.png``, ``uncertainty.png``.
+``timings.json``, ``report.md``, ``training.png``, ``uncertainty.png`` and the replays
+``replay_<name>.html`` (``diagrams.study.replays``).
 """
 
 import logging
+import math
 import time
 from pathlib import Path
 
@@ -36,6 +38,8 @@ from diagrams.study.cloning import (
     training_stage,
 )
 from diagrams.study.outputs import save_figure, write_json, write_text
+from diagrams.study.pool import RolloutSpec
+from diagrams.study.replays import replay_section, write_replays
 from diagrams.study.statistics import auroc
 from diagrams.tasks.cartpole import CartPoleTask, cart_mass_change, draw_hanging_start, is_success
 from systems.control.mpc import DdpMpcController
@@ -155,6 +159,27 @@ def expert_compute(rollout: HybridRollout, config: ImitationConfig, progress: bo
     }
 
 
+REPLAY_TAG = 4099
+"""Seed word of the replays' start (apart from every other draw)."""
+
+
+def replay_specs(evaluation: ImitationEvaluationConfig) -> list[tuple[str, str, RolloutSpec]]:
+    """The replays: one start, the cart-mass change the checks use (the expert told of it),
+    with a hand-over at ``t'``, the learner alone, the expert alone."""
+    change = cart_mass_change(evaluation.disturbance_cart_mass, True)
+    window = tuple(evaluation.disturbance_time_range)
+
+    def spec(threshold: float, armed: bool = False) -> RolloutSpec:
+        seed = (evaluation.seed, REPLAY_TAG)
+        return RolloutSpec(threshold, seed, change, window, evaluation.duration, armed)
+
+    return [
+        ("handover", "threshold 0: the expert takes over at the cart-mass change", spec(0.0)),
+        ("learner_only", "the learner alone (threshold inf)", spec(math.inf)),
+        ("expert_only", "the expert alone", spec(0.0, armed=True)),
+    ]
+
+
 def _plot_training(summary: dict, path: Path) -> None:
     import matplotlib
 
@@ -259,7 +284,8 @@ def run_imitation(config: ImitationConfig, progress: bool = True) -> dict:
     write_text(output / "config.yaml", yaml_dump_typed(config))
     _plot_training(training, output / "training.png")
     _plot_uncertainty(example, output / "uncertainty.png")
-    write_text(output / "report.md", _report(metrics, timings))
+    replays = write_replays(rollout, replay_specs(config.evaluation), output)
+    write_text(output / "report.md", _report(metrics, timings) + "\n" + replay_section(replays))
     return metrics | {"timings": timings}
 
 

@@ -222,9 +222,9 @@ def replay_section(replays: list[Replay]) -> str:
     ]
     for replay in replays:
         handover = (
-            f"hands over at {replay.handover_time:.2f} s"
+            f"the expert drives from {replay.handover_time:.2f} s"
             if math.isfinite(replay.handover_time)
-            else "never hands over"
+            else "the learner drives throughout"
         )
         outcome = "succeeds" if replay.success else "fails"
         lines.append(

@@ -5,6 +5,8 @@ from collections.abc import Sequence
 import numba
 import numpy as np
 
+from systems.scalars import drake_scalar_arithmetic
+
 
 @numba.njit(cache=True)
 def _compiled_state_terms(states, target, is_angle, weights, limits, limit_weight, limited):
@@ -122,7 +124,8 @@ class AngleAwareQuadraticCost:
         """Value, gradient and Gauss-Newton Hessian diagonal of the state part, per row."""
         if states.dtype == np.float64 and states.ndim >= 1:
             return self._compiled_terms(states, weights)
-        return self._numpy_terms(states, weights)
+        with drake_scalar_arithmetic(states):
+            return self._numpy_terms(states, weights)
 
     def _compiled_terms(self, states: np.ndarray, weights: np.ndarray):
         """:meth:`_numpy_terms` on float64 rows, compiled (the same values bit for bit)."""

@@ -41,6 +41,7 @@ from pydrake.systems.framework import BasicVector_, DiagramBuilder, LeafSystem, 
 from pydrake.systems.scalar_conversion import TemplateSystem
 
 from systems.plants.model import COMPILED_DYNAMICS_SIGNATURE, check_named_values
+from systems.scalars import drake_scalar_arithmetic
 
 STATE_NAMES = ("x", "xdot", "theta", "thetadot")
 """Names of the four state coordinates, in order."""
@@ -121,7 +122,8 @@ def cartpole_dynamics(state: Any, force: Any, parameters: Any) -> np.ndarray:
         return np.array(
             cartpole_dynamics_floats(state.tolist(), float(force), [float(p) for p in parameters])
         )
-    x_acc, theta_acc = _accelerations(state[2], state[3], force, parameters, np.sin, np.cos)
+    with drake_scalar_arithmetic(np.asarray(state)):
+        x_acc, theta_acc = _accelerations(state[2], state[3], force, parameters, np.sin, np.cos)
     return np.array([state[1], x_acc, state[3], theta_acc])
 
 

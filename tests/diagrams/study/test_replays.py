@@ -80,7 +80,7 @@ def test_the_learner_alone_keeps_the_learners_colour(rollout, meshcat, tmp_path)
     assert math.isnan(replay.handover_time) or math.isinf(replay.handover_time)
     tracks = _driver_tracks((tmp_path / "r.html").read_text())
     assert not any(tracks["expert"]) and all(tracks["learner"])
-    assert "never hands over" in replay_section([replay])
+    assert "the learner drives throughout" in replay_section([replay])
 
 
 def test_the_novel_object_is_in_the_replay_scene(meshcat):
