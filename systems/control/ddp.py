@@ -89,14 +89,11 @@ class DdpOptions:
     def validate(self) -> None:
         """Raises ValueError naming the offending field."""
         owner = "DdpOptions"
-        check_count(owner, max_iterations=self.max_iterations)
-        check_count(owner, boxqp_iterations=self.boxqp_iterations)
-        check_positive(
-            owner,
-            tolerance=self.tolerance,
-            regularization_min=self.regularization_min,
-            regularization_max=self.regularization_max,
+        check_count(
+            owner, max_iterations=self.max_iterations, boxqp_iterations=self.boxqp_iterations
         )
+        check_positive(owner, tolerance=self.tolerance, regularization_min=self.regularization_min)
+        check_positive(owner, regularization_max=self.regularization_max)
         check_non_negative(owner, regularization_initial=self.regularization_initial)
         if not self.regularization_min < self.regularization_max:
             raise ValueError(

@@ -54,7 +54,7 @@ def test_the_surprise_is_the_unexplained_rate_of_change_and_combines_by_maximum(
 def test_a_non_finite_policy_uncertainty_or_state_reaches_the_switch_as_non_finite():
     signal = ModelSurpriseSignal(CartPoleModel(), 0.02)
     context = _signal_context(signal, START, [0.0], [np.nan, 0.1, 0.1])
-    assert np.isnan(signal.GetOutputPort("uncertainty").Eval(context)[0])
+    assert math.isinf(signal.GetOutputPort("uncertainty").Eval(context)[0])  # NaN: no variance
     _tick(signal, context)
     signal.get_state_input_port().FixValue(context, [np.nan, 0.0, 0.0, 0.0])
     signal.get_uncertainty_input_port().FixValue(context, [0.1, 0.1, 0.1])
