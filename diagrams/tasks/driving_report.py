@@ -132,6 +132,10 @@ def driving_figures(config, task, model, heldout, obstacles, output) -> None:
     and ``replay.html`` into ``output``."""
     meshcat = Meshcat()
     logs = _lap(config, task, model, obstacles, meshcat)
+    # The whole oval from above its long side (Meshcat's default view sees a corner of it).
+    half_width = task.track.half_straight + task.track.radius
+    meshcat.SetCameraPose([0.0, -0.8 * half_width, 0.9 * half_width], [0.0, 0.0, 0.0])
+    meshcat.SetProperty("/Grid", "visible", False)
     write_text(output / "replay.html", meshcat.StaticHtml())
     _plot_track(task, logs, obstacles, output / "track.png")
     _plot_traces(task, logs, output / "traces.png")
