@@ -66,6 +66,7 @@ class ExpertRollout:
     ) -> None:
         self.task = task
         self.expert = expert
+        self.period = period
         self.simulator_config = simulator_config
         self.terminate_early = terminate_early
         self.loop = MakeClosedLoopDiagram(task, expert, period)

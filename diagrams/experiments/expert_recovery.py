@@ -42,6 +42,7 @@ from diagrams.study.recovery_report import (
     plot_trial,
     recovery_report,
 )
+from diagrams.study.replays import replay_section, write_replays
 from diagrams.study.statistics import clopper_pearson_lower
 from diagrams.tasks.cartpole import CartPoleTask
 from systems.control.mpc import MpcConfig
@@ -210,16 +211,22 @@ def _run_expert(config, name: str, task, progress: bool) -> list[list[ExpertOutc
 
 
 def _example_trial(config, task, outcomes: dict, output: Path) -> dict | None:
-    """``recovery_trial.png`` of the first trial an expert fails and the first one does not."""
+    """``recovery_trial.png`` and ``replay_<expert>.html`` of the first trial an expert fails
+    and the first one does not (replays only, of the first trial, if there is none);
+    ``(its metrics or None, the replays)``."""
     found = find_example(outcomes)
-    if found is None:
-        return None
-    case_index, trial = found
+    case_index, trial = (0, 0) if found is None else found  # no such trial: replay the first
     case = config.cases[case_index]
     spec = _specs(config, case_index, case)[trial]
     title = f"{case_label(case)}, trial {trial}"
+    replays = []
+    for name, mpc in config.experts.items():  # the same trial under each expert
+        chosen = [(name, f"the expert {name!r}, {title}", spec)]
+        replays += write_replays(make_expert_rollout(task, mpc), chosen, output)
+    if found is None:
+        return None, replays
     success = plot_trial(config.experts, task, spec, title, output / "recovery_trial.png")
-    return {"case": case_label(case), "trial": trial, "success": success}
+    return {"case": case_label(case), "trial": trial, "success": success}, replays
 
 
 def run_expert_recovery(config: ExpertRecoveryConfig, progress: bool = True) -> dict:
@@ -245,14 +252,14 @@ def run_expert_recovery(config: ExpertRecoveryConfig, progress: bool = True) -> 
         }
         timings["experts"][name] = _tick_timings([o for result in outcomes[name] for o in result])
     plot_recovery(metrics, output / "recovery.png")
-    metrics["example_trial"] = _example_trial(config, task, outcomes, output)
+    metrics["example_trial"], replays = _example_trial(config, task, outcomes, output)
     timings["wall_seconds"] = time.perf_counter() - started
     return write_job_outputs(
         output,
         metrics,
         timings,
         yaml_dump_typed(config),
-        recovery_report(config, metrics, timings),
+        recovery_report(config, metrics, timings) + "\n" + replay_section(replays),
     )
 
 

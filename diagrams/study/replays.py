@@ -30,7 +30,7 @@ from pydrake.systems.primitives import ConstantVectorSource
 
 from diagrams.disturbances import NovelObjectAppears
 from diagrams.study.outputs import write_text
-from diagrams.study.pool import RolloutSpec, run_spec
+from diagrams.study.pool import RolloutSpec, rollout_draws, run_spec
 from diagrams.study.threshold import EVALUATION_TAG
 from systems.perception.novel_object import NovelObject
 from systems.switch import EXPERT
@@ -103,7 +103,7 @@ def write_replay(
     object has no illustration role: only cameras, and this replay, see it).
     """
     shell = DriverShell() if shell is None else shell
-    result, disturbance = run_spec(rollout, spec)
+    result, disturbance = _episode(rollout, spec)
     meshcat = _fresh(Meshcat() if meshcat is None else meshcat)
     diagram, context, state = _scene(rollout.task, meshcat, disturbance, _role(disturbance))
     _record(meshcat, diagram, context, state, result.logs, rollout.period, shell)
@@ -117,6 +117,27 @@ def write_replay(
         handover_time=float(result.handover_time),
         disturbance_time=float(disturbance.time),
     )
+
+
+@dataclasses.dataclass
+class _ExpertEpisode:
+    """An expert-alone episode in the shape a replay reads (the expert drives every tick)."""
+
+    logs: dict
+    success: bool
+    handover_time: float = 0.0
+
+
+def _episode(rollout, spec: RolloutSpec):
+    """``(episode, disturbance)`` of ``spec`` on a ``HybridRollout`` or an ``ExpertRollout``
+    (which has no switch: its logs get a ``mode`` of the expert at every tick)."""
+    if hasattr(rollout, "switch"):
+        return run_spec(rollout, spec)
+    start, disturbance, _ = rollout_draws(rollout.task, spec)
+    episode = rollout.run(start, spec.duration, disturbance)
+    logs = dict(episode.logs)
+    logs["mode"] = np.full(logs["control"].shape[0], float(EXPERT))
+    return _ExpertEpisode(logs, bool(episode.success)), disturbance
 
 
 def _fresh(meshcat: Meshcat) -> Meshcat:

@@ -119,3 +119,15 @@ def test_the_representative_trials_are_a_hand_over_a_learner_failure_and_the_exp
     assert alone.seed_words[-1] == 1 and alone.threshold == math.inf  # the learner's failure
     assert expert.seed_words == handover.seed_words and expert.armed_from_start
     assert handover.seed_words[0] == 11 and handover.duration == 2.0
+
+
+def test_an_expert_alone_replay_shows_the_expert_at_every_tick(meshcat, tmp_path):
+    from diagrams.study.expert_trials import make_expert_rollout
+    from systems.control.mpc import MpcConfig
+
+    expert = make_expert_rollout(CartPoleTask(), MpcConfig(horizon=20))
+    path = tmp_path / "expert.html"
+    replay = write_replay(expert, _spec(0.0), path, "expert", "", meshcat=meshcat)
+    tracks = _driver_tracks(path.read_text())
+    assert all(tracks["expert"]) and not any(tracks["learner"])
+    assert len(tracks["expert"]) == int(round(1.0 / expert.period)) and replay.handover_time == 0.0
