@@ -40,11 +40,13 @@ def stage_of(folder: Path) -> str:
     names = {p.name for p in folder.iterdir()} if folder.exists() else set()
     if "policy.pt" not in names:
         return "demonstrations" if "demonstrations.npz" not in names else "training"
-    if not any(name.startswith("cem_mass_") and name.endswith(".png") for name in names):
-        return "cem"
-    if "cem_deployable.json" not in names:
-        return "cem and evaluation"
-    return "deployable study"
+    states = sum(n.startswith("cem_mass_") and n.endswith(".json") for n in names)
+    figures = sum(n.startswith("cem_mass_") and n.endswith(".png") for n in names)
+    if states == 0:
+        return "learner-alone evaluation"
+    if states > figures:
+        return f"scenario {states}: CEM or its evaluation"
+    return "deployable study" if "cem_deployable.json" in names else "after the scenarios"
 
 
 def temporaries(folder: Path) -> list[str]:
@@ -82,7 +84,8 @@ def main() -> None:
         reference = _sha(reference_folder / "metrics.json")
         trials = []
         for k in range(args.kills):
-            moment = wall * (k + rng.uniform(0.1, 0.9)) / args.kills
+            # Spread over the first 80 % of the reference: a later run may be quicker than it.
+            moment = 0.8 * wall * (k + rng.uniform(0.1, 0.9)) / args.kills
             folder = Path(scratch) / f"kill_{k}"
             command = _command(args.job, args.config_name, folder)
             _, killed = _run(command, moment)
