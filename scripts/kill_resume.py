@@ -1,7 +1,8 @@
 """Kill -9 at chosen moments of a job, resume, and compare ``metrics.json`` byte for byte.
 
-Runs the job once from nothing (the reference), then for each of ``--kills`` moments spread
-over the reference's wall time (with a seeded jitter) starts the job in a fresh folder, sends
+Runs the job from nothing twice (a warm-up that compiles the kernels, then the reference), then
+for each of ``--kills`` moments spread over 90 % of the reference's wall time (with a seeded
+jitter) starts the job in a fresh folder, sends
 SIGKILL at that moment, notes which stage was running (from the files present), reruns the
 job in the same folder to the end and compares its ``metrics.json`` with the reference's. Also
 counts the atomic writer's temporary files (``.<name>.*``) left behind. Writes a JSON report::
@@ -79,13 +80,17 @@ def main() -> None:
     args = parser.parse_args()
     rng = np.random.default_rng(args.seed)
     with tempfile.TemporaryDirectory() as scratch:
-        reference_folder = Path(scratch) / "reference"
-        wall, _ = _run(_command(args.job, args.config_name, reference_folder), None)
-        reference = _sha(reference_folder / "metrics.json")
+        # Twice: the first run in a fresh clone also compiles and caches the numba kernels, so
+        # the second's wall time is what the killed runs take.
+        for name in ("warm-up", "reference"):
+            folder = Path(scratch) / name
+            wall, _ = _run(_command(args.job, args.config_name, folder), None)
+        reference = _sha(folder / "metrics.json")
+        if reference != _sha(Path(scratch) / "warm-up" / "metrics.json"):
+            raise SystemExit("the warm-up and the reference runs disagree: not deterministic")
         trials = []
         for k in range(args.kills):
-            # Spread over the first 80 % of the reference: a later run may be quicker than it.
-            moment = 0.8 * wall * (k + rng.uniform(0.1, 0.9)) / args.kills
+            moment = 0.9 * wall * (k + rng.uniform(0.1, 0.9)) / args.kills
             folder = Path(scratch) / f"kill_{k}"
             command = _command(args.job, args.config_name, folder)
             _, killed = _run(command, moment)
