@@ -180,8 +180,9 @@ class AngleAwareQuadraticCost:
     def running(self, states: np.ndarray, controls: np.ndarray) -> np.ndarray:
         """``l`` per knot for ``states`` ``(..., n)`` and ``controls`` ``(..., m)``."""
         value, _, _ = self._state_terms(states, self.state_weights)
-        du = controls - self.target_control
-        return value + 0.5 * (du * du) @ self.control_weights
+        with drake_scalar_arithmetic(np.asarray(controls)):
+            du = controls - self.target_control
+            return value + 0.5 * (du * du) @ self.control_weights
 
     def terminal(self, state: np.ndarray) -> np.ndarray:
         """``phi_T`` for ``state`` ``(..., n)``."""

@@ -65,26 +65,22 @@ def solve_direct_transcription(
     controls = np.asarray(initial_controls, dtype=float).reshape(len(initial_controls), -1)
     horizon, num_controls = controls.shape
     x0 = np.asarray(x0, dtype=float)
-    # Symbolic set-up: numpy checks the floating-point status after each object loop, and
-    # Drake's C++ symbolic code leaves FE_INVALID raised (DirectTranscription's set-up does),
-    # so every later loop over Expressions would report an "invalid value" that no value has.
-    with np.errstate(invalid="ignore"):
-        transcription = DirectTranscription(
-            system, context, horizon + 1, DirectTranscription.TimeStep(time_step)
-        )
-        prog = transcription.prog()
-        prog.AddBoundingBoxConstraint(x0, x0, transcription.initial_state())
-        # (m, N + 1) and (n, N + 1) decision variables; the last input sample is unused.
-        u_samples = np.column_stack([transcription.input(i) for i in range(horizon + 1)])
-        x_samples = np.column_stack([transcription.state(i) for i in range(horizon + 1)])
-        prog.AddBoundingBoxConstraint(
-            -control_limit * np.ones(u_samples.size),
-            control_limit * np.ones(u_samples.size),
-            u_samples.reshape(-1),
-        )
-        for t in range(horizon):
-            prog.AddCost(time_step * cost.running(x_samples[:, t], u_samples[:, t]))
-        prog.AddCost(cost.terminal(x_samples[:, horizon]))
+    transcription = DirectTranscription(
+        system, context, horizon + 1, DirectTranscription.TimeStep(time_step)
+    )
+    prog = transcription.prog()
+    prog.AddBoundingBoxConstraint(x0, x0, transcription.initial_state())
+    # (m, N + 1) and (n, N + 1) decision variables; the last input sample is unused.
+    u_samples = np.column_stack([transcription.input(i) for i in range(horizon + 1)])
+    x_samples = np.column_stack([transcription.state(i) for i in range(horizon + 1)])
+    prog.AddBoundingBoxConstraint(
+        -control_limit * np.ones(u_samples.size),
+        control_limit * np.ones(u_samples.size),
+        u_samples.reshape(-1),
+    )
+    for t in range(horizon):
+        prog.AddCost(time_step * cost.running(x_samples[:, t], u_samples[:, t]))
+    prog.AddCost(cost.terminal(x_samples[:, horizon]))
     states_guess = (
         np.tile(x0, (horizon + 1, 1)) if initial_states is None else np.asarray(initial_states)
     )
