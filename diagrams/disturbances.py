@@ -150,6 +150,16 @@ class ParameterChangeFamily:
         return PlantParameterChange(time, dict(self.values), self.expert_knows)
 
 
+def parameter_change(
+    name: str, value: float | None, expert_knows: bool
+) -> ParameterChangeFamily | None:
+    """The family that sets the plant parameter ``name`` to ``value`` at ``t'`` (``None``
+    when ``value`` is ``None``: nothing changes); e.g. the paper's ``("cart_mass", 0.1)``."""
+    if value is None:
+        return None
+    return ParameterChangeFamily(((name, float(value)),), expert_knows)
+
+
 @dataclasses.dataclass(frozen=True)
 class NovelObjectFamily:
     """An object drawn from ``objects`` appears at ``t'``."""

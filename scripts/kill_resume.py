@@ -24,7 +24,7 @@ from pathlib import Path
 
 import numpy as np
 
-from diagrams.study.outputs import write_json
+from diagrams.runtime.outputs import write_json
 
 
 def _command(job: str, config_name: str, output: Path) -> list[str]:

@@ -26,11 +26,11 @@ from pathlib import Path
 
 from pydrake.common.yaml import yaml_dump_typed
 
+from diagrams.disturbances import parameter_change
 from diagrams.experiments.cartpole_state import CartPoleStateConfig, build_rollout
-from diagrams.study.cli import load_config, scenarios_file
-from diagrams.study.outputs import write_json
-from diagrams.study.pool import RolloutPool, RolloutSpec
-from diagrams.tasks.cartpole import cart_mass_change
+from diagrams.runtime.cli import load_config, scenarios_file
+from diagrams.runtime.outputs import write_json
+from diagrams.runtime.pool import RolloutPool, RolloutSpec
 from systems.learning import BayesianMLP, save_checkpoint
 
 
@@ -43,7 +43,7 @@ def resident_mb(pid: int) -> float:
 
 
 def _specs(first: int, count: int) -> list[RolloutSpec]:
-    change = cart_mass_change(0.3, True)
+    change = parameter_change("cart_mass", 0.3, True)
     # Even rollouts hand over at t' (threshold 0: the expert's DDP runs), odd ones never do.
     return [
         RolloutSpec(threshold=0.0 if k % 2 == 0 else math.inf, seed_words=(4242, k),

@@ -17,8 +17,8 @@ from diagrams.experiments.drive_expert import DriveExpertConfig
 from diagrams.experiments.expert_recovery import ExpertRecoveryConfig
 from diagrams.experiments.imitation import ImitationConfig
 from diagrams.experiments.swingup import SwingUpConfig
-from diagrams.study.cli import load_config
-from diagrams.vision.config import CartPoleVisionConfig
+from diagrams.experiments.vision.config import CartPoleVisionConfig
+from diagrams.runtime.cli import load_config
 
 JOBS = {
     "cartpole_state": CartPoleStateConfig,

@@ -13,6 +13,24 @@ PACKAGES = ("systems", "diagrams")
 MAX_MODULE_LINES = 600
 MAX_FUNCTION_LINES = 80
 
+# The layers, lowest first: a module imports only from its own layer or those below it.
+LAYERS = (
+    ("systems",),
+    ("diagrams.tasks",),
+    (  # the loop
+        "diagrams.builders",
+        "diagrams.hybrid",
+        "diagrams.disturbances",
+        "diagrams.loop_settings",
+        "diagrams.expert_rollout",
+    ),
+    ("diagrams.runtime",),
+    ("diagrams.algorithms",),
+    ("diagrams.imitation",),
+    ("diagrams.reports",),
+    ("diagrams.experiments", "diagrams.gym"),
+)
+
 # Modules every task shares: none of them may name a particular plant or task.
 GENERIC = (
     "systems/control",
@@ -24,14 +42,11 @@ GENERIC = (
     "diagrams/builders.py",
     "diagrams/hybrid.py",
     "diagrams/disturbances.py",
+    "diagrams/loop_settings.py",
+    "diagrams/expert_rollout.py",
     "diagrams/tasks/base.py",
-    "diagrams/study/cem.py",
-    "diagrams/study/cli.py",
-    "diagrams/study/dagger.py",
-    "diagrams/study/outputs.py",
-    "diagrams/study/pool.py",
-    "diagrams/study/statistics.py",
-    "diagrams/study/threshold.py",
+    "diagrams/runtime",
+    "diagrams/algorithms",
 )
 TASK_SPECIFIC = ("cartpole", "pendulum", "camera", "vision", "experiments")
 
@@ -81,6 +96,45 @@ def test_no_function_is_longer_than_the_limit():
                 if length > MAX_FUNCTION_LINES:
                     long.append(f"{path.relative_to(ROOT)}:{node.name} ({length})")
     assert long == [], f"functions over {MAX_FUNCTION_LINES} lines"
+
+
+def _layer(name: str) -> int | None:
+    """The index in ``LAYERS`` of the module ``name`` (``None``: outside the project)."""
+    for index, prefixes in enumerate(LAYERS):
+        if any(name == prefix or name.startswith(prefix + ".") for prefix in prefixes):
+            return index
+    return None
+
+
+def test_every_module_has_a_layer():
+    homeless = [
+        _name(p) for p in _modules() if _layer(_name(p)) is None and p.name != "__init__.py"
+    ]
+    assert homeless == []
+
+
+def test_nothing_imports_upward():
+    """Reports and experiments -> imitation -> algorithms -> runtime -> the loop -> tasks ->
+    systems: a module never imports from a layer above its own."""
+    upward = {}
+    for path in _modules():
+        own = _layer(_name(path))
+        if own is None:
+            continue
+        above = sorted(
+            i for i in _imports(path) if (layer := _layer(i)) is not None and layer > own
+        )
+        if above:
+            upward[_name(path)] = above
+    assert upward == {}
+
+
+def test_the_layer_test_sees_an_upward_import(tmp_path):
+    """The check itself: a task importing the runtime is upward."""
+    module = tmp_path / "upward.py"
+    module.write_text("from diagrams.runtime.backends import run_ordered\n")
+    layer = _layer("diagrams.tasks.upward")
+    assert any(_layer(i) > layer for i in _imports(module) if _layer(i) is not None)
 
 
 def test_systems_never_import_diagrams():

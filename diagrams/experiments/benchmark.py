@@ -63,7 +63,7 @@ Each section adds its keys to the file (existing keys from other sections are ke
 
 * ``drive_mpc_update_ms``, ``drive_render_ms``, ``drive_expert_realtime_factor`` (and their
   baselines): the driving expert's tick, camera frame and loop
-  (``diagrams.tasks.driving_benchmark``).
+  (``diagrams.experiments.driving.benchmark``).
 
 The policy section times an untrained network of the experiment's architecture (the cost does
 not depend on the weights), or ``--checkpoint`` if given; the vision section uses
@@ -84,17 +84,17 @@ from pathlib import Path
 
 import numpy as np
 
-from diagrams.builders import MakeClosedLoopDiagram
-from diagrams.disturbances import ParameterChangeFamily
-from diagrams.study.expert_trials import (
+from diagrams.algorithms.expert_trials import (
     ExpertWorker,
     fixed_one_iteration_expert,
     make_expert_rollout,
 )
-from diagrams.study.outputs import write_json
-from diagrams.study.pool import RolloutSpec
+from diagrams.builders import MakeClosedLoopDiagram
+from diagrams.disturbances import ParameterChangeFamily
+from diagrams.experiments.driving.benchmark import benchmark_driving
+from diagrams.runtime.outputs import write_json
+from diagrams.runtime.pool import RolloutSpec
 from diagrams.tasks.cartpole import CartPoleTask
-from diagrams.tasks.driving_benchmark import benchmark_driving
 from systems.control.ddp import DdpSolver
 from systems.control.discretization import EulerDiscretization, SystemEulerDiscretization
 from systems.control.mpc import DdpMpcController, MpcConfig
@@ -283,7 +283,7 @@ def benchmark_jacobians(repeats: int = 200) -> dict:
 def _policy_model(checkpoint: str | None):
     import torch
 
-    from diagrams.study.cloning import NetworkConfig
+    from diagrams.imitation.cloning import NetworkConfig
     from systems.learning import BayesianMLP, load_checkpoint
 
     if checkpoint:
@@ -342,8 +342,8 @@ def benchmark_policy(checkpoint: str | None = None, repeats: int = 300) -> dict:
 def _vision_model(checkpoint: str | None):
     import torch
 
-    from diagrams.vision.config import CartPoleVisionConfig
-    from diagrams.vision.learners import untrained_learner
+    from diagrams.experiments.vision.config import CartPoleVisionConfig
+    from diagrams.experiments.vision.learners import untrained_learner
     from systems.learning import load_checkpoint
 
     if checkpoint and Path(checkpoint).exists():
@@ -364,9 +364,9 @@ def benchmark_vision(
     same states in the same process. The realtime factor is simulated over wall seconds of 8 s
     learner-only episodes of the full hybrid diagram with the camera in the loop.
     """
+    from diagrams.experiments.vision.config import CartPoleVisionConfig
     from diagrams.hybrid import MakeHybridRollout
     from diagrams.tasks.cartpole_camera import CartPoleCameraObservation
-    from diagrams.vision.config import CartPoleVisionConfig
     from systems.policy import BayesianPolicy, PolicyConfig
 
     vision_config = CartPoleVisionConfig()
@@ -442,8 +442,8 @@ def benchmark_ensemble_trunk(repeats: int = 60) -> dict:
     off, one observation (a tick) and a batch of 32 (an evaluation pass), interleaved."""
     import torch
 
-    from diagrams.vision.config import CartPoleVisionConfig
-    from diagrams.vision.learners import untrained_learner
+    from diagrams.experiments.vision.config import CartPoleVisionConfig
+    from diagrams.experiments.vision.learners import untrained_learner
     from systems.learning import dropout_sampling
 
     config = CartPoleVisionConfig()

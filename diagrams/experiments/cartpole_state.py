@@ -27,25 +27,11 @@ import numpy as np
 import torch
 from pydrake.common.yaml import yaml_dump_typed, yaml_load_typed
 
-from diagrams.hybrid import MakeHybridRollout
-from diagrams.loop_settings import share_loop_settings
-from diagrams.study.cem import CemConfig
-from diagrams.study.certification import CertificationConfig
-from diagrams.study.cli import arms_summary, run_job
-from diagrams.study.cloning import (
-    ImitationConfig,
-    demonstration_stages,
-    heldout_metrics,
-    training_stage,
-)
-from diagrams.study.deployable import run_deployable_stage, signal_box
-from diagrams.study.deployable_config import DeployableConfig, SwitchingRulesConfig
-from diagrams.study.deployable_report import deployable_report
-from diagrams.study.outputs import write_job_outputs, write_json
-from diagrams.study.pool import RolloutPool
-from diagrams.study.replays import replay_section, representative_specs, write_replays
-from diagrams.study.seed_spread import seed_spread, spread_lines
-from diagrams.study.threshold import (
+from diagrams.algorithms.cem import CemConfig
+from diagrams.algorithms.certification import CertificationConfig
+from diagrams.algorithms.deployable import run_deployable_stage, signal_box
+from diagrams.algorithms.deployable_config import DeployableConfig, SwitchingRulesConfig
+from diagrams.algorithms.threshold import (
     Scenario,
     ThresholdEvaluationConfig,
     arm_rows,
@@ -56,7 +42,22 @@ from diagrams.study.threshold import (
     study_scenario,
     success_count,
 )
-from diagrams.tasks.cartpole import CartPoleTask, cart_mass_change
+from diagrams.disturbances import parameter_change
+from diagrams.hybrid import MakeHybridRollout
+from diagrams.imitation.cloning import (
+    ImitationConfig,
+    demonstration_stages,
+    heldout_metrics,
+    training_stage,
+)
+from diagrams.loop_settings import share_loop_settings
+from diagrams.reports.deployable_report import deployable_report, plot_deployable
+from diagrams.reports.replays import replay_section, representative_specs, write_replays
+from diagrams.reports.seed_spread import seed_spread, spread_lines
+from diagrams.runtime.cli import arms_summary, run_job
+from diagrams.runtime.outputs import write_job_outputs, write_json
+from diagrams.runtime.pool import RolloutPool
+from diagrams.tasks.cartpole import CartPoleTask
 from systems.atomic import remove_stale_temporaries
 from systems.learning import load_checkpoint, mc_predict
 from systems.switch import SwitchConfig
@@ -102,7 +103,7 @@ class CartPoleStateConfig:
         cem: Algorithm 2's settings.
         evaluation: The final comparison.
         deployable: One switch learned over a mixture of disturbances, certified, and
-            compared with the peers' rules (``diagrams.study.deployable``).
+            compared with the peers' rules (``diagrams.algorithms.deployable``).
         training_seeds: Runs of the pipeline, with training seeds
             ``imitation.training_seed + k``; the first writes to ``output_dir``, the others to
             ``output_dir/seeds/<seed>/``, and the spread of every arm goes to ``metrics.json``.
@@ -110,7 +111,7 @@ class CartPoleStateConfig:
         expert_knows_disturbance: The expert's model gets the new cart mass at ``t'`` (the
             paper's expert has the simulator's own model); with the nominal model the expert
             cannot recover from a 0.1 kg cart.
-        replays: Write ``replay_<name>.html`` (``diagrams.study.replays``) for three of the
+        replays: Write ``replay_<name>.html`` (``diagrams.reports.replays``) for three of the
             last cart mass's evaluation trials.
     """
 
@@ -267,7 +268,7 @@ def _scenarios(pool, config, start, sweep, output, metrics, timings, progress) -
     for cart_mass in config.cart_masses:
         scenario = Scenario(
             label=f"m={cart_mass:g}",
-            disturbance=cart_mass_change(cart_mass, config.expert_knows_disturbance),
+            disturbance=parameter_change("cart_mass", cart_mass, config.expert_knows_disturbance),
             stream=int(round(cart_mass * 1000)),  # independent CEM draws per scenario
             checkpoint=output / f"cem_mass_{cart_mass:g}.json",
             description={"cart_mass": cart_mass},
@@ -366,7 +367,7 @@ def _run_once(config: CartPoleStateConfig, progress: bool) -> dict:
             pool,
             [math.inf],
             config.evaluation.trials,
-            cart_mass_change(1.0, config.expert_knows_disturbance),
+            parameter_change("cart_mass", 1.0, config.expert_knows_disturbance),
             config.cem.disturbance_time_range,
             config.cem.duration,
             config.evaluation.seed,
@@ -389,6 +390,7 @@ def _run_once(config: CartPoleStateConfig, progress: bool) -> dict:
                 expert_knows=config.expert_knows_disturbance,
                 progress=progress,
             )
+            plot_deployable(metrics["deployable"], output / "deployable.png")
             timings["deployable_seconds"] = time.perf_counter() - began
     replays = write_replays(factory(), chosen, output) if config.replays else []
     timings["wall_seconds"] = time.perf_counter() - started

@@ -1,7 +1,7 @@
 """The partially observable cart-pole experiment of the paper, end to end, from camera images.
 
 Only the observation, the network and the disturbance differ from the fully observable job;
-both run the same threshold study (``diagrams.study.threshold``):
+both run the same threshold study (``diagrams.algorithms.threshold``):
 
 * observation: ``CartPoleCameraObservation`` renders the cart-pole (``RenderEngineVtk``, EGL)
   and stacks the last grayscale frames; the learner never sees the state, the expert does;
@@ -44,24 +44,10 @@ import numpy as np
 import torch
 from pydrake.common.yaml import yaml_dump_typed
 
+from diagrams.algorithms import threshold
+from diagrams.algorithms.deployable import run_deployable_stage
 from diagrams.disturbances import NovelObjectFamily
-from diagrams.study import threshold
-from diagrams.study.cli import arms_summary, run_job
-from diagrams.study.cloning import (
-    demonstrations_stage,
-    predict_in_chunks,
-    prediction_metrics,
-)
-from diagrams.study.deployable import run_deployable_stage
-from diagrams.study.deployable_report import deployable_report
-from diagrams.study.outputs import (
-    without_keys,
-    write_job_outputs,
-    write_json,
-)
-from diagrams.study.pool import RolloutPool
-from diagrams.study.replays import replay_section, representative_specs, write_replays
-from diagrams.vision.checks import (
+from diagrams.experiments.vision.checks import (
     plot_auroc,
     plot_frames,
     plot_size,
@@ -70,15 +56,29 @@ from diagrams.vision.checks import (
     uncertainty_label,
     uncertainty_separation,
 )
-from diagrams.vision.config import CartPoleVisionConfig, PerceptionLearnerConfig
-from diagrams.vision.learners import (
+from diagrams.experiments.vision.config import CartPoleVisionConfig, PerceptionLearnerConfig
+from diagrams.experiments.vision.learners import (
     build_vision_rollout,
     dagger_stage,
     image_observations,
     train_vision_policy,
     vision_loop_picture,
 )
-from diagrams.vision.perception import perception_stage
+from diagrams.experiments.vision.perception import perception_stage
+from diagrams.imitation.cloning import (
+    demonstrations_stage,
+    predict_in_chunks,
+    prediction_metrics,
+)
+from diagrams.reports.deployable_report import deployable_report, plot_deployable
+from diagrams.reports.replays import replay_section, representative_specs, write_replays
+from diagrams.runtime.cli import arms_summary, run_job
+from diagrams.runtime.outputs import (
+    without_keys,
+    write_job_outputs,
+    write_json,
+)
+from diagrams.runtime.pool import RolloutPool
 from systems.atomic import remove_stale_temporaries
 from systems.policy import SAMPLING_SCHEMES, uncertainty_columns
 from systems.switch import UNCERTAINTY_NAMES
@@ -248,7 +248,7 @@ def _threshold_study(pool, config: CartPoleVisionConfig, start, sweep, metrics, 
 def _deployable(pool, factory, config: CartPoleVisionConfig, start, uncertainty, metrics, progress):
     """The deployable switch's study (its own arms on loops with its signal box); the paper's
     arm uses the object scenario's learned threshold for every family."""
-    return run_deployable_stage(
+    deployable = run_deployable_stage(
         config.deployable,
         pool,
         functools.partial(factory, with_signal=True),
@@ -262,6 +262,8 @@ def _deployable(pool, factory, config: CartPoleVisionConfig, start, uncertainty,
         progress=progress,
         novel_objects=config.novel_objects,
     )
+    plot_deployable(deployable, Path(config.output_dir) / "deployable.png")
+    return deployable
 
 
 def _closed_loop(config, checkpoint, start, sweep, uncertainty, metrics, timings, progress):

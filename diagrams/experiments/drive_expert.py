@@ -1,11 +1,12 @@
 """The driving expert: identify an SSGP model of the rally car, then lap the oval with MPC-DDP
 on it (and on the true model beside it), with and without a parked obstacle.
 
-Stages: excited identification laps with the true-model expert (``diagrams.tasks.driving_data``);
-the SSGP fit against a linear-regression baseline and a mis-set bicycle on held-out laps; the
-expert on each model from ``trials`` seeded starts (position and heading perturbed) for
-``laps`` laps, then again with an obstacle parked on the centreline; figures of one run, camera
-frames from the car, and a Meshcat replay. Outputs go to ``results/driving/expert/``.
+Stages: excited identification laps with the true-model expert
+(``diagrams.experiments.driving.data``); the SSGP fit against a linear-regression baseline and a
+mis-set bicycle on held-out laps; the expert on each model from ``trials`` seeded starts (position
+and heading perturbed) for ``laps`` laps, then again with an obstacle parked on the centreline;
+figures of one run, camera frames from the car, and a Meshcat replay. Outputs go to
+``results/driving/expert/``.
 """
 
 import dataclasses
@@ -16,11 +17,23 @@ from pathlib import Path
 import numpy as np
 from pydrake.common.yaml import yaml_dump_typed
 
-from diagrams.backends import CallEach, run_ordered
+from diagrams.experiments.driving.data import (
+    DrivingDataConfig,
+    collect_driving_data,
+    identification_metrics,
+)
+from diagrams.experiments.driving.online import (
+    OnlineStudyConfig,
+    make_adaptive_expert,
+    prequential_errors,
+    samples,
+)
+from diagrams.experiments.driving.report import driving_figures, plot_online_errors
 from diagrams.expert_rollout import ExpertRollout
-from diagrams.study.cli import run_job
-from diagrams.study.driving_tables import driving_section
-from diagrams.study.outputs import write_job_outputs
+from diagrams.reports.driving_tables import driving_section
+from diagrams.runtime.backends import CallEach, run_ordered
+from diagrams.runtime.cli import run_job
+from diagrams.runtime.outputs import write_job_outputs
 from diagrams.tasks.driving import (
     CONTROL_PERIOD,
     DrivingStartConfig,
@@ -28,18 +41,6 @@ from diagrams.tasks.driving import (
     driving_mpc_config,
 )
 from diagrams.tasks.driving_cost import TrackCostConfig
-from diagrams.tasks.driving_data import (
-    DrivingDataConfig,
-    collect_driving_data,
-    identification_metrics,
-)
-from diagrams.tasks.driving_online import (
-    OnlineStudyConfig,
-    make_adaptive_expert,
-    prequential_errors,
-    samples,
-)
-from diagrams.tasks.driving_report import driving_figures, plot_online_errors
 from systems.learning.ssgp import SsgpConfig
 from systems.plants.bicycle import BicycleParams
 from systems.plants.ssgp_bicycle import OUTPUT_NAMES

@@ -25,25 +25,25 @@ import numpy as np
 from pydrake.common.yaml import yaml_dump_typed
 from tqdm import tqdm
 
-from diagrams.disturbances import ParameterChangeFamily
-from diagrams.loop_settings import share_loop_settings
-from diagrams.study.cli import run_job
-from diagrams.study.expert_trials import (
+from diagrams.algorithms.expert_trials import (
     ExpertOutcome,
     ExpertWorker,
     fixed_one_iteration_expert,
     make_expert_rollout,
 )
-from diagrams.study.outputs import write_job_outputs
-from diagrams.study.pool import RolloutPool, RolloutSpec
-from diagrams.study.recovery_report import (
+from diagrams.algorithms.statistics import clopper_pearson_lower
+from diagrams.disturbances import ParameterChangeFamily
+from diagrams.loop_settings import share_loop_settings
+from diagrams.reports.recovery_report import (
     find_example,
     plot_recovery,
     plot_trial,
     recovery_report,
 )
-from diagrams.study.replays import replay_section, write_replays
-from diagrams.study.statistics import clopper_pearson_lower
+from diagrams.reports.replays import replay_section, write_replays
+from diagrams.runtime.cli import run_job
+from diagrams.runtime.outputs import write_job_outputs
+from diagrams.runtime.pool import RolloutPool, RolloutSpec
 from diagrams.tasks.cartpole import CartPoleTask
 from systems.control.mpc import MpcConfig
 from systems.plants.cartpole import PARAMETER_NAMES, CartPoleParams

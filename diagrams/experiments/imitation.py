@@ -2,8 +2,8 @@
 
 ``run_imitation`` goes from nothing to a trained, evaluated policy:
 
-1. demonstrations from the expert (``diagrams.study.demonstrations``), plus held-out episodes with
-   another seed;
+1. demonstrations from the expert (``diagrams.imitation.demonstrations``), plus held-out
+   episodes with another seed;
 2. training (``systems.learning.train_bayesian_policy``: Concrete Dropout, heteroscedastic
    loss, early stopping on validation NLL), checkpointed atomically;
 3. held-out imitation RMSE and the coverage of the 95% predictive interval;
@@ -14,7 +14,7 @@
 
 Outputs in ``output_dir``: ``demonstrations.npz``, ``policy.pt``, ``metrics.json``,
 ``timings.json``, ``report.md``, ``training.png``, ``uncertainty.png`` and the replays
-``replay_<name>.html`` (``diagrams.study.replays``).
+``replay_<name>.html`` (``diagrams.reports.replays``).
 """
 
 import logging
@@ -27,21 +27,22 @@ import torch
 from pydrake.common.yaml import yaml_dump_typed
 from tqdm import tqdm
 
+from diagrams.algorithms.statistics import auroc
 from diagrams.builders import MakeClosedLoopDiagram
+from diagrams.disturbances import parameter_change
 from diagrams.hybrid import HybridRollout, MakeHybridRollout
-from diagrams.study.cli import experiment_cli
-from diagrams.study.cloning import (
+from diagrams.imitation.cloning import (
     ImitationConfig,
     ImitationEvaluationConfig,
     demonstration_stages,
     heldout_metrics,
     training_stage,
 )
-from diagrams.study.outputs import save_figure, write_json, write_text
-from diagrams.study.pool import RolloutSpec
-from diagrams.study.replays import replay_section, write_replays
-from diagrams.study.statistics import auroc
-from diagrams.tasks.cartpole import CartPoleTask, cart_mass_change, draw_hanging_start, is_success
+from diagrams.reports.replays import replay_section, write_replays
+from diagrams.runtime.cli import experiment_cli
+from diagrams.runtime.outputs import save_figure, write_json, write_text
+from diagrams.runtime.pool import RolloutSpec
+from diagrams.tasks.cartpole import CartPoleTask, draw_hanging_start, is_success
 from systems.control.mpc import DdpMpcController
 from systems.switch import UNCERTAINTY_NAMES
 
@@ -88,7 +89,7 @@ def uncertainty_separation(
         shaken = rollout.run(
             start,
             evaluation.duration,
-            disturbance=cart_mass_change(evaluation.disturbance_cart_mass, False).draw(
+            disturbance=parameter_change("cart_mass", evaluation.disturbance_cart_mass, False).draw(
                 disturbance_time, rng
             ),
             policy_seed=seed,
@@ -166,7 +167,7 @@ REPLAY_TAG = 4099
 def replay_specs(evaluation: ImitationEvaluationConfig) -> list[tuple[str, str, RolloutSpec]]:
     """The replays: one start, the cart-mass change the checks use (the expert told of it),
     with a hand-over at ``t'``, the learner alone, the expert alone."""
-    change = cart_mass_change(evaluation.disturbance_cart_mass, True)
+    change = parameter_change("cart_mass", evaluation.disturbance_cart_mass, True)
     window = tuple(evaluation.disturbance_time_range)
 
     def spec(threshold: float, armed: bool = False) -> RolloutSpec:

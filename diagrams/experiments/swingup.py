@@ -19,8 +19,8 @@ from pydrake.systems.analysis import SimulatorConfig
 
 from diagrams.builders import MakeClosedLoopDiagram
 from diagrams.loop_settings import share_loop_settings
-from diagrams.study.cli import experiment_cli
-from diagrams.study.outputs import save_figure, write_json, write_text
+from diagrams.runtime.cli import experiment_cli
+from diagrams.runtime.outputs import save_figure, write_json, write_text
 from diagrams.tasks.cartpole import CartPoleTask, gym_simulator_config, is_success, wrap_angle
 from systems.control.mpc import DdpMpcController, MpcConfig
 from systems.plants.cartpole import CartPoleParams

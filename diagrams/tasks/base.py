@@ -4,8 +4,8 @@ A task is everything that is specific to one control problem: the plant (and how
 ports and parameters), its SceneGraph geometry, the expert's model, the learner's state
 observation, the start distribution, the success test at ``T`` and the early termination. The
 builders (``diagrams.builders``), the hybrid rollout (``diagrams.hybrid``) and the studies
-(``diagrams.study``) are written against this protocol only, so a new task is a plant, a module
-in ``diagrams/tasks`` and a config.
+(``diagrams.algorithms``, ``diagrams.imitation``) are written against this protocol only, so a new
+task is a plant, a module in ``diagrams/tasks`` and a config.
 """
 
 from collections.abc import Mapping

@@ -14,7 +14,6 @@ from collections.abc import Mapping
 import numpy as np
 from pydrake.systems.analysis import SimulatorConfig
 
-from diagrams.disturbances import ParameterChangeFamily
 from systems.observation import StateFeatureObservation, angle_features, wrap_angle
 from systems.plants.cartpole import (
     PARAMETER_NAMES,
@@ -131,10 +130,3 @@ class CartPoleTask:
         if not abs(state[0]) < SUCCESS_X_LIMIT:  # also catches nan
             return "the cart left the rail"
         return None
-
-
-def cart_mass_change(cart_mass: float | None, expert_knows: bool) -> ParameterChangeFamily | None:
-    """The paper's disturbance: the cart mass becomes ``cart_mass`` (``None``: no change)."""
-    if cart_mass is None:
-        return None
-    return ParameterChangeFamily((("cart_mass", float(cart_mass)),), expert_knows)

@@ -1,5 +1,5 @@
 # Named configs of the camera cart-pole job (safe-mpc-cartpole-vision --config_name NAME).
-# Each entry overrides the job's defaults (diagrams.vision.config.CartPoleVisionConfig); the
+# Each entry overrides the job's defaults (diagrams.experiments.vision.config.CartPoleVisionConfig); the
 # learner is a typed variant, tagged with its config's name.
 
 # The paper's camera experiment, as `make vision` runs it (the perception learner; under an

@@ -12,12 +12,12 @@ from pydrake.systems.framework import DiagramBuilder
 from pydrake.systems.primitives import ConstantVectorSource
 
 from diagrams.disturbances import NovelObjectAppears
+from diagrams.experiments.vision.frames import render_frames
 from diagrams.hybrid import MakeHybridRollout
-from diagrams.study.demonstrations import DemonstrationConfig, collect_demonstrations
+from diagrams.imitation.demonstrations import DemonstrationConfig, collect_demonstrations
 from diagrams.tasks.cartpole import CartPoleTask
 from diagrams.tasks.cartpole_camera import (
     CartPoleCameraObservation,
-    render_frames,
     stack_frames,
     stack_indices,
 )
@@ -261,7 +261,7 @@ def test_perception_learner_runs_the_whole_job(tmp_path):
     assert set(metrics["uncertainty_separation"]) == {"full", "head"}
     assert not [p for p in output.iterdir() if p.name.startswith(".")]
     # The deployable switch: learned over the object and a mass change, the peers beside it.
-    from diagrams.study.deployable_config import ARMS
+    from diagrams.algorithms.deployable_config import ARMS
 
     deployable = metrics["deployable"]
     assert deployable["family_order"] == ["novel object", "cart_mass=0.1"]

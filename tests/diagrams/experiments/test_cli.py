@@ -69,7 +69,7 @@ def test_cartpole_state_cli_writes_the_contracted_metrics_and_figures(tiny_state
 
 def _check_deployable(deployable: dict, scenarios: dict, output) -> None:
     """The deployable study's contracted keys, and figures that agree with each other."""
-    from diagrams.study.deployable_config import ARMS
+    from diagrams.algorithms.deployable_config import ARMS
 
     certification = deployable["certification"]
     learned = deployable["learned_threshold"]

@@ -18,9 +18,9 @@ DRIVING_FILES = (
     "systems/control/excitation.py",
     "diagrams/tasks/driving.py",
     "diagrams/tasks/driving_cost.py",
-    "diagrams/tasks/driving_data.py",
-    "diagrams/tasks/driving_report.py",
-    "diagrams/tasks/driving_online.py",
+    "diagrams/experiments/driving/data.py",
+    "diagrams/experiments/driving/report.py",
+    "diagrams/experiments/driving/online.py",
     "systems/learning/online_ssgp.py",
     "diagrams/experiments/drive_expert.py",
     "scripts/scenarios/drive_expert.yaml",
@@ -102,11 +102,11 @@ def test_bad_config_names_the_field():
         drive_expert.DriveExpertConfig(trials=0).validate()
 
 
-def test_the_readme_lists_every_file_the_driving_task_needed():
+def test_the_driving_guide_lists_every_file_the_driving_task_needed():
     from pathlib import Path
 
     root = Path(__file__).resolve().parents[3]
-    readme = (root / "README.md").read_text()
+    guide = (root / "docs" / "driving.md").read_text()
     for path in DRIVING_FILES:
         assert (root / path).is_file(), path
-        assert Path(path).name in readme, path
+        assert f"`{path}`" in guide, path

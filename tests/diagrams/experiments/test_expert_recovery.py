@@ -9,17 +9,17 @@ import json
 import numpy as np
 import pytest
 
-from diagrams.disturbances import ParameterChangeFamily, PlantParameterChange
-from diagrams.experiments import expert_recovery
-from diagrams.experiments.expert_recovery import ExpertRecoveryConfig
-from diagrams.study.expert_trials import (
+from diagrams.algorithms.expert_trials import (
     ExpertWorker,
     fixed_one_iteration_expert,
     make_expert_rollout,
 )
-from diagrams.study.pool import RolloutPool, RolloutSpec
-from diagrams.study.recovery_report import plot_trial
-from diagrams.study.statistics import clopper_pearson_lower
+from diagrams.algorithms.statistics import clopper_pearson_lower
+from diagrams.disturbances import ParameterChangeFamily, PlantParameterChange
+from diagrams.experiments import expert_recovery
+from diagrams.experiments.expert_recovery import ExpertRecoveryConfig
+from diagrams.reports.recovery_report import plot_trial
+from diagrams.runtime.pool import RolloutPool, RolloutSpec
 from diagrams.tasks.cartpole import CartPoleTask
 from systems.control.mpc import MpcConfig
 

@@ -7,12 +7,12 @@ from diagrams.experiments.cartpole_state import CartPoleStateConfig
 from diagrams.experiments.expert_recovery import ExpertRecoveryConfig
 from diagrams.experiments.imitation import ImitationConfig
 from diagrams.experiments.swingup import SwingUpConfig
-from diagrams.study.cli import load_config, scenario_names, scenarios_file
-from diagrams.vision.config import (
+from diagrams.experiments.vision.config import (
     CartPoleVisionConfig,
     EndToEndLearnerConfig,
     PerceptionLearnerConfig,
 )
+from diagrams.runtime.cli import load_config, scenario_names, scenarios_file
 
 JOBS = {
     "cartpole_state": CartPoleStateConfig,

@@ -10,12 +10,12 @@ from pydrake.autodiffutils import ExtractGradient, InitializeAutoDiff
 from pydrake.examples import PendulumParams, PendulumPlant
 from pydrake.symbolic import Expression
 
+from diagrams.algorithms.cem import CemConfig, initial_distribution, run_cem
+from diagrams.algorithms.threshold import rollout_score
 from diagrams.builders import MakeClosedLoopDiagram
 from diagrams.disturbances import ParameterChangeFamily, PlantParameterChange
 from diagrams.hybrid import MakeHybridRollout
-from diagrams.study.cem import CemConfig, initial_distribution, run_cem
-from diagrams.study.pool import RolloutPool
-from diagrams.study.threshold import rollout_score
+from diagrams.runtime.pool import RolloutPool
 from diagrams.tasks.base import Task
 from diagrams.tasks.pendulum import (
     ANGLE_INDICES,

@@ -1,0 +1,219 @@
+"""The perception camera learner: a deep ensemble of DropoutVGG perceptions fitted to the
+rendered frames' states, a Bayesian MLP controller on the state, and perception DAgger rounds
+that refit every member on the frames the learner itself visits."""
+
+import dataclasses
+import functools
+import logging
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from diagrams.algorithms.dagger import run_rounds
+from diagrams.experiments.vision.config import CartPoleVisionConfig
+from diagrams.experiments.vision.learners import (
+    as_perception,
+    data_key,
+    fit_or_reuse,
+    render_visits,
+    rollout_factory,
+    rounds_of,
+    vgg_config,
+)
+from diagrams.runtime.cache import KEY_ENTRY, settings_key
+from diagrams.tasks.cartpole import state_to_observation
+from systems.learning import (
+    BayesianMLPConfig,
+    DropoutVGG,
+    PerceptionControlPolicy,
+    save_checkpoint,
+    train_bayesian_policy,
+)
+
+_LOG = logging.getLogger(__name__)
+
+
+def _member_path(output: Path, stem: str, member: int) -> Path:
+    """``stem.pt`` for member 0 (a single perception's file), ``stem_member_M.pt`` after."""
+    return output / (f"{stem}.pt" if member == 0 else f"{stem}_member_{member}.pt")
+
+
+def _ensemble_summary(summaries: list[dict]) -> dict:
+    """Member 0's fit summary, with every member's beside it and their summed seconds."""
+    if len(summaries) == 1:
+        return summaries[0]
+    return summaries[0] | {
+        "train_seconds": float(sum(summary["train_seconds"] for summary in summaries)),
+        "members": summaries,
+    }
+
+
+def _perception_factory(config: CartPoleVisionConfig, output_dim: int):
+    """``(weight_regularizer, dropout_regularizer) -> DropoutVGG`` of the perception's network."""
+    settings = config.learner
+
+    def factory(weight_regularizer: float, dropout_regularizer: float) -> DropoutVGG:
+        return DropoutVGG(
+            vgg_config(
+                config,
+                settings.network,
+                output_dim=output_dim,
+                weight_regularizer=weight_regularizer,
+                dropout_regularizer=dropout_regularizer,
+            )
+        )
+
+    return factory
+
+
+def _member_key(key: str, member: int) -> str:
+    """Member 0 keeps the fit's key (a single perception's), so growing an ensemble reuses it."""
+    return key if member == 0 else settings_key(fit=key, member=member)
+
+
+def _fit_members(config, stem: str, key: str, fits) -> tuple[list, list]:
+    """Fits (or reuses) each ensemble member: ``fits[m]()`` trains member ``m``."""
+    members, summaries = [], []
+    output = Path(config.output_dir)
+    for member, fit in enumerate(fits):
+        network, summary = fit_or_reuse(
+            _member_path(output, stem, member),
+            _member_key(key, member),
+            config.reuse,
+            fit,
+        )
+        members.append(network)
+        summaries.append(summary)
+    return members, summaries
+
+
+def _fit_controller(config: CartPoleVisionConfig, demonstrations, key: str, progress: bool):
+    """The Bayesian MLP controller: the expert's force from the state observation."""
+    settings = config.learner
+    inputs = state_to_observation(demonstrations.states)
+    return fit_or_reuse(
+        Path(config.output_dir) / "controller.pt",
+        key,
+        config.reuse,
+        lambda: train_bayesian_policy(
+            BayesianMLPConfig(
+                input_dim=inputs.shape[1],
+                output_dim=1,
+                hidden_sizes=tuple(settings.controller_hidden_sizes),
+                init_dropout_p=settings.controller_init_dropout_p,
+            ),
+            inputs,
+            demonstrations.controls,
+            settings.controller_training,
+            seed=config.training_seed,
+            progress=progress,
+        ),
+    )
+
+
+def _perception_key(config: CartPoleVisionConfig, demonstrations) -> str:
+    """The fits' key: member 0 and the controller keep a single perception's, so growing an
+    ensemble reuses them (the ensemble size is left out of the settings)."""
+    settings = dataclasses.asdict(config.learner)
+    del settings["ensemble_size"]
+    return settings_key(data=data_key(config, demonstrations), perception=settings)
+
+
+def _perception_refit(config: CartPoleVisionConfig, frames, states, members, controller, progress):
+    """The perception rounds' refit: the round's rendered visits are added to ``frames`` and
+    their states to ``states``, every member is fine-tuned in place (its image and state
+    scaling kept) and the composed policy is saved to ``policy.pt``."""
+    settings = config.learner
+    checkpoint = Path(config.output_dir) / "policy.pt"
+
+    def refit(round_index: int, visits: dict, round_key: str):
+        frames.append(render_visits(config, visits, progress))
+        states.append(state_to_observation(visits["states"]))
+        round_frames, round_states = np.concatenate(frames), np.concatenate(states)
+        seed = config.training_seed + 1 + round_index
+        refits = [
+            functools.partial(
+                train_bayesian_policy,
+                member,
+                round_frames,
+                round_states,
+                settings.dagger_training,
+                seed=seed + 100 * index,
+                progress=progress,
+            )
+            for index, member in enumerate(members)
+        ]
+        stem = f"perception_round_{round_index}"
+        members[:], round_summaries = _fit_members(config, stem, round_key, refits)
+        composed = PerceptionControlPolicy(as_perception(members), controller)
+        save_checkpoint(checkpoint, composed, {KEY_ENTRY: round_key})
+        samples = sum(len(part) for part in states)
+        return composed, checkpoint, _ensemble_summary(round_summaries), samples
+
+    return refit
+
+
+def perception_stage(
+    config: CartPoleVisionConfig,
+    observations: np.ndarray,
+    demonstrations,
+    progress: bool,
+) -> tuple[torch.nn.Module, Path, dict, list[dict]]:
+    """Trains (or reuses) the perception learner (``PerceptionLearnerConfig``).
+
+    With ``ensemble_size`` M > 1, M perceptions are fitted from seeds ``training_seed +
+    100 m`` and each is refit in every round; the learner that drives the rounds uses the
+    ``PerceptionEnsemble``. The rounds' keys include M.
+
+    Returns the composed policy, its checkpoint (``policy.pt``), the summaries of the
+    perception's and the controller's fits, and one summary per perception DAgger round.
+    """
+    settings = config.learner
+    settings.validate()
+    config.dagger.validate()
+    keep = slice(None, None, config.training_subsample)
+    frames = [observations[keep]]
+    states = [state_to_observation(demonstrations.states[keep])]
+    size = int(settings.ensemble_size)
+    key = _perception_key(config, demonstrations)
+    factory = _perception_factory(config, states[0].shape[1])
+    fits = [
+        functools.partial(
+            train_bayesian_policy,
+            factory,
+            frames[0],
+            states[0],
+            settings.training,
+            seed=config.training_seed + 100 * member,
+            progress=progress,
+        )
+        for member in range(size)
+    ]
+    members, summaries = _fit_members(config, "perception", key, fits)
+    perception_summary = _ensemble_summary(summaries)
+    controller, controller_summary = _fit_controller(config, demonstrations, key, progress)
+    checkpoint = Path(config.output_dir) / "policy.pt"
+    if size > 1:
+        key = settings_key(fit=key, ensemble_size=size)
+    model = PerceptionControlPolicy(as_perception(members), controller)
+    save_checkpoint(checkpoint, model, {KEY_ENTRY: key})
+
+    refit = _perception_refit(config, frames, states, members, controller, progress)
+    model, checkpoint, rounds = run_rounds(
+        rounds_of(config),
+        rollout_factory(config),
+        settings.dagger_rounds,
+        (model, checkpoint),
+        key,
+        "perception round",
+        refit,
+    )
+    training = {
+        "learner": "perception",
+        "ensemble_size": size,
+        "perception": perception_summary,
+        "controller": controller_summary,
+        "train_seconds": perception_summary["train_seconds"] + controller_summary["train_seconds"],
+    }
+    return model, checkpoint, training, rounds

@@ -1,0 +1,150 @@
+"""The deployable switch's tables and figure, from its metrics."""
+
+from pathlib import Path
+
+import numpy as np
+
+from diagrams.algorithms.certification import ladder_rows
+from diagrams.algorithms.deployable_config import ARMS
+from diagrams.reports.markdown import fmt, table
+from diagrams.runtime.outputs import save_figure
+
+ARM_LABELS = {
+    "expert_only": "expert only",
+    "learner_only": "learner only",
+    "fixed": "fixed (DropoutDAgger)",
+    "thrifty": "quantile (ThriftyDAgger)",
+    "conformal": "split conformal",
+    "paper_cem": "per-scenario CEM (paper)",
+    "mixture_cem": "mixture CEM",
+    "deployable": "mixture CEM, certified (ours)",
+}
+"""Table names of the arms."""
+
+
+def family_rows(family: dict) -> list[list[str]]:
+    """Report rows of one family: ``[arm, threshold, success, share, switches, expert solves,
+    failure bound]``."""
+    rows = []
+    for arm in ARMS:
+        entry = family["arms"][arm]
+        rows.append(
+            [
+                ARM_LABELS[arm],
+                fmt(entry["threshold"], ".4g"),
+                fmt(entry["success_rate"], ".3f"),
+                fmt(entry["learner_share"], ".3f"),
+                fmt(entry["context_switches"], ".2f"),
+                fmt(entry["mean_expert_solves"], ".0f"),
+                fmt(entry["failure_rate_upper_bound"], ".3f"),
+            ]
+        )
+    return rows
+
+
+FAMILY_HEADER = (
+    "arm",
+    "threshold",
+    "success",
+    "learner share",
+    "switches / episode",
+    "expert solves / episode",
+    "failure bound (95%)",
+)
+
+
+def deployable_report(metrics: dict, level: int = 2) -> list[str]:
+    """The report's section on the deployable switch, its heading at markdown ``level``."""
+    certification, safety = metrics["certification"], metrics["safety"]
+    confirmation = certification["confirmation"]
+    objective = metrics["objective"]
+    lines = [
+        "#" * level + " One deployable switch",
+        "",
+        f"CEM learned {fmt(metrics['learned_threshold'], '.4g')} over the mixture"
+        f" {', '.join(m['label'] for m in metrics['mixture'])} with the `{objective['name']}`"
+        f" objective (tolerance {objective['tolerance']:g}). Certification on"
+        f" {certification['calibration_trials']} fresh mixture trials: the expert failed"
+        f" {certification['expert_failures']}, risk {certification['risk']:.3f},"
+        f" delta {certification['delta']:g}; chosen threshold"
+        f" {fmt(certification['chosen_threshold'], '.4g')}, certified failure-rate bound"
+        f" {certification['failure_rate_bound']:.3f}; on a second fresh set"
+        f" {confirmation['failures']}/{confirmation['trials']} failed"
+        f" ({'within' if confirmation['within_bound'] else 'OUTSIDE'} the bound).",
+        "",
+        *table(
+            ("candidate", "failures", "p-value", "failure bound", "certified"),
+            ladder_rows(certification),
+        ),
+        "",
+        f"Worst success gap to the expert over the families: {safety['worst_gap']:+.3f}"
+        f" ({'within' if safety['within_tolerance_on_every_family'] else 'beyond'} the"
+        f" tolerance {safety['tolerance']:g}).",
+    ]
+    lines += ["", *detection_lines(metrics)]
+    for label in _family_order(metrics):
+        family = metrics["families"][label]
+        learned = "learned on" if family["learned_on"] else "held out"
+        lines += [
+            "",
+            "#" * (level + 1) + f" {label} ({learned}; t' in"
+            f" {family['disturbance_time_range_s']} s)",
+            "",
+        ]
+        lines += table(FAMILY_HEADER, family_rows(family))
+    return lines
+
+
+def detection_lines(metrics: dict) -> list[str]:
+    """Which signal detects which disturbance: AUROC of each signal's peak after ``t'``
+    against its peak before, per family (learner-only trials)."""
+    detected = metrics.get("detection") or {}
+    names = sorted({name for family in detected.values() for name in family})
+    signal = metrics.get("signal")
+    compared = "the policy's uncertainty" if signal is None else f"`{signal['compare']}`"
+    lines = [
+        f"Detection (AUROC after t' against before, learner only; the switch compares {compared}):",
+        "",
+    ]
+    rows = [
+        [label, *(fmt((detected[label].get(name) or {}).get("auroc"), ".3f") for name in names)]
+        for label in _family_order(metrics)
+        if label in detected
+    ]
+    return lines + table(["family", *names], rows)
+
+
+def plot_deployable(metrics: dict, path: Path) -> None:
+    """Success and learner share per family for every arm (grouped bars)."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    labels = _family_order(metrics)
+    figure, axes = plt.subplots(2, 1, figsize=(max(8, 1.6 * len(labels)), 8), sharex=True)
+    width = 0.8 / len(ARMS)
+    positions = np.arange(len(labels))
+    for index, arm in enumerate(ARMS):
+        arms = [metrics["families"][label]["arms"][arm] for label in labels]
+        offset = positions + (index - (len(ARMS) - 1) / 2) * width
+        axes[0].bar(offset, [a["success_rate"] for a in arms], width, label=ARM_LABELS[arm])
+        axes[1].bar(offset, [a["learner_share"] for a in arms], width)
+    axes[0].set_ylabel("success rate")
+    axes[0].set_ylim(0, 1.05)
+    axes[0].set_title("One deployable switch against the peers' rules, per disturbance family")
+    axes[1].set_ylabel("learner share after t'")
+    axes[1].set_xticks(positions, [_tick(label, metrics) for label in labels], fontsize=8)
+    handles, names = axes[0].get_legend_handles_labels()
+    figure.legend(handles, names, loc="lower center", ncol=4, fontsize=8)
+    figure.tight_layout(rect=(0, 0.07, 1, 1))  # the legend below the panels, off the bars
+    save_figure(figure, path)
+
+
+def _family_order(metrics: dict) -> list[str]:
+    """The families in the config's order (``metrics.json`` sorts its keys)."""
+    return list(metrics.get("family_order") or metrics["families"])
+
+
+def _tick(label: str, metrics: dict) -> str:
+    return label + ("" if metrics["families"][label]["learned_on"] else "\n(held out)")
