@@ -91,7 +91,7 @@ def _main_job_deployable() -> DeployableConfig:
 class CartPoleStateConfig:
     """The whole reproduction. Defaults are the main job's embedded config, sized to run from
     nothing in about 15 minutes on two cores; the named config ``full`` (in
-    ``scripts/scenarios/cartpole_state.yaml``) has the full-size studies.
+    ``diagrams/scenarios/cartpole_state.yaml``) has the full-size studies.
 
     Attributes:
         output_dir: Where everything is written.

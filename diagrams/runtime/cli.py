@@ -2,7 +2,7 @@
 
 A job's typed config starts from its defaults, then a YAML file (``--config``; with
 ``--config_name`` one named entry of it, by default of the job's shipped scenarios in
-``scripts/scenarios/<job>.yaml``), then inline YAML (``--config_text``), each loaded with
+``diagrams/scenarios/<job>.yaml``), then inline YAML (``--config_text``), each loaded with
 ``yaml_load_typed``, so an unknown key or a value of the wrong type is an error that names it.
 ``--output``, ``--workers`` and ``--quiet`` are the everyday overrides; ``--backend ray
 [--address ADDRESS]`` runs the workers as Ray actors (``diagrams.runtime.backends``);
@@ -12,6 +12,7 @@ A job's typed config starts from its defaults, then a YAML file (``--config``; w
 import argparse
 import contextlib
 import dataclasses
+import importlib.resources
 import logging
 from pathlib import Path
 from typing import TypeVar
@@ -22,13 +23,22 @@ from diagrams.runtime.backends import BACKENDS, make_backend, use_backend
 
 Config = TypeVar("Config")
 
-SCENARIOS = Path(__file__).resolve().parents[2] / "scripts" / "scenarios"
-"""The shipped named configs, one YAML file per job."""
+SCENARIOS = "scenarios"
+"""Where the shipped named configs lie in the ``diagrams`` package (package data), one YAML file
+per job."""
 
 
 def scenarios_file(job: str) -> Path:
-    """The shipped named configs of ``job`` (e.g. ``cartpole_state``)."""
-    return SCENARIOS / f"{job}.yaml"
+    """The shipped named configs of ``job`` (e.g. ``cartpole_state``): a file of the installed
+    ``diagrams`` package, found through ``importlib.resources`` (from a wheel or a checkout).
+
+    Raises:
+        ValueError: No job of that name ships configs.
+    """
+    resource = importlib.resources.files("diagrams") / SCENARIOS / f"{job}.yaml"
+    if not resource.is_file():
+        raise ValueError(f"no shipped configs for job {job!r} ({resource} does not exist)")
+    return Path(str(resource))
 
 
 def scenario_names(job: str) -> list[str]:
@@ -166,7 +176,7 @@ def parse_job_arguments(argv, description: str, schema: type[Config], job: str):
         argv: The arguments (default ``sys.argv[1:]``).
         description: The job's one-line description.
         schema: The job's config dataclass (with ``output_dir`` and ``workers`` fields).
-        job: The job's name: its shipped scenarios are ``scripts/scenarios/<job>.yaml``.
+        job: The job's name: its shipped scenarios are ``diagrams/scenarios/<job>.yaml``.
     """
     parser = argparse.ArgumentParser(description=description)
     parser.add_argument(

@@ -354,7 +354,7 @@ def vision_learner() -> PerceptionLearnerConfig:
 class CartPoleVisionConfig:
     """The whole vision reproduction. Defaults are the experiment's embedded config, sized to
     run from nothing in under an hour on two cores; the named config ``full`` (in
-    ``scripts/scenarios/cartpole_vision.yaml``) has the full-size training and studies.
+    ``diagrams/scenarios/cartpole_vision.yaml``) has the full-size training and studies.
 
     Attributes:
         output_dir: Where everything is written.

@@ -23,7 +23,7 @@ DRIVING_FILES = (
     "diagrams/experiments/driving/online.py",
     "systems/learning/online_ssgp.py",
     "diagrams/experiments/drive_expert.py",
-    "scripts/scenarios/drive_expert.yaml",
+    "diagrams/scenarios/drive_expert.yaml",
 )
 """What the driving task needed beyond the generic core (shown in the README)."""
 
