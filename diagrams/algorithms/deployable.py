@@ -15,7 +15,8 @@ switch meets whatever comes, so here:
    plant parameters, other times) runs the same fresh trials under each arm: the expert alone,
    the learner alone, a fixed hand-picked threshold (DropoutDAgger), the ThriftyDAgger
    quantile, a split-conformal threshold, the paper's per-scenario CEM threshold, this
-   mixture's CEM threshold and its certified choice (``diagrams.algorithms.switching_rules``).
+   mixture's CEM threshold and its certified choice: the registered rules
+   (``diagrams.algorithms.rules``, one module each).
 
 ``study_deployable`` returns the metrics and ``run_deployable_stage`` is a job's whole stage
 (its two pools); the settings are in ``diagrams.algorithms.deployable_config``, the
@@ -38,30 +39,21 @@ from diagrams.algorithms.certification import (
     certify,
     run_trials,
 )
-from diagrams.algorithms.deployable_config import (
-    ARMS,
-    PEER_ARMS,
-    SAFETY_ARMS,
-    SIGNAL_ARMS,
-    DeployableConfig,
-)
+from diagrams.algorithms.deployable_config import DeployableConfig
 from diagrams.algorithms.objectives import make_objective
+from diagrams.algorithms.rules import Calibration, RuleInputs, arm_names, rules
 from diagrams.algorithms.statistics import auroc, clopper_pearson_upper
-from diagrams.algorithms.switching_rules import episode_scores, split_conformal, thrifty_quantile
 from diagrams.algorithms.threshold import evaluate_thresholds, rollout_score
 from diagrams.runtime.pool import RolloutPool
 from diagrams.tasks.base import Task
 from systems.model_surprise import ModelSurpriseSignal
 from systems.perception.novel_object import NovelObjectConfig
 
-CONFORMAL_TAG = 155921
-"""Seed word of the split-conformal calibration episodes."""
-
 DETECTION_TAG = 175447
 """Seed word of the detection trials."""
 
-_TRACE, _PEAKS = ("uncertainty_trace",), ("signal_peaks",)
-"""The probes split conformal and the detection study ask for."""
+_PEAKS = ("signal_peaks",)
+"""The probes the detection study asks for."""
 
 DETECTION_FLOOR = 1e-6
 """Scaled signal values below this count as 0 in the detection AUROCs (numerical noise; the
@@ -140,21 +132,6 @@ def learn_over_mixture(config: DeployableConfig, context: StudyContext) -> dict:
     )
 
 
-def conformal_threshold(config: DeployableConfig, context: StudyContext) -> float:
-    """Split conformal over nominal learner-only episodes' largest signal after ``t'``."""
-    rules = config.rules
-    nominal = Trials(None, tuple(context.cem.disturbance_time_range), context.cem.duration)
-    episodes = [
-        (config.seed, CONFORMAL_TAG, episode) for episode in range(rules.conformal_episodes)
-    ]
-    desc = _label(context, "split conformal")
-    outcomes = run_trials(context.pool, nominal, math.inf, episodes, desc=desc, probes=_TRACE)
-    scores = episode_scores(
-        [o.uncertainty_trace for o in outcomes], [o.disturbance_time for o in outcomes]
-    )
-    return split_conformal(scores, rules.conformal_alpha)
-
-
 def detection(config: DeployableConfig, context: StudyContext) -> dict:
     """Per family and signal: the AUROC of the signal's peak in the window after ``t'``
     against its peak before ``t'`` on learner-only trials (1: the signal always rises when the
@@ -192,14 +169,6 @@ def _detection_entry(peaks: np.ndarray) -> dict:
     }
 
 
-def _paper_threshold(label: str, paper: Mapping[str, float]) -> tuple[float, bool]:
-    """The paper's threshold for ``label``: its own scenario's, else (no scenario was learned
-    for this disturbance) the median of all of them. ``(threshold, had_its_own)``."""
-    if label in paper:
-        return float(paper[label]), True
-    return float(np.median(list(paper.values()))), False
-
-
 def _arm_entry(summary: dict) -> dict:
     keys = (
         "threshold",
@@ -218,15 +187,13 @@ def _arm_entry(summary: dict) -> dict:
 
 
 def evaluate_families(
-    config: DeployableConfig, context: StudyContext, thresholds: dict, expert_arms: set
+    config: DeployableConfig, context: StudyContext, calibrations: Mapping[str, Calibration]
 ) -> dict:
-    """Every arm on the same ``config.trials`` fresh trials of every family; the arms named in
-    ``expert_arms`` are armed from t = 0 (the expert alone, and the certified switch when
-    nothing was certified)."""
+    """Every rule's arm on the same ``config.trials`` fresh trials of every family, with the
+    settings ``calibrations`` gives it (rule name -> ``Calibration``; those armed from the start
+    run from t = 0: the expert alone, and the certified switch when nothing was certified)."""
     families = {}
     for family in config.families:
-        paper, own = _paper_threshold(family.label, context.paper_thresholds)
-        named = thresholds | {"paper_cem": paper}
         window = family.disturbance_time_range or context.cem.disturbance_time_range
         evaluate = functools.partial(
             evaluate_thresholds,
@@ -236,22 +203,29 @@ def evaluate_families(
             seed=config.seed,  # the same trials in both pools: common random numbers
         )
         arms = {}
-        for pool, group in ((context.pool, PEER_ARMS), (context.signal_pool, SIGNAL_ARMS)):
+        groups = (
+            (context.pool, arm_names(uses_signal=False)),
+            (context.signal_pool, arm_names(uses_signal=True)),
+        )
+        for pool, group in groups:
             for names, trials in _by_trial_count(group, config):
                 summaries, _ = evaluate(
                     pool,
-                    [named[arm] for arm in names],
+                    [calibrations[arm].for_family(family.label) for arm in names],
                     trials,
-                    armed_from_start=[arm in expert_arms for arm in names],
+                    armed_from_start=[calibrations[arm].armed_from_start for arm in names],
                     desc=_label(context, f"arms {family.label}"),
                 )
                 arms |= {arm: _arm_entry(s) for arm, s in zip(names, summaries, strict=True)}
+        notes = {}
+        for calibration in calibrations.values():
+            notes |= calibration.family_notes.get(family.label, {})
         families[family.label] = {
             **family.description(),
             "learned_on": family.weight > 0,
             "disturbance_time_range_s": list(window),
-            "paper_threshold_is_its_own": own,
-            "arms": {arm: arms[arm] for arm in ARMS},
+            **notes,
+            "arms": {arm: arms[arm] for arm in arm_names()},
         }
     return families
 
@@ -262,8 +236,9 @@ def _by_trial_count(names: tuple[str, ...], config: DeployableConfig) -> list[tu
     safety = config.trials if config.safety_trials is None else config.safety_trials
     if safety == config.trials:
         return [(names, config.trials)]
-    others = tuple(arm for arm in names if arm not in SAFETY_ARMS)
-    verdict = tuple(arm for arm in names if arm in SAFETY_ARMS)
+    safety_arms = arm_names(safety_arm=True)
+    others = tuple(arm for arm in names if arm not in safety_arms)
+    verdict = tuple(arm for arm in names if arm in safety_arms)
     return [(arms, n) for arms, n in ((others, config.trials), (verdict, safety)) if arms]
 
 
@@ -298,17 +273,10 @@ def study_deployable(config: DeployableConfig, context: StudyContext) -> dict:
         config.objective.tolerance,
         context.progress,
     )
-    thresholds = {
-        "expert_only": 0.0,
-        "learner_only": math.inf,
-        "fixed": config.rules.fixed_threshold,
-        "thrifty": thrifty_quantile(context.heldout_signal, config.rules.thrifty_target_rate),
-        "conformal": conformal_threshold(config, context),
-        "mixture_cem": learned,
-        "deployable": certification["chosen_threshold"],
-    }
-    expert_arms = {"expert_only"} | ({"deployable"} if certification["falls_back"] else set())
-    families = evaluate_families(config, context, thresholds, expert_arms)
+    inputs = RuleInputs(config, context, learned, certification)
+    calibrations = {rule.name: rule.calibrate(inputs) for rule in rules()}
+    thresholds = {name: c.threshold for name, c in calibrations.items() if c.threshold is not None}
+    families = evaluate_families(config, context, calibrations)
     detected = detection(config, context)
     summary_keys = ("mu0", "sigma0", "mu", "sigma", "converged_episode", "sigma_shrink")
     return {

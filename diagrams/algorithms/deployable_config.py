@@ -1,5 +1,5 @@
-"""The deployable switch's settings: the disturbance families, the peers' rules, the study's
-sizes; and the arms it compares."""
+"""The deployable switch's settings: the disturbance families, the peers' rules and the study's
+sizes (the arms it compares are the registered rules, ``diagrams.algorithms.rules``)."""
 
 import dataclasses
 from collections.abc import Sequence
@@ -135,7 +135,8 @@ class DeployableConfig:
             detects it (AUROC of its peak after ``t'`` against its peak before).
         trials: Fresh trials per family and arm.
         safety_trials: Fresh trials per family of the two arms the safety verdict compares
-            (``SAFETY_ARMS``: the expert alone and the deployable switch); ``None``: ``trials``.
+            (the rules that are a ``safety_arm``: the expert alone and the deployable switch);
+            ``None``: ``trials``.
             The other arms run the first ``trials`` of them (the same seeds).
         seed: Seed of those trials.
     """
@@ -195,26 +196,3 @@ class DeployableConfig:
                 if f.weight > 0
             )
         )
-
-
-ARMS = (
-    "expert_only",
-    "learner_only",
-    "fixed",
-    "thrifty",
-    "conformal",
-    "paper_cem",
-    "mixture_cem",
-    "deployable",
-)
-"""The arms of the per-family comparison, in table order (``deployable``: ours, certified)."""
-
-SIGNAL_ARMS = ("mixture_cem", "deployable")
-"""The arms whose switch compares the deployable signal (``StudyContext.signal_pool``); the
-others compare the policy's uncertainty, as their rules were made for."""
-
-PEER_ARMS = tuple(arm for arm in ARMS if arm not in SIGNAL_ARMS)
-"""The arms on ``StudyContext.pool``."""
-
-SAFETY_ARMS = ("expert_only", "deployable")
-"""The arms whose success the safety verdict compares (``DeployableConfig.safety_trials``)."""

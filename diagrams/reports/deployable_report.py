@@ -5,32 +5,25 @@ from pathlib import Path
 import numpy as np
 
 from diagrams.algorithms.certification import ladder_rows
-from diagrams.algorithms.deployable_config import ARMS
+from diagrams.algorithms.rules import rules
 from diagrams.reports.markdown import fmt, table
 from diagrams.runtime.outputs import save_figure
 
-ARM_LABELS = {
-    "expert_only": "expert only",
-    "learner_only": "learner only",
-    "fixed": "fixed (DropoutDAgger)",
-    "thrifty": "quantile (ThriftyDAgger)",
-    "conformal": "split conformal",
-    "paper_cem": "per-scenario CEM (paper)",
-    "mixture_cem": "mixture CEM",
-    "deployable": "mixture CEM, certified (ours)",
-}
-"""Table names of the arms."""
+
+def _arms_in(family: dict) -> list:
+    """The registered rules the family's metrics have an arm of, in table order."""
+    return [rule for rule in rules() if rule.name in family["arms"]]
 
 
 def family_rows(family: dict) -> list[list[str]]:
     """Report rows of one family: ``[arm, threshold, success, share, switches, expert solves,
     failure bound]``."""
     rows = []
-    for arm in ARMS:
-        entry = family["arms"][arm]
+    for rule in _arms_in(family):
+        entry = family["arms"][rule.name]
         rows.append(
             [
-                ARM_LABELS[arm],
+                rule.label,
                 fmt(entry["threshold"], ".4g"),
                 fmt(entry["success_rate"], ".3f"),
                 fmt(entry["learner_share"], ".3f"),
@@ -123,12 +116,13 @@ def plot_deployable(metrics: dict, path: Path) -> None:
 
     labels = _family_order(metrics)
     figure, axes = plt.subplots(2, 1, figsize=(max(8, 1.6 * len(labels)), 8), sharex=True)
-    width = 0.8 / len(ARMS)
+    shown = _arms_in(metrics["families"][labels[0]])
+    width = 0.8 / len(shown)
     positions = np.arange(len(labels))
-    for index, arm in enumerate(ARMS):
-        arms = [metrics["families"][label]["arms"][arm] for label in labels]
-        offset = positions + (index - (len(ARMS) - 1) / 2) * width
-        axes[0].bar(offset, [a["success_rate"] for a in arms], width, label=ARM_LABELS[arm])
+    for index, rule in enumerate(shown):
+        arms = [metrics["families"][label]["arms"][rule.name] for label in labels]
+        offset = positions + (index - (len(shown) - 1) / 2) * width
+        axes[0].bar(offset, [a["success_rate"] for a in arms], width, label=rule.label)
         axes[1].bar(offset, [a["learner_share"] for a in arms], width)
     axes[0].set_ylabel("success rate")
     axes[0].set_ylim(0, 1.05)

@@ -5,7 +5,8 @@ import numpy as np
 import pytest
 
 from diagrams.algorithms.deployable import _safety
-from diagrams.algorithms.deployable_config import ARMS, DeployableConfig, FamilyConfig
+from diagrams.algorithms.deployable_config import DeployableConfig, FamilyConfig
+from diagrams.algorithms.rules import arm_names
 from diagrams.disturbances import DisturbanceMixture, ParameterChangeFamily
 from diagrams.reports.deployable_report import family_rows
 from systems.plants.cartpole import PARAMETER_NAMES
@@ -32,14 +33,14 @@ def test_safety_trials_below_the_arms_trials_name_the_field(safety_trials):
 
 def test_the_safety_arms_get_their_own_trial_count_and_the_others_keep_theirs():
     from diagrams.algorithms.deployable import _by_trial_count
-    from diagrams.algorithms.deployable_config import PEER_ARMS, SIGNAL_ARMS
 
+    PEER_ARMS, SIGNAL_ARMS = arm_names(uses_signal=False), arm_names(uses_signal=True)
     same = DeployableConfig(trials=30)
     assert _by_trial_count(PEER_ARMS, same) == [(PEER_ARMS, 30)]
     more = DeployableConfig(trials=30, safety_trials=200)
     groups = _by_trial_count(PEER_ARMS, more) + _by_trial_count(SIGNAL_ARMS, more)
     counts = {arm: trials for arms, trials in groups for arm in arms}
-    assert sorted(counts) == sorted(ARMS)
+    assert sorted(counts) == sorted(arm_names())
     assert {arm for arm, trials in counts.items() if trials == 200} == {"expert_only", "deployable"}
 
 
@@ -72,7 +73,7 @@ def _family(deployable: float, expert: float) -> dict:
         "mean_expert_solves": 10.0,
         "failure_rate_upper_bound": 0.1,
     }
-    arms = {name: dict(arm) for name in ARMS}
+    arms = {name: dict(arm) for name in arm_names()}
     arms["deployable"]["success_rate"] = deployable
     arms["expert_only"]["success_rate"] = expert
     return {"arms": arms}
@@ -86,7 +87,7 @@ def test_the_verdict_is_the_worst_gap_to_the_expert_against_the_tolerance():
     families["c"] = _family(0.95, 1.0)
     assert not _safety(families, 0.02)["within_tolerance_on_every_family"]
     rows = family_rows(families["c"])
-    assert len(rows) == len(ARMS) and rows[-1][2] == "0.950"
+    assert len(rows) == len(arm_names()) and rows[-1][2] == "0.950"
     assert np.all([len(row) == 7 for row in rows])
 
 
@@ -120,8 +121,11 @@ class _FailingWorker(_FixedOutcomeWorker):
 def test_the_peers_arms_run_on_the_policy_signal_and_ours_on_the_signal_box():
     from diagrams.algorithms.cem import CemConfig
     from diagrams.algorithms.deployable import StudyContext, evaluate_families
-    from diagrams.algorithms.deployable_config import PEER_ARMS, SIGNAL_ARMS
+    from diagrams.algorithms.rules import Calibration, RuleInputs, rule
     from diagrams.runtime.pool import RolloutPool
+
+    ARMS = arm_names()
+    PEER_ARMS, SIGNAL_ARMS = arm_names(uses_signal=False), arm_names(uses_signal=True)
 
     config = DeployableConfig(families=[FamilyConfig("m", {"cart_mass": 0.1}, 1.0)], trials=3)
     context = StudyContext(
@@ -135,8 +139,13 @@ def test_the_peers_arms_run_on_the_policy_signal_and_ours_on_the_signal_box():
         checkpoint=None,
         progress=False,
     )
-    thresholds = {arm: 1.0 for arm in ARMS if arm != "paper_cem"}
-    arms = evaluate_families(config, context, thresholds, {"expert_only"})["m"]["arms"]
+    calibrations = {arm: Calibration(1.0) for arm in ARMS}
+    inputs = RuleInputs(config, context, 1.0, {})
+    calibrations["paper_cem"] = rule("paper_cem").calibrate(inputs)
+    calibrations["expert_only"] = Calibration(1.0, armed_from_start=True)
+    family = evaluate_families(config, context, calibrations)["m"]
+    assert family["paper_threshold_is_its_own"] is True
+    arms = family["arms"]
     assert {arm for arm in ARMS if arms[arm]["success_rate"] == 1.0} == set(PEER_ARMS)
     assert {arm for arm in ARMS if arms[arm]["success_rate"] == 0.0} == set(SIGNAL_ARMS)
     assert arms["paper_cem"]["threshold"] == 5.0

@@ -5,7 +5,8 @@ import math
 import numpy as np
 import pytest
 
-from diagrams.algorithms.switching_rules import episode_scores, split_conformal, thrifty_quantile
+from diagrams.algorithms.rules.conformal import episode_scores, split_conformal
+from diagrams.algorithms.rules.thrifty import thrifty_quantile
 
 
 def test_thrifty_quantile_is_the_one_minus_target_rate_quantile_of_finite_values():

@@ -261,7 +261,7 @@ def test_perception_learner_runs_the_whole_job(tmp_path):
     assert set(metrics["uncertainty_separation"]) == {"full", "head"}
     assert not [p for p in output.iterdir() if p.name.startswith(".")]
     # The deployable switch: learned over the object and a mass change, the peers beside it.
-    from diagrams.algorithms.deployable_config import ARMS
+    from diagrams.algorithms.rules import arm_names
 
     deployable = metrics["deployable"]
     assert deployable["family_order"] == ["novel object", "cart_mass=0.1"]
@@ -269,7 +269,7 @@ def test_perception_learner_runs_the_whole_job(tmp_path):
         {"label": "novel object", "weight": 1.0, "values": {}, "novel_object": True}
     ]
     for label, family in deployable["families"].items():
-        assert set(family["arms"]) == set(ARMS), label
+        assert set(family["arms"]) == set(arm_names()), label
         assert family["arms"]["expert_only"]["learner_share"] == 0.0
         assert family["arms"]["paper_cem"]["threshold"] == metrics["scenario"]["learned_threshold"]
     assert deployable["families"]["novel object"]["paper_threshold_is_its_own"]

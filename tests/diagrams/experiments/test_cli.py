@@ -69,7 +69,7 @@ def test_cartpole_state_cli_writes_the_contracted_metrics_and_figures(tiny_state
 
 def _check_deployable(deployable: dict, scenarios: dict, output) -> None:
     """The deployable study's contracted keys, and figures that agree with each other."""
-    from diagrams.algorithms.deployable_config import ARMS
+    from diagrams.algorithms.rules import arm_names
 
     certification = deployable["certification"]
     learned = deployable["learned_threshold"]
@@ -81,7 +81,7 @@ def _check_deployable(deployable: dict, scenarios: dict, output) -> None:
     assert isinstance(certification["confirmation"]["within_bound"], bool)
     assert set(deployable["families"]) == {"cart_mass=0.1", "gravity=12.25"}
     for family in deployable["families"].values():
-        assert set(family["arms"]) == set(ARMS)
+        assert set(family["arms"]) == set(arm_names())
         arms = family["arms"]
         assert arms["deployable"]["threshold"] == certification["chosen_threshold"]
         assert arms["expert_only"]["context_switches"] == 0.0
