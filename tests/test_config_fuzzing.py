@@ -15,7 +15,7 @@ from pydrake.systems.analysis import SimulatorConfig
 from diagrams.experiments.cartpole_state import CartPoleStateConfig
 from diagrams.experiments.drive_expert import DriveExpertConfig
 from diagrams.experiments.expert_recovery import ExpertRecoveryConfig
-from diagrams.experiments.imitation import ImitationConfig
+from diagrams.experiments.imitation import ImitationJobConfig
 from diagrams.experiments.swingup import SwingUpConfig
 from diagrams.experiments.vision.config import CartPoleVisionConfig
 from diagrams.runtime.cli import load_config
@@ -25,7 +25,7 @@ JOBS = {
     "cartpole_vision": CartPoleVisionConfig,
     "drive_expert": DriveExpertConfig,
     "expert_recovery": ExpertRecoveryConfig,
-    "imitation": ImitationConfig,
+    "imitation": ImitationJobConfig,
     "swingup": SwingUpConfig,
 }
 

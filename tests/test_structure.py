@@ -47,6 +47,7 @@ GENERIC = (
     "diagrams/tasks/base.py",
     "diagrams/runtime",
     "diagrams/algorithms",
+    "diagrams/imitation",
 )
 TASK_SPECIFIC = ("cartpole", "pendulum", "camera", "vision", "experiments")
 

@@ -26,6 +26,7 @@ from pathlib import Path
 import numpy as np
 import torch
 from pydrake.common.yaml import yaml_dump_typed, yaml_load_typed
+from pydrake.systems.analysis import SimulatorConfig
 
 from diagrams.algorithms.cem import CemConfig
 from diagrams.algorithms.certification import CertificationConfig
@@ -57,11 +58,14 @@ from diagrams.reports.seed_spread import seed_spread, spread_lines
 from diagrams.runtime.cli import arms_summary, run_job
 from diagrams.runtime.outputs import write_job_outputs, write_json
 from diagrams.runtime.pool import RolloutPool
-from diagrams.tasks.cartpole import CartPoleTask
+from diagrams.tasks.cartpole import CartPoleTask, gym_simulator_config
 from systems.atomic import remove_stale_temporaries
+from systems.control.mpc import MpcConfig
 from systems.learning import load_checkpoint, mc_predict
+from systems.plants.cartpole import CartPoleParams
+from systems.policy import PolicyConfig
 from systems.switch import SwitchConfig
-from systems.validation import check_config_tree
+from systems.validation import check_config_tree, check_positive
 
 
 def _main_job_imitation() -> ImitationConfig:
@@ -95,8 +99,14 @@ class CartPoleStateConfig:
 
     Attributes:
         output_dir: Where everything is written.
-        imitation: Demonstrations, held-out data, network, training, policy, expert, and the
-            loop's period and plant.
+        plant: The true plant's parameters (the demonstrations' and the rollouts'); its
+            ``force_limit`` is every box's force bound.
+        control_period: The loop's period (s): the expert's, the policy's and the switch's.
+        policy: The policy system (K, sampling); its period and force limit are the loop's.
+        mpc: The expert (demonstrations and rollouts); its period and force limit are the
+            loop's.
+        simulator: Drake's integrator settings (Gym's explicit Euler at 0.02 s).
+        imitation: Demonstrations, held-out data, network and training.
         switch: The switch's settings (its threshold and arming time are set per rollout;
             its period and force limit are the loop's).
         cart_masses: One scenario per post-disturbance cart mass (kg).
@@ -116,6 +126,11 @@ class CartPoleStateConfig:
     """
 
     output_dir: str = "results/cartpole_state"
+    plant: CartPoleParams = dataclasses.field(default_factory=CartPoleParams)
+    control_period: float = 0.02  # 50 Hz: the paper's 40-60 Hz band, and Gym's tau
+    policy: PolicyConfig = dataclasses.field(default_factory=PolicyConfig)
+    mpc: MpcConfig = dataclasses.field(default_factory=MpcConfig)
+    simulator: SimulatorConfig = dataclasses.field(default_factory=gym_simulator_config)
     imitation: ImitationConfig = dataclasses.field(default_factory=_main_job_imitation)
     switch: SwitchConfig = dataclasses.field(default_factory=SwitchConfig)
     cart_masses: list[float] = dataclasses.field(default_factory=lambda: [0.1, 0.2, 0.3])
@@ -134,16 +149,24 @@ class CartPoleStateConfig:
     def validate(self) -> None:
         """Writes the loop's period and force limit into the boxes, then raises ValueError
         naming the bad field."""
+        check_positive("CartPoleStateConfig", control_period=self.control_period)
         check_config_tree(self, "CartPoleStateConfig")
-        self.imitation.validate()
         share_loop_settings(
             self,
             "CartPoleStateConfig",
             {
-                "imitation.control_period": ["switch.period"],
-                "imitation.plant.force_limit": ["switch.force_limit"],
+                "control_period": ["mpc.period", "policy.period", "switch.period"],
+                "plant.force_limit": [
+                    "mpc.force_limit",
+                    "policy.force_limit",
+                    "switch.force_limit",
+                ],
             },
         )
+        self.plant.validate()
+        self.imitation.validate(CartPoleTask.num_controls)
+        self.mpc.validate()
+        self.policy.validate()
         self.switch.validate()
         self.cem.validate()
         self.evaluation.validate()
@@ -170,16 +193,15 @@ def build_rollout(checkpoint: str, config_yaml: str, with_signal: bool = False):
 
 def assemble_rollout(config: CartPoleStateConfig, model, with_signal: bool = False):
     """The job's hybrid loop around ``model`` (``build_rollout`` without the checkpoint)."""
-    imitation = config.imitation
-    task = CartPoleTask(imitation.plant)
-    signal = signal_box(task, imitation.control_period, config.deployable, with_signal)
+    task = CartPoleTask(config.plant)
+    signal = signal_box(task, config.control_period, config.deployable, with_signal)
     return MakeHybridRollout(
         task,
         model,
-        imitation.policy,
-        imitation.mpc,
+        config.policy,
+        config.mpc,
         config.switch,
-        simulator_config=imitation.simulator,
+        simulator_config=config.simulator,
         signal=signal,
     )
 
@@ -252,12 +274,13 @@ def _report(metrics: dict, timings: dict) -> str:
 
 def _learner(config: CartPoleStateConfig, output: Path, progress: bool):
     """Demonstrations, held-out episodes and the trained policy (each reused when unchanged)."""
-    imitation = config.imitation
-    imitation.reuse = True
+    task, loop = CartPoleTask(config.plant), (config.mpc, config.simulator)
     demonstrations, heldout = demonstration_stages(
-        imitation, output, True, progress, config.workers
+        task, config.imitation, loop, output, True, progress, config.workers
     )
-    model, training = training_stage(imitation, demonstrations, output / "policy.pt", progress)
+    model, training = training_stage(
+        config.imitation, demonstrations, output / "policy.pt", True, progress
+    )
     return model, training, heldout
 
 
@@ -347,8 +370,7 @@ def _run_once(config: CartPoleStateConfig, progress: bool) -> dict:
     remove_stale_temporaries(output)  # a killed run's half-written files
     torch.set_num_threads(1)
     model, training, heldout = _learner(config, output, progress)
-    imitation = config.imitation
-    samples, seed = imitation.policy.num_samples, imitation.training_seed
+    samples, seed = config.policy.num_samples, config.imitation.training_seed
     uncertainty = heldout_uncertainty(model, heldout, samples, seed)
     mu0, sigma0, sweep = start_and_sweep(uncertainty, config.cem, config.evaluation)
     checkpoint = str(output / "policy.pt")

@@ -79,6 +79,7 @@ from diagrams.runtime.outputs import (
     write_json,
 )
 from diagrams.runtime.pool import RolloutPool
+from diagrams.tasks.cartpole import CartPoleTask
 from systems.atomic import remove_stale_temporaries
 from systems.policy import SAMPLING_SCHEMES, uncertainty_columns
 from systems.switch import UNCERTAINTY_NAMES
@@ -323,9 +324,11 @@ def _figures(config: CartPoleVisionConfig, metrics: dict, object_runs, heldout) 
 def _data(config: CartPoleVisionConfig, timings: dict, progress: bool):
     """Demonstrations and held-out episodes, and their rendered, stacked frames."""
     output = Path(config.output_dir)
-    loop = (config.plant, config.mpc, config.simulator)
+    task, loop = CartPoleTask(config.plant), (config.mpc, config.simulator)
     demonstrations, heldout = (
-        demonstrations_stage(part, loop, output / name, config.reuse, progress, config.workers)
+        demonstrations_stage(
+            task, part, loop, output / name, config.reuse, progress, config.workers
+        )
         for part, name in (
             (config.demonstrations, "demonstrations.npz"),
             (config.heldout, "heldout_demonstrations.npz"),

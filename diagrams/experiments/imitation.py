@@ -17,6 +17,7 @@ Outputs in ``output_dir``: ``demonstrations.npz``, ``policy.pt``, ``metrics.json
 ``replay_<name>.html`` (``diagrams.reports.replays``).
 """
 
+import dataclasses
 import logging
 import math
 import time
@@ -25,6 +26,7 @@ from pathlib import Path
 import numpy as np
 import torch
 from pydrake.common.yaml import yaml_dump_typed
+from pydrake.systems.analysis import SimulatorConfig
 from tqdm import tqdm
 
 from diagrams.algorithms.statistics import auroc
@@ -33,20 +35,140 @@ from diagrams.disturbances import parameter_change
 from diagrams.hybrid import HybridRollout, MakeHybridRollout
 from diagrams.imitation.cloning import (
     ImitationConfig,
-    ImitationEvaluationConfig,
     demonstration_stages,
     heldout_metrics,
     training_stage,
 )
+from diagrams.loop_settings import share_loop_settings
 from diagrams.reports.replays import replay_section, write_replays
 from diagrams.runtime.cli import experiment_cli
 from diagrams.runtime.outputs import save_figure, write_json, write_text
 from diagrams.runtime.pool import RolloutSpec
-from diagrams.tasks.cartpole import CartPoleTask, draw_hanging_start, is_success
-from systems.control.mpc import DdpMpcController
+from diagrams.tasks.cartpole import (
+    CartPoleTask,
+    draw_hanging_start,
+    gym_simulator_config,
+    is_success,
+)
+from systems.control.mpc import DdpMpcController, MpcConfig
+from systems.plants.cartpole import CartPoleParams
+from systems.policy import PolicyConfig
 from systems.switch import UNCERTAINTY_NAMES
+from systems.validation import (
+    check_between,
+    check_config_tree,
+    check_count,
+    check_positive,
+    check_window,
+)
 
 _LOG = logging.getLogger(__name__)
+
+
+@dataclasses.dataclass
+class ImitationEvaluationConfig:
+    """How the trained policy is judged.
+
+    Attributes:
+        trials: Learner-alone episodes from seeded hanging starts.
+        duration: Episode length (s).
+        seed: Seed of the evaluation starts (disjoint from the demonstrations').
+        num_samples_heldout: MC samples for the held-out metrics.
+        disturbance_cart_mass: The cart mass after the disturbance (kg).
+        disturbance_time_range: ``t'`` is uniform in this window (s).
+        disturbance_window: Seconds after ``t'`` whose uncertainty counts as "disturbed".
+        auroc_runs: Nominal and disturbed runs each for the AUROC.
+        handover_time: Hand-over time (s) of the expert-compute comparison.
+        compute_runs: Starts averaged in the expert-compute comparison.
+    """
+
+    trials: int = 100  # a success rate to within a few points
+    duration: float = 8.0  # the task's episode length
+    seed: int = 1000  # evaluation starts never coincide with demonstration starts
+    num_samples_heldout: int = 50  # the policy's own K
+    disturbance_cart_mass: float = 0.1  # the paper's hardest scenario
+    disturbance_time_range: list[float] = dataclasses.field(
+        default_factory=lambda: [0.2, 1.0]
+    )  # during the swing-up, when full force on a light cart throws it off the rail
+    disturbance_window: float = 1.0  # the second after the cart mass changes
+    auroc_runs: int = 20  # 20 x 50 disturbed samples against 20 x 400 nominal ones
+    handover_time: float = 4.0  # mid-episode: half the run on each side
+    compute_runs: int = 3  # a few starts smooth the wall-clock comparison
+
+    def validate(self) -> None:
+        """Raises ValueError naming the bad field."""
+        owner = "ImitationEvaluationConfig"
+        check_count(
+            owner,
+            trials=self.trials,
+            num_samples_heldout=self.num_samples_heldout,
+            auroc_runs=self.auroc_runs,
+            compute_runs=self.compute_runs,
+        )
+        check_positive(
+            owner,
+            duration=self.duration,
+            disturbance_cart_mass=self.disturbance_cart_mass,
+            disturbance_window=self.disturbance_window,
+        )
+        check_window(
+            owner, "disturbance_time_range", self.disturbance_time_range, high=self.duration
+        )
+        check_between(owner, 0.0, self.duration, handover_time=self.handover_time)
+
+
+@dataclasses.dataclass
+class ImitationJobConfig(ImitationConfig):
+    """The imitation checks: the learner's side (``ImitationConfig``'s fields, at the top of the
+    tree) and the cart-pole loop it is judged in.
+
+    Attributes:
+        output_dir: Where everything is written.
+        plant: The true plant's parameters (the demonstrations' and the rollouts'); its
+            ``force_limit`` is every box's force bound.
+        control_period: The loop's period (s): the expert's and the policy's.
+        policy: The policy system (K, sampling); its period and force limit are the loop's.
+        mpc: The expert (demonstrations and rollouts); its period and force limit are the
+            loop's.
+        simulator: Drake's integrator settings (Gym's explicit Euler at 0.02 s).
+        evaluation: The checks.
+        reuse: Reuse ``demonstrations.npz`` / ``policy.pt`` found in ``output_dir`` when they
+            were made with the same config.
+        workers: Demonstration processes (the data do not depend on it).
+    """
+
+    output_dir: str = "results/imitation"
+    plant: CartPoleParams = dataclasses.field(default_factory=CartPoleParams)
+    control_period: float = 0.02  # 50 Hz: the paper's 40-60 Hz band, and Gym's tau
+    policy: PolicyConfig = dataclasses.field(default_factory=PolicyConfig)
+    mpc: MpcConfig = dataclasses.field(default_factory=MpcConfig)
+    simulator: SimulatorConfig = dataclasses.field(default_factory=gym_simulator_config)
+    evaluation: ImitationEvaluationConfig = dataclasses.field(
+        default_factory=ImitationEvaluationConfig
+    )
+    reuse: bool = True  # a re-run after an interruption skips finished stages
+    workers: int = 2  # demonstration processes (the data do not depend on it)
+
+    def validate(self, num_controls: int | None = None) -> None:
+        """Writes the loop's period and force limit into the boxes, then raises ValueError
+        naming the first bad field."""
+        owner = "ImitationJobConfig"
+        check_positive(owner, control_period=self.control_period)
+        check_config_tree(self, owner)
+        share_loop_settings(self, owner, self.loop_fields())
+        self.plant.validate()
+        super().validate(CartPoleTask.num_controls)
+        self.mpc.validate()
+        self.policy.validate()
+        self.evaluation.validate()
+
+    @staticmethod
+    def loop_fields() -> dict[str, list[str]]:
+        """The loop's two declarations and the box fields that copy them."""
+        return {
+            "control_period": ["mpc.period", "policy.period"],
+            "plant.force_limit": ["mpc.force_limit", "policy.force_limit"],
+        }
 
 
 def learner_alone(rollout: HybridRollout, evaluation: ImitationEvaluationConfig, progress: bool):
@@ -123,7 +245,7 @@ def uncertainty_separation(
     return metrics, example
 
 
-def expert_compute(rollout: HybridRollout, config: ImitationConfig, progress: bool) -> dict:
+def expert_compute(rollout: HybridRollout, config: "ImitationJobConfig", progress: bool) -> dict:
     """Expert solve time of hybrid runs handing over at ``handover_time`` vs expert-only runs."""
     evaluation = config.evaluation
     rng = np.random.default_rng(evaluation.seed + 2)
@@ -230,7 +352,7 @@ def _plot_uncertainty(example, path: Path) -> None:
     save_figure(figure, path)
 
 
-def run_imitation(config: ImitationConfig, progress: bool = True) -> dict:
+def run_imitation(config: ImitationJobConfig, progress: bool = True) -> dict:
     """Runs every stage, writes the outputs, returns the metrics."""
     config.validate()
     output = Path(config.output_dir)
@@ -238,15 +360,18 @@ def run_imitation(config: ImitationConfig, progress: bool = True) -> dict:
     torch.set_num_threads(1)
     stage_seconds = {}
     start = time.perf_counter()
+    task = CartPoleTask(config.plant)
     demonstrations, heldout = demonstration_stages(
-        config, output, config.reuse, progress, config.workers
+        task, config, (config.mpc, config.simulator), output, config.reuse, progress, config.workers
     )
     stage_seconds["demonstrations"] = time.perf_counter() - start
     start = time.perf_counter()
-    model, training = training_stage(config, demonstrations, output / "policy.pt", progress)
+    model, training = training_stage(
+        config, demonstrations, output / "policy.pt", config.reuse, progress
+    )
     stage_seconds["training"] = time.perf_counter() - start
     rollout = MakeHybridRollout(
-        CartPoleTask(config.plant),
+        task,
         model,
         config.policy,
         config.mpc,
@@ -333,7 +458,7 @@ and without the disturbance).
 """
 
 
-def loop_picture(config: ImitationConfig):
+def loop_picture(config: ImitationJobConfig):
     """The checks' hybrid loop around an untrained network of the configured architecture
     (``--graphviz``)."""
     from systems.learning import BayesianMLP
@@ -349,7 +474,7 @@ def main(argv: list[str] | None = None) -> None:
     config, _ = experiment_cli(
         argv,
         "Bayesian imitation of the MPC-DDP expert.",
-        ImitationConfig,
+        ImitationJobConfig,
         "imitation",
         loop_picture,
     )

@@ -1,9 +1,10 @@
-"""Behaviour cloning of the expert: the demonstrations stage, the training stage and the
-held-out metrics every job shares, with the imitation settings they read.
+"""Behaviour cloning of the expert for any task: the demonstrations stage, the training stage
+and the held-out metrics every job shares, with the imitation settings they read.
 
-``ImitationConfig`` holds the learner's side of a job (demonstrations, held-out episodes,
-network, training, policy, expert, integrator); ``demonstrations_stage`` and ``training_stage``
-reuse what a previous run left in the output folder when it was made from the same settings.
+``ImitationConfig`` holds the learner's side of a job (counts, noise scales, network and
+training); the task supplies its starts, observation and noise units, the job its expert and
+loop. ``demonstrations_stage`` and ``training_stage`` reuse what a previous run left in the
+output folder when it was made from the same settings.
 """
 
 import dataclasses
@@ -19,10 +20,10 @@ from diagrams.imitation.demonstrations import (
     DemonstrationConfig,
     Demonstrations,
     collect_demonstrations,
+    demonstration_setup,
 )
-from diagrams.loop_settings import share_loop_settings
 from diagrams.runtime.cache import ArtifactCache, settings_key
-from diagrams.tasks.cartpole import gym_simulator_config
+from diagrams.tasks.base import Task
 from systems.control.mpc import MpcConfig
 from systems.learning import (
     BayesianMLPConfig,
@@ -31,15 +32,10 @@ from systems.learning import (
     mc_predict,
     train_bayesian_policy,
 )
-from systems.plants.cartpole import CartPoleParams
-from systems.policy import PolicyConfig
 from systems.validation import (
-    check_between,
     check_config_tree,
     check_count,
-    check_positive,
     check_probability,
-    check_window,
 )
 
 
@@ -69,85 +65,23 @@ class NetworkConfig:
 
 
 @dataclasses.dataclass
-class ImitationEvaluationConfig:
-    """How the trained policy is judged.
-
-    Attributes:
-        trials: Learner-alone episodes from seeded hanging starts.
-        duration: Episode length (s).
-        seed: Seed of the evaluation starts (disjoint from the demonstrations').
-        num_samples_heldout: MC samples for the held-out metrics.
-        disturbance_cart_mass: The cart mass after the disturbance (kg).
-        disturbance_time_range: ``t'`` is uniform in this window (s).
-        disturbance_window: Seconds after ``t'`` whose uncertainty counts as "disturbed".
-        auroc_runs: Nominal and disturbed runs each for the AUROC.
-        handover_time: Hand-over time (s) of the expert-compute comparison.
-        compute_runs: Starts averaged in the expert-compute comparison.
-    """
-
-    trials: int = 100  # a success rate to within a few points
-    duration: float = 8.0  # the task's episode length
-    seed: int = 1000  # evaluation starts never coincide with demonstration starts
-    num_samples_heldout: int = 50  # the policy's own K
-    disturbance_cart_mass: float = 0.1  # the paper's hardest scenario
-    disturbance_time_range: list[float] = dataclasses.field(
-        default_factory=lambda: [0.2, 1.0]
-    )  # during the swing-up, when full force on a light cart throws it off the rail
-    disturbance_window: float = 1.0  # the second after the cart mass changes
-    auroc_runs: int = 20  # 20 x 50 disturbed samples against 20 x 400 nominal ones
-    handover_time: float = 4.0  # mid-episode: half the run on each side
-    compute_runs: int = 3  # a few starts smooth the wall-clock comparison
-
-    def validate(self) -> None:
-        """Raises ValueError naming the bad field."""
-        owner = "ImitationEvaluationConfig"
-        check_count(
-            owner,
-            trials=self.trials,
-            num_samples_heldout=self.num_samples_heldout,
-            auroc_runs=self.auroc_runs,
-            compute_runs=self.compute_runs,
-        )
-        check_positive(
-            owner,
-            duration=self.duration,
-            disturbance_cart_mass=self.disturbance_cart_mass,
-            disturbance_window=self.disturbance_window,
-        )
-        check_window(
-            owner, "disturbance_time_range", self.disturbance_time_range, high=self.duration
-        )
-        check_between(owner, 0.0, self.duration, handover_time=self.handover_time)
-
-
-@dataclasses.dataclass
 class ImitationConfig:
-    """The imitation experiment.
+    """The learner's side of a job, for any task: how many demonstrations, how noisy, and how
+    the network is trained (the task, its expert and its loop are the job's).
 
     Attributes:
-        output_dir: Where everything is written.
-        plant: The true plant's parameters (the demonstrations' and the rollouts').
         demonstrations: Training demonstrations.
         heldout: Held-out demonstrations (another seed) for RMSE and calibration.
         network: Architecture.
         training: Optimiser and early stopping.
         training_seed: Seed of initialisation, split, shuffling and masks.
-        control_period: The loop's period (s): the expert's, the policy's and the switch's.
-        policy: The policy system (K, sampling); its period and force limit are the loop's.
-        mpc: The expert (demonstrations and rollouts); its period and force limit are the
-            loop's.
-        simulator: Drake's integrator settings (Gym's explicit Euler at 0.02 s).
-        evaluation: The checks.
-        reuse: Reuse ``demonstrations.npz`` / ``policy.pt`` found in ``output_dir`` when they
-            were made with the same config.
-        workers: Demonstration processes (the data do not depend on it).
-        training_threads: Torch threads for training. A config value, not ``workers``: the
+        training_threads: Torch threads for training. A config value, not a worker count: the
             weights depend on the thread count (floating-point reductions), so it is part of
             the checkpoint's key; for a given count they are the same run to run.
+        learned_controls: The controls the learner supplies (indices into the task's control
+            vector; empty: all of them). The rally car's learner steers: ``[0]``.
     """
 
-    output_dir: str = "results/imitation"
-    plant: CartPoleParams = dataclasses.field(default_factory=CartPoleParams)
     demonstrations: DemonstrationConfig = dataclasses.field(default_factory=DemonstrationConfig)
     heldout: DemonstrationConfig = dataclasses.field(
         default_factory=lambda: DemonstrationConfig(episodes=15, seed=1)
@@ -157,70 +91,75 @@ class ImitationConfig:
         default_factory=lambda: TrainingConfig(learning_rate=2e-3, max_epochs=250, patience=40)
     )  # a higher rate converges in ~170 epochs; patience rides out dropout noise
     training_seed: int = 0
-    control_period: float = 0.02  # 50 Hz: the paper's 40-60 Hz band, and Gym's tau
-    policy: PolicyConfig = dataclasses.field(default_factory=PolicyConfig)
-    mpc: MpcConfig = dataclasses.field(default_factory=MpcConfig)
-    simulator: SimulatorConfig = dataclasses.field(default_factory=gym_simulator_config)
-    evaluation: ImitationEvaluationConfig = dataclasses.field(
-        default_factory=ImitationEvaluationConfig
-    )
-    reuse: bool = True  # a re-run after an interruption skips finished stages
-    workers: int = 2  # demonstration processes (the data do not depend on it)
     training_threads: int = 2  # this machine's cores; 1 -> 2 measured 16.4 -> 13.6 s / 12 epochs
+    learned_controls: list[int] = dataclasses.field(default_factory=list)
 
-    def validate(self) -> None:
-        """Writes the loop's period and force limit into the boxes, then raises ValueError
-        naming the first bad field."""
-        check_positive("ImitationConfig", control_period=self.control_period)
+    def validate(self, num_controls: int | None = None) -> None:
+        """Raises ValueError naming the first bad field (``num_controls``: the task's, to check
+        ``learned_controls`` against)."""
         check_config_tree(self, "ImitationConfig")
-        share_loop_settings(self, "ImitationConfig", self.loop_fields())
-        self.plant.validate()
         self.demonstrations.validate()
         self.heldout.validate()
         self.network.validate()
         self.training.validate()
-        self.mpc.validate()
-        self.policy.validate()
-        self.evaluation.validate()
+        if not (isinstance(self.training_threads, int) and self.training_threads >= 1):
+            raise ValueError(
+                "ImitationConfig.training_threads must be an int >= 1, got "
+                f"{self.training_threads!r}"
+            )
+        if len(set(self.learned_controls)) != len(self.learned_controls):
+            raise ValueError(
+                f"ImitationConfig.learned_controls repeats a control: {self.learned_controls}"
+            )
+        for index in self.learned_controls:
+            if num_controls is not None and not 0 <= index < num_controls:
+                raise ValueError(
+                    f"ImitationConfig.learned_controls names control {index}; the task has "
+                    f"{num_controls} (indices 0..{num_controls - 1})"
+                )
 
-    @staticmethod
-    def loop_fields() -> dict[str, list[str]]:
-        """The loop's two declarations and the box fields that copy them."""
-        return {
-            "control_period": ["mpc.period", "policy.period"],
-            "plant.force_limit": ["mpc.force_limit", "policy.force_limit"],
-        }
+    def label_columns(self, num_controls: int) -> list[int]:
+        """The columns of the demonstrations' controls the learner is trained on."""
+        return list(self.learned_controls) or list(range(num_controls))
 
 
 def demonstrations_stage(
+    task: Task,
     config: DemonstrationConfig,
-    loop: tuple,
+    loop: tuple[MpcConfig, SimulatorConfig],
     path: Path,
     reuse: bool,
     progress: bool,
     workers: int = 1,
 ) -> Demonstrations:
-    """The demonstrations of ``config`` in the closed loop ``loop = (plant, mpc, simulator)``:
-    read from ``path`` when it holds them (same key), else collected and saved there."""
-    plant, mpc, simulator = loop
+    """The demonstrations of ``config`` for ``task`` in the closed loop ``loop = (mpc,
+    simulator)``: read from ``path`` when it holds them (same key), else collected and saved
+    there."""
+    mpc, simulator = loop
 
     def collect() -> dict[str, np.ndarray]:
-        collected = collect_demonstrations(config, progress, workers, plant, mpc, simulator)
+        collected = collect_demonstrations(task, config, mpc, simulator, progress, workers)
         arrays = {f.name: getattr(collected, f.name) for f in dataclasses.fields(collected)}
         return arrays | {"config_yaml": np.array(collected.config_yaml)}
 
-    key = settings_key(demonstrations=config, plant=plant, mpc=mpc, simulator=simulator)
+    setup = demonstration_setup(task, config, mpc, simulator)
+    key = settings_key(setup=setup)
     arrays = ArtifactCache(reuse).arrays(path, key, collect)
     return Demonstrations(**(arrays | {"config_yaml": str(arrays["config_yaml"])}))
 
 
 def demonstration_stages(
-    config: ImitationConfig, output: Path, reuse: bool, progress: bool, workers: int
+    task: Task,
+    config: ImitationConfig,
+    loop: tuple[MpcConfig, SimulatorConfig],
+    output: Path,
+    reuse: bool,
+    progress: bool,
+    workers: int,
 ) -> tuple[Demonstrations, Demonstrations]:
-    """The training and the held-out demonstrations of ``config`` in ``output``."""
-    loop = (config.plant, config.mpc, config.simulator)
+    """The training and the held-out demonstrations of ``config`` for ``task`` in ``output``."""
     return tuple(
-        demonstrations_stage(part, loop, output / name, reuse, progress, workers)
+        demonstrations_stage(task, part, loop, output / name, reuse, progress, workers)
         for part, name in (
             (config.demonstrations, "demonstrations.npz"),
             (config.heldout, "heldout_demonstrations.npz"),
@@ -242,20 +181,20 @@ def training_summary(result, seconds: float) -> dict:
     }
 
 
-def training_stage(config: ImitationConfig, demonstrations, path: Path, progress: bool):
-    """Trains (or reuses) the policy; returns ``(model, training summary)``."""
-    if not (isinstance(config.training_threads, int) and config.training_threads >= 1):
-        raise ValueError(
-            f"ImitationConfig.training_threads must be an int >= 1, got {config.training_threads!r}"
-        )
+def training_stage(
+    config: ImitationConfig, demonstrations, path: Path, reuse: bool, progress: bool
+):
+    """Trains (or reuses) the policy on the ``config.learned_controls`` of the demonstrations'
+    labels; returns ``(model, training summary)``."""
     key = settings_key(
         network=config.network,
         training=config.training,
         demonstrations=demonstrations.config_yaml,
         seed=config.training_seed,
         threads=config.training_threads,
+        controls=config.label_columns(demonstrations.controls.shape[1]),
     )
-    model, extra = ArtifactCache(config.reuse).checkpoint(
+    model, extra = ArtifactCache(reuse).checkpoint(
         path, key, lambda: _fit(config, demonstrations, progress)
     )
     return model, extra["summary"]
@@ -263,9 +202,10 @@ def training_stage(config: ImitationConfig, demonstrations, path: Path, progress
 
 def _fit(config: ImitationConfig, demonstrations, progress: bool):
     """Trains the Bayesian MLP on the demonstrations: ``(model, {"summary": ...})``."""
+    labels = demonstrations.controls[:, config.label_columns(demonstrations.controls.shape[1])]
     network = BayesianMLPConfig(
         input_dim=demonstrations.observations.shape[1],
-        output_dim=1,
+        output_dim=labels.shape[1],
         hidden_sizes=tuple(config.network.hidden_sizes),
         activation=config.network.activation,
         init_dropout_p=config.network.init_dropout_p,
@@ -277,7 +217,7 @@ def _fit(config: ImitationConfig, demonstrations, progress: bool):
         result = train_bayesian_policy(
             network,
             demonstrations.observations,
-            demonstrations.controls,
+            labels,
             config.training,
             seed=config.training_seed,
             progress=progress,

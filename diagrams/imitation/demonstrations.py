@@ -1,19 +1,21 @@
-"""Expert demonstrations: the MPC-DDP expert run under a Simulator from randomised starts.
+"""Expert demonstrations for any task: the MPC-DDP expert run under a Simulator from the task's
+demonstration starts.
 
-Each episode starts either hanging (``theta = pi`` plus noise, the task's start) or anywhere
-(uniform angle and velocities: the recoveries a learner may need). During an episode the
-executed force is perturbed by DART noise (``systems.control.dart_noise.DartNoise``) while the label
-is the expert's own command, so the data shows how the expert recovers from the states a
-slightly wrong learner visits.
+The task supplies what is its own (``diagrams.tasks.base.Task``): the start distribution of
+demonstration episodes (``draw_demonstration_start``: wider than the evaluation's, so the data
+hold the recoveries a learner may need), the learner's observation of a state (``observe``),
+the expert (``make_expert``) and the scale of the demonstration noise per control
+(``demonstration_noise_scale``). During an episode the executed control is perturbed by DART
+noise (``systems.control.dart_noise.DartNoise``) while the label is the expert's own command,
+so the data show how the expert recovers from the states a slightly wrong learner visits.
 
-A sample pairs the observation at ``t_k`` (``[x, xdot, sin theta, cos theta, thetadot]``) with
-the expert's command computed from ``x(t_k)``. Saved as ``.npz`` with the config (YAML) and seed.
+A sample pairs the observation at ``t_k`` with the expert's command computed from ``x(t_k)``.
+Saved as ``.npz`` with the setup (YAML) that made them.
 """
 
 import dataclasses
 import functools
 import io
-import math
 from pathlib import Path
 
 import numpy as np
@@ -22,43 +24,33 @@ from pydrake.systems.analysis import SimulatorConfig
 
 from diagrams.builders import MakeClosedLoopDiagram
 from diagrams.runtime.backends import check_workers, run_ordered
+from diagrams.runtime.cache import canonical
 from diagrams.runtime.outputs import atomic_path
-from diagrams.tasks.cartpole import CartPoleTask, gym_simulator_config, state_to_observation
+from diagrams.tasks.base import Task
 from systems.atomic import reading
 from systems.control.dart_noise import DartNoise
-from systems.control.mpc import DdpMpcController, MpcConfig
-from systems.plants.cartpole import CartPoleParams
-from systems.validation import check_between, check_count, check_non_negative, check_positive
+from systems.control.mpc import MpcConfig
+from systems.validation import check_count, check_non_negative, check_positive
 
 
 @dataclasses.dataclass
 class DemonstrationConfig:
-    """How the demonstrations are collected.
+    """How many demonstrations, how long, how noisy.
 
     Attributes:
         episodes: Number of expert episodes.
         duration: Seconds per episode.
-        hanging_fraction: Share of episodes starting near the hanging state.
-        hanging_x_range: ``|x0|`` bound (m) of hanging starts.
-        hanging_theta_range: ``|theta0 - pi|`` bound (rad) of hanging starts.
-        random_x_range: ``|x0|`` bound of the other starts.
-        random_xdot_range: ``|xdot0|`` bound of the other starts.
-        random_thetadot_range: ``|thetadot0|`` bound of the other starts (any angle).
-        noise_std_max: DART noise std (N) per episode is uniform in ``[0, noise_std_max]``.
-        seed: Seed of every draw.
+        noise_std_max: Each episode's DART noise std is uniform in ``[0, noise_std_max]``
+            times the task's ``demonstration_noise_scale`` (per control, in its units).
+        seed: Seed of every draw (starts, noise levels, noise streams).
 
-    The expert, the plant and the integrator are the job's own (``DemonstrationSetup``).
+    The starts, the observation and the noise's units are the task's; the expert, the plant
+    and the integrator are the job's.
     """
 
-    episodes: int = 150  # 60k samples: 100/100 learner swing-ups (100 episodes gave 89/100)
-    duration: float = 8.0  # the task's episode length: swing-up plus holding
-    hanging_fraction: float = 0.6  # most data on the task's own start distribution
-    hanging_x_range: float = 0.2  # the task's start spread
-    hanging_theta_range: float = 0.1  # the task's start spread
-    random_x_range: float = 1.0  # recoveries away from the centre
-    random_xdot_range: float = 1.0
-    random_thetadot_range: float = 8.0  # a spinning pole: the learner's typical failure
-    noise_std_max: float = 3.0  # up to 30% of the force limit: visible recoveries
+    episodes: int = 150  # 60k cart-pole samples: 100/100 learner swing-ups (100 gave 89/100)
+    duration: float = 8.0  # the cart-pole's episode length: swing-up plus holding
+    noise_std_max: float = 3.0  # the cart-pole: up to 3 N, 30% of the force limit
     seed: int = 0
 
     def validate(self) -> None:
@@ -66,34 +58,24 @@ class DemonstrationConfig:
         owner = "DemonstrationConfig"
         check_count(owner, episodes=self.episodes)
         check_positive(owner, duration=self.duration)
-        check_between(owner, 0.0, 1.0, hanging_fraction=self.hanging_fraction)
-        check_non_negative(
-            owner,
-            hanging_x_range=self.hanging_x_range,
-            hanging_theta_range=self.hanging_theta_range,
-            random_x_range=self.random_x_range,
-            random_xdot_range=self.random_xdot_range,
-            random_thetadot_range=self.random_thetadot_range,
-            noise_std_max=self.noise_std_max,
-        )
+        check_non_negative(owner, noise_std_max=self.noise_std_max)
 
 
 @dataclasses.dataclass
 class DemonstrationSetup:
-    """Everything that makes a set of demonstrations: how they are drawn, and the closed loop
-    (plant, expert, integrator) that runs them. Stored with the data as YAML.
+    """Everything that makes a set of demonstrations, stored with the data as YAML.
 
     Attributes:
-        demonstrations: Episodes, starts, noise, seed.
-        plant: The true plant's parameters.
+        demonstrations: Episodes, noise, seed.
+        task: The task's own settings (``Task.settings``), canonical text.
         mpc: The expert.
         simulator: Drake's integrator settings.
     """
 
     demonstrations: DemonstrationConfig = dataclasses.field(default_factory=DemonstrationConfig)
-    plant: CartPoleParams = dataclasses.field(default_factory=CartPoleParams)
+    task: str = ""
     mpc: MpcConfig = dataclasses.field(default_factory=MpcConfig)
-    simulator: SimulatorConfig = dataclasses.field(default_factory=gym_simulator_config)
+    simulator: SimulatorConfig = dataclasses.field(default_factory=SimulatorConfig)
 
 
 @dataclasses.dataclass
@@ -101,9 +83,9 @@ class Demonstrations:
     """Observation / expert-label pairs.
 
     Attributes:
-        observations: ``(S, 5)``.
-        controls: Expert commands ``(S, 1)`` (the labels).
-        states: Full states ``(S, 4)``.
+        observations: ``(S, o)``: the task's observation of each state.
+        controls: Expert commands ``(S, m)`` (the labels, every control of the task).
+        states: Full states ``(S, n)``.
         times: Time of each sample within its episode ``(S,)``.
         episodes: Episode index of each sample ``(S,)``.
         config_yaml: The ``DemonstrationSetup`` that made them (YAML).
@@ -132,112 +114,95 @@ class Demonstrations:
         )
 
 
-def draw_start(config: DemonstrationConfig, rng: np.random.Generator) -> np.ndarray:
-    """One initial state from the config's start distribution."""
-    if rng.uniform() < config.hanging_fraction:
-        return np.array(
-            [
-                rng.uniform(-config.hanging_x_range, config.hanging_x_range),
-                0.0,
-                math.pi + rng.uniform(-config.hanging_theta_range, config.hanging_theta_range),
-                0.0,
-            ]
-        )
-    return np.array(
-        [
-            rng.uniform(-config.random_x_range, config.random_x_range),
-            rng.uniform(-config.random_xdot_range, config.random_xdot_range),
-            rng.uniform(-math.pi, math.pi),
-            rng.uniform(-config.random_thetadot_range, config.random_thetadot_range),
-        ]
-    )
+ARRAYS = ("observations", "controls", "states", "times", "episodes")
+"""The arrays of a demonstrations file (beside ``config_yaml``)."""
 
 
 class _EpisodeRunner:
-    """Runs demonstration episodes on one expert diagram (one per process)."""
+    """Runs demonstration episodes on one expert diagram (one per process); Drake's integrator
+    settings travel to a worker as YAML text (they do not pickle)."""
 
-    def __init__(self, setup_yaml: str) -> None:
-        setup = demonstration_config_from_yaml(setup_yaml)
-        self.setup = setup
-        self.noise = DartNoise(setup.mpc.period, 0.0, setup.mpc.force_limit)
-        task = CartPoleTask(setup.plant)
-        expert = DdpMpcController(task.expert_model(), setup.mpc)
-        self.loop = MakeClosedLoopDiagram(task, expert, setup.mpc.period, actuator=self.noise)
+    def __init__(self, task: Task, mpc: MpcConfig, simulator_yaml: str, duration: float):
+        self.simulator = yaml_load_typed(schema=SimulatorConfig, data=simulator_yaml)
+        self.task, self.duration = task, duration
+        scale = task.demonstration_noise_scale
+        self.noise = DartNoise(mpc.period, 0.0, mpc.force_limit, scale=scale)
+        expert = task.make_expert(config=mpc)
+        self.loop = MakeClosedLoopDiagram(task, expert, mpc.period, actuator=self.noise)
 
     def __call__(self, episode: tuple[int, np.ndarray, float, int]) -> dict[str, np.ndarray]:
         index, start, noise_std, noise_seed = episode
-        setup, loop, noise = self.setup, self.loop, self.noise
-        simulator = loop.create_simulator(start, None, setup.simulator, initialize=False)
+        loop, noise = self.loop, self.noise
+        simulator = loop.create_simulator(start, None, self.simulator, initialize=False)
         context = simulator.get_mutable_context()
         noise.set_noise(noise.GetMyMutableContextFromRoot(context), noise_std, noise_seed)
         simulator.Initialize()
-        simulator.AdvanceTo(setup.demonstrations.duration)
+        simulator.AdvanceTo(self.duration)
         logs = loop.logs(simulator.get_context())
-        count = logs["control"].size
+        count = logs["control"].shape[0]
         states = logs["state"][:count]
         return {
-            "observations": state_to_observation(states),
-            "controls": logs["control"][:, None],
+            "observations": self.task.observe(states),
+            "controls": logs["control"].reshape(count, self.task.num_controls),
             "states": states,
             "times": logs["time"][:count],
             "episodes": np.full(count, index),
         }
 
 
+def demonstration_setup(
+    task: Task, config: DemonstrationConfig, mpc: MpcConfig, simulator: SimulatorConfig
+) -> DemonstrationSetup:
+    """The setup record of demonstrations of ``task`` (what their cache keys cover)."""
+    return DemonstrationSetup(config, canonical(task.settings()), mpc, simulator)
+
+
 def collect_demonstrations(
+    task: Task,
     config: DemonstrationConfig,
+    mpc: MpcConfig,
+    simulator: SimulatorConfig | None = None,
     progress: bool = True,
     workers: int = 1,
-    plant: CartPoleParams | None = None,
-    mpc: MpcConfig | None = None,
-    simulator: SimulatorConfig | None = None,
 ) -> Demonstrations:
-    """Runs the expert episodes and returns their samples.
+    """Runs the expert episodes of ``task`` and returns their samples.
 
     Every episode's start and noise are drawn up front from ``config.seed``, so the data are
     identical for any number of ``workers`` (processes, each with its own diagram).
 
     Args:
-        config: How the episodes are drawn.
+        task: The task (its starts, observation, expert and noise scale).
+        config: How many episodes, how long, how noisy.
+        mpc: The expert's settings (its period is the loop's, its force limit bounds the
+            noisy control).
+        simulator: Drake's integrator settings (default: the task's).
         progress: Show a progress bar.
         workers: Workers (processes, or Ray actors with ``--backend ray``).
-        plant, mpc, simulator: The closed loop (defaults: Gym's cart-pole, the default expert,
-            Gym's explicit Euler).
     """
     config.validate()
     check_workers(workers)
-    setup = DemonstrationSetup(
-        config,
-        CartPoleParams() if plant is None else plant,
-        MpcConfig() if mpc is None else mpc,
-        gym_simulator_config() if simulator is None else simulator,
-    )
+    simulator = task.simulator_config() if simulator is None else simulator
+    setup = demonstration_setup(task, config, mpc, simulator)
     rng = np.random.default_rng(config.seed)
     episodes = []
     for index in range(config.episodes):
-        start = draw_start(config, rng)
+        start = task.draw_demonstration_start(rng)
         noise_std = float(rng.uniform(0.0, config.noise_std_max))
         episodes.append((index, start, noise_std, int(rng.integers(2**31))))
-    config_yaml = yaml_dump_typed(setup)
-    make_runner = functools.partial(_EpisodeRunner, config_yaml)
+    setup_yaml = yaml_dump_typed(setup)
+    simulator_yaml = yaml_dump_typed(simulator)
+    make_runner = functools.partial(_EpisodeRunner, task, mpc, simulator_yaml, config.duration)
     description = "demonstrations" if progress else None
     results = run_ordered(make_runner, episodes, workers, description)
     arrays = {key: np.concatenate([r[key] for r in results]) for key in results[0]}
-    return Demonstrations(config_yaml=config_yaml, **arrays)
+    return Demonstrations(config_yaml=setup_yaml, **arrays)
 
 
 def save_demonstrations(path: str | Path, demonstrations: Demonstrations) -> Path:
     """Writes ``.npz`` (arrays + config YAML) atomically."""
     buffer = io.BytesIO()
-    np.savez_compressed(
-        buffer,
-        observations=demonstrations.observations,
-        controls=demonstrations.controls,
-        states=demonstrations.states,
-        times=demonstrations.times,
-        episodes=demonstrations.episodes,
-        config_yaml=np.array(demonstrations.config_yaml),
-    )
+    arrays = {name: getattr(demonstrations, name) for name in ARRAYS}
+    np.savez_compressed(buffer, **arrays, config_yaml=np.array(demonstrations.config_yaml))
     with atomic_path(path) as temporary:
         temporary.write_bytes(buffer.getvalue())
     return Path(path)
@@ -246,24 +211,11 @@ def save_demonstrations(path: str | Path, demonstrations: Demonstrations) -> Pat
 def load_demonstrations(path: str | Path) -> Demonstrations:
     """Reads what ``save_demonstrations`` wrote; raises ValueError naming a missing array."""
     with reading(path, "demonstrations file (.npz)"), np.load(path, allow_pickle=False) as data:
-        missing = {
-            "observations",
-            "controls",
-            "states",
-            "times",
-            "episodes",
-            "config_yaml",
-        } - set(data.files)
+        missing = {*ARRAYS, "config_yaml"} - set(data.files)
         if missing:
             raise ValueError(f"{path}: not a demonstrations file, missing {sorted(missing)}")
-        return Demonstrations(
-            observations=data["observations"],
-            controls=data["controls"],
-            states=data["states"],
-            times=data["times"],
-            episodes=data["episodes"],
-            config_yaml=str(data["config_yaml"]),
-        )
+        arrays = {name: data[name] for name in ARRAYS}
+        return Demonstrations(config_yaml=str(data["config_yaml"]), **arrays)
 
 
 def demonstration_config_from_yaml(text: str) -> DemonstrationSetup:

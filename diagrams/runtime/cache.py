@@ -13,7 +13,7 @@ import functools
 import hashlib
 import io
 import json
-from collections.abc import Callable
+from collections.abc import Callable, Mapping
 from pathlib import Path
 from typing import Any
 
@@ -27,9 +27,13 @@ KEY_ENTRY = "cache_key"
 """Where an artifact stores its key (checkpoint extra / ``.npz`` entry)."""
 
 
-def _canonical(value: Any) -> str:
+def canonical(value: Any) -> str:
+    """``value`` as canonical text: a typed config as ``yaml_dump_typed`` writes it, a mapping
+    entry by entry (sorted by name, each entry canonical), anything else as sorted JSON."""
     if dataclasses.is_dataclass(value) or hasattr(type(value), "__fields__"):
         return yaml_dump_typed(value)
+    if isinstance(value, Mapping):
+        return "".join(f"{name}\n{canonical(value[name])}\n" for name in sorted(value))
     return json.dumps(to_jsonable(value), sort_keys=True)
 
 
@@ -60,7 +64,7 @@ def settings_key(**parts: Any) -> str:
     digest = hashlib.sha256()
     digest.update(f"source\n{source_digest()}\n".encode())
     for name in sorted(parts):
-        digest.update(f"{name}\n{_canonical(parts[name])}\n".encode())
+        digest.update(f"{name}\n{canonical(parts[name])}\n".encode())
     return digest.hexdigest()
 
 

@@ -8,12 +8,14 @@ thetadot]`` (``state_to_observation``) or, in the camera job, rendered frames
 (``diagrams.tasks.cartpole_camera``).
 """
 
+import dataclasses
 import math
 from collections.abc import Mapping
 
 import numpy as np
 from pydrake.systems.analysis import SimulatorConfig
 
+from systems.control.mpc import DdpMpcController, MpcConfig
 from systems.observation import StateFeatureObservation, angle_features, wrap_angle
 from systems.plants.cartpole import (
     PARAMETER_NAMES,
@@ -22,6 +24,7 @@ from systems.plants.cartpole import (
     CartPoleParams,
     CartPolePlant,
 )
+from systems.validation import check_between, check_non_negative
 
 SUCCESS_X_LIMIT = 2.4
 """The paper's (and Gym's) success bound on ``|x_T|`` in m."""
@@ -63,6 +66,61 @@ def draw_hanging_start(
     )
 
 
+@dataclasses.dataclass
+class CartPoleDemonstrationStarts:
+    """Where the cart-pole's demonstration episodes start: near the hanging state (the task's
+    own starts) or anywhere (uniform angle and velocities: the recoveries a learner may need).
+
+    Attributes:
+        hanging_fraction: Share of episodes starting near the hanging state.
+        hanging_x_range: ``|x0|`` bound (m) of hanging starts.
+        hanging_theta_range: ``|theta0 - pi|`` bound (rad) of hanging starts.
+        random_x_range: ``|x0|`` bound of the other starts.
+        random_xdot_range: ``|xdot0|`` bound of the other starts.
+        random_thetadot_range: ``|thetadot0|`` bound of the other starts (any angle).
+    """
+
+    hanging_fraction: float = 0.6  # most data on the task's own start distribution
+    hanging_x_range: float = 0.2  # the task's start spread
+    hanging_theta_range: float = 0.1  # the task's start spread
+    random_x_range: float = 1.0  # recoveries away from the centre
+    random_xdot_range: float = 1.0
+    random_thetadot_range: float = 8.0  # a spinning pole: the learner's typical failure
+
+    def validate(self) -> None:
+        """Raises ValueError naming the bad field."""
+        owner = "CartPoleDemonstrationStarts"
+        check_between(owner, 0.0, 1.0, hanging_fraction=self.hanging_fraction)
+        check_non_negative(
+            owner,
+            hanging_x_range=self.hanging_x_range,
+            hanging_theta_range=self.hanging_theta_range,
+            random_x_range=self.random_x_range,
+            random_xdot_range=self.random_xdot_range,
+            random_thetadot_range=self.random_thetadot_range,
+        )
+
+    def draw(self, rng: np.random.Generator) -> np.ndarray:
+        """One initial state ``[x, xdot, theta, thetadot]``."""
+        if rng.uniform() < self.hanging_fraction:
+            return np.array(
+                [
+                    rng.uniform(-self.hanging_x_range, self.hanging_x_range),
+                    0.0,
+                    math.pi + rng.uniform(-self.hanging_theta_range, self.hanging_theta_range),
+                    0.0,
+                ]
+            )
+        return np.array(
+            [
+                rng.uniform(-self.random_x_range, self.random_x_range),
+                rng.uniform(-self.random_xdot_range, self.random_xdot_range),
+                rng.uniform(-math.pi, math.pi),
+                rng.uniform(-self.random_thetadot_range, self.random_thetadot_range),
+            ]
+        )
+
+
 def state_to_observation(states: np.ndarray) -> np.ndarray:
     """``[x, xdot, theta, thetadot]`` rows to ``[x, xdot, sin theta, cos theta, thetadot]``."""
     return angle_features(states, ANGLE_INDICES)
@@ -74,16 +132,26 @@ class CartPoleTask:
     Args:
         params: The true plant's nominal parameters (default Gym's); the expert's model starts
             from the same values.
+        demonstration_starts: Where demonstration episodes start (default
+            ``CartPoleDemonstrationStarts()``).
     """
 
     name = "cartpole"
     num_states = 4
     num_controls = 1
     parameter_names = PARAMETER_NAMES
+    demonstration_noise_scale = (1.0,)  # noise in newtons
 
-    def __init__(self, params: CartPoleParams | None = None) -> None:
+    def __init__(
+        self,
+        params: CartPoleParams | None = None,
+        demonstration_starts: CartPoleDemonstrationStarts | None = None,
+    ) -> None:
         self.params = CartPoleParams() if params is None else params
         self.params.validate()
+        starts = demonstration_starts
+        self.demonstration_starts = CartPoleDemonstrationStarts() if starts is None else starts
+        self.demonstration_starts.validate()
 
     def make_plant(self) -> CartPolePlant:
         """A ``CartPolePlant`` with ``params``."""
@@ -108,6 +176,22 @@ class CartPoleTask:
     def expert_model(self) -> CartPoleModel:
         """Gym's equations with ``params``."""
         return CartPoleModel(self.params)
+
+    def make_expert(self, config: MpcConfig | None = None) -> DdpMpcController:
+        """The MPC-DDP expert on ``expert_model()`` (default ``MpcConfig()``)."""
+        return DdpMpcController(self.expert_model(), MpcConfig() if config is None else config)
+
+    def observe(self, states: np.ndarray) -> np.ndarray:
+        """``state_to_observation``."""
+        return state_to_observation(states)
+
+    def draw_demonstration_start(self, rng: np.random.Generator) -> np.ndarray:
+        """``demonstration_starts.draw``."""
+        return self.demonstration_starts.draw(rng)
+
+    def settings(self) -> dict[str, object]:
+        """The plant's parameters and the demonstration starts."""
+        return {"params": self.params, "demonstration_starts": self.demonstration_starts}
 
     def simulator_config(self) -> SimulatorConfig:
         """``gym_simulator_config``."""

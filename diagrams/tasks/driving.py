@@ -19,7 +19,7 @@ from pydrake.systems.analysis import SimulatorConfig
 
 from diagrams.tasks.driving_cost import TrackCost, TrackCostConfig
 from systems.control.mpc import DdpMpcController, MpcConfig
-from systems.observation import StateFeatureObservation
+from systems.observation import StateFeatureObservation, angle_features
 from systems.plants.bicycle import (
     PARAMETER_NAMES,
     BicycleModel,
@@ -92,6 +92,7 @@ class DrivingTask:
     num_states = 6
     num_controls = 2
     parameter_names = PARAMETER_NAMES
+    demonstration_noise_scale = (0.05, 0.0)  # steering only (commands in [-1, 1]); throttle clean
 
     def __init__(
         self,
@@ -161,6 +162,24 @@ class DrivingTask:
     def make_state_observation(self) -> StateFeatureObservation:
         """``[x, y, sin yaw, cos yaw, vx, vy, yaw_rate]``."""
         return StateFeatureObservation(6, (2,))
+
+    def observe(self, states: np.ndarray) -> np.ndarray:
+        """``[x, y, sin yaw, cos yaw, vx, vy, yaw_rate]`` of each state."""
+        return angle_features(states, (2,))
+
+    def draw_demonstration_start(self, rng: np.random.Generator) -> np.ndarray:
+        """The evaluation's starts (``draw_start``): the offsets and heading errors already
+        show the expert's recoveries."""
+        return self.draw_start(rng)
+
+    def settings(self) -> dict[str, object]:
+        """The track, the car, the starts and the obstacles."""
+        return {
+            "track": self.track.config,
+            "params": self.params,
+            "start": self.start,
+            "obstacles": self.obstacles.tolist(),
+        }
 
     def draw_start(self, rng: np.random.Generator) -> np.ndarray:
         """On the centreline at a uniform arc length, offset and turned (``start``)."""

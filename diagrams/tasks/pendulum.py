@@ -26,8 +26,8 @@ import numpy as np
 from pydrake.examples import PendulumGeometry, PendulumPlant
 from pydrake.systems.analysis import SimulatorConfig
 
-from systems.control.mpc import MpcConfig
-from systems.observation import StateFeatureObservation, wrap_angle
+from systems.control.mpc import DdpMpcController, MpcConfig
+from systems.observation import StateFeatureObservation, angle_features, wrap_angle
 from systems.plants.pendulum import PARAMETER_NAMES, PendulumModel, check_pendulum_parameters
 from systems.switch import SwitchConfig
 
@@ -101,6 +101,7 @@ class PendulumTask:
     num_states = 2
     num_controls = 1
     parameter_names = PARAMETER_NAMES
+    demonstration_noise_scale = (0.1,)  # N m per unit: a noise_std_max of 3 is 15% of 2 N m
 
     def __init__(self, torque_limit: float = TORQUE_LIMIT) -> None:
         if not (math.isfinite(torque_limit) and torque_limit > 0):
@@ -138,6 +139,27 @@ class PendulumTask:
     def expert_model(self) -> PendulumModel:
         """``PendulumModel`` with the nominal ``PendulumParams()``."""
         return PendulumModel()
+
+    def make_expert(self, config: MpcConfig | None = None) -> DdpMpcController:
+        """The MPC-DDP expert on ``expert_model()`` (default ``pendulum_mpc_config`` at this
+        task's torque limit)."""
+        config = pendulum_mpc_config(self.torque_limit) if config is None else config
+        return DdpMpcController(self.expert_model(), config)
+
+    def observe(self, states: np.ndarray) -> np.ndarray:
+        """``[sin theta, cos theta, thetadot]`` of each state."""
+        return angle_features(states, ANGLE_INDICES)
+
+    def draw_demonstration_start(self, rng: np.random.Generator) -> np.ndarray:
+        """Half the episodes from the task's starts, half anywhere (uniform angle, ``|thetadot|``
+        up to 4 rad/s: the recoveries)."""
+        if rng.uniform() < 0.5:
+            return self.draw_start(rng)
+        return np.array([rng.uniform(-math.pi, math.pi), rng.uniform(-4.0, 4.0)])
+
+    def settings(self) -> dict[str, object]:
+        """The torque limit."""
+        return {"torque_limit": self.torque_limit}
 
     def simulator_config(self) -> SimulatorConfig:
         """Explicit Euler at the 50 Hz control period (the step the expert's model takes)."""

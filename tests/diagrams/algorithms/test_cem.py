@@ -13,6 +13,8 @@ from diagrams.disturbances import parameter_change
 from diagrams.experiments.cartpole_state import CartPoleStateConfig, build_rollout
 from diagrams.imitation.demonstrations import DemonstrationConfig, collect_demonstrations
 from diagrams.runtime.pool import RolloutPool
+from diagrams.tasks.cartpole import CartPoleTask
+from systems.control.mpc import MpcConfig
 from systems.learning import BayesianMLPConfig, TrainingConfig, save_checkpoint
 from systems.learning import train_bayesian_policy as train
 
@@ -37,7 +39,7 @@ TINY_CEM = CemConfig(
 def factory(tmp_path_factory):
     """A real (small, briefly trained) policy checkpoint and the rollout factory for it."""
     demonstrations = collect_demonstrations(
-        DemonstrationConfig(episodes=2, duration=3.0), progress=False
+        CartPoleTask(), DemonstrationConfig(episodes=2, duration=3.0), MpcConfig(), progress=False
     )
     result = train(
         BayesianMLPConfig(input_dim=5, output_dim=1, hidden_sizes=(16, 16)),

@@ -21,6 +21,7 @@ from diagrams.tasks.cartpole_camera import (
     stack_frames,
     stack_indices,
 )
+from systems.control.mpc import MpcConfig
 from systems.learning import (
     BayesianMLP,
     BayesianMLPConfig,
@@ -84,7 +85,10 @@ def test_stack_indices_restart_at_every_episode():
 
 def test_training_frames_contain_no_novel_object_pixels():
     demonstrations = collect_demonstrations(
-        DemonstrationConfig(episodes=2, duration=1.0, seed=3), progress=False
+        CartPoleTask(),
+        DemonstrationConfig(episodes=2, duration=1.0, seed=3),
+        MpcConfig(),
+        progress=False,
     )
     rendered = render_frames(demonstrations.states, check_labels=True, progress=False)
     assert rendered.novel_object_pixels.shape == (len(demonstrations),)

@@ -5,7 +5,7 @@ from pydrake.common.yaml import yaml_dump_typed
 
 from diagrams.experiments.cartpole_state import CartPoleStateConfig
 from diagrams.experiments.expert_recovery import ExpertRecoveryConfig
-from diagrams.experiments.imitation import ImitationConfig
+from diagrams.experiments.imitation import ImitationJobConfig
 from diagrams.experiments.swingup import SwingUpConfig
 from diagrams.experiments.vision.config import (
     CartPoleVisionConfig,
@@ -18,7 +18,7 @@ JOBS = {
     "cartpole_state": CartPoleStateConfig,
     "cartpole_vision": CartPoleVisionConfig,
     "expert_recovery": ExpertRecoveryConfig,
-    "imitation": ImitationConfig,
+    "imitation": ImitationJobConfig,
     "swingup": SwingUpConfig,
 }
 
@@ -98,8 +98,8 @@ def test_a_box_copy_of_a_loop_setting_is_refused_and_the_error_names_both_places
 
 LOOP_BOXES = {  # schema -> (the boxes that take the period, those that take the force limit)
     CartPoleVisionConfig: ({"mpc", "policy", "switch", "camera"}, {"mpc", "policy", "switch"}),
-    CartPoleStateConfig: ({"switch"}, {"switch"}),
-    ImitationConfig: ({"mpc", "policy"}, {"mpc", "policy"}),
+    CartPoleStateConfig: ({"mpc", "policy", "switch"}, {"mpc", "policy", "switch"}),
+    ImitationJobConfig: ({"mpc", "policy"}, {"mpc", "policy"}),
     SwingUpConfig: ({"mpc"}, {"mpc"}),
 }
 
@@ -108,16 +108,12 @@ LOOP_BOXES = {  # schema -> (the boxes that take the period, those that take the
 def test_the_loop_is_declared_once_and_every_box_takes_it(schema):
     period_boxes, limit_boxes = LOOP_BOXES[schema]
     loop = "{control_period: 0.025, plant: {force_limit: 7.5}}"
-    text = f"imitation: {loop}" if schema is CartPoleStateConfig else loop
-    config = load_config(schema, text=text)
+    config = load_config(schema, text=loop)
     config.validate()
     for box in period_boxes:
         assert getattr(config, box).period == 0.025, box
     for box in limit_boxes:
         assert getattr(config, box).force_limit == 7.5, box
-    if schema is CartPoleStateConfig:
-        assert config.imitation.mpc.period == config.imitation.policy.period == 0.025
-        assert config.imitation.mpc.force_limit == config.imitation.policy.force_limit == 7.5
 
 
 def test_every_recovery_expert_takes_the_loop_settings():
@@ -130,10 +126,10 @@ def test_every_recovery_expert_takes_the_loop_settings():
         assert (mpc.period, mpc.force_limit) == (0.025, 7.5)
 
 
-def test_the_state_job_refuses_a_second_declaration_in_its_imitation_part():
-    config = load_config(CartPoleStateConfig, text="imitation: {mpc: {force_limit: 8.0}}")
+def test_the_state_job_refuses_a_second_declaration_in_its_expert():
+    config = load_config(CartPoleStateConfig, text="mpc: {force_limit: 8.0}")
     with pytest.raises(ValueError, match="mpc.force_limit is 8.0"):
-        config.imitation.validate()
+        config.validate()
 
 
 @pytest.mark.parametrize(
@@ -151,8 +147,8 @@ def test_the_state_job_refuses_a_second_declaration_in_its_imitation_part():
             "NetworkConfig.hidden_sizes[1]",
         ),
         (
-            CartPoleStateConfig,
-            "imitation: {evaluation: {disturbance_time_range: [2.0, 1.0]}}",
+            ImitationJobConfig,
+            "evaluation: {disturbance_time_range: [2.0, 1.0]}",
             "ImitationEvaluationConfig.disturbance_time_range",
         ),
         (
@@ -162,8 +158,8 @@ def test_the_state_job_refuses_a_second_declaration_in_its_imitation_part():
         ),
         (
             CartPoleStateConfig,
-            "imitation: {demonstrations: {hanging_fraction: 1.5}}",
-            "DemonstrationConfig.hanging_fraction",
+            "imitation: {demonstrations: {noise_std_max: -1.0}}",
+            "DemonstrationConfig.noise_std_max",
         ),
         (
             CartPoleStateConfig,

@@ -13,15 +13,16 @@ from diagrams.imitation.demonstrations import (
     load_demonstrations,
     save_demonstrations,
 )
-from diagrams.tasks.cartpole import state_to_observation
+from diagrams.tasks.cartpole import CartPoleDemonstrationStarts, CartPoleTask, state_to_observation
 from systems.control.dart_noise import DartNoise
+from systems.control.mpc import MpcConfig
 
 SMALL = DemonstrationConfig(episodes=2, duration=2.0, noise_std_max=3.0, seed=5)
 
 
 @pytest.fixture(scope="module")
 def demonstrations():
-    return collect_demonstrations(SMALL, progress=False)
+    return collect_demonstrations(CartPoleTask(), SMALL, MpcConfig(), progress=False)
 
 
 def test_samples_pair_observation_at_tk_with_the_expert_command(demonstrations):
@@ -49,7 +50,7 @@ def test_executed_force_differs_from_the_label(demonstrations):
 
 
 def test_same_seed_same_data_for_any_worker_count(demonstrations):
-    again = collect_demonstrations(SMALL, progress=False, workers=2)
+    again = collect_demonstrations(CartPoleTask(), SMALL, MpcConfig(), progress=False, workers=2)
     np.testing.assert_array_equal(again.controls, demonstrations.controls)
     np.testing.assert_array_equal(again.states, demonstrations.states)
 
@@ -91,6 +92,6 @@ def test_dart_noise_is_seeded_zero_mean_and_clipped():
 
 def test_bad_demonstration_config_raises_naming_the_field():
     with pytest.raises(ValueError, match="episodes"):
-        collect_demonstrations(DemonstrationConfig(episodes=0))
-    with pytest.raises(ValueError, match="hanging_fraction"):
-        collect_demonstrations(DemonstrationConfig(hanging_fraction=1.5))
+        collect_demonstrations(CartPoleTask(), DemonstrationConfig(episodes=0), MpcConfig())
+    with pytest.raises(ValueError, match="CartPoleDemonstrationStarts.hanging_fraction"):
+        CartPoleTask(demonstration_starts=CartPoleDemonstrationStarts(hanging_fraction=1.5))
