@@ -247,7 +247,7 @@ class HybridDiagram(ClosedLoopDiagram):
         in force over ``[time[k], time[k+1])`` (computed from the observation at ``time[k]``).
         """
         logs = super().logs(context)
-        count = logs["control"].size
+        count = logs["control"].shape[0]
         logs["mode"] = self.mode_logger.FindLog(context).data()[0][1:][:count].copy()
         logs["uncertainty"] = self.uncertainty_logger.FindLog(context).data().T[1:][:count].copy()
         if self.signals_logger is not None:
@@ -275,13 +275,16 @@ def _check_hybrid_ports(task: Task, policy, expert, switch, observation, signal=
         policy,
         "policy",
         inputs={"observation": observation_size},
-        outputs={"control": m, "uncertainty": 3},
+        outputs={"control": None, "uncertainty": 3},
     )
+    learned = policy.GetOutputPort("control").size()
+    if learned > m:
+        raise ValueError(f"policy: its control has {learned} entries, the plant takes {m}")
     check_ports(expert, "expert", inputs={"state": n}, outputs={"control": m})
     check_ports(
         switch,
         "switch",
-        inputs={"learner_control": m, "expert_control": m, "uncertainty": 3},
+        inputs={"learner_control": learned, "expert_control": m, "uncertainty": 3},
         outputs={"control": m, "mode": 1},
     )
 
@@ -343,9 +346,11 @@ def MakeHybridDiagram(  # noqa: N802 (Drake naming)
     Every box can be replaced by any system with the same ports:
 
     * ``observation``: input ``state`` (n), output ``observation``;
-    * ``policy``: input ``observation``, outputs ``control`` (m) and ``uncertainty`` (3);
+    * ``policy``: input ``observation``, outputs ``control`` (m, or fewer: the controls it
+      learned, e.g. the rally car's steering) and ``uncertainty`` (3);
     * ``expert``: input ``state`` (n), output ``control`` (m), optional input ``enable`` (1);
-    * ``switch``: inputs ``learner_control``, ``expert_control``, ``uncertainty``; outputs
+    * ``switch``: inputs ``learner_control`` (the policy's size), ``expert_control`` (m),
+      ``uncertainty``; outputs
       ``control``, ``mode`` and optionally ``handover_request`` (wired to ``expert.enable`` so
       the expert idles while the learner drives) and ``learner_enable`` (wired to
       ``policy.enable`` so the policy idles once the expert drives);

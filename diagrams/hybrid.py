@@ -19,7 +19,7 @@ What happens at ``t'`` is a ``diagrams.disturbances.Disturbance``.
 import dataclasses
 import math
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from typing import Protocol, runtime_checkable
 
 import numpy as np
@@ -37,7 +37,7 @@ from diagrams.disturbances import (
 )
 from diagrams.loop_settings import check_loop_settings
 from diagrams.tasks.base import Task
-from systems.control.mpc import DdpMpcController, MpcConfig, SolveStatistics
+from systems.control.mpc import MpcConfig, SolveStatistics
 from systems.policy import BayesianPolicy, PolicyConfig
 from systems.switch import EXPERT, LEARNER, SwitchConfig, UncertaintySwitch
 
@@ -271,10 +271,11 @@ def MakeHybridRollout(  # noqa: N802 (Drake naming)
     switch: SwitchConfig | None = None,
     observation: System | None = None,
     observation_shape: tuple[int, ...] | None = None,
+    learned_controls: Sequence[int] | None = None,
     **rollout_options,
 ) -> HybridRollout:
-    """The project's boxes for ``task``: a ``BayesianPolicy`` of ``model``, a
-    ``DdpMpcController`` on the task's expert model and an ``UncertaintySwitch``.
+    """The project's boxes for ``task``: a ``BayesianPolicy`` of ``model``, the task's
+    MPC-DDP expert (``task.make_expert``) and an ``UncertaintySwitch``.
 
     Args:
         task: The task.
@@ -285,6 +286,9 @@ def MakeHybridRollout(  # noqa: N802 (Drake naming)
             The three must agree on the period and the force limit (ValueError naming each).
         observation: The observation box (default the task's state observation).
         observation_shape: Shape the policy reshapes its observation to (images).
+        learned_controls: The task's controls the model supplies (default: all); the expert
+            supplies the others throughout (the rally car: the learner steers, the expert
+            drives the throttle).
         **rollout_options: ``HybridRollout``'s ``simulator_config``, ``with_geometry``,
             ``terminate_early``, ``reward`` and ``signal``.
     """
@@ -305,13 +309,15 @@ def MakeHybridRollout(  # noqa: N802 (Drake naming)
     )
     observation = task.make_state_observation() if observation is None else observation
     size = observation.GetOutputPort("observation").size()
-    learner = BayesianPolicy(model, size, policy, observation_shape)
-    expert = DdpMpcController(task.expert_model(), mpc)
+    switch_box = UncertaintySwitch(switch, task.num_controls, learned_controls)
+    learned = len(switch_box.learned_controls)
+    learner = BayesianPolicy(model, size, policy, observation_shape, num_controls=learned)
+    expert = task.make_expert(config=mpc)
     return HybridRollout(
         task,
         learner,
         expert,
-        UncertaintySwitch(switch),
+        switch_box,
         observation,
         learner.config.period,
         **rollout_options,

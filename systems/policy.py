@@ -5,11 +5,17 @@
 discrete update draws ``K`` Monte-Carlo dropout samples in one batched forward pass
 (``networks.mc_predict``, dropout sampling on, ``torch.inference_mode``) and stores
 
-* ``control``: the predictive mean, clipped to the force limit;
-* ``uncertainty``: ``[total, epistemic, aleatoric]`` predictive variance of the force, or
+* ``control``: the predictive mean of each of its ``num_controls`` controls, clipped to the
+  force limit;
+* ``uncertainty``: ``[total, epistemic, aleatoric]`` predictive variance of the control, or
   (``PolicyConfig.uncertainty_of = "state"``, for a perception-control model) of the state the
   perception reads from the images, summed over its features in units of their training
   standard deviations.
+
+A vector control's variances are reduced to the switch's scalars by summing them in the units
+its ``PolicyConfig.control_scale`` declares: ``sum_i var_i / control_scale_i ** 2`` for each of
+total, epistemic and aleatoric (one control of scale 1, the cart-pole's force: its variance in
+N^2).
 
 An optional ``enable`` input (the switch's ``learner_enable``) stops the sampling once the
 expert has taken over: the learner's compute is saved as the expert's is while the learner
@@ -58,20 +64,35 @@ UNCERTAINTY_SOURCES = ("control", "state")
 """What ``PolicyConfig.uncertainty_of`` may name: the force, or the perception's state estimate."""
 
 
-def uncertainty_columns(prediction: MCPrediction, uncertainty_of: str = "control") -> np.ndarray:
+def _in_units(variance: torch.Tensor, scale: tuple[float, ...] | None) -> torch.Tensor:
+    """``(batch, m)`` variances summed over the controls in units of ``scale`` (``None``:
+    each control's own units)."""
+    if scale is not None:
+        variance = variance / torch.tensor(scale, dtype=variance.dtype) ** 2
+    return variance.sum(1)
+
+
+def uncertainty_columns(
+    prediction: MCPrediction,
+    uncertainty_of: str = "control",
+    control_scale: tuple[float, ...] | None = None,
+) -> np.ndarray:
     """The ``(batch, 3)`` ``[total, epistemic, aleatoric]`` a :class:`BayesianPolicy` reports.
 
     Args:
         prediction: Monte-Carlo moments (``mc_predict`` or ``mc_predict_head``).
-        uncertainty_of: ``"control"``: the first output's variances (N^2 for the force);
-            ``"state"``: the state estimate's (``prediction.state``), summed over its features
-            in units of their training standard deviations (dimensionless).
+        uncertainty_of: ``"control"``: the controls' variances, summed in the units of
+            ``control_scale`` (N^2 for the cart-pole's force); ``"state"``: the state
+            estimate's (``prediction.state``), summed over its features in units of their
+            training standard deviations (dimensionless).
+        control_scale: Per control, the unit of its variance in the sum (``None``: 1 each).
 
     Raises:
         ValueError: For an unknown ``uncertainty_of``, or ``"state"`` without a state.
     """
     if uncertainty_of == "control":
-        moments = [prediction.total[:, 0], prediction.epistemic[:, 0], prediction.aleatoric[:, 0]]
+        variances = (prediction.total, prediction.epistemic, prediction.aleatoric)
+        moments = [_in_units(variance, control_scale) for variance in variances]
     elif uncertainty_of == "state":
         if prediction.state is None:
             raise ValueError(
@@ -104,6 +125,9 @@ class PolicyConfig:
             (the paper's); ``"state"``: the variances of the state estimate of a
             perception-control model (``forward_with_state``), summed over its features in
             units of their training standard deviations (see ``uncertainty_columns``).
+        control_scale: Per control of the policy, the unit its variance is counted in when
+            a vector control's variances are summed into the ``uncertainty`` port (empty: 1
+            for every control).
     """
 
     period: float = 0.02  # 50 Hz, the expert's rate
@@ -112,6 +136,7 @@ class PolicyConfig:
     seed: int = 0  # one seed per rollout makes the masks reproducible
     sampling: str = "full"  # the paper's MC dropout; "head" is the fast scheme for images
     uncertainty_of: str = "control"  # the force's predictive variance, as in the paper
+    control_scale: list[float] = dataclasses.field(default_factory=list)  # one control, N
 
     def validate(self) -> None:
         """Raises ValueError naming the bad field."""
@@ -128,11 +153,28 @@ class PolicyConfig:
                 f"PolicyConfig.uncertainty_of must be one of {UNCERTAINTY_SOURCES}, "
                 f"got {self.uncertainty_of!r}"
             )
+        for index, scale in enumerate(self.control_scale):
+            if not (math.isfinite(scale) and scale > 0):
+                raise ValueError(
+                    f"PolicyConfig.control_scale[{index}] must be finite and > 0, got {scale}"
+                )
         if self.sampling not in SAMPLING_SCHEMES:
             raise ValueError(
                 f"PolicyConfig.sampling must be one of {sorted(SAMPLING_SCHEMES)}, "
                 f"got {self.sampling!r}"
             )
+
+
+def _controls(prediction: MCPrediction, count: int) -> MCPrediction:
+    """``prediction`` with only its first ``count`` outputs (a model may predict more, e.g. a
+    perception model's state estimate beside the force)."""
+    return dataclasses.replace(
+        prediction,
+        mean=prediction.mean[:, :count],
+        total=prediction.total[:, :count],
+        epistemic=prediction.epistemic[:, :count],
+        aleatoric=prediction.aleatoric[:, :count],
+    )
 
 
 def _has_trunk_and_head(model: torch.nn.Module) -> bool:
@@ -141,15 +183,18 @@ def _has_trunk_and_head(model: torch.nn.Module) -> bool:
 
 
 class BayesianPolicy(LeafSystem):
-    """MC-dropout policy: input ``observation``; outputs ``control`` (1) and ``uncertainty`` (3).
+    """MC-dropout policy: input ``observation``; outputs ``control`` (``num_controls``) and
+    ``uncertainty`` (3).
 
     Args:
         model: A torch module mapping ``(batch, *observation_shape)`` to ``(mean, log_var)`` of
-            shape ``(batch, 1)`` in newtons and log newtons squared.
+            shape ``(batch, num_controls)`` (the cart-pole: newtons and log newtons squared).
         observation_size: Length of the (flattened) observation vector.
-        config: Rate, sample count, force limit, default seed.
+        config: Rate, sample count, force limit, default seed, the controls' units.
         observation_shape: Shape the flat observation is reshaped to before the network
             (default ``(observation_size,)``; an image stack passes e.g. ``(frames, H, W)``).
+        num_controls: The controls the model supplies (e.g. the rally car's steering: 1 of the
+            car's 2).
     """
 
     def __init__(
@@ -158,10 +203,21 @@ class BayesianPolicy(LeafSystem):
         observation_size: int,
         config: PolicyConfig | None = None,
         observation_shape: tuple[int, ...] | None = None,
+        num_controls: int = 1,
     ) -> None:
         super().__init__()
         self.config = PolicyConfig() if config is None else config
         self.config.validate()
+        if not (isinstance(num_controls, int) and num_controls >= 1):
+            raise ValueError(f"num_controls must be an integer >= 1, got {num_controls!r}")
+        scale = self.config.control_scale
+        if scale and len(scale) != num_controls:
+            raise ValueError(
+                f"PolicyConfig.control_scale has {len(scale)} entries for {num_controls} "
+                "controls (one per control, or none)"
+            )
+        self.num_controls = num_controls
+        self._scale = tuple(float(s) for s in scale) if scale else None
         self.model = model
         self.model.eval()
         self._predict = _bound_scheme(self.config.sampling, model)
@@ -187,7 +243,7 @@ class BayesianPolicy(LeafSystem):
         self._observation_port = self.DeclareVectorInputPort("observation", observation_size)
         self._enable_port = self.DeclareVectorInputPort("enable", 1)
         self._seed_index = self.DeclareNumericParameter(BasicVector([float(self.config.seed)]))
-        self._control_index = self.DeclareDiscreteState(1)
+        self._control_index = self.DeclareDiscreteState(num_controls)
         self._uncertainty_index = self.DeclareDiscreteState(3)
         self.DeclareStateOutputPort("control", self._control_index)
         self.DeclareStateOutputPort("uncertainty", self._uncertainty_index)
@@ -202,27 +258,35 @@ class BayesianPolicy(LeafSystem):
         """Sets the dropout-mask seed used when the Simulator initialises ``context``."""
         context.get_mutable_numeric_parameter(self._seed_index).SetAtIndex(0, float(seed))
 
-    def predict(self, observation: np.ndarray) -> tuple[float, np.ndarray]:
-        """One decision outside a simulation: (clipped mean force, [total, epi, alea])
-        (of the force or the state estimate: ``PolicyConfig.uncertainty_of``).
+    def predict(self, observation: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """One decision outside a simulation: (clipped mean controls ``(num_controls,)``,
+        ``[total, epi, alea]``) (of the controls or the state estimate:
+        ``PolicyConfig.uncertainty_of``).
 
         Returns ``(nan, [inf, inf, inf])`` for a non-finite observation or mean; a variance
         that overflows is reported as ``inf``.
         """
+        failed = np.full(self.num_controls, math.nan), np.full(3, math.inf)
         observation = np.asarray(observation, dtype=np.float64).reshape(-1)
         # Non-finite, or beyond float32 (the network's type): no decision can come of it.
         if not np.all(np.abs(observation) <= np.finfo(np.float32).max):
-            return math.nan, np.full(3, math.inf)
+            return failed
         observation = observation.astype(np.float32)
         batch = torch.from_numpy(observation).reshape((1,) + self.observation_shape)
         prediction = self._predict(batch, int(self.config.num_samples))
-        mean = float(prediction.mean[0, 0])
-        uncertainty = uncertainty_columns(prediction, self.config.uncertainty_of)[0]
-        if not math.isfinite(mean):
-            return math.nan, np.full(3, math.inf)
+        mean = prediction.mean[0, : self.num_controls].double().numpy()
+        if mean.size != self.num_controls:
+            raise ValueError(
+                f"the model predicts {mean.size} controls, the policy declares {self.num_controls}"
+            )
+        uncertainty = uncertainty_columns(
+            _controls(prediction, self.num_controls), self.config.uncertainty_of, self._scale
+        )[0]
+        if not np.all(np.isfinite(mean)):
+            return failed
         uncertainty[~np.isfinite(uncertainty)] = math.inf  # an overflowing variance is huge
         limit = self.config.force_limit
-        return min(max(mean, -limit), limit), uncertainty
+        return np.clip(mean, -limit, limit), uncertainty
 
     def _seed_masks(self, context, discrete_state) -> EventStatus:
         torch.manual_seed(int(context.get_numeric_parameter(self._seed_index).GetAtIndex(0)))
@@ -237,7 +301,7 @@ class BayesianPolicy(LeafSystem):
             return EventStatus.Succeeded()
         start = time.perf_counter()
         control, uncertainty = self.predict(self._observation_port.Eval(context))
-        discrete_state.get_mutable_vector(self._control_index).SetAtIndex(0, control)
+        discrete_state.get_mutable_vector(self._control_index).SetFromVector(control)
         discrete_state.get_mutable_vector(self._uncertainty_index).SetFromVector(uncertainty)
         self.decision_ms.append((time.perf_counter() - start) * 1e3)
         return EventStatus.Succeeded()

@@ -15,10 +15,18 @@ latched state; ``control`` is a direct feedthrough of the two control inputs.
 
 The threshold and the arming time are numeric parameters of the context, so CEM sets them per
 rollout without rebuilding the diagram (``set_threshold``, ``set_arm_time``).
+
+Controls of any size. The plant takes ``num_controls`` controls; the learner may supply only
+some of them (``learned_controls``, e.g. the rally car's steering) while the expert supplies the
+rest (its throttle) throughout. While the learner drives, ``control`` is the expert's vector
+with the learned entries replaced by the learner's; once the expert takes over, it is the
+expert's. Where the expert supplies any control while the learner drives, ``handover_request``
+stays 1 so the expert solves every tick.
 """
 
 import dataclasses
 import math
+from collections.abc import Sequence
 
 import numpy as np
 from pydrake.systems.framework import BasicVector, EventStatus, LeafSystem
@@ -65,24 +73,55 @@ class SwitchConfig:
             raise ValueError("SwitchConfig.force_limit must be finite and > 0")
 
 
+def _learned_controls(num_controls: int, learned: Sequence[int] | None) -> tuple[int, ...]:
+    """The learned controls' indices, checked against ``num_controls``."""
+    if not (isinstance(num_controls, int) and num_controls >= 1):
+        raise ValueError(f"num_controls must be an integer >= 1, got {num_controls!r}")
+    if learned is None:
+        return tuple(range(num_controls))
+    learned = tuple(int(index) for index in learned)
+    if not learned or len(set(learned)) != len(learned):
+        raise ValueError(f"learned_controls must name distinct controls, got {list(learned)}")
+    if not all(0 <= index < num_controls for index in learned):
+        raise ValueError(
+            f"learned_controls {list(learned)} must lie in 0..{num_controls - 1} "
+            f"(the plant's {num_controls} controls)"
+        )
+    return learned
+
+
 class UncertaintySwitch(LeafSystem):
     """Learner-to-expert hand-over on predictive uncertainty, latched for the episode.
 
-    Input ports: ``learner_control`` (1), ``expert_control`` (1), ``uncertainty`` (3: total,
-    epistemic, aleatoric). Output ports: ``control`` (1), ``mode`` (1: 0 learner, 1 expert),
-    ``handover_request`` (1: the decision the next tick will latch; wire it to the expert's
-    ``enable``), ``learner_enable`` (1: 1 until the hand-over; wire it to the policy's
-    ``enable`` so the policy stops sampling once it no longer drives). Numeric parameters:
-    ``[threshold, arm_time]``.
+    Input ports: ``learner_control`` (the learned controls' count), ``expert_control``
+    (``num_controls``), ``uncertainty`` (3: total, epistemic, aleatoric). Output ports:
+    ``control`` (``num_controls``), ``mode`` (1: 0 learner, 1 expert), ``handover_request`` (1:
+    the decision the next tick will latch; wire it to the expert's ``enable``),
+    ``learner_enable`` (1: 1 until the hand-over; wire it to the policy's ``enable`` so the
+    policy stops sampling once it no longer drives). Numeric parameters: ``[threshold,
+    arm_time]``.
+
+    Args:
+        config: Period, compared uncertainty, default threshold and arming time, force limit.
+        num_controls: The plant's controls (the expert's and the output's size).
+        learned_controls: Which of them the learner supplies, in its output's order (default:
+            all, in order).
     """
 
-    def __init__(self, config: SwitchConfig | None = None) -> None:
+    def __init__(
+        self,
+        config: SwitchConfig | None = None,
+        num_controls: int = 1,
+        learned_controls: Sequence[int] | None = None,
+    ) -> None:
         super().__init__()
         self.config = SwitchConfig() if config is None else config
         self.config.validate()
+        self._learned = _learned_controls(num_controls, learned_controls)
+        self._expert_always = len(self._learned) < num_controls
         self._index = UNCERTAINTY_NAMES.index(self.config.uncertainty)
-        self._learner_port = self.DeclareVectorInputPort("learner_control", 1)
-        self._expert_port = self.DeclareVectorInputPort("expert_control", 1)
+        self._learner_port = self.DeclareVectorInputPort("learner_control", len(self._learned))
+        self._expert_port = self.DeclareVectorInputPort("expert_control", num_controls)
         self._uncertainty_port = self.DeclareVectorInputPort("uncertainty", 3)
         self._parameter_index = self.DeclareNumericParameter(
             BasicVector([self.config.threshold, self.config.arm_time])
@@ -92,7 +131,7 @@ class UncertaintySwitch(LeafSystem):
         self.DeclarePeriodicDiscreteUpdateEvent(self.config.period, 0.0, self._update)
         self.DeclareVectorOutputPort(
             "control",
-            1,
+            num_controls,
             self._calc_control,
             prerequisites_of_calc={
                 self.discrete_state_ticket(self._mode_index),
@@ -128,6 +167,11 @@ class UncertaintySwitch(LeafSystem):
     def get_expert_control_input_port(self):
         """The expert's control."""
         return self._expert_port
+
+    @property
+    def learned_controls(self) -> tuple[int, ...]:
+        """The controls the learner supplies (indices into ``control``)."""
+        return self._learned
 
     @property
     def uncertainty_index(self) -> int:
@@ -178,21 +222,20 @@ class UncertaintySwitch(LeafSystem):
         return bool(uncertainty[self._index] > self.get_threshold(context))
 
     def _calc_request(self, context, output) -> None:
-        request = self._latched(context) == EXPERT or self._wants_expert(context)
+        request = self._expert_always or self._latched(context) == EXPERT
+        request = request or self._wants_expert(context)
         output.SetAtIndex(0, EXPERT if request else LEARNER)
 
     def _calc_control(self, context, output) -> None:
-        if self._latched(context) == EXPERT:
-            value = self._expert_port.Eval(context)[0]
-        else:
-            value = self._learner_port.Eval(context)[0]
-        if not math.isfinite(value):
-            # Only reachable before the first tick latches a non-finite learner control: the
-            # expert's output is then the best finite value there is, else no force.
-            value = self._expert_port.Eval(context)[0]
-            value = value if math.isfinite(value) else 0.0
+        expert = np.array(self._expert_port.Eval(context), dtype=float)
+        value = expert.copy()
+        if self._latched(context) != EXPERT:
+            value[list(self._learned)] = self._learner_port.Eval(context)
+        # A non-finite entry is only reachable before the first tick latches a non-finite
+        # learner control: the expert's output is then the best finite value there is, else 0.
+        value = np.where(np.isfinite(value), value, np.where(np.isfinite(expert), expert, 0.0))
         limit = self.config.force_limit
-        output.SetAtIndex(0, min(max(value, -limit), limit))
+        output.SetFromVector(np.clip(value, -limit, limit))
 
     def _update(self, context, discrete_state) -> EventStatus:
         if self._latched(context) != EXPERT and self._wants_expert(context):
