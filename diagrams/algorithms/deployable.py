@@ -41,6 +41,7 @@ from diagrams.algorithms.certification import (
 )
 from diagrams.algorithms.deployable_config import DeployableConfig
 from diagrams.algorithms.objectives import make_objective
+from diagrams.algorithms.records import ArmSummary, CemSummary, DeployableArm, SafetyVerdict
 from diagrams.algorithms.rules import Calibration, RuleInputs, arm_names, rules
 from diagrams.algorithms.statistics import auroc, clopper_pearson_upper
 from diagrams.algorithms.threshold import evaluate_thresholds, rollout_score
@@ -170,20 +171,10 @@ def _detection_entry(peaks: np.ndarray) -> dict:
 
 
 def _arm_entry(summary: dict) -> dict:
-    keys = (
-        "threshold",
-        "trials",
-        "failures",
-        "success_rate",
-        "learner_share",
-        "context_switches",
-        "mean_expert_solves",
-        "median_handover_delay_s",
-    )
-    entry = {key: summary[key] for key in keys}
-    bound = clopper_pearson_upper(summary["failures"], summary["trials"])
-    entry["failure_rate_upper_bound"] = bound
-    return entry
+    """The ``DeployableArm`` of an ``evaluate_thresholds`` row, as JSON."""
+    arm = ArmSummary.from_json(summary)
+    bound = clopper_pearson_upper(arm.failures, arm.trials)
+    return DeployableArm.of(arm, bound).to_json()
 
 
 def evaluate_families(
@@ -248,12 +239,12 @@ def _safety(families: dict, tolerance: float) -> dict:
         label: f["arms"]["deployable"]["success_rate"] - f["arms"]["expert_only"]["success_rate"]
         for label, f in families.items()
     }
-    return {
-        "tolerance": tolerance,
-        "success_minus_expert": gaps,
-        "worst_gap": min(gaps.values()),
-        "within_tolerance_on_every_family": all(g >= -tolerance - 1e-12 for g in gaps.values()),
-    }
+    return SafetyVerdict(
+        tolerance=tolerance,
+        success_minus_expert=gaps,
+        worst_gap=min(gaps.values()),
+        within_tolerance_on_every_family=all(g >= -tolerance - 1e-12 for g in gaps.values()),
+    ).to_json()
 
 
 def study_deployable(config: DeployableConfig, context: StudyContext) -> dict:
@@ -278,7 +269,6 @@ def study_deployable(config: DeployableConfig, context: StudyContext) -> dict:
     thresholds = {name: c.threshold for name, c in calibrations.items() if c.threshold is not None}
     families = evaluate_families(config, context, calibrations)
     detected = detection(config, context)
-    summary_keys = ("mu0", "sigma0", "mu", "sigma", "converged_episode", "sigma_shrink")
     return {
         "mixture": [
             {"label": f.label, "weight": f.weight, **f.description()}
@@ -287,7 +277,7 @@ def study_deployable(config: DeployableConfig, context: StudyContext) -> dict:
         ],
         "objective": dataclasses.asdict(config.objective),
         "learned_threshold": learned,
-        "cem": {key: cem[key] for key in summary_keys} | {"episodes": cem["episodes"]},
+        "cem": CemSummary.from_json(cem).to_json(),
         "certification": certification,
         "thresholds": thresholds,
         "signal": None if config.signal is None else dataclasses.asdict(config.signal),

@@ -5,7 +5,7 @@ thresholds with Simulator rollouts; a dense sweep of thresholds finds the succes
 and the best threshold in hindsight; then the learned threshold, learner only, expert only
 (threshold 0 armed from t = 0), the sweep's best and a grid of hand-picked thresholds (as
 DropoutDAgger sweeps them) run on the same fresh seeded trials (common random numbers).
-``plot_scenario`` draws the paper's four panels, ``arm_rows`` the report's table rows.
+``plot_scenario`` draws the paper's four panels (the tables are ``diagrams.reports``').
 """
 
 import dataclasses
@@ -20,6 +20,7 @@ import numpy as np
 
 from diagrams.algorithms.cem import CemConfig, ScoreFunction, initial_distribution, run_cem
 from diagrams.algorithms.objectives import Objective, paper_objective
+from diagrams.algorithms.records import ArmSummary, CemSummary, ScenarioArm
 from diagrams.disturbances import DisturbanceFamily
 from diagrams.runtime.outputs import save_figure
 from diagrams.runtime.pool import RolloutOutcome, RolloutPool, RolloutSpec
@@ -130,22 +131,23 @@ def evaluate_thresholds(
 
 
 def _summarise(threshold: float, block: list[RolloutOutcome]) -> dict:
+    """The ``ArmSummary`` of one threshold's block, as JSON."""
     delays = [o.handover_delay for o in block if not math.isnan(o.handover_delay)]
-    return {
-        "threshold": float(threshold),
-        "trials": len(block),
-        "success_rate": float(np.mean([o.success for o in block])),
-        "learner_share": float(np.mean([o.learner_share for o in block])),
-        "mean_reward": float(np.mean([o.reward for o in block])),
-        "failures": int(sum(not o.success for o in block)),
-        "handover_fraction": len(delays) / len(block),
+    return ArmSummary(
+        threshold=float(threshold),
+        trials=len(block),
+        success_rate=float(np.mean([o.success for o in block])),
+        learner_share=float(np.mean([o.learner_share for o in block])),
+        mean_reward=float(np.mean([o.reward for o in block])),
+        failures=int(sum(not o.success for o in block)),
+        handover_fraction=len(delays) / len(block),
         # Learner-to-expert switches from t' on: the expert-only arm, armed from t = 0, takes
         # over at its first decision, before t', and counts none.
-        "context_switches": float(np.mean([o.handover_delay >= 0.0 for o in block])),
-        "mean_expert_solves": float(np.mean([o.expert_solves for o in block])),
-        "median_handover_delay_s": float(np.median(delays)) if delays else None,
-        "mean_expert_solve_ms": float(np.mean([o.expert_solve_ms for o in block])),
-    }
+        context_switches=float(np.mean([o.handover_delay >= 0.0 for o in block])),
+        mean_expert_solves=float(np.mean([o.expert_solves for o in block])),
+        median_handover_delay_s=float(np.median(delays)) if delays else None,
+        mean_expert_solve_ms=float(np.mean([o.expert_solve_ms for o in block])),
+    ).to_json()
 
 
 def success_count(result: dict) -> str:
@@ -200,18 +202,12 @@ def start_and_sweep(
     return mu0, sigma0, sweep
 
 
-ARM_KEYS = (
-    "threshold",
-    "success_rate",
-    "learner_share",
-    "mean_reward",
-    "median_handover_delay_s",
-    "handover_fraction",
-)
+ARM_KEYS = tuple(field.name for field in dataclasses.fields(ScenarioArm))
+"""The figures of a scenario's arm (``ScenarioArm``'s fields)."""
 
 
 def _arm(result: dict) -> dict:
-    return {key: result[key] for key in ARM_KEYS}
+    return ScenarioArm.of(ArmSummary.from_json(result)).to_json()
 
 
 def _columns(results: list[dict]) -> dict:
@@ -312,10 +308,9 @@ def _scenario_metrics(cem: dict, arms: dict, sweep: list) -> dict:
         ),
     }
     as_safe = [g for g in grid if g["success_rate"] >= learned["success_rate"]]
-    summary_keys = ("mu0", "sigma0", "mu", "sigma", "converged_episode", "sigma_shrink")
     return {
         "learned_threshold": cem["learned_threshold"],
-        "cem": {key: cem[key] for key in summary_keys} | {"episodes": cem["episodes"]},
+        "cem": CemSummary.from_json(cem).to_json(),
         "arms": {
             "learned": _arm(learned),
             "learner_only": _arm(arms["learner_only"]),
@@ -332,28 +327,6 @@ def _scenario_metrics(cem: dict, arms: dict, sweep: list) -> dict:
             ),
         },
     }
-
-
-def arm_rows(scenario: dict) -> list[tuple[str, dict]]:
-    """``(name, arm)`` in report order: learned, learner only, expert only, sweep best, grid."""
-    arms = scenario["arms"]
-    rows = [
-        ("learned", arms["learned"]),
-        ("learner only", arms["learner_only"]),
-        ("expert only", arms["expert_only"]),
-        ("sweep best", arms["sweep_best"]),
-    ]
-    return rows + [(f"grid {g['threshold']:g}", g) for g in arms["grid"]["per_threshold"]]
-
-
-def arm_table_row(prefix: str, name: str, arm: dict) -> str:
-    """One markdown row: ``| prefix | name | threshold | success | share | reward | delay |``."""
-    delay = arm["median_handover_delay_s"]
-    return (
-        f"| {prefix}{name} | {arm['threshold']:.4g} | {arm['success_rate']:.2f} |"
-        f" {arm['learner_share']:.3f} | {arm['mean_reward']:.1f} |"
-        f" {'-' if delay is None else f'{delay:.2f}'} |"
-    )
 
 
 def plot_scenario(scenario: dict, path: Path, title: str, unit: str = "N^2") -> None:

@@ -35,8 +35,6 @@ from diagrams.algorithms.deployable_config import DeployableConfig, SwitchingRul
 from diagrams.algorithms.threshold import (
     Scenario,
     ThresholdEvaluationConfig,
-    arm_rows,
-    arm_table_row,
     evaluate_thresholds,
     plot_scenario,
     start_and_sweep,
@@ -52,8 +50,9 @@ from diagrams.imitation.cloning import (
     training_stage,
 )
 from diagrams.loop_settings import share_loop_settings
-from diagrams.reports.deployable_report import deployable_report, plot_deployable
+from diagrams.reports.deployable_report import plot_deployable
 from diagrams.reports.replays import replay_section, representative_specs, write_replays
+from diagrams.reports.results_tables import state_section
 from diagrams.reports.seed_spread import seed_spread, spread_lines
 from diagrams.runtime.cli import arms_summary, run_job
 from diagrams.runtime.outputs import write_job_outputs, write_json
@@ -234,41 +233,18 @@ def _paper_thresholds(metrics: dict) -> dict[str, float]:
 
 
 def _report(metrics: dict, timings: dict) -> str:
+    """The job's ``report.md``: its tables as ``docs/results.md`` has them (one renderer,
+    ``diagrams.reports.results_tables.state_section``), the wall time and the figures."""
     lines = [
         "# Fully observable cart-pole: learned switching threshold (CEM)",
         "",
-        f"Episodes last T = {metrics['episode_duration_s']:g} s; the cart mass changes at t'"
-        f" uniform in {metrics['disturbance_time_range_s']} s. Learner alone at nominal mass:"
-        f" {metrics['learner_alone_nominal']} succeed by T. Held-out force RMSE"
-        f" {metrics['heldout']['rmse']:.2f} N, 95% interval coverage"
-        f" {metrics['heldout']['coverage_95']:.3f}. Wall time {timings['wall_seconds']:.0f} s"
-        f" with {timings['workers']} workers.",
+        f"Wall time {timings['wall_seconds']:.0f} s with {timings['workers']} workers.",
         "",
-        "| cart mass | arm | threshold | success | learner share | mean reward |"
-        " hand-over delay (s) |",
-        "|---|---|---|---|---|---|---|",
+        *state_section(metrics),
+        "",
+        "Figures: `cem_mass_<m>.png` (panels a-d as in the paper's Fig. 4)"
+        + (", `deployable.png`." if "deployable" in metrics else "."),
     ]
-    for mass, scenario in metrics["scenarios"].items():
-        lines += [arm_table_row(f"{mass} | ", name, arm) for name, arm in arm_rows(scenario)]
-    lines += [
-        "",
-        "CEM: sigma shrink and episodes to sigma <= sigma0 / 5; boundary of the sweep.",
-        "",
-        "| cart mass | mu0 | learned | sigma shrink | converged at episode |"
-        " largest safe sweep threshold | smallest unsafe |",
-        "|---|---|---|---|---|---|---|",
-    ]
-    for mass, scenario in metrics["scenarios"].items():
-        cem, boundary = scenario["cem"], scenario["boundary"]
-        lines.append(
-            f"| {mass} | {cem['mu0']:.3g} | {scenario['learned_threshold']:.3g} |"
-            f" {cem['sigma_shrink']:.1f}x | {cem['converged_episode']} |"
-            f" {boundary['largest_safe_sweep_threshold']} |"
-            f" {boundary['smallest_unsafe_sweep_threshold']} |"
-        )
-    lines += ["", "Figures: `cem_mass_<m>.png` (panels a-d as in the paper's Fig. 4)."]
-    if "deployable" in metrics:
-        lines += ["", *deployable_report(metrics["deployable"]), "", "Figure: `deployable.png`."]
     return "\n".join(lines) + "\n"
 
 

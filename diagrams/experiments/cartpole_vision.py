@@ -70,8 +70,10 @@ from diagrams.imitation.cloning import (
     predict_in_chunks,
     prediction_metrics,
 )
-from diagrams.reports.deployable_report import deployable_report, plot_deployable
+from diagrams.reports.deployable_report import plot_deployable
+from diagrams.reports.markdown import fmt, table
 from diagrams.reports.replays import replay_section, representative_specs, write_replays
+from diagrams.reports.results_tables import vision_section
 from diagrams.runtime.cli import arms_summary, run_job
 from diagrams.runtime.outputs import (
     without_keys,
@@ -98,8 +100,8 @@ def _chosen_row(selection: dict) -> dict | None:
     return None
 
 
-def _report(metrics: dict, timings: dict) -> str:
-    separation = metrics["uncertainty_separation"]
+def _kept_weights(metrics: dict) -> list[str]:
+    """Per fit (cloning, each DAgger round) which epoch's weights were kept, and why."""
     fits = [("behaviour cloning", metrics["training"])] + [
         (f"DAgger round {r['round']}", r["training"]) for r in metrics["dagger"]
     ]
@@ -113,60 +115,34 @@ def _report(metrics: dict, timings: dict) -> str:
         if row is not None:
             text += f", alone {row['learner_success_rate']:.2f} on {selection['trials']} starts"
         kept.append(text + ")")
+    return kept
+
+
+def _report(metrics: dict, timings: dict) -> str:
+    """The job's ``report.md``: its tables as ``docs/results.md`` has them (one renderer,
+    ``diagrams.reports.results_tables.vision_section``), the weights kept, the decision times
+    and the figures."""
+    kept = _kept_weights(metrics)
+    decisions = [
+        [scheme, fmt(timings["decision_ms"].get(scheme), ".2f")]
+        for scheme in metrics["uncertainty_separation"]
+    ]
     lines = [
         "# Partially observable cart-pole (camera images): learned switching threshold",
         "",
-        f"Learner alone without objects: {metrics['learner_alone']}. Held-out force RMSE"
-        f" {metrics['heldout']['rmse']:.2f} N, 95% coverage"
-        f" {metrics['heldout']['coverage_95']:.3f}."
-        f" Training frames with novel-object pixels: {metrics['training_frames_with_object']}."
-        f" Wall time {timings['wall_seconds']:.0f} s with {timings['workers']} workers.",
+        f"Wall time {timings['wall_seconds']:.0f} s with {timings['workers']} workers.",
         "",
         *([f"Weights kept: {'; '.join(kept)}.", ""] if kept else []),
-        *(
-            [f"The switch compares the {metrics['switching_uncertainty']}.", ""]
-            if "switching_uncertainty" in metrics
-            else []
-        ),
-        "| sampling | AUROC (object-free twins vs after t') | AUROC (before vs after t') |"
-        " decision ms (median) |",
-        "|---|---|---|---|",
-    ]
-    for scheme, values in separation.items():
-        lines.append(
-            f"| {scheme} | {values['auroc']:.3f} | {values['auroc_before_vs_after']:.3f} |"
-            f" {timings['decision_ms'].get(scheme, math.nan):.2f} |"
-        )
-    lines += [
+        *vision_section(metrics),
         "",
-        "| arm | threshold | success | learner share | mean reward | hand-over delay (s) |",
-        "|---|---|---|---|---|---|",
-    ]
-    lines += [
-        threshold.arm_table_row("", name, arm)
-        for name, arm in threshold.arm_rows(metrics["scenario"])
-    ]
-    cem = metrics["scenario"]["cem"]
-    size = metrics["uncertainty_vs_object_size"]
-    lines += [
+        "Decision time per sampling scheme (median, wall clock):",
         "",
-        f"CEM: mu0 {cem['mu0']:.3g} -> learned {metrics['scenario']['learned_threshold']:.3g};"
-        f" sigma shrink {cem['sigma_shrink']:.1f}x; converged at episode"
-        f" {cem['converged_episode']}.",
-        f"Object size vs mean uncertainty after t' (learner only): Spearman"
-        f" {size['spearman_size_vs_uncertainty']:.2f}; terciles "
-        + ", ".join(
-            f"{b['size_range_m'][0]:.2f}-{b['size_range_m'][1]:.2f} m: "
-            f"{b['median_uncertainty']:.3g}"
-            for b in size["by_size_tercile"]
-            if b["median_uncertainty"] is not None
-        ),
+        *table(["sampling", "decision ms"], decisions),
         "",
         "Figures: `cem_vision.png` (panels a-d as in the paper), `uncertainty_vs_size.png`,"
-        " `uncertainty_auroc.png`, `frames.png`.",
+        " `uncertainty_auroc.png`, `frames.png`"
+        + (", `deployable.png`." if "deployable" in metrics else "."),
     ]
-    if "deployable" in metrics:
-        lines += ["", *deployable_report(metrics["deployable"]), "", "Figure: `deployable.png`."]
     return "\n".join(lines) + "\n"
 
 

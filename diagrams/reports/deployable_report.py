@@ -5,6 +5,7 @@ from pathlib import Path
 import numpy as np
 
 from diagrams.algorithms.certification import ladder_rows
+from diagrams.algorithms.records import DeployableArm, SafetyVerdict
 from diagrams.algorithms.rules import rules
 from diagrams.reports.markdown import fmt, table
 from diagrams.runtime.outputs import save_figure
@@ -20,16 +21,16 @@ def family_rows(family: dict) -> list[list[str]]:
     failure bound]``."""
     rows = []
     for rule in _arms_in(family):
-        entry = family["arms"][rule.name]
+        arm = DeployableArm.from_json(family["arms"][rule.name])
         rows.append(
             [
                 rule.label,
-                fmt(entry["threshold"], ".4g"),
-                fmt(entry["success_rate"], ".3f"),
-                fmt(entry["learner_share"], ".3f"),
-                fmt(entry["context_switches"], ".2f"),
-                fmt(entry["mean_expert_solves"], ".0f"),
-                fmt(entry["failure_rate_upper_bound"], ".3f"),
+                fmt(arm.threshold, ".4g"),
+                fmt(arm.success_rate, ".3f"),
+                fmt(arm.learner_share, ".3f"),
+                fmt(arm.context_switches, ".2f"),
+                fmt(arm.mean_expert_solves, ".0f"),
+                fmt(arm.failure_rate_upper_bound, ".3f"),
             ]
         )
     return rows
@@ -48,7 +49,7 @@ FAMILY_HEADER = (
 
 def deployable_report(metrics: dict, level: int = 2) -> list[str]:
     """The report's section on the deployable switch, its heading at markdown ``level``."""
-    certification, safety = metrics["certification"], metrics["safety"]
+    certification, safety = metrics["certification"], SafetyVerdict.from_json(metrics["safety"])
     confirmation = certification["confirmation"]
     objective = metrics["objective"]
     lines = [
@@ -70,9 +71,9 @@ def deployable_report(metrics: dict, level: int = 2) -> list[str]:
             ladder_rows(certification),
         ),
         "",
-        f"Worst success gap to the expert over the families: {safety['worst_gap']:+.3f}"
-        f" ({'within' if safety['within_tolerance_on_every_family'] else 'beyond'} the"
-        f" tolerance {safety['tolerance']:g}).",
+        f"Worst success gap to the expert over the families: {safety.worst_gap:+.3f}"
+        f" ({'within' if safety.within_tolerance_on_every_family else 'beyond'} the"
+        f" tolerance {safety.tolerance:g}).",
     ]
     lines += ["", *detection_lines(metrics)]
     for label in _family_order(metrics):
@@ -120,10 +121,13 @@ def plot_deployable(metrics: dict, path: Path) -> None:
     width = 0.8 / len(shown)
     positions = np.arange(len(labels))
     for index, rule in enumerate(shown):
-        arms = [metrics["families"][label]["arms"][rule.name] for label in labels]
+        arms = [
+            DeployableArm.from_json(metrics["families"][label]["arms"][rule.name])
+            for label in labels
+        ]
         offset = positions + (index - (len(shown) - 1) / 2) * width
-        axes[0].bar(offset, [a["success_rate"] for a in arms], width, label=rule.label)
-        axes[1].bar(offset, [a["learner_share"] for a in arms], width)
+        axes[0].bar(offset, [a.success_rate for a in arms], width, label=rule.label)
+        axes[1].bar(offset, [a.learner_share for a in arms], width)
     axes[0].set_ylabel("success rate")
     axes[0].set_ylim(0, 1.05)
     axes[0].set_title("One deployable switch against the peers' rules, per disturbance family")

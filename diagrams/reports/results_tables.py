@@ -18,6 +18,7 @@ import json
 from collections.abc import Callable, Mapping, Sequence
 from pathlib import Path
 
+from diagrams.algorithms.records import CemSummary, ScenarioArm
 from diagrams.reports.deployable_report import deployable_report
 from diagrams.reports.driving_tables import driving_section
 from diagrams.reports.markdown import MISSING, fmt, get, table
@@ -115,20 +116,22 @@ def arms_table(arms: Mapping, first: Sequence[str] = ()) -> list[list[str]]:
         arms: ``scenario["arms"]``.
         first: Cells put in front of every row (e.g. the cart mass).
     """
-    return [
-        [
-            *first,
-            name,
-            "inf"
-            if name == "learner only" and arm.get("threshold") is None  # JSON has no inf
-            else fmt(arm.get("threshold"), ".4g"),
-            fmt(arm.get("success_rate"), ".2f"),
-            fmt(arm.get("learner_share"), ".3f"),
-            fmt(arm.get("mean_reward"), ".1f"),
-            fmt(arm.get("median_handover_delay_s"), ".2f"),
-        ]
-        for name, arm in named_arms(arms)
-    ]
+    rows = []
+    for name, entry in named_arms(arms):
+        arm = ScenarioArm.from_json(entry)
+        no_limit = name == "learner only" and arm.threshold is None  # JSON has no inf
+        rows.append(
+            [
+                *first,
+                name,
+                "inf" if no_limit else fmt(arm.threshold, ".4g"),
+                fmt(arm.success_rate, ".2f"),
+                fmt(arm.learner_share, ".3f"),
+                fmt(arm.mean_reward, ".1f"),
+                fmt(arm.median_handover_delay_s, ".2f"),
+            ]
+        )
+    return rows
 
 
 ARM_COLUMNS = [
@@ -151,16 +154,16 @@ def cem_row(scenario: Mapping) -> list[str]:
     Returns:
         Cells in ``CEM_COLUMNS`` order.
     """
-    cem = scenario.get("cem") or {}
+    cem = CemSummary.from_json(scenario.get("cem"))
     boundary = scenario.get("boundary") or {}
-    shrink = cem.get("sigma_shrink")
+    shrink = cem.sigma_shrink
     return [
-        fmt(cem.get("mu0"), ".4g"),
-        fmt(cem.get("sigma0"), ".4g"),
-        fmt(cem.get("mu"), ".4g"),
-        fmt(cem.get("sigma"), ".4g"),
+        fmt(cem.mu0, ".4g"),
+        fmt(cem.sigma0, ".4g"),
+        fmt(cem.mu, ".4g"),
+        fmt(cem.sigma, ".4g"),
         MISSING if shrink is None else f"{fmt(shrink, '.1f')}x",
-        fmt(cem.get("converged_episode"), "d"),
+        fmt(cem.converged_episode, "d"),
         fmt(boundary.get("largest_safe_sweep_threshold"), ".4g"),
         fmt(boundary.get("smallest_unsafe_sweep_threshold"), ".4g"),
     ]
@@ -184,12 +187,30 @@ CEM_COLUMNS = [
 
 def _grid_cell(arms: Mapping) -> str:
     """``"threshold: success, share / ..."`` over the grid's thresholds."""
+    grid = [ScenarioArm.from_json(g) for g in get(arms, "grid", "per_threshold") or []]
     cells = [
-        f"{fmt(g.get('threshold'), 'g')}: {fmt(g.get('success_rate'), '.2f')},"
-        f" {fmt(g.get('learner_share'), '.3f')}"
-        for g in get(arms, "grid", "per_threshold") or []
+        f"{fmt(g.threshold, 'g')}: {fmt(g.success_rate, '.2f')}, {fmt(g.learner_share, '.3f')}"
+        for g in grid
     ]
     return " / ".join(cells) or MISSING
+
+
+def _summary_row(mass: str, arms: Mapping) -> list[str]:
+    """A cart mass's row of the state job's summary table."""
+    learned, learner, expert, best = (
+        ScenarioArm.from_json(arms.get(name))
+        for name in ("learned", "learner_only", "expert_only", "sweep_best")
+    )
+    return [
+        mass,
+        fmt(learned.threshold, ".4g"),
+        fmt(learned.success_rate, ".2f"),
+        fmt(learned.learner_share, ".3f"),
+        fmt(learner.success_rate, ".2f"),
+        fmt(expert.success_rate, ".2f"),
+        f"{fmt(best.threshold, '.4g')}: {fmt(best.success_rate, '.2f')}",
+        _grid_cell(arms),
+    ]
 
 
 def state_section(metrics: Mapping) -> list[str]:
@@ -207,20 +228,7 @@ def state_section(metrics: Mapping) -> list[str]:
         f" {fmt(get(metrics, 'heldout', 'coverage_95'), '.3f')}.",
         "",
     ]
-    summary = [
-        [
-            mass,
-            fmt(get(s, "arms", "learned", "threshold"), ".4g"),
-            fmt(get(s, "arms", "learned", "success_rate"), ".2f"),
-            fmt(get(s, "arms", "learned", "learner_share"), ".3f"),
-            fmt(get(s, "arms", "learner_only", "success_rate"), ".2f"),
-            fmt(get(s, "arms", "expert_only", "success_rate"), ".2f"),
-            f"{fmt(get(s, 'arms', 'sweep_best', 'threshold'), '.4g')}:"
-            f" {fmt(get(s, 'arms', 'sweep_best', 'success_rate'), '.2f')}",
-            _grid_cell(s.get("arms") or {}),
-        ]
-        for mass, s in scenarios.items()
-    ]
+    summary = [_summary_row(mass, s.get("arms") or {}) for mass, s in scenarios.items()]
     lines += table(
         [
             "cart mass",

@@ -39,8 +39,9 @@ def _build_wheel(destination: Path) -> Path:
 
 
 def _fresh_environment(path: Path, wheel: Path) -> Path:
-    """A new venv with the wheel installed (no dependencies); its ``bin`` folder."""
-    venv.EnvBuilder(with_pip=True).create(path)
+    """A new venv (without pip of its own: the suite's pip installs into it) with the wheel
+    installed (no dependencies); its ``bin`` folder."""
+    venv.EnvBuilder(with_pip=False).create(path)
     python = path / "bin" / "python"
     purelib = subprocess.run(
         [str(python), "-c", "import sysconfig; print(sysconfig.get_paths()['purelib'])"],
@@ -49,8 +50,9 @@ def _fresh_environment(path: Path, wheel: Path) -> Path:
         text=True,
     ).stdout.strip()
     Path(purelib, "dependencies.pth").write_text(sysconfig.get_paths()["purelib"] + "\n")
+    install = ["install", "--quiet", "--no-deps", "--no-index", str(wheel)]
     subprocess.run(
-        [str(python), "-m", "pip", "install", "--quiet", "--no-deps", "--no-index", str(wheel)],
+        [sys.executable, "-m", "pip", "--python", str(python), *install],
         check=True,
         capture_output=True,
     )
