@@ -49,6 +49,8 @@ class ClosedLoopDiagram:
         scene_graph: The SceneGraph, when geometry was requested.
         meshcat: The Meshcat instance, when visualisation was requested.
         visualizer: The MeshcatVisualizer, when visualisation was requested.
+        parameter_logger: Logs the controller's ``model_parameters`` output (an adaptive
+            expert's estimate), when it has one.
     """
 
     task: Task
@@ -60,6 +62,7 @@ class ClosedLoopDiagram:
     scene_graph: SceneGraph | None = None
     meshcat: Meshcat | None = None
     visualizer: MeshcatVisualizer | None = None
+    parameter_logger: VectorLogSink | None = None
 
     def create_simulator(
         self,
@@ -109,11 +112,15 @@ class ClosedLoopDiagram:
         times = state_log.sample_times().copy()
         data = control_log.data()
         controls = (data[0] if data.shape[0] == 1 else data.T)[1:].copy()
-        return {
+        logs = {
             "time": times,
             "state": state_log.data().T.copy(),
             "control": controls[: max(times.size - 1, 0)],
         }
+        if self.parameter_logger is not None:
+            # ``model_parameters[k]``: the estimate the controller held at ``t_k``.
+            logs["model_parameters"] = self.parameter_logger.FindLog(context).data().T.copy()
+        return logs
 
 
 def _add_loggers(builder: DiagramBuilder, ports: dict, period: float) -> dict:
@@ -160,7 +167,8 @@ def MakeClosedLoopDiagram(  # noqa: N802 (Drake naming)
         task: Supplies the plant (its nominal parameters), its ports and its geometry.
         controller: Any system with an input port named ``state`` (``task.num_states``) and an
             output port named ``control`` (``task.num_controls``); it is added as
-            ``controller``.
+            ``controller``. An input port ``applied_control`` (an adaptive expert's) gets the
+            control the plant receives.
         log_period: Period of the state and control loggers (s).
         with_geometry: Registers the cart-pole geometry with a SceneGraph (needed by renderers).
         meshcat: If given, adds a MeshcatVisualizer (implies geometry).
@@ -180,16 +188,19 @@ def MakeClosedLoopDiagram(  # noqa: N802 (Drake naming)
     state, control = task.state_output(plant), task.control_input(plant)
     builder.AddNamedSystem("controller", controller)
     builder.Connect(state, controller.GetInputPort("state"))
-    if actuator is None:
-        builder.Connect(controller.GetOutputPort("control"), control)
-    else:
+    applied = controller.GetOutputPort("control")
+    if actuator is not None:
         check_ports(actuator, "actuator", inputs={"control": m}, outputs={"control": m})
         builder.AddNamedSystem("actuator", actuator)
-        builder.Connect(controller.GetOutputPort("control"), actuator.GetInputPort("control"))
-        builder.Connect(actuator.GetOutputPort("control"), control)
-    loggers = _add_loggers(
-        builder, {"state": state, "control": controller.GetOutputPort("control")}, log_period
-    )
+        builder.Connect(applied, actuator.GetInputPort("control"))
+        applied = actuator.GetOutputPort("control")
+    builder.Connect(applied, control)
+    if controller.HasInputPort("applied_control"):  # an adaptive expert learns from it
+        builder.Connect(applied, controller.GetInputPort("applied_control"))
+    logged = {"state": state, "control": controller.GetOutputPort("control")}
+    if controller.HasOutputPort("model_parameters"):
+        logged["model_parameters"] = controller.GetOutputPort("model_parameters")
+    loggers = _add_loggers(builder, logged, log_period)
     scene_graph = visualizer = None
     if with_geometry or meshcat is not None:
         scene_graph = builder.AddNamedSystem("scene_graph", SceneGraph())
@@ -214,6 +225,7 @@ def MakeClosedLoopDiagram(  # noqa: N802 (Drake naming)
         scene_graph=scene_graph,
         meshcat=meshcat,
         visualizer=visualizer,
+        parameter_logger=loggers.get("model_parameters"),
     )
 
 
@@ -316,6 +328,8 @@ def _connect_hybrid(builder, state, control, policy, expert, switch, observation
     builder.Connect(policy.GetOutputPort("control"), switch.GetInputPort("learner_control"))
     builder.Connect(expert.GetOutputPort("control"), switch.GetInputPort("expert_control"))
     builder.Connect(switch.GetOutputPort("control"), control)
+    if expert.HasInputPort("applied_control"):  # an adaptive expert learns from every tick
+        builder.Connect(switch.GetOutputPort("control"), expert.GetInputPort("applied_control"))
     if expert.HasInputPort("enable") and switch.HasOutputPort("handover_request"):
         builder.Connect(switch.GetOutputPort("handover_request"), expert.GetInputPort("enable"))
     if policy.HasInputPort("enable") and switch.HasOutputPort("learner_enable"):
@@ -329,6 +343,13 @@ def _export_hybrid(builder, state, policy, switch) -> None:
     builder.ExportOutput(switch.GetOutputPort("control"), "switch.control")
     builder.ExportOutput(switch.GetOutputPort("mode"), "switch.mode")
     builder.ExportOutput(policy.GetOutputPort("uncertainty"), "policy.uncertainty")
+
+
+def _add_named(builder: DiagramBuilder, **systems: System | None) -> None:
+    """Adds each system that is not ``None`` under its name."""
+    for name, system in systems.items():
+        if system is not None:
+            builder.AddNamedSystem(name, system)
 
 
 def MakeHybridDiagram(  # noqa: N802 (Drake naming)
@@ -348,12 +369,12 @@ def MakeHybridDiagram(  # noqa: N802 (Drake naming)
     * ``observation``: input ``state`` (n), output ``observation``;
     * ``policy``: input ``observation``, outputs ``control`` (m, or fewer: the controls it
       learned, e.g. the rally car's steering) and ``uncertainty`` (3);
-    * ``expert``: input ``state`` (n), output ``control`` (m), optional input ``enable`` (1);
+    * ``expert``: input ``state`` (n), output ``control`` (m), optional inputs ``enable`` (1)
+      and ``applied_control`` (m: the switch's control, for an adaptive expert);
     * ``switch``: inputs ``learner_control`` (the policy's size), ``expert_control`` (m),
-      ``uncertainty``; outputs
-      ``control``, ``mode`` and optionally ``handover_request`` (wired to ``expert.enable`` so
-      the expert idles while the learner drives) and ``learner_enable`` (wired to
-      ``policy.enable`` so the policy idles once the expert drives);
+      ``uncertainty``; outputs ``control``, ``mode`` and optionally ``handover_request`` (to
+      ``expert.enable``: the expert idles while the learner drives) and ``learner_enable``
+      (to ``policy.enable``: the policy idles once the expert drives);
     * ``signal`` (optional, e.g. ``systems.model_surprise.ModelSurpriseSignal``): inputs
       ``uncertainty`` (3, the policy's), ``state`` (n), ``control`` (m, the applied control);
       output ``uncertainty`` (3), which the switch then compares instead of the policy's.
@@ -372,15 +393,8 @@ def MakeHybridDiagram(  # noqa: N802 (Drake naming)
     _check_hybrid_ports(task, policy, expert, switch, observation, signal)
     builder = DiagramBuilder()
     plant = builder.AddNamedSystem("plant", task.make_plant())
-    for name, system in (
-        ("observation", observation),
-        ("policy", policy),
-        ("expert", expert),
-        ("switch", switch),
-        ("signal", signal),
-    ):
-        if system is not None:
-            builder.AddNamedSystem(name, system)
+    boxes = dict(observation=observation, policy=policy, expert=expert, switch=switch)
+    _add_named(builder, **boxes, signal=signal)
     state = task.state_output(plant)
     _connect_hybrid(builder, state, task.control_input(plant), policy, expert, switch, observation)
     ports = {

@@ -92,9 +92,11 @@ from diagrams.algorithms.expert_trials import (
 from diagrams.builders import MakeClosedLoopDiagram
 from diagrams.disturbances import ParameterChangeFamily
 from diagrams.experiments.driving.benchmark import benchmark_driving
+from diagrams.expert_models import ExpertConfig, IdentifiedModel, is_told
 from diagrams.runtime.outputs import write_json
 from diagrams.runtime.pool import RolloutSpec
 from diagrams.tasks.cartpole import CartPoleTask
+from systems.control.adaptive_expert import AdaptiveExpert
 from systems.control.ddp import DdpSolver
 from systems.control.discretization import EulerDiscretization, SystemEulerDiscretization
 from systems.control.mpc import DdpMpcController, MpcConfig
@@ -487,25 +489,34 @@ def _tick_summary(ticks: list[float], iterations: list[int], period: float) -> d
 
 
 def benchmark_expert(trials: int = 20, cart_mass: float = 0.2) -> dict:
-    """Tick times of the project's expert and of the fixed one-iteration expert on the same
-    seeded trials (the main job's episode: a hanging start, the cart mass told at t' in
+    """Whole-tick wall times (the expert's update; for the adaptive expert plus the
+    identifier's) of the project's expert (told of the change), the adaptive expert (told
+    nothing, identifying the plant online) and the fixed one-iteration expert on the same
+    seeded trials (the main job's episode: a hanging start, the cart mass changing at t' in
     [0.2, 1.0] s), interleaved trial by trial in this process."""
     task = CartPoleTask()
-    experts = {"expert": MpcConfig(), "fixed_one_iteration": fixed_one_iteration_expert()}
-    workers = {
-        name: ExpertWorker(functools.partial(make_expert_rollout, task, mpc))
-        for name, mpc in experts.items()
+    experts = {
+        "expert": ExpertConfig(),
+        "adaptive": ExpertConfig(model=IdentifiedModel()),
+        "fixed_one_iteration": ExpertConfig(fixed_one_iteration_expert()),
     }
-    family = ParameterChangeFamily((("cart_mass", cart_mass),), True)
+    workers = {
+        name: ExpertWorker(functools.partial(make_expert_rollout, task, expert))
+        for name, expert in experts.items()
+    }
     ticks: dict = {name: [] for name in experts}
     iterations: dict = {name: [] for name in experts}
     successes = dict.fromkeys(experts, 0)
     for trial in range(trials):
-        spec = RolloutSpec(0.0, (2026, trial), family, (0.2, 1.0), 4.0)
         for name, worker in workers.items():
-            outcome = worker(spec)
-            ticks[name].extend(outcome.tick_ms)
-            iterations[name].extend(worker.rollout.expert.statistics.iterations)
+            family = ParameterChangeFamily(
+                ((("cart_mass", cart_mass),)), is_told(experts[name].model)
+            )
+            outcome = worker(RolloutSpec(0.0, (2026, trial), family, (0.2, 1.0), 4.0))
+            expert = worker.rollout.expert
+            adaptive = isinstance(expert, AdaptiveExpert)
+            ticks[name].extend(expert.tick_ms() if adaptive else expert.statistics.update_ms)
+            iterations[name].extend(expert.statistics.iterations)
             successes[name] += int(outcome.success)
     period = MpcConfig().period
     summary = {name: _tick_summary(ticks[name], iterations[name], period) for name in experts}
@@ -515,6 +526,8 @@ def benchmark_expert(trials: int = 20, cart_mass: float = 0.2) -> dict:
         "expert_tick": summary,
         "expert_tick_median_ratio": summary["expert"]["median_ms"]
         / summary["fixed_one_iteration"]["median_ms"],
+        "adaptive_expert_tick_median_ratio": summary["adaptive"]["median_ms"]
+        / summary["expert"]["median_ms"],
     }
 
 

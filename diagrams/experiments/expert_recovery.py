@@ -1,16 +1,18 @@
-"""Does the safety net hold? The MPC-DDP expert alone, told of a plant change at a random time.
+"""Does the safety net hold? The MPC-DDP expert alone after a plant change at a random time.
 
-For each case (a set of plant parameters that change at ``t'``, the expert's model told too),
-each expert of the config runs the same seeded trials: a hanging start, ``t'`` uniform over
-the episode, the task's success test at ``T``. The default compares the project's expert
-(iterations until convergence, restarts from fresh guesses) with the fixed one-iteration
-real-time expert on the paper's three cart masses, a cart-mass sweep and changes of the pole
-mass, pole length and gravity.
+For each case (a set of plant parameters that change at ``t'``), each expert of the config runs
+the same seeded trials: a hanging start, ``t'`` uniform over the episode, the task's success
+test at ``T``. The experts differ in what their model knows (``diagrams.expert_models``): the
+default runs the told expert (the paper's setting), the adaptive one that nobody tells but that
+identifies the plant online, and the one that is neither told nor adaptive, on a cart-mass
+sweep (0.05-1.0 kg) and changes of the pole mass, pole length and gravity. For an adaptive
+expert each case also reports how long its estimate took to settle within 5% of the truth.
 
-Writes ``metrics.json`` (successes per case and expert, with a Clopper-Pearson lower bound and
-every failure; deterministic), ``timings.json`` (tick wall times: median, p90, p99, max),
-``recovery.png`` (success per case), ``recovery_trial.png`` (one trial the baseline fails:
-theta, force and iterations per tick for each expert), ``config.yaml`` and ``report.md``.
+Writes ``metrics.json`` (successes per case and expert, with a Clopper-Pearson lower bound,
+identification times and every failure; deterministic), ``timings.json`` (tick wall times:
+median, p90, p99, max), ``recovery.png`` (success per case), ``recovery_trial.png`` (one
+trial an expert fails and the first succeeds: theta, force and iterations per tick for
+each), ``config.yaml`` and ``report.md``.
 
 Run ``safe-mpc-expert-recovery [--config_name tiny] [--config_text YAML] [--workers W]``.
 """
@@ -28,11 +30,11 @@ from tqdm import tqdm
 from diagrams.algorithms.expert_trials import (
     ExpertOutcome,
     ExpertWorker,
-    fixed_one_iteration_expert,
     make_expert_rollout,
 )
 from diagrams.algorithms.statistics import clopper_pearson_lower
 from diagrams.disturbances import ParameterChangeFamily
+from diagrams.expert_models import ExpertConfig, IdentifiedModel, NominalModel, is_told
 from diagrams.loop_settings import share_loop_settings
 from diagrams.reports.recovery_report import (
     find_example,
@@ -45,7 +47,6 @@ from diagrams.runtime.cli import run_job
 from diagrams.runtime.outputs import write_job_outputs
 from diagrams.runtime.pool import RolloutPool, RolloutSpec
 from diagrams.tasks.cartpole import CartPoleTask
-from systems.control.mpc import MpcConfig
 from systems.plants.cartpole import PARAMETER_NAMES, CartPoleParams
 from systems.validation import check_config_tree, check_positive
 
@@ -72,11 +73,11 @@ class ExpertRecoveryConfig:
     Attributes:
         output_dir: Where the outputs go (created).
         plant: The true plant's nominal parameters (the expert's model starts from them).
-        control_period: The loop's period (s): every expert's (their ``period`` is set from
-            it; their ``force_limit`` from the plant's).
-        experts: Name -> expert settings; every expert runs every trial.
+        control_period: The loop's period (s): every expert's (their ``mpc.period`` is set
+            from it; their ``mpc.force_limit`` from the plant's).
+        experts: Name -> expert (its settings and what its model knows); every expert runs
+            every trial.
         cases: Each a set of plant parameters (names of ``CartPoleParams``) set at ``t'``.
-        expert_knows: The expert's model gets the new values at ``t'`` too.
         trials: Seeded trials per case.
         duration: ``T`` (s).
         disturbance_time_range: ``t'`` is uniform in this window (s).
@@ -88,14 +89,14 @@ class ExpertRecoveryConfig:
     output_dir: str = "results/expert_recovery"  # everything this run writes goes here
     plant: CartPoleParams = dataclasses.field(default_factory=CartPoleParams)
     control_period: float = 0.02  # 50 Hz: the paper's 40-60 Hz band, and Gym's tau
-    experts: dict[str, MpcConfig] = dataclasses.field(
+    experts: dict[str, ExpertConfig] = dataclasses.field(
         default_factory=lambda: {
-            "expert": MpcConfig(),
-            "fixed_one_iteration": fixed_one_iteration_expert(),
+            "told": ExpertConfig(),
+            "adaptive": ExpertConfig(model=IdentifiedModel()),
+            "not_told": ExpertConfig(model=NominalModel()),
         }
-    )  # the project's expert against the paper's real-time iteration
+    )  # what a deployed expert can count on, between the paper's setting and nothing
     cases: list[dict[str, float]] = dataclasses.field(default_factory=_default_cases)
-    expert_knows: bool = True  # the disturbance the expert is told about
     trials: int = 200  # a 95% lower bound of 0.985 when all succeed
     duration: float = 4.0  # the threshold studies' T
     disturbance_time_range: list[float] = dataclasses.field(
@@ -116,13 +117,13 @@ class ExpertRecoveryConfig:
             self,
             "ExpertRecoveryConfig",
             {
-                "control_period": [f"experts.{name}.period" for name in self.experts],
-                "plant.force_limit": [f"experts.{name}.force_limit" for name in self.experts],
+                "control_period": [f"experts.{name}.mpc.period" for name in self.experts],
+                "plant.force_limit": [f"experts.{name}.mpc.force_limit" for name in self.experts],
             },
         )
-        for name, mpc in self.experts.items():
+        for name, expert in self.experts.items():
             try:
-                mpc.validate()
+                expert.validate()
             except ValueError as error:
                 raise ValueError(f"ExpertRecoveryConfig.experts[{name!r}]: {error}") from None
         self.plant.validate()
@@ -151,8 +152,10 @@ def case_label(case: dict[str, float]) -> str:
     return ", ".join(f"{name} {value:g}" for name, value in case.items())
 
 
-def _specs(config: ExpertRecoveryConfig, index: int, case: dict) -> list[RolloutSpec]:
-    family = ParameterChangeFamily(tuple(case.items()), config.expert_knows)
+def _specs(config: ExpertRecoveryConfig, index: int, case: dict, told: bool) -> list[RolloutSpec]:
+    """The case's seeded trials (the same for every expert; ``told``: the change sets the
+    expert's model too)."""
+    family = ParameterChangeFamily(tuple(case.items()), told)
     return [
         RolloutSpec(
             threshold=0.0,  # unused: no switch
@@ -178,11 +181,29 @@ def _case_metrics(config, case: dict, outcomes: list[ExpertOutcome]) -> dict:
         "restarts": sum(outcome.restarts for outcome in outcomes),
         "mean_iterations": float(np.mean([outcome.mean_iterations for outcome in outcomes])),
         "max_iterations": max(outcome.max_iterations for outcome in outcomes),
+        **_identification(outcomes),
         "failures": [
             {"trial": trial} | outcome.to_dict()
             for trial, outcome in enumerate(outcomes)
             if not outcome.success
         ],
+    }
+
+
+def _identification(outcomes: list[ExpertOutcome]) -> dict:
+    """``identification``: trials whose estimate settled within 5% of the truth by ``T``, and
+    the median and 95th percentile of the time it took (s, over those); empty for an expert
+    that identifies nothing."""
+    times = [o.identification_time for o in outcomes if o.identification_time is not None]
+    if not times:
+        return {}
+    settled = np.array([t for t in times if np.isfinite(t)])
+    return {
+        "identification": {
+            "settled": int(settled.size),
+            "median_s": float(np.median(settled)) if settled.size else None,
+            "p95_s": float(np.percentile(settled, 95)) if settled.size else None,
+        }
     }
 
 
@@ -200,13 +221,14 @@ def _tick_timings(outcomes: list[ExpertOutcome]) -> dict:
 
 def _run_expert(config, name: str, task, progress: bool) -> list[list[ExpertOutcome]]:
     """Every case's trials under expert ``name``."""
-    factory = functools.partial(make_expert_rollout, task, config.experts[name])
+    expert = config.experts[name]
+    factory = functools.partial(make_expert_rollout, task, expert)
     per_case = []
     with RolloutPool(factory, config.workers, worker=ExpertWorker) as pool:
         for index, case in enumerate(
             tqdm(config.cases, desc=f"{name}: cases", disable=not progress)
         ):
-            per_case.append(pool.map(_specs(config, index, case)))
+            per_case.append(pool.map(_specs(config, index, case, is_told(expert.model))))
     return per_case
 
 
@@ -217,15 +239,18 @@ def _example_trial(config, task, outcomes: dict, output: Path) -> dict | None:
     found = find_example(outcomes)
     case_index, trial = (0, 0) if found is None else found  # no such trial: replay the first
     case = config.cases[case_index]
-    spec = _specs(config, case_index, case)[trial]
+    specs = {
+        name: _specs(config, case_index, case, is_told(expert.model))[trial]
+        for name, expert in config.experts.items()
+    }
     title = f"{case_label(case)}, trial {trial}"
     replays = []
-    for name, mpc in config.experts.items():  # the same trial under each expert
-        chosen = [(name, f"the expert {name!r}, {title}", spec)]
-        replays += write_replays(make_expert_rollout(task, mpc), chosen, output)
+    for name, expert in config.experts.items():  # the same trial under each expert
+        chosen = [(name, f"the expert {name!r}, {title}", specs[name])]
+        replays += write_replays(make_expert_rollout(task, expert), chosen, output)
     if found is None:
         return None, replays
-    success = plot_trial(config.experts, task, spec, title, output / "recovery_trial.png")
+    success = plot_trial(config.experts, task, specs, title, output / "recovery_trial.png")
     return {"case": case_label(case), "trial": trial, "success": success}, replays
 
 
@@ -282,7 +307,7 @@ def main(argv: list[str] | None = None) -> None:
     """``safe-mpc-expert-recovery``: the expert-alone recovery study."""
     run_job(
         argv,
-        "The MPC-DDP expert alone after a plant change it is told about.",
+        "The MPC-DDP expert alone after a plant change: told, adaptive and not told.",
         ExpertRecoveryConfig,
         "expert_recovery",
         run_expert_recovery,

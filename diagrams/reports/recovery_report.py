@@ -37,8 +37,7 @@ def plot_recovery(metrics: dict, path: Path) -> None:
     axis.set_ylim(max(0.0, lowest - 0.05), 1.005)  # the differences are a few percent
     axis.set_ylabel("success rate (ticks: 95% lower bound)")
     axis.set_title(
-        "Expert alone after a plant change it is told about"
-        f" ({metrics['trials_per_case']} trials per case)"
+        f"Expert alone after a plant change ({metrics['trials_per_case']} trials per case)"
     )
     axis.legend(loc="lower left")
     save_figure(figure, path)
@@ -56,22 +55,24 @@ def find_example(outcomes: dict) -> tuple[int, int] | None:
     return None
 
 
-def plot_trial(experts: dict, task, spec, title: str, path: Path) -> dict:
-    """Reruns the trial ``spec`` with every expert (name -> ``MpcConfig``) and plots theta,
-    the force and the iterations per tick; returns each expert's success."""
+def plot_trial(experts: dict, task, specs: dict, title: str, path: Path) -> dict:
+    """Reruns one trial with every expert (name -> ``ExpertConfig``; ``specs``: name -> the
+    trial's ``RolloutSpec`` as that expert runs it) and plots theta, the force and the
+    iterations per tick; returns each expert's success."""
     plt = _pyplot()
     figure, axes = plt.subplots(3, 1, figsize=(9, 8), sharex=True)
     shown = {}
-    for name, mpc in experts.items():
+    for name, expert in experts.items():
+        spec = specs[name]
         start, disturbance, _ = rollout_draws(task, spec)
-        episode = make_expert_rollout(task, mpc).run(start, spec.duration, disturbance)
+        episode = make_expert_rollout(task, expert).run(start, spec.duration, disturbance)
         shown[name] = episode.success
         times = episode.logs["time"]
         label = f"{name} ({'success' if episode.success else 'failure'})"
         axes[0].plot(times, episode.logs["state"][:, 2], label=label)
         controls = episode.logs["control"].reshape(len(episode.logs["control"]), -1)
         axes[1].plot(times[: len(controls)], controls[:, 0])  # the first control
-        ticks = np.arange(len(episode.iterations)) * mpc.period
+        ticks = np.arange(len(episode.iterations)) * expert.mpc.period
         axes[2].step(ticks, episode.iterations, where="post")
     for axis in axes:
         axis.axvline(disturbance.time, color="grey", ls="--")
@@ -85,6 +86,39 @@ def plot_trial(experts: dict, task, spec, title: str, path: Path) -> dict:
     return shown
 
 
+def _identification_table(metrics: dict) -> list[str]:
+    """Per case, each adaptive expert's identification: trials settled within 5% of the truth
+    by T, and the median and 95th percentile of the time from t' (empty: none identifies)."""
+    names = [
+        name
+        for name, expert in metrics["experts"].items()
+        if "identification" in expert["cases"][0]
+    ]
+    if not names:
+        return []
+    lines = [
+        "",
+        "Identification: trials whose estimate settled within 5% of every true parameter by T,"
+        " and the time from t' it took (median / 95th percentile, s).",
+        "",
+        "| case | " + " | ".join(f"{name}: settled, median / p95 (s)" for name in names) + " |",
+        "|---|" + "---|" * len(names),
+    ]
+    cases = zip(*(metrics["experts"][name]["cases"] for name in names), strict=True)
+    for row in cases:
+        cells = []
+        for case in row:
+            found = case["identification"]
+            times = (
+                "-"
+                if found["median_s"] is None
+                else f"{found['median_s']:.2f} / {found['p95_s']:.2f}"
+            )
+            cells.append(f"{found['settled']}/{case['trials']}, {times}")
+        lines.append(f"| {row[0]['case']} | " + " | ".join(cells) + " |")
+    return lines
+
+
 def recovery_report(config, metrics: dict, timings: dict) -> str:
     """``report.md``: successes per case and expert, then the tick times."""
     names = list(metrics["experts"])
@@ -93,9 +127,13 @@ def recovery_report(config, metrics: dict, timings: dict) -> str:
         "# The expert alone after a plant change",
         "",
         f"{config.trials} seeded trials per case: a hanging start, the change at t' uniform in"
-        f" {config.disturbance_time_range} s (the expert told: {config.expert_knows}),"
-        f" success at T = {config.duration:g} s. Pass mark {config.required_successes}"
-        f"/{config.trials}.",
+        f" {config.disturbance_time_range} s, success at T = {config.duration:g} s. Pass mark"
+        f" {config.required_successes}/{config.trials}. What each expert's model knows: "
+        + ", ".join(
+            f"{name} {type(expert.model).__name__}" for name, expert in config.experts.items()
+        )
+        + " (`ToldModel`: set to the new parameters at t'; `IdentifiedModel`: identified"
+        " online, told nothing; `NominalModel`: neither).",
         "",
         header + " |",
         "|---|" + "---|" * len(names),
@@ -106,6 +144,7 @@ def recovery_report(config, metrics: dict, timings: dict) -> str:
             f"{case['successes']}/{case['trials']} ({case['success_lower_95']:.3f})" for case in row
         ]
         lines.append(f"| {row[0]['case']} | " + " | ".join(cells) + " |")
+    lines += _identification_table(metrics)
     lines += [
         "",
         "| expert | cases passed | restarts | tick median / p90 / p99 / max (ms) | time-cap hits |",

@@ -16,6 +16,7 @@ import numpy as np
 from pydrake.systems.analysis import SimulatorConfig
 
 from systems.control.mpc import DdpMpcController, MpcConfig
+from systems.learning.identification import IdentificationConfig, OnlineParameterIdentifier
 from systems.observation import StateFeatureObservation, angle_features, wrap_angle
 from systems.plants.cartpole import (
     PARAMETER_NAMES,
@@ -24,6 +25,7 @@ from systems.plants.cartpole import (
     CartPoleParams,
     CartPolePlant,
 )
+from systems.plants.cartpole_regressor import CartPoleRegressor
 from systems.validation import check_between, check_non_negative
 
 SUCCESS_X_LIMIT = 2.4
@@ -180,6 +182,22 @@ class CartPoleTask:
     def make_expert(self, config: MpcConfig | None = None) -> DdpMpcController:
         """The MPC-DDP expert on ``expert_model()`` (default ``MpcConfig()``)."""
         return DdpMpcController(self.expert_model(), MpcConfig() if config is None else config)
+
+    def make_identifier(
+        self, config: IdentificationConfig | None = None, period: float = 0.02
+    ) -> OnlineParameterIdentifier:
+        """Online identification of the four parameters from the manipulator-equation
+        regressor (``CartPoleRegressor``), starting from ``params``, at ``period``."""
+        return OnlineParameterIdentifier(
+            CartPoleRegressor(),
+            self.params.as_vector(),
+            self.num_states,
+            self.num_controls,
+            period,
+            self.params.force_limit,
+            config,
+            angle_indices=CartPoleModel.angle_indices,
+        )
 
     def observe(self, states: np.ndarray) -> np.ndarray:
         """``state_to_observation``."""

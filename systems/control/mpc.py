@@ -73,6 +73,8 @@ class MpcConfig:
             depends on the machine's speed.
         restart_on_model_change: When the model's parameters differ from those the plan was
             made with, the tick re-solves from candidate guesses (below) and keeps the best.
+        model_change_tolerance: The relative change of a parameter that counts as a model
+            change (0: any; an identifier's estimate moves a little every tick).
         restart_on_stall: When the plan's cost rose over ``stall_ticks`` consecutive ticks
             (each by more than ``stall_rise`` of it), the next tick re-solves from the
             candidates.
@@ -109,6 +111,7 @@ class MpcConfig:
     # deployment sets it to the period.
     tick_time_cap: float = math.inf
     restart_on_model_change: bool = True  # the shifted plan was made for the old dynamics
+    model_change_tolerance: float = 0.0
     restart_on_stall: bool = True  # a plan whose cost keeps rising is in a bad local minimum
     stall_ticks: int = 5  # 0.1 s of rising cost at 50 Hz
     stall_rise: float = 0.01  # 1%: ignores the rounding-level wobble of a converged plan
@@ -149,6 +152,11 @@ class MpcConfig:
                 raise ValueError(f"MpcConfig.{name} must be an integer >= 1, got {value}")
         if not self.tick_time_cap > 0:  # inf is allowed: no cap
             raise ValueError(f"MpcConfig.tick_time_cap must be > 0, got {self.tick_time_cap}")
+        if not (math.isfinite(self.model_change_tolerance) and self.model_change_tolerance >= 0):
+            raise ValueError(
+                "MpcConfig.model_change_tolerance must be finite and >= 0, got "
+                f"{self.model_change_tolerance}"
+            )
         if not (math.isfinite(self.stall_rise) and self.stall_rise >= 0):
             raise ValueError(f"MpcConfig.stall_rise must be finite and >= 0, got {self.stall_rise}")
         if not (math.isfinite(self.force_limit) and self.force_limit > 0):
@@ -506,13 +514,20 @@ class DdpMpcController(LeafSystem):
     def _restart_reason(self, context) -> str | None:
         """Why this tick re-solves from fresh guesses (``None``: it does not)."""
         cfg = self.config
-        planned = context.get_discrete_state(self._planned_index).value()
-        if cfg.restart_on_model_change and not np.array_equal(planned, self._model_vector):
+        if cfg.restart_on_model_change and self._model_changed(context):
             return "model changed"
         rising = context.get_discrete_state(self._solver_index).value()[3]
         if cfg.restart_on_stall and rising >= cfg.stall_ticks:
             return "cost stalled"
         return None
+
+    def _model_changed(self, context) -> bool:
+        """The model differs from the plan's by more than ``model_change_tolerance``."""
+        planned = context.get_discrete_state(self._planned_index).value()
+        tolerance = self.config.model_change_tolerance
+        if tolerance == 0:
+            return not np.array_equal(planned, self._model_vector)
+        return bool(np.any(np.abs(self._model_vector - planned) > tolerance * np.abs(planned)))
 
     def _plan(self, context, state: np.ndarray, start: float):
         """This tick's solve: ``(result, fresh)``, fresh when it did not continue the plan."""

@@ -11,6 +11,9 @@ Drake autodiff.
 ``COMPILED_DYNAMICS_SIGNATURE`` is the one type a model's optional compiled dynamics must have:
 ``(x (n,), u (m,), parameters (p,), out (n,)) -> None``, all contiguous float64 arrays. The
 solver's numba kernels (``systems.control.ddp_compiled``) take any ``numba.cfunc`` of it.
+
+``LinearInParameters`` is what a model whose dynamics are linear in a set of base parameters
+offers online identification (the cart-pole's regressor, ``systems.plants.cartpole_regressor``).
 """
 
 from collections.abc import Callable, Mapping, Sequence
@@ -65,6 +68,42 @@ class DynamicsModel(Protocol):
     # through ``dynamics``): the expert then uses it instead of compiling the symbolic ones.
     float_dynamics: Callable[[list, list, list], Sequence[float]] | None
     compiled_dynamics: Callable[..., None] | None
+
+
+@runtime_checkable
+class LinearInParameters(Protocol):
+    """A model whose dynamics are linear in a set of base parameters: what online
+    identification (``systems.learning.identification``) needs of it.
+
+    One step of the plant gives ``rows`` equations ``Phi b = y`` in the base parameters ``b``
+    (for a mechanical plant, the manipulator equation ``M(q) qdd + c(q, qd) + g(q) = B u``
+    rearranged into its standard regressor); ``physical_parameters`` maps ``b`` back to the
+    model's named parameters (``DynamicsModel.parameter_names``).
+
+    Attributes:
+        parameter_names: The physical parameters, in the expert model's order.
+        base_names: The base parameters, in the order of ``b``.
+        row_names: The regressor's equations (e.g. ``"cart force"``), for messages and docs.
+    """
+
+    parameter_names: tuple[str, ...]
+    base_names: tuple[str, ...]
+    row_names: tuple[str, ...]
+
+    def regressor(
+        self, state: np.ndarray, derivative: np.ndarray, control: np.ndarray
+    ) -> tuple[np.ndarray, np.ndarray]:
+        """``(Phi (rows, len(base_names)), y (rows,))`` at ``state`` with the measured state
+        derivative ``derivative`` under ``control`` (the applied, saturated one)."""
+        ...
+
+    def base_parameters(self, parameters: np.ndarray) -> np.ndarray:
+        """``b`` of a physical parameter vector."""
+        ...
+
+    def physical_parameters(self, base: np.ndarray) -> np.ndarray:
+        """The physical parameter vector of ``b`` (``b`` must come from a physical plant)."""
+        ...
 
 
 def check_named_values(

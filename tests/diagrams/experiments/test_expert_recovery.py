@@ -1,4 +1,5 @@
-"""The expert recovery study: expert-alone rollouts with a told plant change, and its job.
+"""The expert recovery study: expert-alone rollouts after a plant change (told, identified
+online or neither), and its job.
 
 Real parts throughout: the cart-pole plant and the DDP expert under Drake's Simulator.
 """
@@ -18,6 +19,7 @@ from diagrams.algorithms.statistics import clopper_pearson_lower
 from diagrams.disturbances import ParameterChangeFamily, PlantParameterChange
 from diagrams.experiments import expert_recovery
 from diagrams.experiments.expert_recovery import ExpertRecoveryConfig
+from diagrams.expert_models import ExpertConfig, IdentifiedModel, NominalModel
 from diagrams.reports.recovery_report import plot_trial
 from diagrams.runtime.pool import RolloutPool, RolloutSpec
 from diagrams.tasks.cartpole import CartPoleTask
@@ -84,8 +86,14 @@ def test_bad_settings_name_their_field(override, field):
 
 
 def test_bad_expert_settings_name_the_expert():
-    config = ExpertRecoveryConfig(experts={"mine": MpcConfig(max_iterations_per_tick=0)})
+    bad = ExpertConfig(mpc=MpcConfig(max_iterations_per_tick=0))
+    config = ExpertRecoveryConfig(experts={"mine": bad})
     with pytest.raises(ValueError, match=r"experts\['mine'\].*max_iterations_per_tick"):
+        config.validate()
+    config = ExpertRecoveryConfig(
+        experts={"mine": ExpertConfig(model=IdentifiedModel(model_change_tolerance=-0.5))}
+    )
+    with pytest.raises(ValueError, match=r"experts\['mine'\].*model_change_tolerance"):
         config.validate()
 
 
@@ -93,17 +101,19 @@ def test_tiny_job_writes_consistent_deterministic_outputs(tmp_path):
     arguments = ["--config_name", "tiny", "--quiet", "--config_text", "trials: 2"]
     expert_recovery.main(arguments + ["--output", str(tmp_path / "a")])
     metrics = json.loads((tmp_path / "a" / "metrics.json").read_text())
-    for name in ("expert", "fixed_one_iteration"):
+    for name in ("told", "adaptive", "not_told"):
         cases = metrics["experts"][name]["cases"]
         assert [case["case"] for case in cases] == [f"cart_mass {m}" for m in (0.1, 0.2, 0.3)]
         for case in cases:
             assert case["trials"] == 2
             assert case["successes"] == 2 - len(case["failures"])
             assert case["success_lower_95"] == clopper_pearson_lower(case["successes"], 2)
-    assert metrics["experts"]["fixed_one_iteration"]["cases"][0]["restarts"] == 0
-    assert metrics["experts"]["expert"]["cases"][0]["restarts"] >= 2  # one per told change
+    assert metrics["experts"]["told"]["cases"][0]["restarts"] >= 2  # one per told change
+    identified = metrics["experts"]["adaptive"]["cases"][0]["identification"]
+    assert identified["settled"] == 2 and 0 < identified["median_s"] < 0.5
+    assert "identification" not in metrics["experts"]["not_told"]["cases"][0]
     timings = json.loads((tmp_path / "a" / "timings.json").read_text())
-    assert timings["experts"]["expert"]["ticks"] > 0
+    assert timings["experts"]["adaptive"]["ticks"] > 0
     assert (tmp_path / "a" / "recovery.png").stat().st_size > 0
     assert "cart_mass 0.2" in (tmp_path / "a" / "report.md").read_text()
     expert_recovery.main(arguments + ["--output", str(tmp_path / "b"), "--workers", "2"])
@@ -118,9 +128,42 @@ def test_the_baseline_is_the_paper_real_time_iteration():
 
 
 def test_the_trial_figure_reruns_one_spec_with_every_expert(tmp_path):
-    experts = {"expert": MpcConfig(horizon=20), "fixed": fixed_one_iteration_expert()}
-    family = ParameterChangeFamily((("cart_mass", 0.3),), True)
-    spec = RolloutSpec(0.0, (5, 0), family, (0.2, 0.4), 1.0)
-    shown = plot_trial(experts, CartPoleTask(), spec, "cart_mass 0.3", tmp_path / "trial.png")
+    experts = {
+        "expert": ExpertConfig(MpcConfig(horizon=20)),
+        "fixed": ExpertConfig(fixed_one_iteration_expert(), NominalModel()),
+    }
+    specs = {
+        name: RolloutSpec(
+            0.0, (5, 0), ParameterChangeFamily((("cart_mass", 0.3),), told), (0.2, 0.4), 1.0
+        )
+        for name, told in (("expert", True), ("fixed", False))
+    }
+    shown = plot_trial(experts, CartPoleTask(), specs, "cart_mass 0.3", tmp_path / "trial.png")
     assert set(shown) == {"expert", "fixed"}
     assert (tmp_path / "trial.png").stat().st_size > 0
+
+
+def test_nobody_tells_the_adaptive_expert_yet_it_recovers_where_the_nominal_one_fails():
+    """The same seeded trial, the cart at 0.1 kg from t' on and no one setting the model: the
+    nominal expert loses the pole, the identifying one holds it (and its estimate settles)."""
+    task = CartPoleTask()
+    family = ParameterChangeFamily((("cart_mass", 0.1),), False)
+    spec = RolloutSpec(0.0, (0, 0, 1), family, (0.0, 4.0), 4.0)
+    outcomes = {}
+    for name, model in (("adaptive", IdentifiedModel()), ("nominal", NominalModel())):
+        factory = functools.partial(make_expert_rollout, task, ExpertConfig(model=model))
+        with RolloutPool(factory, 1, worker=ExpertWorker) as pool:
+            outcomes[name] = pool.map([spec])[0]
+    assert outcomes["adaptive"].success and not outcomes["nominal"].success
+    assert outcomes["adaptive"].identification_time < 0.3
+    assert outcomes["nominal"].identification_time is None
+
+
+def test_the_experts_variant_reads_from_yaml():
+    text = "experts: {mine: {model: !IdentifiedModel {model_change_tolerance: 0.05}}}"
+    config = expert_recovery.ExpertRecoveryConfig
+    from pydrake.common.yaml import yaml_load_typed
+
+    loaded = yaml_load_typed(schema=config, data=text, defaults=config())
+    assert loaded.experts["mine"].model == IdentifiedModel(model_change_tolerance=0.05)
+    assert isinstance(loaded.experts["told"].model, type(ExpertConfig().model))

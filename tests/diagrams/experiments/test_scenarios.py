@@ -121,9 +121,9 @@ def test_every_recovery_expert_takes_the_loop_settings():
         ExpertRecoveryConfig, text="control_period: 0.025\nplant: {force_limit: 7.5}"
     )
     config.validate()
-    assert len(config.experts) == 2
-    for mpc in config.experts.values():
-        assert (mpc.period, mpc.force_limit) == (0.025, 7.5)
+    assert set(config.experts) == {"told", "adaptive", "not_told"}
+    for expert in config.experts.values():
+        assert (expert.mpc.period, expert.mpc.force_limit) == (0.025, 7.5)
 
 
 def test_the_state_job_refuses_a_second_declaration_in_its_expert():
