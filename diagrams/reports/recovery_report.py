@@ -5,6 +5,7 @@ from pathlib import Path
 import numpy as np
 
 from diagrams.algorithms.expert_trials import make_expert_rollout
+from diagrams.reports.markdown import fmt, table
 from diagrams.runtime.outputs import save_figure
 from diagrams.runtime.pool import rollout_draws
 
@@ -167,3 +168,40 @@ def recovery_report(config, metrics: dict, timings: dict) -> str:
         ]
     lines += ["", f"Wall time {timings['wall_seconds']:.0f} s with {timings['workers']} workers."]
     return "\n".join(lines) + "\n"
+
+
+def recovery_section(metrics: dict) -> list[str]:
+    """``docs/results.md``'s section: successes per case and expert, each adaptive expert's
+    identification, and a summary per expert.
+
+    Args:
+        metrics: ``results/expert_recovery/metrics.json``.
+    """
+    experts = metrics["experts"]
+    names = list(experts)
+    lines = [
+        f"{metrics['trials_per_case']} seeded trials per case: a hanging start, the change at"
+        " t' anywhere in the episode; `report.md` says what each expert's model knows (told,"
+        " identified online, or neither). Cells: successes (one-sided 95% Clopper-Pearson lower"
+        " bound on the success rate).",
+        "",
+    ]
+    rows = []
+    for cases in zip(*(experts[name]["cases"] for name in names), strict=True):
+        cells = [
+            f"{case['successes']}/{case['trials']} ({fmt(case['success_lower_95'], '.3f')})"
+            for case in cases
+        ]
+        rows.append([cases[0]["case"], *cells])
+    lines += table(["case", *names], rows)
+    lines += _identification_table(metrics)
+    summary = [
+        [
+            name,
+            f"{experts[name]['cases_passed']}/{len(experts[name]['cases'])}",
+            fmt(experts[name]["worst_success_rate"], ".3f"),
+            fmt(sum(case["restarts"] for case in experts[name]["cases"]), "d"),
+        ]
+        for name in names
+    ]
+    return lines + [""] + table(["expert", "cases passed", "worst success", "restarts"], summary)

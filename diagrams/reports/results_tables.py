@@ -22,6 +22,7 @@ from diagrams.algorithms.records import CemSummary, ScenarioArm
 from diagrams.reports.deployable_report import deployable_report
 from diagrams.reports.driving_tables import driving_section
 from diagrams.reports.markdown import MISSING, fmt, get, table
+from diagrams.reports.recovery_report import recovery_section
 from diagrams.reports.seed_spread import spread_lines
 from diagrams.runtime.outputs import write_text
 
@@ -450,40 +451,6 @@ def swingup_section(metrics: Mapping) -> list[str]:
         ],
     ]
     return table(["figure", "value"], rows)
-
-
-def recovery_section(metrics: Mapping) -> list[str]:
-    """The expert alone after a plant change it is told about, per case and expert.
-
-    Args:
-        metrics: ``results/expert_recovery/metrics.json``.
-    """
-    experts = metrics["experts"]
-    names = list(experts)
-    lines = [
-        f"{metrics['trials_per_case']} seeded trials per case: a hanging start, the change at"
-        " t' anywhere in the episode, the expert's model told. Cells: successes (one-sided 95%"
-        " Clopper-Pearson lower bound on the success rate).",
-        "",
-    ]
-    rows = []
-    for cases in zip(*(experts[name]["cases"] for name in names), strict=True):
-        cells = [
-            f"{case['successes']}/{case['trials']} ({fmt(case['success_lower_95'], '.3f')})"
-            for case in cases
-        ]
-        rows.append([cases[0]["case"], *cells])
-    lines += table(["case", *names], rows)
-    summary = [
-        [
-            name,
-            f"{experts[name]['cases_passed']}/{len(experts[name]['cases'])}",
-            fmt(experts[name]["worst_success_rate"], ".3f"),
-            fmt(sum(case["restarts"] for case in experts[name]["cases"]), "d"),
-        ]
-        for name in names
-    ]
-    return lines + [""] + table(["expert", "cases passed", "worst success", "restarts"], summary)
 
 
 SECTIONS: dict[str, tuple[str, Callable[[Mapping], list[str]]]] = {
