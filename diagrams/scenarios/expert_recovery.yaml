@@ -2,7 +2,8 @@
 # Each entry overrides the job's defaults
 # (diagrams.experiments.expert_recovery.ExpertRecoveryConfig).
 
-# Every case, 200 trials each, both experts: the figures of docs/results.md.
+# Every case, 200 trials each, the told, adaptive and not-told experts: the figures of
+# docs/results.md.
 default: {}
 
 # Seconds: the paper's three masses, a few trials (the test suite's smoke run).
@@ -13,3 +14,10 @@ tiny:
   disturbance_time_range: [0.2, 1.0]
   required_successes: 0
   workers: 1
+
+# Every case with the paper's real-time expert beside the default three: one DDP iteration a
+# tick, never a restart, told of each change (fixed_one_iteration_expert).
+paper_real_time:
+  experts:
+    fixed_one_iteration:
+      mpc: {max_iterations_per_tick: 1, restart_on_model_change: false, restart_on_stall: false}
