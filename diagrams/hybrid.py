@@ -35,6 +35,7 @@ from diagrams.disturbances import (
     PlantParameterChange,
     RendersNovelObject,
 )
+from diagrams.expert_models import ExpertModel, make_expert
 from diagrams.loop_settings import check_loop_settings
 from diagrams.tasks.base import Task
 from systems.control.mpc import MpcConfig, SolveStatistics
@@ -272,6 +273,7 @@ def MakeHybridRollout(  # noqa: N802 (Drake naming)
     observation: System | None = None,
     observation_shape: tuple[int, ...] | None = None,
     learned_controls: Sequence[int] | None = None,
+    expert_model: ExpertModel | None = None,
     **rollout_options,
 ) -> HybridRollout:
     """The project's boxes for ``task``: a ``BayesianPolicy`` of ``model``, the task's
@@ -289,6 +291,9 @@ def MakeHybridRollout(  # noqa: N802 (Drake naming)
         learned_controls: The task's controls the model supplies (default: all); the expert
             supplies the others throughout (the rally car: the learner steers, the expert
             drives the throttle).
+        expert_model: What the expert's model knows (``diagrams.expert_models``; default
+            ``task.make_expert``'s expert, which a told disturbance sets): ``IdentifiedModel``
+            makes it an ``AdaptiveExpert`` that learns from the switch's control every tick.
         **rollout_options: ``HybridRollout``'s ``simulator_config``, ``with_geometry``,
             ``terminate_early``, ``reward`` and ``signal``.
     """
@@ -312,7 +317,10 @@ def MakeHybridRollout(  # noqa: N802 (Drake naming)
     switch_box = UncertaintySwitch(switch, task.num_controls, learned_controls)
     learned = len(switch_box.learned_controls)
     learner = BayesianPolicy(model, size, policy, observation_shape, num_controls=learned)
-    expert = task.make_expert(config=mpc)
+    if expert_model is None:
+        expert = task.make_expert(config=mpc)
+    else:
+        expert = make_expert(task, mpc, expert_model)
     return HybridRollout(
         task,
         learner,

@@ -5,12 +5,15 @@ Simulator, and ``HybridRollout.run``, whose trajectory must change after ``t'`` 
 after) when a parameter changes.
 """
 
+import math
+
 import numpy as np
 import pytest
 import torch
 
 from diagrams.disturbances import NoDisturbance, PlantParameterChange
-from diagrams.hybrid import MakeHybridRollout
+from diagrams.expert_models import IdentifiedModel
+from diagrams.hybrid import LEARNER, MakeHybridRollout
 from diagrams.tasks.cartpole import CartPoleTask
 from systems.learning import BayesianMLP
 from systems.policy import PolicyConfig
@@ -134,3 +137,28 @@ def test_a_mixture_rejects_empty_or_non_positive_weights(members):
 
     with pytest.raises(ValueError, match="DisturbanceMixture.members"):
         DisturbanceMixture(members)
+
+
+def test_an_identifying_expert_in_the_hybrid_loop_learns_from_the_switchs_control():
+    """The learner drives throughout (threshold inf) while the expert idles; the change is told
+    to nobody, yet the expert's identifier, fed the switch's control (the learner's forces),
+    has the new cart mass when control would come back. Fed the idle expert's held output
+    instead, it would learn nothing true."""
+    torch.manual_seed(0)
+    network = BayesianMLP(5, 1, hidden_sizes=(16, 16)).eval()
+    rollout = MakeHybridRollout(
+        CartPoleTask(), network, PolicyConfig(num_samples=4), expert_model=IdentifiedModel()
+    )
+    loop = rollout.loop
+    simulator = loop.create_simulator(START, initialize=False)
+    context = simulator.get_mutable_context()
+    switch_context = loop.switch.GetMyMutableContextFromRoot(context)
+    loop.switch.set_threshold(switch_context, math.inf)
+    change = PlantParameterChange(0.5, {"cart_mass": 0.3}, expert_knows=False)
+    change.configure(loop, context)
+    simulator.Initialize()
+    simulator.AdvanceTo(change.time)
+    change.apply(loop, context)
+    simulator.AdvanceTo(1.5)
+    assert np.all(loop.logs(context)["mode"] == LEARNER)
+    assert loop.expert.estimate(context)[0] == pytest.approx(0.3, rel=1e-3)
