@@ -403,6 +403,8 @@ def MakeHybridDiagram(  # noqa: N802 (Drake naming)
         "mode": switch.GetOutputPort("mode"),
         **_connect_signal(builder, state, policy, switch, signal),
     }
+    if expert.HasOutputPort("model_parameters"):  # an adaptive expert's estimate
+        ports["model_parameters"] = expert.GetOutputPort("model_parameters")
     loggers = _add_loggers(builder, ports, log_period)
     scene_graph = None
     if with_geometry:
@@ -426,4 +428,5 @@ def MakeHybridDiagram(  # noqa: N802 (Drake naming)
         mode_logger=loggers["mode"],
         uncertainty_logger=loggers["uncertainty"],
         signals_logger=loggers.get("signals"),
+        parameter_logger=loggers.get("model_parameters"),
     )

@@ -57,8 +57,9 @@ class IdentifiedModel:
             )
 
 
-ExpertModel = ToldModel | NominalModel | IdentifiedModel
-"""What the expert's model knows of a plant change (a typed variant of a job's config)."""
+ExpertModel = IdentifiedModel | ToldModel | NominalModel
+"""What the expert's model knows of a plant change (a typed variant of a job's config; YAML without
+a tag reads as the first, ``IdentifiedModel``)."""
 
 
 @dataclasses.dataclass

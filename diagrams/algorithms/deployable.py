@@ -126,6 +126,10 @@ def learn_over_mixture(config: DeployableConfig, context: StudyContext) -> dict:
             "mixture": [dataclasses.asdict(f) for f in config.families if f.weight > 0],
             "objective": dataclasses.asdict(config.objective),
             "expert_knows": context.expert_knows,
+            "expert_model": [
+                type(config.expert_model).__name__,
+                dataclasses.asdict(config.expert_model),
+            ],
             "novel_objects": None
             if context.novel_objects is None
             else dataclasses.asdict(context.novel_objects),
@@ -281,6 +285,7 @@ def study_deployable(config: DeployableConfig, context: StudyContext) -> dict:
         "certification": certification,
         "thresholds": thresholds,
         "signal": None if config.signal is None else dataclasses.asdict(config.signal),
+        "expert_model": type(config.expert_model).__name__,
         "families": families,
         "family_order": [family.label for family in config.families],  # JSON sorts keys
         "detection": detected,

@@ -12,6 +12,7 @@ from diagrams.disturbances import (
     NovelObjectFamily,
     ParameterChangeFamily,
 )
+from diagrams.expert_models import ExpertModel, IdentifiedModel
 from systems.model_surprise import ModelSurpriseConfig
 from systems.perception.novel_object import NovelObjectConfig
 from systems.validation import check_count, check_non_negative, check_probability, check_window
@@ -139,6 +140,9 @@ class DeployableConfig:
             ``None``: ``trials``.
             The other arms run the first ``trials`` of them (the same seeds).
         seed: Seed of those trials.
+        expert_model: What the study's expert knows of a change (``diagrams.expert_models``):
+            identified online by default, since a deployed switch cannot count on being told;
+            ``!ToldModel {}`` is the paper's setting.
     """
 
     enabled: bool = True
@@ -154,6 +158,7 @@ class DeployableConfig:
     trials: int = 100
     safety_trials: int | None = None
     seed: int = 8675309
+    expert_model: ExpertModel = dataclasses.field(default_factory=IdentifiedModel)
 
     def validate(self, parameter_names: Sequence[str]) -> None:
         """Raises ValueError naming the bad field."""
@@ -184,6 +189,8 @@ class DeployableConfig:
         self.objective.validate()
         self.certification.validate()
         self.rules.validate()
+        if isinstance(self.expert_model, IdentifiedModel):
+            self.expert_model.validate()
 
     def mixture(
         self, expert_knows: bool, novel_objects: NovelObjectConfig | None = None

@@ -6,6 +6,11 @@ by an ``ExpertWorker``; ``RolloutPool(factory, workers, worker=ExpertWorker)`` r
 ``make_expert_rollout`` is the picklable factory: a task's plant and its expert (an
 ``ExpertConfig``: told, nominal or identifying the plant online). ``identification_time`` is
 how long an adaptive expert's estimate took to settle within a tolerance of the truth.
+
+A hand-over trial (``make_handover_rollout``, ``HandoverWorker``) puts the expert behind a
+trained learner in the hybrid loop: the learner drives from the start and the expert, idle
+until then, takes over at ``t'`` (threshold 0, armed at ``t'``) from whatever state the
+learner left, the plant changing at that moment.
 """
 
 import dataclasses
@@ -14,9 +19,13 @@ import numpy as np
 
 from diagrams.expert_models import ExpertConfig, make_expert
 from diagrams.expert_rollout import ExpertRollout
-from diagrams.runtime.pool import RolloutSpec, rollout_draws
+from diagrams.hybrid import HybridRollout, MakeHybridRollout
+from diagrams.runtime.pool import RolloutSpec, rollout_draws, run_spec
 from diagrams.tasks.base import Task
 from systems.control.mpc import DdpMpcController, MpcConfig
+from systems.learning.checkpoints import load_checkpoint
+from systems.policy import PolicyConfig
+from systems.switch import SwitchConfig
 
 
 @dataclasses.dataclass(frozen=True)
@@ -105,6 +114,33 @@ def _true_parameters(task: Task, disturbance) -> np.ndarray:
     return truth
 
 
+def _settled(task: Task, logs: dict, disturbance) -> float | None:
+    """``identification_time`` from ``t'`` of a rollout whose logs hold the expert's
+    estimate (``None`` when they hold none)."""
+    if "model_parameters" not in logs:
+        return None
+    truth = _true_parameters(task, disturbance)
+    start = disturbance.time if np.isfinite(disturbance.time) else logs["time"][0]
+    return identification_time(logs["time"], logs["model_parameters"], truth, start)
+
+
+def _outcome(success, ended_early, disturbance, final_state, solves: dict, iterations, logs, task):
+    """The ``ExpertOutcome`` of a rollout (``solves``: the expert's ``SolveStatistics``)."""
+    iterations = np.asarray(iterations if len(iterations) else [0])
+    return ExpertOutcome(
+        success=bool(success),
+        ended_early=bool(ended_early),
+        disturbance_time=float(disturbance.time),
+        final_state=tuple(float(v) for v in final_state),
+        restarts=int(solves.get("restarts", 0)),
+        mean_iterations=float(np.mean(iterations)),
+        max_iterations=int(np.max(iterations)),
+        time_cap_hits=int(solves.get("time_cap_hits", 0)),
+        tick_ms=tuple(solves.get("solve_ms", ())),
+        identification_time=_settled(task, logs, disturbance),
+    )
+
+
 class ExpertWorker:
     """Runs ``RolloutSpec``s on an ``ExpertRollout`` built by ``factory`` (once per process)."""
 
@@ -114,22 +150,49 @@ class ExpertWorker:
     def __call__(self, spec: RolloutSpec) -> ExpertOutcome:
         start, disturbance, _ = rollout_draws(self.rollout.task, spec)
         episode = self.rollout.run(start, spec.duration, disturbance)
-        iterations = np.asarray(episode.iterations if episode.iterations else [0])
-        settled = None
-        if "model_parameters" in episode.logs:
-            truth = _true_parameters(self.rollout.task, disturbance)
-            logs = episode.logs
-            start_time = disturbance.time if np.isfinite(disturbance.time) else logs["time"][0]
-            settled = identification_time(logs["time"], logs["model_parameters"], truth, start_time)
-        return ExpertOutcome(
-            success=episode.success,
-            ended_early=episode.ended_early,
-            disturbance_time=float(disturbance.time),
-            final_state=tuple(float(v) for v in episode.final_state),
-            restarts=int(episode.solves.get("restarts", 0)),
-            mean_iterations=float(np.mean(iterations)),
-            max_iterations=int(np.max(iterations)),
-            time_cap_hits=int(episode.solves.get("time_cap_hits", 0)),
-            tick_ms=tuple(episode.solve_ms),
-            identification_time=settled,
+        solves = episode.solves | {"solve_ms": episode.solve_ms}
+        return _outcome(
+            episode.success,
+            episode.ended_early,
+            disturbance,
+            episode.final_state,
+            solves,
+            episode.iterations,
+            episode.logs,
+            self.rollout.task,
+        )
+
+
+def make_handover_rollout(
+    task: Task, expert: ExpertConfig, checkpoint: str, policy: PolicyConfig
+) -> HybridRollout:
+    """The hybrid loop of a hand-over trial: the learner of ``checkpoint`` (``policy``'s
+    settings) and ``expert``; the switch hands over at the first tick of ``t'`` when run with
+    threshold 0 (``RolloutSpec.threshold``)."""
+    model, _ = load_checkpoint(checkpoint)
+    mpc = expert.mpc
+    switch = SwitchConfig(period=mpc.period, force_limit=mpc.force_limit)
+    return MakeHybridRollout(task, model, policy, mpc, switch, expert_model=expert.model)
+
+
+class HandoverWorker:
+    """Runs hand-over ``RolloutSpec``s on the ``HybridRollout`` ``factory`` builds."""
+
+    def __init__(self, factory) -> None:
+        self.rollout = factory()
+
+    def __call__(self, spec: RolloutSpec) -> ExpertOutcome:
+        result, disturbance = run_spec(self.rollout, spec)
+        statistics = self.rollout.expert.statistics
+        solves = statistics.summary() | {"solve_ms": list(statistics.solve_ms)}
+        ended_early = result.logs["time"][-1] < spec.duration - 1e-9
+        return _outcome(
+            result.success,
+            ended_early,
+            disturbance,
+            result.final_state,
+            solves,
+            statistics.iterations,
+            result.logs,
+            self.rollout.task,
         )

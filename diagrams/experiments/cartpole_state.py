@@ -42,6 +42,7 @@ from diagrams.algorithms.threshold import (
     success_count,
 )
 from diagrams.disturbances import parameter_change
+from diagrams.expert_models import is_told
 from diagrams.hybrid import MakeHybridRollout
 from diagrams.imitation.cloning import (
     ImitationConfig,
@@ -117,9 +118,10 @@ class CartPoleStateConfig:
             ``imitation.training_seed + k``; the first writes to ``output_dir``, the others to
             ``output_dir/seeds/<seed>/``, and the spread of every arm goes to ``metrics.json``.
         workers: Rollout processes (results do not depend on it).
-        expert_knows_disturbance: The expert's model gets the new cart mass at ``t'`` (the
-            paper's expert has the simulator's own model); with the nominal model the expert
-            cannot recover from a 0.1 kg cart.
+        expert_knows_disturbance: The paper reproduction's expert gets the new cart mass at
+            ``t'`` (the paper's expert has the simulator's own model); with the nominal model
+            it cannot recover from a 0.1 kg cart. The deployable study's expert is its own
+            (``deployable.expert_model``: identified online by default).
         replays: Write ``replay_<name>.html`` (``diagrams.reports.replays``) for three of the
             last cart mass's evaluation trials.
     """
@@ -182,16 +184,22 @@ class CartPoleStateConfig:
                 )
 
 
-def build_rollout(checkpoint: str, config_yaml: str, with_signal: bool = False):
+def build_rollout(
+    checkpoint: str, config_yaml: str, with_signal: bool = False, deployable: bool = False
+):
     """Worker-side factory: loads the policy and builds the hybrid diagram (picklable args);
-    ``with_signal`` puts the deployable study's signal box between the policy and the switch."""
+    ``with_signal`` puts the deployable study's signal box between the policy and the switch;
+    ``deployable`` gives the loop the deployable study's expert (``expert_model``)."""
     config = yaml_load_typed(schema=CartPoleStateConfig, data=config_yaml)
     model, _ = load_checkpoint(checkpoint)
-    return assemble_rollout(config, model, with_signal)
+    return assemble_rollout(config, model, with_signal, deployable)
 
 
-def assemble_rollout(config: CartPoleStateConfig, model, with_signal: bool = False):
-    """The job's hybrid loop around ``model`` (``build_rollout`` without the checkpoint)."""
+def assemble_rollout(
+    config: CartPoleStateConfig, model, with_signal: bool = False, deployable: bool = False
+):
+    """The job's hybrid loop around ``model`` (``build_rollout`` without the checkpoint): the
+    paper's told expert, or with ``deployable`` the deployable study's."""
     task = CartPoleTask(config.plant)
     signal = signal_box(task, config.control_period, config.deployable, with_signal)
     return MakeHybridRollout(
@@ -200,6 +208,7 @@ def assemble_rollout(config: CartPoleStateConfig, model, with_signal: bool = Fal
         config.policy,
         config.mpc,
         config.switch,
+        expert_model=config.deployable.expert_model if deployable else None,
         simulator_config=config.simulator,
         signal=signal,
     )
@@ -372,24 +381,25 @@ def _run_once(config: CartPoleStateConfig, progress: bool) -> dict:
         )
         metrics["learner_alone_nominal"] = success_count(nominal)
         chosen = _scenarios(pool, config, (mu0, sigma0), sweep, output, metrics, timings, progress)
-        if config.deployable.enabled:
-            began = time.perf_counter()
-            start = (mu0, sigma0)
+    if config.deployable.enabled:
+        began = time.perf_counter()
+        deployable = functools.partial(factory, deployable=True)
+        with RolloutPool(deployable, config.workers) as deployable_pool:
             metrics["deployable"] = run_deployable_stage(
                 config.deployable,
-                pool,
-                functools.partial(factory, with_signal=True),
+                deployable_pool,
+                functools.partial(deployable, with_signal=True),
                 config.workers,
                 output,
                 cem=config.cem,
-                start=start,
+                start=(mu0, sigma0),
                 heldout_signal=uncertainty,
                 paper_thresholds=_paper_thresholds(metrics),
-                expert_knows=config.expert_knows_disturbance,
+                expert_knows=is_told(config.deployable.expert_model),
                 progress=progress,
             )
-            plot_deployable(metrics["deployable"], output / "deployable.png")
-            timings["deployable_seconds"] = time.perf_counter() - began
+        plot_deployable(metrics["deployable"], output / "deployable.png")
+        timings["deployable_seconds"] = time.perf_counter() - began
     replays = write_replays(factory(), chosen, output) if config.replays else []
     timings["wall_seconds"] = time.perf_counter() - started
     report = _report(metrics, timings) + "\n" + replay_section(replays)

@@ -65,6 +65,7 @@ from diagrams.experiments.vision.learners import (
     vision_loop_picture,
 )
 from diagrams.experiments.vision.perception import perception_stage
+from diagrams.expert_models import is_told
 from diagrams.imitation.cloning import (
     demonstrations_stage,
     predict_in_chunks,
@@ -222,23 +223,26 @@ def _threshold_study(pool, config: CartPoleVisionConfig, start, sweep, metrics, 
     return representative_specs(outcomes, seed, scenario.disturbance, window, duration)
 
 
-def _deployable(pool, factory, config: CartPoleVisionConfig, start, uncertainty, metrics, progress):
-    """The deployable switch's study (its own arms on loops with its signal box); the paper's
-    arm uses the object scenario's learned threshold for every family."""
-    deployable = run_deployable_stage(
-        config.deployable,
-        pool,
-        functools.partial(factory, with_signal=True),
-        config.workers,
-        Path(config.output_dir),
-        cem=config.cem,
-        start=start,
-        heldout_signal=uncertainty,
-        paper_thresholds={"novel object": metrics["scenario"]["learned_threshold"]},
-        expert_knows=config.expert_knows_disturbance,
-        progress=progress,
-        novel_objects=config.novel_objects,
-    )
+def _deployable(factory, config: CartPoleVisionConfig, start, uncertainty, metrics, progress):
+    """The deployable switch's study on loops with its own expert (``deployable.expert_model``;
+    its own arms on loops with its signal box too); the paper's arm uses the object scenario's
+    learned threshold for every family."""
+    deployable_factory = functools.partial(factory, deployable=True)
+    with RolloutPool(deployable_factory, config.workers) as pool:
+        deployable = run_deployable_stage(
+            config.deployable,
+            pool,
+            functools.partial(deployable_factory, with_signal=True),
+            config.workers,
+            Path(config.output_dir),
+            cem=config.cem,
+            start=start,
+            heldout_signal=uncertainty,
+            paper_thresholds={"novel object": metrics["scenario"]["learned_threshold"]},
+            expert_knows=is_told(config.deployable.expert_model),
+            progress=progress,
+            novel_objects=config.novel_objects,
+        )
     plot_deployable(deployable, Path(config.output_dir) / "deployable.png")
     return deployable
 
@@ -272,7 +276,7 @@ def _closed_loop(config, checkpoint, start, sweep, uncertainty, metrics, timings
             if config.deployable.enabled:
                 stage = time.perf_counter()
                 metrics["deployable"] = _deployable(
-                    pool, factory, config, start, uncertainty, metrics, progress
+                    factory, config, start, uncertainty, metrics, progress
                 )
                 timings["deployable_seconds"] = time.perf_counter() - stage
     separation = metrics["uncertainty_separation"]

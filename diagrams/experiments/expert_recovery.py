@@ -5,14 +5,17 @@ the same seeded trials: a hanging start, ``t'`` uniform over the episode, the ta
 test at ``T``. The experts differ in what their model knows (``diagrams.expert_models``): the
 default runs the told expert (the paper's setting), the adaptive one that nobody tells but that
 identifies the plant online, and the one that is neither told nor adaptive, on a cart-mass
-sweep (0.05-1.0 kg) and changes of the pole mass, pole length and gravity. For an adaptive
-expert each case also reports how long its estimate took to settle within 5% of the truth.
+sweep (0.05-1.0 kg) and changes of the pole mass, pole length and gravity, then a family
+where the expert takes over from a trained learner in the middle of its swing-up, cold, as the
+plant changes (``HandoverConfig``). For an adaptive expert each case also reports how long its
+estimate took to settle within 5% of the truth.
 
 Writes ``metrics.json`` (successes per case and expert, with a Clopper-Pearson lower bound,
 identification times and every failure; deterministic), ``timings.json`` (tick wall times:
 median, p90, p99, max), ``recovery.png`` (success per case), ``recovery_trial.png`` (one
 trial an expert fails and the first succeeds: theta, force and iterations per tick for
-each), ``config.yaml`` and ``report.md``.
+each), ``config.yaml``, ``report.md`` and the hand-over learner's ``demonstrations.npz`` and
+``policy.pt`` (reused when unchanged).
 
 Run ``safe-mpc-expert-recovery [--config_name tiny] [--config_text YAML] [--workers W]``.
 """
@@ -24,17 +27,21 @@ import time
 from pathlib import Path
 
 import numpy as np
+import torch
 from pydrake.common.yaml import yaml_dump_typed
 from tqdm import tqdm
 
 from diagrams.algorithms.expert_trials import (
     ExpertOutcome,
     ExpertWorker,
+    HandoverWorker,
     make_expert_rollout,
+    make_handover_rollout,
 )
 from diagrams.algorithms.statistics import clopper_pearson_lower
 from diagrams.disturbances import ParameterChangeFamily
 from diagrams.expert_models import ExpertConfig, IdentifiedModel, NominalModel, is_told
+from diagrams.imitation.cloning import ImitationConfig, demonstrations_stage, training_stage
 from diagrams.loop_settings import share_loop_settings
 from diagrams.reports.recovery_report import (
     find_example,
@@ -47,7 +54,9 @@ from diagrams.runtime.cli import run_job
 from diagrams.runtime.outputs import write_job_outputs
 from diagrams.runtime.pool import RolloutPool, RolloutSpec
 from diagrams.tasks.cartpole import CartPoleTask
+from systems.control.mpc import MpcConfig
 from systems.plants.cartpole import PARAMETER_NAMES, CartPoleParams
+from systems.policy import PolicyConfig
 from systems.validation import check_config_tree, check_positive
 
 _LOG = logging.getLogger(__name__)
@@ -67,6 +76,32 @@ def _default_cases() -> list[dict[str, float]]:
 
 
 @dataclasses.dataclass
+class HandoverConfig:
+    """The family where the expert takes over in the middle of the learner's swing-up.
+
+    A learner trained on the expert's demonstrations (``learner``) drives from the hanging
+    start; at ``t'``, uniform in ``time_range`` (while it swings the pole up), the plant
+    changes (each of ``cases``) and the expert takes over from the learner's state with no
+    plan of its own (it idled while the learner drove): a start the recovery from ``t = 0``
+    never sees.
+
+    Attributes:
+        cases: Each a set of plant parameters set at the hand-over (none: no such family).
+        time_range: The hand-over time's window (s).
+        learner: The learner's demonstrations and training (reused when unchanged).
+        policy: The learner's settings in the loop (``period`` and ``force_limit`` are the
+            study's).
+    """
+
+    cases: list[dict[str, float]] = dataclasses.field(
+        default_factory=lambda: [{"cart_mass": 0.1}, {"pole_half_length": 0.3}]
+    )  # the lightest of the paper's carts, the fastest pole
+    time_range: list[float] = dataclasses.field(default_factory=lambda: [0.3, 1.2])
+    learner: ImitationConfig = dataclasses.field(default_factory=ImitationConfig)
+    policy: PolicyConfig = dataclasses.field(default_factory=PolicyConfig)
+
+
+@dataclasses.dataclass
 class ExpertRecoveryConfig:
     """The expert-alone recovery study.
 
@@ -82,6 +117,7 @@ class ExpertRecoveryConfig:
         duration: ``T`` (s).
         disturbance_time_range: ``t'`` is uniform in this window (s).
         required_successes: The pass mark per case (reported, not enforced).
+        handover: The mid-swing-up hand-over family (its cases run after ``cases``).
         seed: Seed of every draw.
         workers: Rollout processes.
     """
@@ -103,6 +139,7 @@ class ExpertRecoveryConfig:
         default_factory=lambda: [0.0, 4.0]
     )  # any time in the episode: mid swing-up, mid balance
     required_successes: int = 199  # at most one failure in 200
+    handover: HandoverConfig = dataclasses.field(default_factory=HandoverConfig)
     seed: int = 0
     workers: int = 2  # the machine's two cores
 
@@ -117,8 +154,10 @@ class ExpertRecoveryConfig:
             self,
             "ExpertRecoveryConfig",
             {
-                "control_period": [f"experts.{name}.mpc.period" for name in self.experts],
-                "plant.force_limit": [f"experts.{name}.mpc.force_limit" for name in self.experts],
+                "control_period": [f"experts.{name}.mpc.period" for name in self.experts]
+                + ["handover.policy.period"],
+                "plant.force_limit": [f"experts.{name}.mpc.force_limit" for name in self.experts]
+                + ["handover.policy.force_limit"],
             },
         )
         for name, expert in self.experts.items():
@@ -127,24 +166,28 @@ class ExpertRecoveryConfig:
             except ValueError as error:
                 raise ValueError(f"ExpertRecoveryConfig.experts[{name!r}]: {error}") from None
         self.plant.validate()
-        for index, case in enumerate(self.cases):
-            unknown = set(case) - set(PARAMETER_NAMES)
-            if not case or unknown:
-                raise ValueError(
-                    f"ExpertRecoveryConfig.cases[{index}] must set parameters of "
-                    f"{list(PARAMETER_NAMES)}, got {case}"
-                )
-            CartPoleParams(**(dataclasses.asdict(self.plant) | case)).validate()
+        for field, cases in (("cases", self.cases), ("handover.cases", self.handover.cases)):
+            for index, case in enumerate(cases):
+                unknown = set(case) - set(PARAMETER_NAMES)
+                if not case or unknown:
+                    raise ValueError(
+                        f"ExpertRecoveryConfig.{field}[{index}] must set parameters of "
+                        f"{list(PARAMETER_NAMES)}, got {case}"
+                    )
+                CartPoleParams(**(dataclasses.asdict(self.plant) | case)).validate()
+        self.handover.learner.validate(num_controls=1)
         if self.trials < 1 or not 0 <= self.required_successes <= self.trials:
             raise ValueError(
                 "ExpertRecoveryConfig.trials must be >= 1 and required_successes <= it"
             )
-        low, high = self.disturbance_time_range
-        if not 0 <= low <= high <= self.duration:
-            raise ValueError(
-                "ExpertRecoveryConfig.disturbance_time_range must lie in [0, duration], got "
-                f"{self.disturbance_time_range}"
+        for field in ("disturbance_time_range", "handover.time_range"):
+            low, high = (
+                self.disturbance_time_range if "." not in field else self.handover.time_range
             )
+            if not 0 <= low <= high <= self.duration:
+                raise ValueError(
+                    f"ExpertRecoveryConfig.{field} must lie in [0, duration], got {[low, high]}"
+                )
 
 
 def case_label(case: dict[str, float]) -> str:
@@ -168,10 +211,10 @@ def _specs(config: ExpertRecoveryConfig, index: int, case: dict, told: bool) -> 
     ]
 
 
-def _case_metrics(config, case: dict, outcomes: list[ExpertOutcome]) -> dict:
+def _case_metrics(config, label: str, case: dict, outcomes: list[ExpertOutcome]) -> dict:
     successes = sum(outcome.success for outcome in outcomes)
     return {
-        "case": case_label(case),
+        "case": label,
         "values": case,
         "trials": len(outcomes),
         "successes": successes,
@@ -232,11 +275,59 @@ def _run_expert(config, name: str, task, progress: bool) -> list[list[ExpertOutc
     return per_case
 
 
+HANDOVER_STREAM = 7_919
+"""The hand-over trials' seed word (after the study's seed): their own draws."""
+
+
+def labelled_cases(config: ExpertRecoveryConfig) -> list[tuple[str, dict]]:
+    """Every case of the study as ``(label, values)``: ``cases``, then the hand-over family's."""
+    return [(case_label(case), case) for case in config.cases] + [
+        (f"hand-over mid swing-up: {case_label(case)}", case) for case in config.handover.cases
+    ]
+
+
+def _handover_learner(config: ExpertRecoveryConfig, task, output: Path, progress: bool) -> str:
+    """The hand-over family's learner, trained (or reused) in ``output``; its checkpoint."""
+    learner = config.handover.learner
+    mpc = MpcConfig(period=config.control_period, force_limit=config.plant.force_limit)
+    loop = (mpc, task.simulator_config())
+    path = output / "demonstrations.npz"
+    demonstrations = demonstrations_stage(
+        task, learner.demonstrations, loop, path, True, progress, config.workers
+    )
+    training_stage(learner, demonstrations, output / "policy.pt", True, progress)
+    return str(output / "policy.pt")
+
+
+def _run_handover(config, name: str, task, checkpoint: str, progress: bool) -> list:
+    """The hand-over family's trials under expert ``name``, per case."""
+    expert, handover = config.experts[name], config.handover
+    factory = functools.partial(make_handover_rollout, task, expert, checkpoint, handover.policy)
+    per_case = []
+    with RolloutPool(factory, config.workers, worker=HandoverWorker) as pool:
+        for index, case in enumerate(
+            tqdm(handover.cases, desc=f"{name}: hand-overs", disable=not progress)
+        ):
+            family = ParameterChangeFamily(tuple(case.items()), is_told(expert.model))
+            specs = [
+                RolloutSpec(
+                    threshold=0.0,  # hands over at the first tick of t'
+                    seed_words=(config.seed, HANDOVER_STREAM, index, trial),
+                    disturbance=family,
+                    disturbance_time_range=tuple(handover.time_range),
+                    duration=config.duration,
+                )
+                for trial in range(config.trials)
+            ]
+            per_case.append(pool.map(specs))
+    return per_case
+
+
 def _example_trial(config, task, outcomes: dict, output: Path) -> dict | None:
     """``recovery_trial.png`` and ``replay_<expert>.html`` of the first trial an expert fails
     and the first one does not (replays only, of the first trial, if there is none);
     ``(its metrics or None, the replays)``."""
-    found = find_example(outcomes)
+    found = find_example({name: runs[: len(config.cases)] for name, runs in outcomes.items()})
     case_index, trial = (0, 0) if found is None else found  # no such trial: replay the first
     case = config.cases[case_index]
     specs = {
@@ -261,14 +352,18 @@ def run_expert_recovery(config: ExpertRecoveryConfig, progress: bool = True) -> 
     output = Path(config.output_dir)
     output.mkdir(parents=True, exist_ok=True)
     task = CartPoleTask(config.plant)
+    torch.set_num_threads(1)  # the rollouts' policy; training sets its own threads
+    learner = _handover_learner(config, task, output, progress) if config.handover.cases else None
     metrics: dict = {"trials_per_case": config.trials, "experts": {}}
     timings: dict = {"workers": config.workers, "experts": {}}
     outcomes = {}
     for name in config.experts:
         outcomes[name] = _run_expert(config, name, task, progress)
+        if learner is not None:
+            outcomes[name] += _run_handover(config, name, task, learner, progress)
         cases = [
-            _case_metrics(config, case, result)
-            for case, result in zip(config.cases, outcomes[name], strict=True)
+            _case_metrics(config, label, case, result)
+            for (label, case), result in zip(labelled_cases(config), outcomes[name], strict=True)
         ]
         metrics["experts"][name] = {
             "cases": cases,

@@ -47,13 +47,24 @@ FAMILY_HEADER = (
 )
 
 
+_EXPERT_MODELS = {
+    "ToldModel": "told of each change (the paper's setting)",
+    "NominalModel": "told nothing, planning with the nominal parameters",
+    "IdentifiedModel": "told nothing, identifying the plant online (`IdentifiedModel`)",
+}
+"""What the deployable study's expert knew, by its ``expert_model`` (older metrics: told)."""
+
+
 def deployable_report(metrics: dict, level: int = 2) -> list[str]:
     """The report's section on the deployable switch, its heading at markdown ``level``."""
     certification, safety = metrics["certification"], SafetyVerdict.from_json(metrics["safety"])
     confirmation = certification["confirmation"]
     objective = metrics["objective"]
+    expert = _EXPERT_MODELS.get(metrics.get("expert_model"), "told of each change")
     lines = [
         "#" * level + " One deployable switch",
+        "",
+        f"The study's expert: {expert}.",
         "",
         f"CEM learned {fmt(metrics['learned_threshold'], '.4g')} over the mixture"
         f" {', '.join(m['label'] for m in metrics['mixture'])} with the `{objective['name']}`"

@@ -14,6 +14,14 @@ tiny:
   disturbance_time_range: [0.2, 1.0]
   required_successes: 0
   workers: 1
+  handover:
+    cases: [{cart_mass: 0.1}]
+    time_range: [0.3, 0.8]
+    learner:
+      demonstrations: {episodes: 3, duration: 3.0}
+      network: {hidden_sizes: [16, 16]}
+      training: {max_epochs: 4, patience: 4}
+    policy: {num_samples: 4}
 
 # Every case with the paper's real-time expert beside the default three: one DDP iteration a
 # tick, never a restart, told of each change (fixed_one_iteration_expert).

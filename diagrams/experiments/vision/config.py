@@ -384,7 +384,8 @@ class CartPoleVisionConfig:
         checks: Learner alone, AUROC.
         deployable: One switch learned over the object and a mass change, certified and
             compared with the peers' rules (``diagrams.algorithms.deployable``).
-        expert_knows_disturbance: The expert's model gets a changed plant parameter at ``t'``.
+        expert_knows_disturbance: The paper study's expert gets a changed plant parameter at
+            ``t'`` (the deployable study's expert is ``deployable.expert_model``).
         workers: Rollout and rendering processes (results do not depend on it).
         training_threads: Torch threads for training (a config value, not ``workers``:
             floating-point reductions depend on the thread count, results must not).

@@ -106,24 +106,31 @@ def untrained_learner(config: CartPoleVisionConfig) -> torch.nn.Module:
 
 
 def build_vision_rollout(
-    checkpoint: str, config_yaml: str, sampling: str | None = None, with_signal: bool = False
+    checkpoint: str,
+    config_yaml: str,
+    sampling: str | None = None,
+    with_signal: bool = False,
+    deployable: bool = False,
 ):
     """Worker-side factory: the hybrid loop with the camera observation (picklable args).
 
     ``sampling`` overrides ``policy.sampling`` (to run full MC beside the fast scheme);
-    ``with_signal`` puts the deployable study's signal box between the policy and the switch.
+    ``with_signal`` puts the deployable study's signal box between the policy and the switch;
+    ``deployable`` gives the loop the deployable study's expert (``expert_model``).
     """
     config = yaml_load_typed(schema=CartPoleVisionConfig, data=config_yaml)
     policy = config.policy
     if sampling is not None:
         policy = dataclasses.replace(policy, sampling=sampling)
     model, _ = load_checkpoint(checkpoint)
-    return assemble_vision_rollout(config, model, policy, with_signal)
+    return assemble_vision_rollout(config, model, policy, with_signal, deployable)
 
 
-def assemble_vision_rollout(config: CartPoleVisionConfig, model, policy, with_signal: bool):
+def assemble_vision_rollout(
+    config: CartPoleVisionConfig, model, policy, with_signal: bool, deployable: bool = False
+):
     """The camera job's hybrid loop around ``model`` (``build_vision_rollout`` without the
-    checkpoint)."""
+    checkpoint): the paper's told expert, or with ``deployable`` the deployable study's."""
     from diagrams.tasks.cartpole_camera import CartPoleCameraObservation
 
     observation = CartPoleCameraObservation(config.camera, config.plant, with_novel_object=True)
@@ -137,6 +144,7 @@ def assemble_vision_rollout(config: CartPoleVisionConfig, model, policy, with_si
         switch=config.switch,
         observation=observation,
         observation_shape=observation.observation_shape,
+        expert_model=config.deployable.expert_model if deployable else None,
         simulator_config=config.simulator,
         signal=signal,
     )

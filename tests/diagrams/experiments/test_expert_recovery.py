@@ -18,7 +18,7 @@ from diagrams.algorithms.expert_trials import (
 from diagrams.algorithms.statistics import clopper_pearson_lower
 from diagrams.disturbances import ParameterChangeFamily, PlantParameterChange
 from diagrams.experiments import expert_recovery
-from diagrams.experiments.expert_recovery import ExpertRecoveryConfig
+from diagrams.experiments.expert_recovery import ExpertRecoveryConfig, HandoverConfig
 from diagrams.expert_models import ExpertConfig, IdentifiedModel, NominalModel
 from diagrams.reports.recovery_report import plot_trial
 from diagrams.runtime.pool import RolloutPool, RolloutSpec
@@ -77,6 +77,8 @@ def test_clopper_pearson_lower_bounds():
         ({"disturbance_time_range": [0.0, 9.0]}, "disturbance_time_range"),
         ({"experts": {}}, "experts"),
         ({"trials": 0}, "trials"),
+        ({"handover": HandoverConfig(cases=[{"cart_weight": 0.2}])}, "handover.cases[0]"),
+        ({"handover": HandoverConfig(time_range=[0.0, 9.0])}, "handover.time_range"),
     ],
 )
 def test_bad_settings_name_their_field(override, field):
@@ -103,14 +105,18 @@ def test_tiny_job_writes_consistent_deterministic_outputs(tmp_path):
     metrics = json.loads((tmp_path / "a" / "metrics.json").read_text())
     for name in ("told", "adaptive", "not_told"):
         cases = metrics["experts"][name]["cases"]
-        assert [case["case"] for case in cases] == [f"cart_mass {m}" for m in (0.1, 0.2, 0.3)]
+        labels = [f"cart_mass {m}" for m in (0.1, 0.2, 0.3)] + [
+            "hand-over mid swing-up: cart_mass 0.1"
+        ]
+        assert [case["case"] for case in cases] == labels
         for case in cases:
             assert case["trials"] == 2
             assert case["successes"] == 2 - len(case["failures"])
             assert case["success_lower_95"] == clopper_pearson_lower(case["successes"], 2)
     assert metrics["experts"]["told"]["cases"][0]["restarts"] >= 2  # one per told change
-    identified = metrics["experts"]["adaptive"]["cases"][0]["identification"]
-    assert identified["settled"] == 2 and 0 < identified["median_s"] < 0.5
+    for case in (0, 3):  # after a change mid-episode and after a mid-swing-up hand-over
+        identified = metrics["experts"]["adaptive"]["cases"][case]["identification"]
+        assert identified["settled"] == 2 and 0 < identified["median_s"] < 0.5
     assert "identification" not in metrics["experts"]["not_told"]["cases"][0]
     timings = json.loads((tmp_path / "a" / "timings.json").read_text())
     assert timings["experts"]["adaptive"]["ticks"] > 0
