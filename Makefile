@@ -45,7 +45,7 @@ test: $(STAMP)
 
 ## docs/results.md, generated from results/*/metrics.json (never edited by hand).
 results: $(STAMP)
-	$(VENV)/bin/safe-mpc-results --results results --output docs/results.md
+	$(VENV)/bin/safe-mpc-results --results results --output docs/results.md --keep-missing
 
 benchmark: $(STAMP)
 	$(VENV)/bin/safe-mpc-benchmark

@@ -21,6 +21,7 @@ from pathlib import Path
 from diagrams.algorithms.records import CemSummary, ScenarioArm
 from diagrams.reports.deployable_report import deployable_report
 from diagrams.reports.driving_tables import driving_section
+from diagrams.reports.kept_sections import KEPT_NOTE, previous_sections
 from diagrams.reports.markdown import MISSING, fmt, get, table
 from diagrams.reports.recovery_report import recovery_section
 from diagrams.reports.seed_spread import spread_lines
@@ -503,12 +504,16 @@ def job_section(job: JobMetrics, results_label: str) -> list[str]:
     return lines + body + [""]
 
 
-def results_markdown(results_dir: Path, results_label: str | None = None) -> str:
+def results_markdown(
+    results_dir: Path, results_label: str | None = None, keep: dict | None = None
+) -> str:
     """The results file: every job's tables from its ``metrics.json``, with its sha256.
 
     Args:
         results_dir: The folder holding one folder per job (``results``).
         results_label: How the folder is named in the text (default: ``results_dir`` as given).
+        keep: Sections of the previous file (``previous_sections``) to keep, marked as kept,
+            for the jobs this folder has no metrics of (default: none, ``not run``).
 
     Returns:
         Markdown text, starting with the line that says it is generated.
@@ -529,7 +534,12 @@ def results_markdown(results_dir: Path, results_label: str | None = None) -> str
         "",
     ]
     for name in names:
-        lines += job_section(read_job(results_dir, name), label)
+        job = read_job(results_dir, name)
+        title = SECTIONS.get(name, (name, None))[0]
+        if job.sha256 is None and job.error is None and title in (keep or {}):
+            lines += [f"## {title}", "", KEPT_NOTE, "", *keep[title]]
+            continue
+        lines += job_section(job, label)
     return "\n".join(lines).rstrip("\n") + "\n"
 
 
@@ -546,8 +556,17 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument(
         "--output", default="docs/results.md", help="file to write (default: docs/results.md)"
     )
+    parser.add_argument(
+        "--keep-missing",
+        action="store_true",
+        help="keep the output file's sections of jobs this results folder has not run",
+    )
     args = parser.parse_args(argv)
-    path = write_text(args.output, results_markdown(Path(args.results)))
+    output = Path(args.output)
+    keep = None
+    if args.keep_missing and output.exists():
+        keep = previous_sections(output.read_text())
+    path = write_text(output, results_markdown(Path(args.results), keep=keep))
     print(f"results tables written to {path}")
 
 

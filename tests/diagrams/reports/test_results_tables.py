@@ -3,6 +3,7 @@
 import hashlib
 import json
 
+from diagrams.reports.kept_sections import KEPT_NOTE
 from diagrams.reports.results_tables import SECTIONS, main, results_markdown
 
 
@@ -320,3 +321,29 @@ def test_the_imitation_table_reads_the_compute_ratio_from_the_timings(tmp_path):
     rows = {row["check"]: row["result"] for row in _tables(section)[0]}
     assert rows["expert solve time, hand-over at 1 s / expert only"] == "0.43"
     assert rows["learner alone, seeded hanging starts"] == "7 / 10"
+
+
+def test_keep_missing_keeps_the_sections_of_jobs_not_in_the_folder(tmp_path):
+    """Rerunning one job and rendering with --keep-missing keeps the others' sections (marked
+    as kept, with the sha256 they name) and renders the rerun job anew; twice gives the same."""
+    both, one = tmp_path / "both", tmp_path / "one"
+    _write(both, "cartpole_state", STATE)
+    _write(both, "expert_recovery", RECOVERY)
+    output = tmp_path / "results.md"
+    main(["--results", str(both), "--output", str(output)])
+    state_before = _section(output.read_text(), SECTIONS["cartpole_state"][0])
+    rerun = json.loads(json.dumps(RECOVERY))
+    rerun["experts"]["expert"]["cases"][0]["successes"] = 199
+    _write(one, "expert_recovery", rerun)
+    main(["--results", str(one), "--output", str(output), "--keep-missing"])
+    text = output.read_text()
+    state_after = _section(text, SECTIONS["cartpole_state"][0])
+    assert "Kept from the previous results file" in state_after
+    assert state_after.replace(KEPT_NOTE + "\n\n", "") == state_before
+    recovery = _section(text, "The expert alone after a plant change")
+    assert "199/200" in recovery and "Kept" not in recovery
+    assert "Status: not run" in _section(text, SECTIONS["swingup"][0])  # never rendered
+    main(["--results", str(one), "--output", str(output), "--keep-missing"])
+    assert output.read_text() == text
+    main(["--results", str(one), "--output", str(output)])  # without: not run again
+    assert "Status: not run" in _section(output.read_text(), SECTIONS["cartpole_state"][0])
