@@ -100,7 +100,10 @@ def _identification_table(metrics: dict) -> list[str]:
     lines = [
         "",
         "Identification: trials whose estimate settled within 5% of every true parameter by T,"
-        " and the time from t' it took (median / 95th percentile, s).",
+        " and the time from t' it took (median / 95th percentile, s, over those). A change"
+        " while the pole rests upright (a late t') moves nothing the regressor sees, so the"
+        " estimate keeps the nominal values until the plant moves: such trials count as not"
+        " settled, and the expert needs no better estimate to hold the pole there.",
         "",
         "| case | " + " | ".join(f"{name}: settled, median / p95 (s)" for name in names) + " |",
         "|---|" + "---|" * len(names),
