@@ -6,6 +6,7 @@ Real parts throughout: the cart-pole plant and the DDP expert under Drake's Simu
 
 import functools
 import json
+import shutil
 
 import numpy as np
 import pytest
@@ -122,6 +123,9 @@ def test_tiny_job_writes_consistent_deterministic_outputs(tmp_path):
     assert timings["experts"]["adaptive"]["ticks"] > 0
     assert (tmp_path / "a" / "recovery.png").stat().st_size > 0
     assert "cart_mass 0.2" in (tmp_path / "a" / "report.md").read_text()
+    (tmp_path / "b").mkdir()
+    for name in ("demonstrations.npz", "policy.pt"):  # the hand-over learner: same key, reused
+        shutil.copy2(tmp_path / "a" / name, tmp_path / "b" / name)
     expert_recovery.main(arguments + ["--output", str(tmp_path / "b"), "--workers", "2"])
     again = (tmp_path / "b" / "metrics.json").read_bytes()
     assert again == (tmp_path / "a" / "metrics.json").read_bytes()
