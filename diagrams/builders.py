@@ -242,6 +242,7 @@ class HybridDiagram(ClosedLoopDiagram):
         uncertainty_logger: Logs the uncertainty the switch compares (the policy's, or the
             signal box's).
         signals_logger: Logs the signal box's ``signals`` (where it has them).
+        signal: The switching signal's box (``None``: the switch reads the policy's).
     """
 
     observation: System | None = None
@@ -251,6 +252,7 @@ class HybridDiagram(ClosedLoopDiagram):
     mode_logger: VectorLogSink | None = None
     uncertainty_logger: VectorLogSink | None = None
     signals_logger: VectorLogSink | None = None
+    signal: System | None = None
 
     def logs(self, context) -> dict[str, np.ndarray]:
         """``ClosedLoopDiagram.logs`` plus ``mode`` and ``uncertainty`` aligned with ``control``.
@@ -301,9 +303,10 @@ def _check_hybrid_ports(task: Task, policy, expert, switch, observation, signal=
     )
 
 
-def _connect_signal(builder, state, policy, switch, signal) -> dict:
+def _connect_signal(builder, state, policy, expert, switch, signal) -> dict:
     """The switching signal: the policy's ``uncertainty``, or ``signal``'s (fed the policy's,
-    the plant state and the applied control). Returns the ports to log: ``uncertainty`` (what
+    the plant state, the applied control and, where it takes them, the expert's
+    ``planning_parameters``). Returns the ports to log: ``uncertainty`` (what
     the switch compares) and the signal box's ``signals`` where it has them."""
     if signal is None:
         builder.Connect(policy.GetOutputPort("uncertainty"), switch.GetInputPort("uncertainty"))
@@ -312,6 +315,11 @@ def _connect_signal(builder, state, policy, switch, signal) -> dict:
     builder.Connect(state, signal.GetInputPort("state"))
     builder.Connect(switch.GetOutputPort("control"), signal.GetInputPort("control"))
     builder.Connect(signal.GetOutputPort("uncertainty"), switch.GetInputPort("uncertainty"))
+    if signal.HasInputPort("model_parameters") and expert.HasOutputPort("planning_parameters"):
+        # A forecast plans with the expert's model (told, identified or nominal).
+        builder.Connect(
+            expert.GetOutputPort("planning_parameters"), signal.GetInputPort("model_parameters")
+        )
     ports = {"uncertainty": signal.GetOutputPort("uncertainty")}
     if signal.HasOutputPort("signals"):
         ports["signals"] = signal.GetOutputPort("signals")
@@ -377,7 +385,9 @@ def MakeHybridDiagram(  # noqa: N802 (Drake naming)
       (to ``policy.enable``: the policy idles once the expert drives);
     * ``signal`` (optional, e.g. ``systems.model_surprise.ModelSurpriseSignal``): inputs
       ``uncertainty`` (3, the policy's), ``state`` (n), ``control`` (m, the applied control);
-      output ``uncertainty`` (3), which the switch then compares instead of the policy's.
+      output ``uncertainty`` (3), which the switch then compares instead of the policy's; an
+      optional input ``model_parameters`` gets the expert's ``planning_parameters`` (e.g.
+      ``systems.recoverability.RecoverabilityMonitor``).
 
     Args:
         task: Supplies the plant, its ports, sizes and geometry.
@@ -401,7 +411,7 @@ def MakeHybridDiagram(  # noqa: N802 (Drake naming)
         "state": state,
         "control": switch.GetOutputPort("control"),
         "mode": switch.GetOutputPort("mode"),
-        **_connect_signal(builder, state, policy, switch, signal),
+        **_connect_signal(builder, state, policy, expert, switch, signal),
     }
     if expert.HasOutputPort("model_parameters"):  # an adaptive expert's estimate
         ports["model_parameters"] = expert.GetOutputPort("model_parameters")
@@ -428,5 +438,6 @@ def MakeHybridDiagram(  # noqa: N802 (Drake naming)
         mode_logger=loggers["mode"],
         uncertainty_logger=loggers["uncertainty"],
         signals_logger=loggers.get("signals"),
+        signal=signal,
         parameter_logger=loggers.get("model_parameters"),
     )

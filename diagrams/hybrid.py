@@ -82,11 +82,13 @@ class EpisodeResult:
         reward: The rollout's reward (``HybridRollout.reward``).
         learner_steps_after_disturbance: Control steps on the learner from ``t'`` on.
         steps_after_disturbance: All control steps from ``t'`` on.
-        handover_time: When the switch latched to the expert (nan if never).
+        handover_time: When the switch first handed control to the expert (nan if never).
         expert_solve_ms: Wall time the expert spent solving.
         expert_solves: Number of expert solves.
         wall_s: Wall time of the rollout.
         logs: Time, state, control, mode and uncertainty traces (see ``HybridDiagram``).
+        takeovers: How often the expert took control (from the mode trace).
+        handbacks: How often the learner got it back.
     """
 
     success: bool
@@ -99,6 +101,8 @@ class EpisodeResult:
     expert_solves: int
     wall_s: float
     logs: dict
+    takeovers: int = 0
+    handbacks: int = 0
 
     @property
     def learner_share(self) -> float:
@@ -109,6 +113,13 @@ class EpisodeResult:
 
 
 # -- the rollout ----------------------------------------------------------------------------
+
+
+def mode_changes(mode: np.ndarray) -> tuple[int, int]:
+    """``(take-overs, hand-backs)`` in a mode trace (it starts with the learner)."""
+    trace = np.concatenate([[LEARNER], np.asarray(mode, dtype=float)])
+    steps = np.diff(trace)
+    return int(np.sum(steps > 0)), int(np.sum(steps < 0))
 
 
 def termination_monitor(task: Task, plant: System) -> Callable:
@@ -212,13 +223,15 @@ class HybridRollout:
         disturbance = NoDisturbance() if disturbance is None else disturbance
         if arm_time is None:
             arm_time = disturbance.time if math.isfinite(disturbance.time) else 0.0
-        simulator = self._prepare(initial_state, threshold, disturbance, arm_time, policy_seed)
+        simulator = self._prepare(
+            initial_state, threshold, disturbance, arm_time, policy_seed, duration
+        )
         start = time.perf_counter()
         ended_early = advance_through(simulator, self.loop, disturbance, duration)
         wall = time.perf_counter() - start
         return self._result(simulator, duration, disturbance, ended_early, wall)
 
-    def _prepare(self, initial_state, threshold, disturbance, arm_time, policy_seed):
+    def _prepare(self, initial_state, threshold, disturbance, arm_time, policy_seed, duration):
         """A Simulator with the episode's values in its context, not yet initialised."""
         loop = self.loop
         simulator = loop.create_simulator(
@@ -233,6 +246,9 @@ class HybridRollout:
         self.policy.set_seed(self.policy.GetMyMutableContextFromRoot(context), policy_seed)
         if isinstance(self.expert, ReportsSolves):
             self.expert.reset_statistics()
+        if loop.signal is not None and hasattr(loop.signal, "set_episode_end"):
+            # A forecast knows when the episode ends (never when t' comes).
+            loop.signal.set_episode_end(loop.signal.GetMyMutableContextFromRoot(context), duration)
         if isinstance(loop.observation, RendersNovelObject):
             # No object unless the disturbance brings one (its configure comes after).
             loop.observation.configure_novel_object(context, None, disturbance.time)
@@ -250,6 +266,7 @@ class HybridRollout:
         steps = int(round(duration / self.period))
         solve_ms = self.expert.statistics.solve_ms if isinstance(self.expert, ReportsSolves) else []
         switch_context = self.switch.GetMyContextFromRoot(simulator.get_context())
+        takeovers, handbacks = mode_changes(logs["mode"])
         return EpisodeResult(
             success=success,
             final_state=final,
@@ -261,6 +278,8 @@ class HybridRollout:
             expert_solves=len(solve_ms),
             wall_s=wall,
             logs=logs,
+            takeovers=takeovers,
+            handbacks=handbacks,
         )
 
 

@@ -1,10 +1,14 @@
-"""The uncertainty switch: hands control from the learned policy to the MPC expert, and latches.
+"""The uncertainty switch: hands control from the learned policy to the MPC expert.
 
 ``UncertaintySwitch`` compares one of the policy's uncertainties (total by default, or epistemic
 or aleatoric) with a threshold. Once armed (from ``arm_time`` on, the disturbance time ``t'`` of
-Algorithm 2), an uncertainty above the threshold hands control to the expert for the rest of the
-episode. A non-finite learner control or uncertainty hands over at once, armed or not, so a
-non-finite control never reaches the plant.
+Algorithm 2), an uncertainty above the threshold hands control to the expert. By default the
+switch latches (the paper's): the expert drives for the rest of the episode. With a
+``HandBackConfig`` it hands control back once the signal has stayed at or below a stricter
+level, ``margin * threshold``, for ``dwell`` seconds (the two risk thresholds of ThriftyDAgger,
+Hoque et al. 2021, and LazyDAgger's hysteresis, Hoque et al. 2021); it counts its take-overs
+and hand-backs. A non-finite learner control or uncertainty hands over at once, armed or not,
+and blocks any hand-back, so a non-finite control never reaches the plant.
 
 Timing. The decision is a periodic discrete update (the control period): at ``t_k`` the switch
 reads the policy's outputs of the previous tick and latches. Its ``handover_request`` output is
@@ -39,6 +43,27 @@ LEARNER, EXPERT = 0.0, 1.0
 
 
 @dataclasses.dataclass
+class HandBackConfig:
+    """When the expert hands control back to the learner.
+
+    Attributes:
+        margin: Hand back once the signal is at most ``margin * threshold`` (below 1: a
+            stricter level than the take-over's).
+        dwell: ... for this long without a break (s).
+    """
+
+    margin: float = 0.5
+    dwell: float = 0.2  # ten ticks at 50 Hz
+
+    def validate(self) -> None:
+        """Raises ValueError naming the bad field."""
+        if not (math.isfinite(self.margin) and 0 <= self.margin <= 1):
+            raise ValueError(f"HandBackConfig.margin must lie in [0, 1], got {self.margin}")
+        if not (math.isfinite(self.dwell) and self.dwell >= 0):
+            raise ValueError(f"HandBackConfig.dwell must be finite and >= 0, got {self.dwell}")
+
+
+@dataclasses.dataclass
 class SwitchConfig:
     """Settings of the uncertainty switch.
 
@@ -48,6 +73,7 @@ class SwitchConfig:
         threshold: Default threshold (a context parameter; CEM overrides it per rollout).
         arm_time: Default time (s) from which the threshold is applied (a context parameter).
         force_limit: Bound on the output control (N).
+        hand_back: When control returns to the learner (``None``: never, the switch latches).
     """
 
     period: float = 0.02  # the policy and the expert run at 50 Hz
@@ -55,6 +81,7 @@ class SwitchConfig:
     threshold: float = math.inf  # never hands over on uncertainty until a threshold is set
     arm_time: float = 0.0  # armed from the start unless told otherwise
     force_limit: float = 10.0  # Gym force_mag
+    hand_back: HandBackConfig | None = None  # the paper's switch latches
 
     def validate(self) -> None:
         """Raises ValueError naming the bad field."""
@@ -71,6 +98,8 @@ class SwitchConfig:
             raise ValueError(f"SwitchConfig.arm_time must be finite and >= 0, got {self.arm_time}")
         if not (math.isfinite(self.force_limit) and self.force_limit > 0):
             raise ValueError("SwitchConfig.force_limit must be finite and > 0")
+        if self.hand_back is not None:
+            self.hand_back.validate()
 
 
 def _learned_controls(num_controls: int, learned: Sequence[int] | None) -> tuple[int, ...]:
@@ -91,15 +120,17 @@ def _learned_controls(num_controls: int, learned: Sequence[int] | None) -> tuple
 
 
 class UncertaintySwitch(LeafSystem):
-    """Learner-to-expert hand-over on predictive uncertainty, latched for the episode.
+    """Learner-to-expert hand-over on predictive uncertainty, latched for the episode or
+    handed back (``SwitchConfig.hand_back``).
 
     Input ports: ``learner_control`` (the learned controls' count), ``expert_control``
     (``num_controls``), ``uncertainty`` (3: total, epistemic, aleatoric). Output ports:
     ``control`` (``num_controls``), ``mode`` (1: 0 learner, 1 expert), ``handover_request`` (1:
     the decision the next tick will latch; wire it to the expert's ``enable``),
-    ``learner_enable`` (1: 1 until the hand-over; wire it to the policy's ``enable`` so the
-    policy stops sampling once it no longer drives). Numeric parameters: ``[threshold,
-    arm_time]``.
+    ``learner_enable`` (1: 1 while the learner drives; wire it to the policy's ``enable`` so the
+    policy stops sampling once it no longer drives; with a hand-back it previews the tick's
+    decision, so the policy's control is fresh on the tick it gets control back). Numeric
+    parameters: ``[threshold, arm_time]``.
 
     Args:
         config: Period, compared uncertainty, default threshold and arming time, force limit.
@@ -126,8 +157,13 @@ class UncertaintySwitch(LeafSystem):
         self._parameter_index = self.DeclareNumericParameter(
             BasicVector([self.config.threshold, self.config.arm_time])
         )
-        # [mode, handover_time]; handover_time is nan until the hand-over.
-        self._mode_index = self.DeclareDiscreteState(np.array([LEARNER, np.nan]))
+        # [mode, handover_time, calm ticks, take-overs, hand-backs]; handover_time is nan until
+        # the first take-over.
+        self._mode_index = self.DeclareDiscreteState(np.array([LEARNER, np.nan, 0.0, 0.0, 0.0]))
+        hand_back = self.config.hand_back
+        self._dwell_ticks = (
+            0 if hand_back is None else max(1, int(round(hand_back.dwell / self.config.period)))
+        )
         self.DeclarePeriodicDiscreteUpdateEvent(self.config.period, 0.0, self._update)
         self.DeclareVectorOutputPort(
             "control",
@@ -151,12 +187,22 @@ class UncertaintySwitch(LeafSystem):
             self._calc_request,
             prerequisites_of_calc={self.all_sources_ticket()},
         )
-        self.DeclareVectorOutputPort(
-            "learner_enable",
-            1,
-            lambda context, output: output.SetAtIndex(0, 1.0 - self._latched(context)),
-            prerequisites_of_calc={self.discrete_state_ticket(self._mode_index)},
-        )
+        if hand_back is None:
+            self.DeclareVectorOutputPort(
+                "learner_enable",
+                1,
+                lambda context, output: output.SetAtIndex(0, 1.0 - self._latched(context)),
+                prerequisites_of_calc={self.discrete_state_ticket(self._mode_index)},
+            )
+        else:
+            self.DeclareVectorOutputPort(
+                "learner_enable",
+                1,
+                lambda context, output: output.SetAtIndex(
+                    0, float(self._next_mode(context)[0] == LEARNER)
+                ),
+                prerequisites_of_calc={self.all_sources_ticket()},
+            )
 
     # -- ports and parameters ---------------------------------------------------------------
 
@@ -203,8 +249,16 @@ class UncertaintySwitch(LeafSystem):
         return float(context.get_numeric_parameter(self._parameter_index).GetAtIndex(1))
 
     def handover_time(self, context) -> float:
-        """When the switch latched to the expert (nan if it has not)."""
+        """When the switch first handed control to the expert (nan if it has not)."""
         return float(context.get_discrete_state(self._mode_index).GetAtIndex(1))
+
+    def takeovers(self, context) -> int:
+        """How often the expert took control."""
+        return int(context.get_discrete_state(self._mode_index).GetAtIndex(3))
+
+    def handbacks(self, context) -> int:
+        """How often the learner got control back."""
+        return int(context.get_discrete_state(self._mode_index).GetAtIndex(4))
 
     # -- computations -----------------------------------------------------------------------
 
@@ -221,9 +275,28 @@ class UncertaintySwitch(LeafSystem):
             return False
         return bool(uncertainty[self._index] > self.get_threshold(context))
 
+    def _calm(self, context) -> bool:
+        """The inputs are finite and the signal is at the hand-back level or below."""
+        learner = self._learner_port.Eval(context)
+        uncertainty = self._uncertainty_port.Eval(context)
+        if not (np.all(np.isfinite(learner)) and np.all(np.isfinite(uncertainty))):
+            return False
+        threshold = self.get_threshold(context)
+        if threshold <= 0:
+            return False  # threshold 0: the expert drives throughout
+        return bool(uncertainty[self._index] <= self.config.hand_back.margin * threshold)
+
+    def _next_mode(self, context) -> tuple[float, float]:
+        """``(mode, calm ticks)`` after this tick's update."""
+        if self._latched(context) != EXPERT:
+            return (EXPERT if self._wants_expert(context) else LEARNER), 0.0
+        if self.config.hand_back is None or not self._calm(context):
+            return EXPERT, 0.0
+        calm = context.get_discrete_state(self._mode_index).GetAtIndex(2) + 1.0
+        return (LEARNER, 0.0) if calm >= self._dwell_ticks else (EXPERT, calm)
+
     def _calc_request(self, context, output) -> None:
-        request = self._expert_always or self._latched(context) == EXPERT
-        request = request or self._wants_expert(context)
+        request = self._expert_always or self._next_mode(context)[0] == EXPERT
         output.SetAtIndex(0, EXPERT if request else LEARNER)
 
     def _calc_control(self, context, output) -> None:
@@ -238,8 +311,15 @@ class UncertaintySwitch(LeafSystem):
         output.SetFromVector(np.clip(value, -limit, limit))
 
     def _update(self, context, discrete_state) -> EventStatus:
-        if self._latched(context) != EXPERT and self._wants_expert(context):
-            discrete_state.get_mutable_vector(self._mode_index).SetFromVector(
-                [EXPERT, context.get_time()]
-            )
+        mode, calm = self._next_mode(context)
+        _, first, _, takeovers, handbacks = context.get_discrete_state(self._mode_index).value()
+        latched = self._latched(context)
+        if mode == EXPERT and latched != EXPERT:
+            takeovers += 1.0
+            first = context.get_time() if math.isnan(first) else first
+        elif mode == LEARNER and latched == EXPERT:
+            handbacks += 1.0
+        discrete_state.get_mutable_vector(self._mode_index).SetFromVector(
+            [mode, first, calm, takeovers, handbacks]
+        )
         return EventStatus.Succeeded()

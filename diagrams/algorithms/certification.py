@@ -135,8 +135,10 @@ def certify(
     config: CertificationConfig,
     tolerance: float,
     progress: bool = False,
+    armed: bool = False,
 ) -> dict:
-    """Calibrates ``learned`` (see the module's docstring); ``progress`` shows a bar per set.
+    """Calibrates ``learned`` (see the module's docstring); ``progress`` shows a bar per set;
+    ``armed`` arms every candidate's switch from t = 0 (a switch that does not know ``t'``).
 
     Returns:
         ``{"risk", "expert_failures", "candidates": [...tested, smallest first],
@@ -159,7 +161,9 @@ def certify(
     tested: dict[float, dict] = {}
     chosen = None
     for threshold in ladder:
-        outcomes = run_trials(pool, trials, threshold, calibration, desc=label(f"{threshold:.4g}"))
+        outcomes = run_trials(
+            pool, trials, threshold, calibration, armed, desc=label(f"{threshold:.4g}")
+        )
         failures = _failures(outcomes)
         tested[threshold] = _candidate(threshold, failures, config.trials, risk, config.delta)
         counts = [entry["failures"] for entry in tested.values()]
@@ -168,7 +172,7 @@ def certify(
             break  # fixed-sequence testing: nothing above the first rejection is tested
         chosen = threshold
     if float(learned) not in tested:
-        outcomes = run_trials(pool, trials, learned, calibration, desc=label("learned"))
+        outcomes = run_trials(pool, trials, learned, calibration, armed, desc=label("learned"))
         failures = _failures(outcomes)
         tested[float(learned)] = _candidate(learned, failures, config.trials, risk, config.delta)
     chosen_threshold = 0.0 if chosen is None else chosen
@@ -178,7 +182,7 @@ def certify(
         chosen_entry = tested[chosen]
     confirmation = [(config.seed, CONFIRMATION_TAG, i) for i in range(config.confirmation_trials)]
     confirmed = run_trials(
-        pool, trials, chosen_threshold, confirmation, chosen is None, label("second set")
+        pool, trials, chosen_threshold, confirmation, armed or chosen is None, label("second set")
     )
     confirmed_failures = _failures(confirmed)
     rate = confirmed_failures / config.confirmation_trials

@@ -24,7 +24,6 @@ tables and the figure in ``diagrams.reports.deployable_report``. A family is a p
 change or a novel object (the camera job's).
 """
 
-import contextlib
 import dataclasses
 import functools
 import math
@@ -42,7 +41,7 @@ from diagrams.algorithms.certification import (
 from diagrams.algorithms.deployable_config import DeployableConfig
 from diagrams.algorithms.objectives import make_objective
 from diagrams.algorithms.records import ArmSummary, CemSummary, DeployableArm, SafetyVerdict
-from diagrams.algorithms.rules import Calibration, RuleInputs, arm_names, rules
+from diagrams.algorithms.rules import SWITCH_LOOP, Calibration, RuleInputs, arm_names, rules
 from diagrams.algorithms.statistics import auroc, clopper_pearson_upper
 from diagrams.algorithms.threshold import evaluate_thresholds, rollout_score
 from diagrams.runtime.pool import RolloutPool
@@ -64,20 +63,66 @@ DEPLOYABLE_STREAM = 999_983
 """CEM's random stream for the mixture (the per-scenario streams are the masses in grams)."""
 
 
+class LoopPools:
+    """One ``RolloutPool`` per loop kind (``diagrams.algorithms.rules.LOOPS``), each started
+    the first time a study asks for it and all stopped together.
+
+    Args:
+        factories: Loop name -> a picklable factory of a worker's rollout in that loop (the
+            loops the job supports).
+        workers: Processes per pool.
+        pools: Loop name -> a pool already running (tests, or a job that shares one).
+    """
+
+    def __init__(
+        self,
+        factories: Mapping[str, Callable[[], object]] | None = None,
+        workers: int = 1,
+        pools: Mapping[str, RolloutPool] | None = None,
+    ) -> None:
+        self._factories = dict(factories or {})
+        self._pools: dict[str, RolloutPool] = dict(pools or {})
+        self._owned: list[RolloutPool] = []
+        self.workers = workers
+
+    @property
+    def loops(self) -> frozenset[str]:
+        """The loops this study can run."""
+        return frozenset(self._factories) | frozenset(self._pools)
+
+    def __call__(self, loop: str) -> RolloutPool:
+        """The pool of ``loop`` (started now if it is not running)."""
+        if loop not in self._pools:
+            if loop not in self._factories:
+                raise KeyError(f"this job runs no {loop!r} loop; it runs {sorted(self.loops)}")
+            self._pools[loop] = RolloutPool(self._factories[loop], self.workers)
+            self._owned.append(self._pools[loop])
+        return self._pools[loop]
+
+    def close(self) -> None:
+        """Stops the pools this object started."""
+        for pool in self._owned:
+            pool.close()
+        self._owned.clear()
+
+    def __enter__(self) -> "LoopPools":
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
+
+
 @dataclasses.dataclass(frozen=True)
 class StudyContext:
     """What the deployable study shares with the job that runs it.
 
     Attributes:
-        pool: Rollout workers whose switch compares the policy's uncertainty (the peers'
-            signal; their rules, the experts' and learners' arms and split conformal's
-            calibration run here).
-        signal_pool: Rollout workers whose loops carry the deployable signal box (the mixture's
-            CEM, its certification, its arms and the detection study run here); ``pool`` when
-            the study has no signal box.
+        pools: The job's rollout workers, one pool per loop kind it supports.
         cem: The job's CEM settings (``T``, the ``t'`` window, the seed, the schedule).
-        start: CEM's data-driven ``(mu0, sigma0)``.
-        heldout_signal: The switching signal on held-out demonstrations (ThriftyDAgger's data).
+        start: CEM's data-driven ``(mu0, sigma0)`` for the study's switch (in the unit of
+            what it compares).
+        heldout_signal: The policy's uncertainty on held-out demonstrations (ThriftyDAgger's
+            data).
         paper_thresholds: Family label -> the paper's per-scenario learned threshold.
         expert_knows: The expert's model is told of the change.
         checkpoint: CEM's resumable history.
@@ -86,8 +131,7 @@ class StudyContext:
             job's ``novel_objects``; ``None`` where no family is one).
     """
 
-    pool: RolloutPool
-    signal_pool: RolloutPool
+    pools: LoopPools
     cem: CemConfig
     start: tuple[float, float]
     heldout_signal: np.ndarray
@@ -108,11 +152,12 @@ def learn_over_mixture(config: DeployableConfig, context: StudyContext) -> dict:
     cem = dataclasses.replace(context.cem, environments_per_episode=config.environments_per_episode)
     mixture = config.mixture(context.expert_knows, context.novel_objects)
     score = rollout_score(
-        context.signal_pool,
+        context.pools(config.switch_loop),
         mixture,
         cem.disturbance_time_range,
         cem.duration,
         make_objective(config.objective),
+        armed_from_start=True,
     )
     return run_cem(
         score,
@@ -133,6 +178,7 @@ def learn_over_mixture(config: DeployableConfig, context: StudyContext) -> dict:
             "novel_objects": None
             if context.novel_objects is None
             else dataclasses.asdict(context.novel_objects),
+            "switch": config.switch_description(),
         },
     )
 
@@ -152,7 +198,7 @@ def detection(config: DeployableConfig, context: StudyContext) -> dict:
         seeds = [(config.seed, DETECTION_TAG, trial) for trial in range(config.detection_trials)]
         desc = _label(context, f"detection {family.label}")
         outcomes = run_trials(
-            context.signal_pool, trials, math.inf, seeds, desc=desc, probes=_PEAKS
+            context.pools(config.switch_loop), trials, math.inf, seeds, desc=desc, probes=_PEAKS
         )
         peaks = [outcome.probes["signal_peaks"] for outcome in outcomes]
         result[family.label] = {
@@ -174,19 +220,45 @@ def _detection_entry(peaks: np.ndarray) -> dict:
     }
 
 
-def _arm_entry(summary: dict) -> dict:
-    """The ``DeployableArm`` of an ``evaluate_thresholds`` row, as JSON."""
+def _arm_entry(summary: dict, oracle: float, loop: str) -> dict:
+    """The ``DeployableArm`` of an ``evaluate_thresholds`` row, as JSON, beside the oracle's
+    share on the same trials (``oracle``) and the loop its switch ran in."""
     arm = ArmSummary.from_json(summary)
     bound = clopper_pearson_upper(arm.failures, arm.trials)
-    return DeployableArm.of(arm, bound).to_json()
+    efficiency = arm.learner_share / oracle if oracle > 0 else None
+    return DeployableArm.of(
+        arm, failure_rate_upper_bound=bound, oracle_share=oracle, efficiency=efficiency, loop=loop
+    ).to_json()
+
+
+def oracle_shares(learner_alone: list) -> np.ndarray:
+    """The hindsight oracle's learner share on the first ``n`` trials, for every ``n``:
+    ``shares[n - 1]`` is the share of them the learner alone completes (a switch that knew
+    each outcome would leave the learner in control there and hand over at ``t'`` elsewhere).
+    ``learner_alone``: the learner-alone outcomes, in trial order."""
+    successes = np.array([outcome.success for outcome in learner_alone], dtype=float)
+    return np.cumsum(successes) / np.arange(1, successes.size + 1)
+
+
+def _arm_loops(config: DeployableConfig, context: StudyContext) -> dict[str, str]:
+    """Arm name -> the loop its switch runs in, for the arms this job can run."""
+    loops = context.pools.loops
+    resolved = {}
+    for entry in rules():
+        if entry.name not in arm_names(loops=loops):
+            continue
+        resolved[entry.name] = config.switch_loop if entry.loop == SWITCH_LOOP else entry.loop
+    return resolved
 
 
 def evaluate_families(
     config: DeployableConfig, context: StudyContext, calibrations: Mapping[str, Calibration]
 ) -> dict:
-    """Every rule's arm on the same ``config.trials`` fresh trials of every family, with the
-    settings ``calibrations`` gives it (rule name -> ``Calibration``; those armed from the start
-    run from t = 0: the expert alone, and the certified switch when nothing was certified)."""
+    """Every rule's arm on the same fresh trials of every family (common random numbers: the
+    first ``config.trials``, and ``safety_trials`` for the safety arms), with the settings
+    ``calibrations`` gives it (rule name -> ``Calibration``), each beside the hindsight oracle
+    of the learner-alone arm on the same trials."""
+    loops = _arm_loops(config, context)
     families = {}
     for family in config.families:
         window = family.disturbance_time_range or context.cem.disturbance_time_range
@@ -195,34 +267,48 @@ def evaluate_families(
             disturbance=family.family(context.expert_knows, context.novel_objects),
             disturbance_time_range=window,
             duration=context.cem.duration,
-            seed=config.seed,  # the same trials in both pools: common random numbers
+            seed=config.seed,  # the same trials in every pool: common random numbers
         )
-        arms = {}
-        groups = (
-            (context.pool, arm_names(uses_signal=False)),
-            (context.signal_pool, arm_names(uses_signal=True)),
-        )
-        for pool, group in groups:
-            for names, trials in _by_trial_count(group, config):
-                summaries, _ = evaluate(
-                    pool,
+        summaries, outcomes = {}, {}
+        for loop in sorted(set(loops.values())):
+            for names, trials in _by_trial_count(
+                tuple(a for a in loops if loops[a] == loop), config
+            ):
+                rows, runs = evaluate(
+                    context.pools(loop),
                     [calibrations[arm].for_family(family.label) for arm in names],
                     trials,
                     armed_from_start=[calibrations[arm].armed_from_start for arm in names],
                     desc=_label(context, f"arms {family.label}"),
                 )
-                arms |= {arm: _arm_entry(s) for arm, s in zip(names, summaries, strict=True)}
-        notes = {}
-        for calibration in calibrations.values():
-            notes |= calibration.family_notes.get(family.label, {})
-        families[family.label] = {
-            **family.description(),
-            "learned_on": family.weight > 0,
-            "disturbance_time_range_s": list(window),
-            **notes,
-            "arms": {arm: arms[arm] for arm in arm_names()},
+                summaries |= dict(zip(names, rows, strict=True))
+                outcomes |= {
+                    name: runs[i * trials : (i + 1) * trials] for i, name in enumerate(names)
+                }
+        oracle = oracle_shares(outcomes["learner_only"])
+        arms = {
+            arm: _arm_entry(summaries[arm], float(oracle[summaries[arm]["trials"] - 1]), loops[arm])
+            for arm in arm_names()
+            if arm in summaries
         }
+        families[family.label] = _family_entry(family, window, calibrations, arms)
     return families
+
+
+def _family_entry(family, window, calibrations: Mapping[str, Calibration], arms: dict) -> dict:
+    """A family's metrics: its description, the rules' notes on it and its arms."""
+    notes = {}
+    for calibration in calibrations.values():
+        notes |= calibration.family_notes.get(family.label, {})
+    learner = arms["learner_only"]
+    return {
+        **family.description(),
+        "learned_on": family.weight > 0,
+        "disturbance_time_range_s": list(window),
+        **notes,
+        "oracle_share": learner["oracle_share"],
+        "arms": arms,
+    }
 
 
 def _by_trial_count(names: tuple[str, ...], config: DeployableConfig) -> list[tuple]:
@@ -261,15 +347,17 @@ def study_deployable(config: DeployableConfig, context: StudyContext) -> dict:
         context.cem.duration,
     )
     certification = certify(
-        context.signal_pool,
+        context.pools(config.switch_loop),
         trials,
         learned,
         config.certification,
         config.objective.tolerance,
         context.progress,
+        armed=True,
     )
     inputs = RuleInputs(config, context, learned, certification)
-    calibrations = {rule.name: rule.calibrate(inputs) for rule in rules()}
+    runnable = arm_names(loops=context.pools.loops)
+    calibrations = {rule.name: rule.calibrate(inputs) for rule in rules() if rule.name in runnable}
     thresholds = {name: c.threshold for name, c in calibrations.items() if c.threshold is not None}
     families = evaluate_families(config, context, calibrations)
     detected = detection(config, context)
@@ -303,32 +391,28 @@ def signal_box(task: Task, period: float, config: DeployableConfig, wanted: bool
 
 def run_deployable_stage(
     config: DeployableConfig,
-    pool: RolloutPool,
-    signal_factory: Callable[[], object],
+    factories: Mapping[str, Callable[[], object]],
     workers: int,
     output: Path,
     **context,
 ) -> dict:
-    """A job's deployable stage: the peers' arms on ``pool``, the switch's own on a second pool
-    of ``signal_factory``'s loops (which carry its signal box; ``pool`` itself when
-    ``config.signal`` is ``None``); returns the metrics (``diagrams.reports.deployable_report``
-    draws them).
+    """A job's deployable stage: every rule's arm in its loop's pool (``factories``: loop
+    name -> a picklable factory of a worker's rollout in it; a rule whose loop the job lacks
+    is left out); returns the metrics (``diagrams.reports.deployable_report`` draws them).
 
     Args:
         config: The study's settings.
-        pool: Rollout workers whose switch compares the policy's uncertainty.
-        signal_factory: Builds a worker's rollout with the signal box (picklable).
-        workers: Processes of the second pool.
+        factories: The loops the job supports (``config.switch_loop`` among them).
+        workers: Processes per pool.
         output: The job's output folder (CEM's history and the figure go there).
         **context: The other ``StudyContext`` fields (``cem``, ``start``, ``heldout_signal``,
             ``paper_thresholds``, ``expert_knows``, ``progress``, ``novel_objects``).
     """
-    if config.signal is None:
-        signal_pool = contextlib.nullcontext(pool)
-    else:
-        signal_pool = RolloutPool(signal_factory, workers)
-    with signal_pool as signals:
-        study = StudyContext(
-            pool=pool, signal_pool=signals, checkpoint=output / "cem_deployable.json", **context
+    if config.switch_loop not in factories:
+        raise ValueError(
+            f"DeployableConfig.switch_loop {config.switch_loop!r} is not a loop this job runs "
+            f"({sorted(factories)})"
         )
+    with LoopPools(factories, workers) as pools:
+        study = StudyContext(pools=pools, checkpoint=output / "cem_deployable.json", **context)
         return study_deployable(config, study)

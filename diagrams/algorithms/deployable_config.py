@@ -6,6 +6,7 @@ from collections.abc import Sequence
 
 from diagrams.algorithms.certification import CertificationConfig
 from diagrams.algorithms.objectives import ObjectiveConfig
+from diagrams.algorithms.rules.registry import LOOPS
 from diagrams.disturbances import (
     DisturbanceFamily,
     DisturbanceMixture,
@@ -15,6 +16,8 @@ from diagrams.disturbances import (
 from diagrams.expert_models import ExpertModel, IdentifiedModel
 from systems.model_surprise import ModelSurpriseConfig
 from systems.perception.novel_object import NovelObjectConfig
+from systems.recoverability import ForecastConfig
+from systems.switch import HandBackConfig
 from systems.validation import check_count, check_non_negative, check_probability, check_window
 
 
@@ -143,6 +146,13 @@ class DeployableConfig:
         expert_model: What the study's expert knows of a change (``diagrams.expert_models``):
             identified online by default, since a deployed switch cannot count on being told;
             ``!ToldModel {}`` is the paper's setting.
+        switch_loop: The loop of the study's own switch (CEM over the mixture, its
+            certificate and the ``mixture_cem`` and ``deployable`` arms; a
+            ``diagrams.algorithms.rules.LOOPS`` name): the forecast's risk in its residual
+            tube by default.
+        forecast: The forecast of the ``forecast`` and ``point_forecast`` loops (empty
+            limits: the task's ``forecast_limits``).
+        hand_back: When the loops that hand control back do so.
     """
 
     enabled: bool = True
@@ -159,6 +169,20 @@ class DeployableConfig:
     safety_trials: int | None = None
     seed: int = 8675309
     expert_model: ExpertModel = dataclasses.field(default_factory=IdentifiedModel)
+    switch_loop: str = "forecast"
+    forecast: ForecastConfig = dataclasses.field(default_factory=ForecastConfig)
+    hand_back: HandBackConfig = dataclasses.field(default_factory=HandBackConfig)
+
+    def switch_description(self) -> dict:
+        """What determines the study's switch (part of CEM's cache key)."""
+        description = {"loop": self.switch_loop}
+        if self.switch_loop in ("forecast", "point_forecast"):
+            description["forecast"] = dataclasses.asdict(self.forecast)
+        if self.switch_loop in ("forecast", "point_forecast", "policy_hand_back"):
+            description["hand_back"] = dataclasses.asdict(self.hand_back)
+        if self.switch_loop == "surprise":
+            description["signal"] = None if self.signal is None else dataclasses.asdict(self.signal)
+        return description
 
     def validate(self, parameter_names: Sequence[str]) -> None:
         """Raises ValueError naming the bad field."""
@@ -186,6 +210,13 @@ class DeployableConfig:
             )
         if self.signal is not None:
             self.signal.validate()
+        if self.switch_loop not in LOOPS:
+            raise ValueError(
+                f"DeployableConfig.switch_loop must be one of {sorted(LOOPS)}, got "
+                f"{self.switch_loop!r}"
+            )
+        self.forecast.validate()
+        self.hand_back.validate()
         self.objective.validate()
         self.certification.validate()
         self.rules.validate()

@@ -44,6 +44,8 @@ class ArmSummary(Record):
         median_handover_delay_s: Median hand-over delay after ``t'`` (``None``: none handed
             over).
         mean_expert_solve_ms: Mean expert solve time per episode (wall clock).
+        takeovers_per_episode: Mean times the expert took control, over the whole episode.
+        handbacks_per_episode: Mean times the learner got it back.
     """
 
     threshold: float | None = None
@@ -57,6 +59,8 @@ class ArmSummary(Record):
     mean_expert_solves: float | None = None
     median_handover_delay_s: float | None = None
     mean_expert_solve_ms: float | None = None
+    takeovers_per_episode: float | None = None
+    handbacks_per_episode: float | None = None
 
 
 @dataclasses.dataclass(frozen=True)
@@ -86,6 +90,10 @@ class DeployableArm(Record):
 
     Attributes:
         failure_rate_upper_bound: Clopper-Pearson 95% upper bound on its failure rate.
+        oracle_share: The hindsight oracle's learner share on the same trials: the share of
+            them the learner alone completes.
+        efficiency: ``learner_share / oracle_share`` (``None`` where the oracle's share is 0).
+        loop: The loop its switch ran in (``diagrams.algorithms.rules.LOOPS``).
         others: As ``ArmSummary``'s of the same names.
     """
 
@@ -97,14 +105,20 @@ class DeployableArm(Record):
     context_switches: float | None = None
     mean_expert_solves: float | None = None
     median_handover_delay_s: float | None = None
+    takeovers_per_episode: float | None = None
+    handbacks_per_episode: float | None = None
     failure_rate_upper_bound: float | None = None
+    oracle_share: float | None = None
+    efficiency: float | None = None
+    loop: str | None = None
 
     @classmethod
-    def of(cls, summary: ArmSummary, failure_rate_upper_bound: float) -> Self:
-        """The deployable table's part of ``summary``, with its failure bound."""
-        names = [f.name for f in dataclasses.fields(cls) if f.name != "failure_rate_upper_bound"]
+    def of(cls, summary: ArmSummary, **extra) -> Self:
+        """The deployable table's part of ``summary``, with the fields ``extra`` names
+        (its failure bound, the oracle's share, its efficiency, its loop)."""
+        names = [f.name for f in dataclasses.fields(cls) if f.name not in extra]
         values = {name: getattr(summary, name) for name in names}
-        return cls(**values, failure_rate_upper_bound=failure_rate_upper_bound)
+        return cls(**values, **extra)
 
 
 @dataclasses.dataclass(frozen=True)

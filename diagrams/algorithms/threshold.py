@@ -147,6 +147,8 @@ def _summarise(threshold: float, block: list[RolloutOutcome]) -> dict:
         mean_expert_solves=float(np.mean([o.expert_solves for o in block])),
         median_handover_delay_s=float(np.median(delays)) if delays else None,
         mean_expert_solve_ms=float(np.mean([o.expert_solve_ms for o in block])),
+        takeovers_per_episode=float(np.mean([o.takeovers for o in block])),
+        handbacks_per_episode=float(np.mean([o.handbacks for o in block])),
     ).to_json()
 
 
@@ -161,8 +163,10 @@ def rollout_score(
     disturbance_time_range: Sequence[float],
     duration: float,
     objective: Objective = paper_objective,
+    armed_from_start: bool = False,
 ) -> ScoreFunction:
-    """CEM's score function: each (threshold, environment) pair as one rollout in ``pool``.
+    """CEM's score function: each (threshold, environment) pair as one rollout in ``pool``
+    (``armed_from_start``: every switch armed from t = 0 rather than from ``t'``).
 
     Each outcome's ``reward`` is ``objective``'s value (what CEM ranks); the rollout's own
     reward (Algorithm 2's) is kept as ``paper_reward``.
@@ -176,6 +180,7 @@ def rollout_score(
                 disturbance=disturbance,
                 disturbance_time_range=tuple(disturbance_time_range),
                 duration=duration,
+                armed_from_start=armed_from_start,
             )
             for threshold in thresholds
             for environment in environments

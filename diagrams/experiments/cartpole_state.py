@@ -28,10 +28,12 @@ import torch
 from pydrake.common.yaml import yaml_dump_typed, yaml_load_typed
 from pydrake.systems.analysis import SimulatorConfig
 
-from diagrams.algorithms.cem import CemConfig
+from diagrams.algorithms.cem import CemConfig, initial_distribution
 from diagrams.algorithms.certification import CertificationConfig
-from diagrams.algorithms.deployable import run_deployable_stage, signal_box
+from diagrams.algorithms.deployable import run_deployable_stage
 from diagrams.algorithms.deployable_config import DeployableConfig, SwitchingRulesConfig
+from diagrams.algorithms.loops import loop_boxes, point_risks
+from diagrams.algorithms.rules import LOOPS
 from diagrams.algorithms.threshold import (
     Scenario,
     ThresholdEvaluationConfig,
@@ -185,29 +187,32 @@ class CartPoleStateConfig:
 
 
 def build_rollout(
-    checkpoint: str, config_yaml: str, with_signal: bool = False, deployable: bool = False
+    checkpoint: str, config_yaml: str, loop: str = "policy", deployable: bool = False
 ):
     """Worker-side factory: loads the policy and builds the hybrid diagram (picklable args);
-    ``with_signal`` puts the deployable study's signal box between the policy and the switch;
-    ``deployable`` gives the loop the deployable study's expert (``expert_model``)."""
+    ``loop`` names the switch's loop (``diagrams.algorithms.loops``: the paper's ``policy``, or
+    a deployable study's); ``deployable`` gives it the deployable study's expert
+    (``expert_model``)."""
     config = yaml_load_typed(schema=CartPoleStateConfig, data=config_yaml)
     model, _ = load_checkpoint(checkpoint)
-    return assemble_rollout(config, model, with_signal, deployable)
+    return assemble_rollout(config, model, loop, deployable)
 
 
 def assemble_rollout(
-    config: CartPoleStateConfig, model, with_signal: bool = False, deployable: bool = False
+    config: CartPoleStateConfig, model, loop: str = "policy", deployable: bool = False
 ):
     """The job's hybrid loop around ``model`` (``build_rollout`` without the checkpoint): the
     paper's told expert, or with ``deployable`` the deployable study's."""
     task = CartPoleTask(config.plant)
-    signal = signal_box(task, config.control_period, config.deployable, with_signal)
+    signal, switch = loop_boxes(
+        task, config.deployable, loop, model, config.switch, config.control_period
+    )
     return MakeHybridRollout(
         task,
         model,
         config.policy,
         config.mpc,
-        config.switch,
+        switch,
         expert_model=config.deployable.expert_model if deployable else None,
         simulator_config=config.simulator,
         signal=signal,
@@ -215,12 +220,12 @@ def assemble_rollout(
 
 
 def loop_picture(config: CartPoleStateConfig):
-    """The hybrid loop's ``Diagram`` (with the deployable study's signal box when it has one),
-    around an untrained network of the configured architecture (``--graphviz``)."""
+    """The hybrid loop's ``Diagram`` with the deployable study's switch (its signal box and
+    hand-back), around an untrained network of the configured architecture (``--graphviz``)."""
     from systems.learning import BayesianMLP
 
     network = BayesianMLP(5, 1, hidden_sizes=tuple(config.imitation.network.hidden_sizes))
-    return assemble_rollout(config, network.eval(), with_signal=True).loop.diagram
+    return assemble_rollout(config, network.eval(), config.deployable.switch_loop).loop.diagram
 
 
 def heldout_uncertainty(model, heldout, num_samples: int, seed: int) -> np.ndarray:
@@ -383,27 +388,46 @@ def _run_once(config: CartPoleStateConfig, progress: bool) -> dict:
         chosen = _scenarios(pool, config, (mu0, sigma0), sweep, output, metrics, timings, progress)
     if config.deployable.enabled:
         began = time.perf_counter()
-        deployable = functools.partial(factory, deployable=True)
-        with RolloutPool(deployable, config.workers) as deployable_pool:
-            metrics["deployable"] = run_deployable_stage(
-                config.deployable,
-                deployable_pool,
-                functools.partial(deployable, with_signal=True),
-                config.workers,
-                output,
-                cem=config.cem,
-                start=(mu0, sigma0),
-                heldout_signal=uncertainty,
-                paper_thresholds=_paper_thresholds(metrics),
-                expert_knows=is_told(config.deployable.expert_model),
-                progress=progress,
-            )
+        metrics["deployable"] = _deployable(
+            config, factory, model, (heldout, uncertainty), metrics, progress
+        )
         plot_deployable(metrics["deployable"], output / "deployable.png")
         timings["deployable_seconds"] = time.perf_counter() - began
     replays = write_replays(factory(), chosen, output) if config.replays else []
     timings["wall_seconds"] = time.perf_counter() - started
     report = _report(metrics, timings) + "\n" + replay_section(replays)
     return write_job_outputs(output, metrics, timings, yaml_dump_typed(config), report)
+
+
+def _deployable(config: CartPoleStateConfig, factory, model, heldout, metrics, progress) -> dict:
+    """The deployable study: every rule in its loop, the deployable study's expert in each
+    (``heldout``: the held-out demonstrations and the policy's uncertainty on them)."""
+    study = config.deployable
+    heldout, uncertainty = heldout
+    if study.switch_loop in ("forecast", "point_forecast"):
+        risks = point_risks(
+            CartPoleTask(config.plant),
+            study,
+            model,
+            heldout.states,
+            config.control_period,
+            config.plant.force_limit,
+        )
+        start = initial_distribution(risks, config.cem.initial_quantiles)
+    else:
+        start = (metrics["initial_distribution"]["mu0"], metrics["initial_distribution"]["sigma0"])
+    return run_deployable_stage(
+        study,
+        {loop: functools.partial(factory, loop=loop, deployable=True) for loop in LOOPS},
+        config.workers,
+        Path(config.output_dir),
+        cem=config.cem,
+        start=start,
+        heldout_signal=uncertainty,
+        paper_thresholds=_paper_thresholds(metrics),
+        expert_knows=is_told(study.expert_model),
+        progress=progress,
+    )
 
 
 def _summary(metrics: dict) -> list[str]:

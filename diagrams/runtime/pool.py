@@ -75,6 +75,8 @@ class RolloutOutcome:
     mean_uncertainty_after: float = math.nan  # mean switching uncertainty in the window after t'
     max_uncertainty_before: float = math.nan  # largest switching uncertainty before t'
     median_decision_ms: float = math.nan  # the policy's median decision time in this rollout
+    takeovers: int = 0  # times the expert took control
+    handbacks: int = 0  # times the learner got it back
     probes: dict = dataclasses.field(default_factory=dict)  # name -> value, as asked for
 
     @property
@@ -211,6 +213,8 @@ class RolloutWorker:
             mean_uncertainty_after=float(np.mean(signal[after])) if after.any() else math.nan,
             max_uncertainty_before=float(np.max(signal[before])) if before.any() else math.nan,
             median_decision_ms=float(np.median(decisions)) if decisions else math.nan,
+            takeovers=result.takeovers,
+            handbacks=result.handbacks,
             probes={
                 name: PROBES[name](self.rollout, result, times, signal, (before, after))
                 for name in spec.probes

@@ -16,6 +16,7 @@ import numpy as np
 from pydrake.systems.analysis import SimulatorConfig
 
 from systems.control.mpc import DdpMpcController, MpcConfig
+from systems.forecast import StateLimit
 from systems.learning.identification import IdentificationConfig, OnlineParameterIdentifier
 from systems.observation import StateFeatureObservation, angle_features, wrap_angle
 from systems.plants.cartpole import (
@@ -178,6 +179,19 @@ class CartPoleTask:
     def expert_model(self) -> CartPoleModel:
         """Gym's equations with ``params``."""
         return CartPoleModel(self.params)
+
+    def forecast_limits(self) -> tuple[list[StateLimit], list[StateLimit]]:
+        """``(path, terminal)`` limits of a forecast (``systems.forecast``): on the path, the
+        point the cart could stop at stays on the rail, braking with the full force on the
+        nominal cart and pole (a lighter cart stops sooner); at the episode's end, the success
+        test."""
+        braking = self.params.force_limit / (self.params.cart_mass + self.params.pole_mass)
+        path = [StateLimit(0, SUCCESS_X_LIMIT, velocity_index=1, deceleration=braking)]
+        terminal = [
+            StateLimit(0, SUCCESS_X_LIMIT),
+            StateLimit(2, SUCCESS_THETA_LIMIT, angle=True),
+        ]
+        return path, terminal
 
     def make_expert(self, config: MpcConfig | None = None) -> DdpMpcController:
         """The MPC-DDP expert on ``expert_model()`` (default ``MpcConfig()``)."""

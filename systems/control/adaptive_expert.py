@@ -10,9 +10,10 @@ car).
 
 Ports: inputs ``state`` (n), ``applied_control`` (m: what the plant received, which in a
 hybrid loop is the switch's output, not the expert's; the builders wire it) and, where the
-expert has one, ``enable`` (optional, as the expert's); outputs ``control`` (m) and every
-output of the identifier under its own name (``model_parameters``, and
-``parameter_covariance`` and ``status`` where it has them).
+expert has one, ``enable`` (optional, as the expert's); outputs ``control`` (m),
+``planning_parameters`` (the expert's: the identifier's estimate) and every output of the
+identifier under its own name (``model_parameters``, and ``parameter_covariance`` and
+``status`` where it has them).
 """
 
 from pydrake.systems.framework import Diagram, DiagramBuilder, System
@@ -52,6 +53,7 @@ class AdaptiveExpert(Diagram):
             expert.get_model_parameters_input_port(),
         )
         builder.ExportOutput(expert.get_control_output_port(), "control")
+        builder.ExportOutput(expert.GetOutputPort("planning_parameters"), "planning_parameters")
         for index in range(identifier.num_output_ports()):
             port = identifier.get_output_port(index)
             builder.ExportOutput(port, port.get_name())

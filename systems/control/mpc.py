@@ -39,7 +39,7 @@ import math
 import time
 
 import numpy as np
-from pydrake.systems.framework import BasicVector, EventStatus, LeafSystem
+from pydrake.systems.framework import BasicVector, EventStatus, LeafSystem, NumericParameterIndex
 
 from systems.control.cost import AngleAwareQuadraticCost
 from systems.control.ddp import DdpOptions, DdpSolver
@@ -351,6 +351,15 @@ class DdpMpcController(LeafSystem):
         )
         self._planned_index = self.DeclareDiscreteState(model_vector)  # the plan's model
         self._control_port = self.DeclareStateOutputPort("control", self._control_index)
+        self.DeclareVectorOutputPort(
+            "planning_parameters",
+            len(model_vector),
+            lambda context, output: output.SetFromVector(self.planning_parameters(context)),
+            prerequisites_of_calc={
+                self._model_port.ticket(),
+                self.numeric_parameter_ticket(NumericParameterIndex(self._parameter_index)),
+            },
+        )
         self.DeclarePeriodicDiscreteUpdateEvent(cfg.period, 0.0, self._update)
 
     # -- ports and parameters ---------------------------------------------------------------
@@ -413,6 +422,15 @@ class DdpMpcController(LeafSystem):
     def get_model_parameters(self, context) -> np.ndarray:
         """The internal model's parameter vector (in ``model.parameter_names`` order)."""
         return context.get_numeric_parameter(self._parameter_index).value().copy()
+
+    def planning_parameters(self, context) -> np.ndarray:
+        """The parameter vector the next tick plans with: the ``model_parameters`` input
+        where it is connected (an identifier's estimate), else the context's (nominal, or
+        what a told disturbance set). Also the ``planning_parameters`` output, which a
+        forecast of the learner reads (``systems.recoverability``)."""
+        if self._model_port.HasValue(context):
+            return np.asarray(self._model_port.Eval(context), dtype=float).copy()
+        return self.get_model_parameters(context)
 
     def get_plan(self, context) -> np.ndarray:
         """The last plan's controls ``(N, m)`` stored in ``context``."""

@@ -4,6 +4,8 @@ ThriftyDAgger's quantile, split conformal, the paper's per-scenario CEM, CEM ove
 and its certified choice."""
 
 from diagrams.algorithms.rules.registry import (
+    LOOPS,
+    SWITCH_LOOP,
     Calibration,
     RuleInputs,
     SwitchingRule,
@@ -15,6 +17,8 @@ from diagrams.algorithms.rules.registry import (
 )
 
 __all__ = [
+    "LOOPS",
+    "SWITCH_LOOP",
     "Calibration",
     "RuleInputs",
     "SwitchingRule",

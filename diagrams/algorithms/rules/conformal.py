@@ -59,7 +59,7 @@ class SplitConformal:
     name: str = "conformal"
     label: str = "split conformal"
     order: int = 40
-    uses_signal: bool = False
+    loop: str = "policy"
     safety_arm: bool = False
 
     def calibrate(self, inputs: RuleInputs) -> Calibration:
@@ -72,7 +72,12 @@ class SplitConformal:
         ]
         desc = "split conformal" if context.progress else None
         outcomes = run_trials(
-            context.pool, nominal, math.inf, episodes, desc=desc, probes=("uncertainty_trace",)
+            context.pools(self.loop),
+            nominal,
+            math.inf,
+            episodes,
+            desc=desc,
+            probes=("uncertainty_trace",),
         )
         scores = episode_scores(
             [o.uncertainty_trace for o in outcomes], [o.disturbance_time for o in outcomes]

@@ -12,7 +12,7 @@ class FixedThreshold:
     name: str = "fixed"
     label: str = "fixed (DropoutDAgger)"
     order: int = 20
-    uses_signal: bool = False
+    loop: str = "policy"
     safety_arm: bool = False
 
     def calibrate(self, inputs: RuleInputs) -> Calibration:

@@ -1,10 +1,11 @@
 """CEM over the mixture of families, and its certified choice (the project's deployable
-switch): both compare the study's signal box (the policy's uncertainty combined with the
-expert model's surprise)."""
+switch): both run in the study's switch loop (``DeployableConfig.switch_loop``: by default the
+forecast's risk in its residual tube, with hand-back), armed from t = 0, since a deployed
+switch does not know when a disturbance comes."""
 
 import dataclasses
 
-from diagrams.algorithms.rules.registry import Calibration, RuleInputs, register
+from diagrams.algorithms.rules.registry import SWITCH_LOOP, Calibration, RuleInputs, register
 
 
 @dataclasses.dataclass(frozen=True)
@@ -14,12 +15,12 @@ class MixtureCem:
     name: str = "mixture_cem"
     label: str = "mixture CEM"
     order: int = 60
-    uses_signal: bool = True
+    loop: str = SWITCH_LOOP
     safety_arm: bool = False
 
     def calibrate(self, inputs: RuleInputs) -> Calibration:
-        """The learned threshold."""
-        return Calibration(inputs.learned_threshold)
+        """The learned threshold, armed from the start."""
+        return Calibration(inputs.learned_threshold, armed_from_start=True)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -30,15 +31,12 @@ class CertifiedMixtureCem:
     name: str = "deployable"
     label: str = "mixture CEM, certified (ours)"
     order: int = 70
-    uses_signal: bool = True
+    loop: str = SWITCH_LOOP
     safety_arm: bool = True
 
     def calibrate(self, inputs: RuleInputs) -> Calibration:
-        """The certificate's chosen threshold."""
-        certification = inputs.certification
-        return Calibration(
-            certification["chosen_threshold"], armed_from_start=certification["falls_back"]
-        )
+        """The certificate's chosen threshold (0 where it falls back), armed from the start."""
+        return Calibration(inputs.certification["chosen_threshold"], armed_from_start=True)
 
 
 register(MixtureCem())

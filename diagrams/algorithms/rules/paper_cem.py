@@ -25,7 +25,7 @@ class PaperCem:
     name: str = "paper_cem"
     label: str = "per-scenario CEM (paper)"
     order: int = 50
-    uses_signal: bool = False
+    loop: str = "policy"
     safety_arm: bool = False
 
     def calibrate(self, inputs: RuleInputs) -> Calibration:

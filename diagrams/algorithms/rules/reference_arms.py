@@ -15,7 +15,7 @@ class ExpertOnly:
     name: str = "expert_only"
     label: str = "expert only"
     order: int = 0
-    uses_signal: bool = False
+    loop: str = "policy"
     safety_arm: bool = True
 
     def calibrate(self, inputs: RuleInputs) -> Calibration:
@@ -30,8 +30,8 @@ class LearnerOnly:
     name: str = "learner_only"
     label: str = "learner only"
     order: int = 10
-    uses_signal: bool = False
-    safety_arm: bool = False
+    loop: str = "policy"
+    safety_arm: bool = True  # its outcomes are the oracle of every arm
 
     def calibrate(self, inputs: RuleInputs) -> Calibration:
         """An infinite threshold."""

@@ -2,9 +2,11 @@
 
 A rule turns data a user has before deploying (held-out demonstrations, calibration rollouts,
 the mixture's learned threshold and its certificate) into the settings of the switch on every
-family's trials. Each rule is one module of ``diagrams.algorithms.rules`` that defines a class
-implementing ``SwitchingRule`` and registers an instance with ``register``; the registry finds
-every module of the package (``rules()`` imports them), so a new rule is one new file. The
+family's trials, and names the loop its switch runs in (``LOOPS``): what the switch compares
+and whether it hands control back. Each rule is one module of ``diagrams.algorithms.rules``
+that defines a class implementing ``SwitchingRule`` and registers an instance with
+``register``; the registry finds every module of the package (``rules()`` imports them), so a
+new rule is one new file. The
 deployable study runs the registered rules as its arms, in their ``order``, and its tables and
 figure read their ``label``.
 """
@@ -12,8 +14,20 @@ figure read their ``label``.
 import dataclasses
 import importlib
 import pkgutil
-from collections.abc import Mapping
+from collections.abc import Collection, Mapping
 from typing import Any, Protocol, runtime_checkable
+
+LOOPS = {
+    "policy": "the switch compares the policy's uncertainty and latches",
+    "policy_hand_back": "the policy's uncertainty, with the study's hand-back",
+    "surprise": "the policy's uncertainty combined with the expert model's surprise, latched",
+    "forecast": "the forecast's risk in its residual tube, with the study's hand-back",
+    "point_forecast": "the forecast's risk without the tube, with the study's hand-back",
+}
+"""The loops a rule's switch can run in, by name (a job builds those it supports)."""
+
+SWITCH_LOOP = "switch"
+"""A rule's ``loop`` that means the study's own switch (``DeployableConfig.switch_loop``)."""
 
 
 @dataclasses.dataclass(frozen=True)
@@ -68,15 +82,16 @@ class SwitchingRule(Protocol):
         name: The arm's key in the metrics (``families.<label>.arms.<name>``).
         label: Its name in tables and figures.
         order: Its place in tables (lower first).
-        uses_signal: Its switch compares the study's signal box (the deployable signal) rather
-            than the policy's uncertainty.
-        safety_arm: One of the arms the safety verdict compares (run on ``safety_trials``).
+        loop: Where its switch runs: a ``LOOPS`` name, or ``SWITCH_LOOP`` (the study's
+            switch, whichever loop the config names).
+        safety_arm: Runs on ``safety_trials``: the arms the safety verdict compares, and the
+            learner alone, whose outcomes are every arm's hindsight oracle.
     """
 
     name: str
     label: str
     order: int
-    uses_signal: bool
+    loop: str
     safety_arm: bool
 
     def calibrate(self, inputs: RuleInputs) -> Calibration:
@@ -97,6 +112,10 @@ def register(rule: SwitchingRule) -> SwitchingRule:
     """
     if not isinstance(rule, SwitchingRule):
         raise TypeError(f"{rule!r} does not implement SwitchingRule")
+    if rule.loop != SWITCH_LOOP and rule.loop not in LOOPS:
+        raise ValueError(
+            f"rule {rule.name!r}: loop {rule.loop!r} is none of {[SWITCH_LOOP, *LOOPS]}"
+        )
     if rule.name in _REGISTRY and _REGISTRY[rule.name] is not rule:
         raise ValueError(f"a switching rule named {rule.name!r} is registered already")
     _REGISTRY[rule.name] = rule
@@ -133,12 +152,16 @@ def rule(name: str) -> SwitchingRule:
     return _REGISTRY[name]
 
 
-def arm_names(uses_signal: bool | None = None, safety_arm: bool | None = None) -> tuple[str, ...]:
-    """The registered rules' names in table order, optionally only those whose ``uses_signal``
-    or ``safety_arm`` has the given value."""
+def arm_names(
+    loop: str | None = None, safety_arm: bool | None = None, loops: Collection[str] | None = None
+) -> tuple[str, ...]:
+    """The registered rules' names in table order, optionally only those whose ``loop`` or
+    ``safety_arm`` has the given value, or whose loop is among ``loops`` (the loops a job
+    runs; ``SWITCH_LOOP`` always is)."""
     return tuple(
         r.name
         for r in rules()
-        if (uses_signal is None or r.uses_signal == uses_signal)
+        if (loop is None or r.loop == loop)
         and (safety_arm is None or r.safety_arm == safety_arm)
+        and (loops is None or r.loop == SWITCH_LOOP or r.loop in loops)
     )

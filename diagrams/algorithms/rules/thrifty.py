@@ -27,7 +27,7 @@ class ThriftyQuantile:
     name: str = "thrifty"
     label: str = "quantile (ThriftyDAgger)"
     order: int = 30
-    uses_signal: bool = False
+    loop: str = "policy"
     safety_arm: bool = False
 
     def calibrate(self, inputs: RuleInputs) -> Calibration:

@@ -1,0 +1,100 @@
+"""The boxes of each loop a switching rule can run in (``diagrams.algorithms.rules.LOOPS``).
+
+A job builds one hybrid loop per loop kind its rules need; ``loop_boxes`` gives the signal box
+between the policy and the switch (``None``: the switch reads the policy's uncertainty) and the
+switch's settings (with the study's hand-back where the loop hands control back):
+
+* ``policy``: the policy's uncertainty, latched (the paper's switch);
+* ``policy_hand_back``: the same signal with the hand-back (LazyDAgger);
+* ``surprise``: the policy's uncertainty combined with the expert model's one-step surprise
+  (``systems.model_surprise``), latched;
+* ``forecast``: the risk of the learner's forecast in its residual tube
+  (``systems.recoverability``), with the hand-back;
+* ``point_forecast``: the same forecast without the tube (model predictive shielding).
+"""
+
+import dataclasses
+
+import numpy as np
+from torch import nn
+
+from diagrams.algorithms.deployable_config import DeployableConfig
+from diagrams.algorithms.rules import LOOPS
+from diagrams.tasks.base import Task
+from systems.learning.mean_network import MeanNetwork
+from systems.model_surprise import ModelSurpriseSignal
+from systems.recoverability import ForecastConfig, RecoverabilityMonitor
+from systems.switch import SwitchConfig
+
+HAND_BACK_LOOPS = ("policy_hand_back", "forecast", "point_forecast")
+"""The loops whose switch hands control back."""
+
+
+def forecast_config(task: Task, config: DeployableConfig, tube: bool) -> ForecastConfig:
+    """The study's forecast settings, with the task's limits where the config names none."""
+    forecast = dataclasses.replace(config.forecast, tube=tube)
+    if not forecast.path_limits and not forecast.terminal_limits:
+        if not hasattr(task, "forecast_limits"):
+            raise ValueError(
+                f"the {task.name} task has no forecast_limits; set DeployableConfig.forecast's "
+                "path_limits and terminal_limits"
+            )
+        path, terminal = task.forecast_limits()
+        forecast = dataclasses.replace(forecast, path_limits=path, terminal_limits=terminal)
+    return forecast
+
+
+def loop_boxes(
+    task: Task,
+    config: DeployableConfig,
+    loop: str,
+    network: nn.Module,
+    switch: SwitchConfig,
+    period: float,
+):
+    """``(signal box or None, switch settings)`` of ``loop`` around the trained ``network``.
+
+    Raises:
+        ValueError: ``loop`` is not a loop kind.
+    """
+    if loop not in LOOPS:
+        raise ValueError(f"loop {loop!r} is none of {sorted(LOOPS)}")
+    if loop in HAND_BACK_LOOPS:
+        switch = dataclasses.replace(switch, hand_back=config.hand_back)
+    if loop == "surprise":
+        if config.signal is None:
+            return None, switch
+        return ModelSurpriseSignal(task.expert_model(), period, config.signal), switch
+    if loop in ("forecast", "point_forecast"):
+        forecast = forecast_config(task, config, tube=loop == "forecast")
+        monitor = RecoverabilityMonitor(
+            task.expert_model(),
+            MeanNetwork.from_model(network),
+            period,
+            forecast,
+            switch.force_limit,
+        )
+        return monitor, switch
+    return None, switch
+
+
+def point_risks(
+    task: Task,
+    config: DeployableConfig,
+    network: nn.Module,
+    states: np.ndarray,
+    period: float,
+    force_limit: float,
+    count: int = 1000,
+) -> np.ndarray:
+    """The point forecast's risk (path limits only) from up to ``count`` of ``states`` (evenly
+    spaced), with the nominal model: what the switch compares on familiar states, whose
+    quantiles start CEM for the forecast loops."""
+    forecast = dataclasses.replace(forecast_config(task, config, tube=False), terminal_limits=[])
+    monitor = RecoverabilityMonitor(
+        task.expert_model(), MeanNetwork.from_model(network), period, forecast, force_limit
+    )
+    context = monitor.CreateDefaultContext()
+    states = np.asarray(states, dtype=float)
+    chosen = states[np.linspace(0, len(states) - 1, min(count, len(states))).astype(int)]
+    return np.array([monitor.point_risk(context, state) for state in chosen])
