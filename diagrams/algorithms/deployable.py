@@ -337,6 +337,48 @@ def _safety(families: dict, tolerance: float) -> dict:
     ).to_json()
 
 
+EFFICIENCY_DEMAND = 0.8
+"""The efficiency an arm must reach on every family whose oracle share is at least
+``ORACLE_DEMAND``."""
+
+ORACLE_DEMAND = 0.5
+"""Families where the learner alone succeeds at least this often are where it should drive."""
+
+TAKEOVER_DEMAND = 1.5
+"""The most take-overs per episode (ThriftyDAgger: 1.35 on peg insertion)."""
+
+
+def criteria(families: dict, tolerance: float) -> dict:
+    """Per arm, whether it meets each demand on every family: ``safe`` (success at least the
+    expert's minus ``tolerance``), ``efficient`` (efficiency at least ``EFFICIENCY_DEMAND``
+    where the oracle's share is at least ``ORACLE_DEMAND``), ``few_takeovers`` (at most
+    ``TAKEOVER_DEMAND`` per episode), and ``all`` three."""
+    names = [name for name in arm_names() if all(name in f["arms"] for f in families.values())]
+    arms = {}
+    for name in names:
+        rows = [(f["arms"][name], f["arms"]["expert_only"]) for f in families.values()]
+        safe = all(a["success_rate"] >= e["success_rate"] - tolerance - 1e-12 for a, e in rows)
+        efficient = all(
+            (a["efficiency"] or 0.0) >= EFFICIENCY_DEMAND - 1e-12
+            for a, _ in rows
+            if a["oracle_share"] >= ORACLE_DEMAND
+        )
+        few = all((a["takeovers_per_episode"] or 0.0) <= TAKEOVER_DEMAND for a, _ in rows)
+        arms[name] = {
+            "safe": safe,
+            "efficient": efficient,
+            "few_takeovers": few,
+            "all": safe and efficient and few,
+        }
+    demands = {
+        "tolerance": tolerance,
+        "efficiency": EFFICIENCY_DEMAND,
+        "oracle_share": ORACLE_DEMAND,
+        "takeovers": TAKEOVER_DEMAND,
+    }
+    return {"demands": demands, "arms": arms}
+
+
 def study_deployable(config: DeployableConfig, context: StudyContext) -> dict:
     """Learns, certifies and compares the deployable switch; returns its metrics."""
     cem = learn_over_mixture(config, context)
@@ -373,11 +415,14 @@ def study_deployable(config: DeployableConfig, context: StudyContext) -> dict:
         "certification": certification,
         "thresholds": thresholds,
         "signal": None if config.signal is None else dataclasses.asdict(config.signal),
+        "switch_loop": config.switch_loop,
         "expert_model": type(config.expert_model).__name__,
         "families": families,
         "family_order": [family.label for family in config.families],  # JSON sorts keys
         "detection": detected,
         "safety": _safety(families, config.objective.tolerance),
+        "criteria": criteria(families, config.objective.tolerance),
+        "switch": config.switch_description(),
     }
 
 

@@ -42,8 +42,10 @@ Each section adds its keys to the file (existing keys from other sections are ke
 * ``mc_layered_ms`` / ``mc_layered_vs_fused_ratio``: the bound pass layer by layer
   (``MonteCarloDropout(model, fused=False)``) and over the fused one the policy runs
   (``FusedMLPSampler``: every mask drawn and formed at once; the same numbers), interleaved.
-* ``learner_episode_realtime_factor``: simulated over wall seconds of an 8 s learner-only episode
-  of the full hybrid diagram (the expert idles).
+* ``switch_decision_ms`` (with its mean, p99 and forecasting ticks),
+  ``learner_episode_realtime_factor`` (with the deployable switch) and
+  ``learner_episode_realtime_factor_plain_loop`` (the paper's loop, same process):
+  ``diagrams.experiments.switch_benchmark``.
 
 * ``vision_decision_ms``: median of one camera decision with the fast scheme: a new state
   rendered (``RenderEngineVtk``, EGL) and stacked, then K = 32 samples with the trunk once and MC
@@ -92,6 +94,7 @@ from diagrams.algorithms.expert_trials import (
 from diagrams.builders import MakeClosedLoopDiagram
 from diagrams.disturbances import ParameterChangeFamily
 from diagrams.experiments.driving.benchmark import benchmark_driving
+from diagrams.experiments.switch_benchmark import benchmark_switch
 from diagrams.expert_models import ExpertConfig, IdentifiedModel, is_told
 from diagrams.runtime.outputs import write_json
 from diagrams.runtime.pool import RolloutSpec
@@ -296,10 +299,10 @@ def _policy_model(checkpoint: str | None):
 
 
 def benchmark_policy(checkpoint: str | None = None, repeats: int = 300) -> dict:
-    """Policy decision latency, batched-vs-sequential MC speedup, learner episode speed."""
+    """Policy decision latency, batched-vs-sequential MC speedup, the deployable switch's tick
+    and a learner episode with it (``diagrams.experiments.switch_benchmark``)."""
     import torch
 
-    from diagrams.hybrid import MakeHybridRollout
     from systems.learning import MonteCarloDropout, mc_predict, mc_predict_sequential
     from systems.policy import BayesianPolicy, PolicyConfig
 
@@ -323,10 +326,6 @@ def benchmark_policy(checkpoint: str | None = None, repeats: int = 300) -> dict:
         [lambda: bound_predictor(batch, 50), lambda: layered_predictor(batch, 50)], repeats
     )
     sequential = _median_time_ms(lambda: mc_predict_sequential(model, batch, 50), repeats // 5)
-    rollout = MakeHybridRollout(CartPoleTask(), model)
-    walls = [
-        rollout.run(np.array([0.0, 0.0, np.pi, 0.0]), 8.0, policy_seed=i).wall_s for i in range(3)
-    ]
     return {
         "policy_decision_ms": float(np.median(decision)),
         "policy_decision_p90_ms": float(np.percentile(decision, 90)),
@@ -337,8 +336,7 @@ def benchmark_policy(checkpoint: str | None = None, repeats: int = 300) -> dict:
         "mc_unbound_vs_bound_ratio": batched / bound,
         "mc_layered_ms": layered_ms,
         "mc_layered_vs_fused_ratio": layered_ms / fused_ms,
-        "learner_episode_realtime_factor": float(8.0 / np.median(walls)),
-    }
+    } | benchmark_switch(model)
 
 
 def _vision_model(checkpoint: str | None):

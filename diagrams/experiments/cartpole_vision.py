@@ -58,6 +58,7 @@ from diagrams.experiments.vision.checks import (
 )
 from diagrams.experiments.vision.config import CartPoleVisionConfig, PerceptionLearnerConfig
 from diagrams.experiments.vision.learners import (
+    VISION_LOOPS,
     build_vision_rollout,
     dagger_stage,
     image_observations,
@@ -224,25 +225,24 @@ def _threshold_study(pool, config: CartPoleVisionConfig, start, sweep, metrics, 
 
 
 def _deployable(factory, config: CartPoleVisionConfig, start, uncertainty, metrics, progress):
-    """The deployable switch's study on loops with its own expert (``deployable.expert_model``;
-    its own arms on loops with its signal box too); the paper's arm uses the object scenario's
-    learned threshold for every family."""
+    """The deployable switch's study on loops with its own expert (``deployable.expert_model``),
+    one pool per loop the camera job builds (``VISION_LOOPS``); the paper's arm uses the object
+    scenario's learned threshold for every family."""
     deployable_factory = functools.partial(factory, deployable=True)
-    with RolloutPool(deployable_factory, config.workers) as pool:
-        deployable = run_deployable_stage(
-            config.deployable,
-            pool,
-            functools.partial(deployable_factory, with_signal=True),
-            config.workers,
-            Path(config.output_dir),
-            cem=config.cem,
-            start=start,
-            heldout_signal=uncertainty,
-            paper_thresholds={"novel object": metrics["scenario"]["learned_threshold"]},
-            expert_knows=is_told(config.deployable.expert_model),
-            progress=progress,
-            novel_objects=config.novel_objects,
-        )
+    factories = {loop: functools.partial(deployable_factory, loop=loop) for loop in VISION_LOOPS}
+    deployable = run_deployable_stage(
+        config.deployable,
+        factories,
+        config.workers,
+        Path(config.output_dir),
+        cem=config.cem,
+        start=start,
+        heldout_signal=uncertainty,
+        paper_thresholds={"novel object": metrics["scenario"]["learned_threshold"]},
+        expert_knows=is_told(config.deployable.expert_model),
+        progress=progress,
+        novel_objects=config.novel_objects,
+    )
     plot_deployable(deployable, Path(config.output_dir) / "deployable.png")
     return deployable
 

@@ -6,7 +6,7 @@ import numpy as np
 
 from diagrams.algorithms.certification import ladder_rows
 from diagrams.algorithms.records import DeployableArm, SafetyVerdict
-from diagrams.algorithms.rules import rules
+from diagrams.algorithms.rules import LOOPS, rules
 from diagrams.reports.markdown import fmt, table
 from diagrams.runtime.outputs import save_figure
 
@@ -17,18 +17,21 @@ def _arms_in(family: dict) -> list:
 
 
 def family_rows(family: dict) -> list[list[str]]:
-    """Report rows of one family: ``[arm, threshold, success, share, switches, expert solves,
-    failure bound]``."""
+    """Report rows of one family (``FAMILY_HEADER``'s columns)."""
     rows = []
     for rule in _arms_in(family):
         arm = DeployableArm.from_json(family["arms"][rule.name])
         rows.append(
             [
                 rule.label,
+                fmt(arm.loop, "s"),
                 fmt(arm.threshold, ".4g"),
                 fmt(arm.success_rate, ".3f"),
                 fmt(arm.learner_share, ".3f"),
-                fmt(arm.context_switches, ".2f"),
+                fmt(arm.oracle_share, ".3f"),
+                fmt(arm.efficiency, ".2f"),
+                fmt(arm.takeovers_per_episode, ".2f"),
+                fmt(arm.handbacks_per_episode, ".2f"),
                 fmt(arm.mean_expert_solves, ".0f"),
                 fmt(arm.failure_rate_upper_bound, ".3f"),
             ]
@@ -38,13 +41,19 @@ def family_rows(family: dict) -> list[list[str]]:
 
 FAMILY_HEADER = (
     "arm",
+    "loop",
     "threshold",
     "success",
     "learner share",
-    "switches / episode",
+    "oracle share",
+    "efficiency",
+    "take-overs / episode",
+    "hand-backs / episode",
     "expert solves / episode",
     "failure bound (95%)",
 )
+"""Columns of a family's table: the learner share is of the steps after t'; the oracle's is
+the share of the same trials the learner alone completes; efficiency is their ratio."""
 
 
 _EXPERT_MODELS = {
@@ -82,9 +91,19 @@ def deployable_report(metrics: dict, level: int = 2) -> list[str]:
             ladder_rows(certification),
         ),
         "",
+        "The certificate covers the mixture it was calibrated on (its families at their"
+        " weights, t' in the study's window); the held-out families below are measured, not"
+        " certified.",
+        "",
         f"Worst success gap to the expert over the families: {safety.worst_gap:+.3f}"
         f" ({'within' if safety.within_tolerance_on_every_family else 'beyond'} the"
         f" tolerance {safety.tolerance:g}).",
+        *criteria_lines(metrics),
+        "",
+        f"The study's switch: {LOOPS.get(metrics.get('switch_loop'), 'latched')}; its rows"
+        " are `mixture CEM` and `mixture CEM, certified (ours)`. Learner share is of the"
+        " steps after t'; the oracle's share is the share of the same trials the learner alone"
+        " completes (a switch that knew each outcome); efficiency is their ratio.",
     ]
     lines += ["", *detection_lines(metrics)]
     for label in _family_order(metrics):
@@ -100,6 +119,36 @@ def deployable_report(metrics: dict, level: int = 2) -> list[str]:
     return lines
 
 
+def criteria_lines(metrics: dict) -> list[str]:
+    """Which arms meet the three demands at once: safe on every family, efficient where the
+    learner alone mostly succeeds, few take-overs (``metrics.criteria``; none in older
+    metrics)."""
+    criteria = metrics.get("criteria")
+    if not criteria:
+        return []
+    demands = criteria["demands"]
+    labels = {rule.name: rule.label for rule in rules()}
+    rows = [
+        [
+            labels.get(name, name),
+            "yes" if entry["safe"] else "no",
+            "yes" if entry["efficient"] else "no",
+            "yes" if entry["few_takeovers"] else "no",
+            "**yes**" if entry["all"] else "no",
+        ]
+        for name, entry in criteria["arms"].items()
+    ]
+    header = (
+        "arm",
+        f"success >= expert - {demands['tolerance']:g} everywhere",
+        f"efficiency >= {demands['efficiency']:g} where the oracle's share >= "
+        f"{demands['oracle_share']:g}",
+        f"take-overs <= {demands['takeovers']:g} / episode",
+        "all three",
+    )
+    return ["", *table(header, rows)]
+
+
 def detection_lines(metrics: dict) -> list[str]:
     """Which signal detects which disturbance: AUROC of each signal's peak after ``t'``
     against its peak before, per family (learner-only trials)."""
@@ -107,8 +156,10 @@ def detection_lines(metrics: dict) -> list[str]:
     names = sorted({name for family in detected.values() for name in family})
     signal = metrics.get("signal")
     compared = "the policy's uncertainty" if signal is None else f"`{signal['compare']}`"
+    if metrics.get("switch_loop") in LOOPS:  # ``compared`` is what the study's switch reads
+        compared = f"the `{metrics['switch_loop']}` loop's signal"
     lines = [
-        f"Detection (AUROC after t' against before, learner only; the switch compares {compared}):",
+        f"Detection (AUROC after t' against before, learner only; `compared`: {compared}):",
         "",
     ]
     rows = [
@@ -120,14 +171,15 @@ def detection_lines(metrics: dict) -> list[str]:
 
 
 def plot_deployable(metrics: dict, path: Path) -> None:
-    """Success and learner share per family for every arm (grouped bars)."""
+    """Success, learner share and efficiency per family for every arm (grouped bars; the
+    oracle's share as a black tick on the share panel)."""
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
     labels = _family_order(metrics)
-    figure, axes = plt.subplots(2, 1, figsize=(max(8, 1.6 * len(labels)), 8), sharex=True)
+    figure, axes = plt.subplots(3, 1, figsize=(max(8, 1.6 * len(labels)), 11), sharex=True)
     shown = _arms_in(metrics["families"][labels[0]])
     width = 0.8 / len(shown)
     positions = np.arange(len(labels))
@@ -139,11 +191,17 @@ def plot_deployable(metrics: dict, path: Path) -> None:
         offset = positions + (index - (len(shown) - 1) / 2) * width
         axes[0].bar(offset, [a.success_rate for a in arms], width, label=rule.label)
         axes[1].bar(offset, [a.learner_share for a in arms], width)
+        axes[2].bar(offset, [np.nan if a.efficiency is None else a.efficiency for a in arms], width)
+    oracle = [metrics["families"][label].get("oracle_share") for label in labels]
+    if all(share is not None for share in oracle):
+        axes[1].hlines(oracle, positions - 0.45, positions + 0.45, colors="black", label="oracle")
+    axes[2].set_ylabel("efficiency (share / oracle's)")
+    axes[2].axhline(1.0, color="grey", linewidth=0.8)
     axes[0].set_ylabel("success rate")
     axes[0].set_ylim(0, 1.05)
     axes[0].set_title("One deployable switch against the peers' rules, per disturbance family")
     axes[1].set_ylabel("learner share after t'")
-    axes[1].set_xticks(positions, [_tick(label, metrics) for label in labels], fontsize=8)
+    axes[2].set_xticks(positions, [_tick(label, metrics) for label in labels], fontsize=8)
     handles, names = axes[0].get_legend_handles_labels()
     figure.legend(handles, names, loc="lower center", ncol=4, fontsize=8)
     figure.tight_layout(rect=(0, 0.07, 1, 1))  # the legend below the panels, off the bars

@@ -49,7 +49,7 @@ def _switch_outputs(switch: UncertaintySwitch, learner, expert, uncertainty, lat
     switch.GetInputPort("expert_control").FixValue(context, expert)
     switch.GetInputPort("uncertainty").FixValue(context, uncertainty)
     if latched:
-        context.SetDiscreteState(0, [EXPERT, 0.0])
+        context.SetDiscreteState(0, [EXPERT, 0.0, 0.0, 1.0, 0.0])
     return {
         name: switch.GetOutputPort(name).Eval(context).copy()
         for name in ("control", "mode", "handover_request")

@@ -337,6 +337,7 @@ def vision_deployable() -> DeployableConfig:
         ),
         detection_trials=8,
         rules=SwitchingRulesConfig(fixed_threshold=0.3, conformal_episodes=20),
+        switch_loop="surprise",  # the forecast loops need a state estimate
     )  # DropoutDAgger's fixed threshold: the middle of this job's grid (0.03 / 0.3 / 3)
 
 

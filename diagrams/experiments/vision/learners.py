@@ -16,7 +16,7 @@ import torch
 from pydrake.common.yaml import yaml_dump_typed, yaml_load_typed
 
 from diagrams.algorithms.dagger import Rounds, run_rounds
-from diagrams.algorithms.deployable import signal_box
+from diagrams.algorithms.loops import loop_boxes
 from diagrams.algorithms.threshold import (
     evaluate_thresholds,
 )
@@ -105,29 +105,35 @@ def untrained_learner(config: CartPoleVisionConfig) -> torch.nn.Module:
     return PerceptionControlPolicy(perception, controller).eval()
 
 
+VISION_LOOPS = ("policy", "surprise")
+"""The loops the camera job builds: its forecast needs a state estimate (the perception's),
+which the forecast loops do not take yet."""
+
+
 def build_vision_rollout(
     checkpoint: str,
     config_yaml: str,
     sampling: str | None = None,
-    with_signal: bool = False,
+    loop: str = "policy",
     deployable: bool = False,
 ):
     """Worker-side factory: the hybrid loop with the camera observation (picklable args).
 
     ``sampling`` overrides ``policy.sampling`` (to run full MC beside the fast scheme);
-    ``with_signal`` puts the deployable study's signal box between the policy and the switch;
-    ``deployable`` gives the loop the deployable study's expert (``expert_model``).
+    ``loop`` names the switch's loop (``diagrams.algorithms.loops``: ``policy`` or
+    ``surprise``, the camera job's); ``deployable`` gives the loop the deployable study's
+    expert (``expert_model``).
     """
     config = yaml_load_typed(schema=CartPoleVisionConfig, data=config_yaml)
     policy = config.policy
     if sampling is not None:
         policy = dataclasses.replace(policy, sampling=sampling)
     model, _ = load_checkpoint(checkpoint)
-    return assemble_vision_rollout(config, model, policy, with_signal, deployable)
+    return assemble_vision_rollout(config, model, policy, loop, deployable)
 
 
 def assemble_vision_rollout(
-    config: CartPoleVisionConfig, model, policy, with_signal: bool, deployable: bool = False
+    config: CartPoleVisionConfig, model, policy, loop: str = "policy", deployable: bool = False
 ):
     """The camera job's hybrid loop around ``model`` (``build_vision_rollout`` without the
     checkpoint): the paper's told expert, or with ``deployable`` the deployable study's."""
@@ -135,13 +141,17 @@ def assemble_vision_rollout(
 
     observation = CartPoleCameraObservation(config.camera, config.plant, with_novel_object=True)
     task = CartPoleTask(config.plant)
-    signal = signal_box(task, config.control_period, config.deployable, with_signal)
+    if loop not in VISION_LOOPS:
+        raise ValueError(f"the camera job runs the loops {VISION_LOOPS}, not {loop!r}")
+    signal, switch = loop_boxes(
+        task, config.deployable, loop, model, config.switch, config.control_period
+    )
     return MakeHybridRollout(
         task,
         model,
         policy,
         config.mpc,
-        switch=config.switch,
+        switch=switch,
         observation=observation,
         observation_shape=observation.observation_shape,
         expert_model=config.deployable.expert_model if deployable else None,
@@ -152,7 +162,9 @@ def assemble_vision_rollout(
 
 def vision_loop_picture(config: CartPoleVisionConfig):
     """The camera job's hybrid loop ``Diagram`` around an untrained learner (``--graphviz``)."""
-    rollout = assemble_vision_rollout(config, untrained_learner(config), config.policy, True)
+    rollout = assemble_vision_rollout(
+        config, untrained_learner(config), config.policy, config.deployable.switch_loop
+    )
     return rollout.loop.diagram
 
 

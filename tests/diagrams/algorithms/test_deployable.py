@@ -6,7 +6,7 @@ import pytest
 
 from diagrams.algorithms.deployable import _safety
 from diagrams.algorithms.deployable_config import DeployableConfig, FamilyConfig
-from diagrams.algorithms.rules import arm_names
+from diagrams.algorithms.rules import LOOPS, SWITCH_LOOP, arm_names
 from diagrams.disturbances import DisturbanceMixture, ParameterChangeFamily
 from diagrams.reports.deployable_report import family_rows
 from systems.plants.cartpole import PARAMETER_NAMES
@@ -34,14 +34,15 @@ def test_safety_trials_below_the_arms_trials_name_the_field(safety_trials):
 def test_the_safety_arms_get_their_own_trial_count_and_the_others_keep_theirs():
     from diagrams.algorithms.deployable import _by_trial_count
 
-    PEER_ARMS, SIGNAL_ARMS = arm_names(uses_signal=False), arm_names(uses_signal=True)
+    PEER_ARMS, SWITCH_ARMS = arm_names(loop="policy"), arm_names(loop=SWITCH_LOOP)
     same = DeployableConfig(trials=30)
     assert _by_trial_count(PEER_ARMS, same) == [(PEER_ARMS, 30)]
     more = DeployableConfig(trials=30, safety_trials=200)
-    groups = _by_trial_count(PEER_ARMS, more) + _by_trial_count(SIGNAL_ARMS, more)
+    groups = _by_trial_count(PEER_ARMS, more) + _by_trial_count(SWITCH_ARMS, more)
     counts = {arm: trials for arms, trials in groups for arm in arms}
-    assert sorted(counts) == sorted(arm_names())
-    assert {arm for arm, trials in counts.items() if trials == 200} == {"expert_only", "deployable"}
+    assert sorted(counts) == sorted(PEER_ARMS + SWITCH_ARMS)
+    verdict = {arm for arm, trials in counts.items() if trials == 200}
+    assert verdict == {"expert_only", "learner_only", "deployable"}
 
 
 def test_a_family_without_values_changes_nothing():
@@ -88,7 +89,7 @@ def test_the_verdict_is_the_worst_gap_to_the_expert_against_the_tolerance():
     assert not _safety(families, 0.02)["within_tolerance_on_every_family"]
     rows = family_rows(families["c"])
     assert len(rows) == len(arm_names()) and rows[-1][2] == "0.950"
-    assert np.all([len(row) == 7 for row in rows])
+    assert np.all([len(row) == 11 for row in rows])
 
 
 class _FixedOutcomeWorker:
@@ -118,19 +119,13 @@ class _FailingWorker(_FixedOutcomeWorker):
     success = False
 
 
-def test_the_peers_arms_run_on_the_policy_signal_and_ours_on_the_signal_box():
+def _study(pools, **config) -> tuple:
     from diagrams.algorithms.cem import CemConfig
-    from diagrams.algorithms.deployable import StudyContext, evaluate_families
-    from diagrams.algorithms.rules import Calibration, RuleInputs, rule
-    from diagrams.runtime.pool import RolloutPool
+    from diagrams.algorithms.deployable import LoopPools, StudyContext
 
-    ARMS = arm_names()
-    PEER_ARMS, SIGNAL_ARMS = arm_names(uses_signal=False), arm_names(uses_signal=True)
-
-    config = DeployableConfig(families=[FamilyConfig("m", {"cart_mass": 0.1}, 1.0)], trials=3)
+    config = DeployableConfig(families=[FamilyConfig("m", {"cart_mass": 0.1}, 1.0)], **config)
     context = StudyContext(
-        pool=RolloutPool(lambda: None, worker=_FixedOutcomeWorker),
-        signal_pool=RolloutPool(lambda: None, worker=_FailingWorker),
+        pools=LoopPools(pools=pools),
         cem=CemConfig(),
         start=(1.0, 1.0),
         heldout_signal=np.ones(10),
@@ -139,16 +134,78 @@ def test_the_peers_arms_run_on_the_policy_signal_and_ours_on_the_signal_box():
         checkpoint=None,
         progress=False,
     )
-    calibrations = {arm: Calibration(1.0) for arm in ARMS}
-    inputs = RuleInputs(config, context, 1.0, {})
-    calibrations["paper_cem"] = rule("paper_cem").calibrate(inputs)
+    return config, context
+
+
+def _calibrations(config, context) -> dict:
+    from diagrams.algorithms.rules import Calibration, RuleInputs, rule
+
+    calibrations = {arm: Calibration(1.0) for arm in arm_names()}
+    calibrations["paper_cem"] = rule("paper_cem").calibrate(RuleInputs(config, context, 1.0, {}))
     calibrations["expert_only"] = Calibration(1.0, armed_from_start=True)
-    family = evaluate_families(config, context, calibrations)["m"]
+    return calibrations
+
+
+def test_every_arm_runs_in_its_own_loops_pool():
+    from diagrams.algorithms.deployable import evaluate_families
+    from diagrams.runtime.pool import RolloutPool
+
+    passing = RolloutPool(lambda: None, worker=_FixedOutcomeWorker)
+    failing = RolloutPool(lambda: None, worker=_FailingWorker)
+    pools = {loop: passing if loop == "policy" else failing for loop in LOOPS}
+    config, context = _study(pools, trials=3)
+    family = evaluate_families(config, context, _calibrations(config, context))["m"]
     assert family["paper_threshold_is_its_own"] is True
     arms = family["arms"]
-    assert {arm for arm in ARMS if arms[arm]["success_rate"] == 1.0} == set(PEER_ARMS)
-    assert {arm for arm in ARMS if arms[arm]["success_rate"] == 0.0} == set(SIGNAL_ARMS)
+    assert {arm for arm in arm_names() if arms[arm]["success_rate"] == 1.0} == set(
+        arm_names(loop="policy")
+    )
+    assert arms["deployable"]["loop"] == config.switch_loop == "forecast"
     assert arms["paper_cem"]["threshold"] == 5.0
+    # A job without a loop leaves its rules out.
+    config, context = _study({"policy": passing, "forecast": failing}, trials=3)
+    arms = evaluate_families(config, context, _calibrations(config, context))["m"]["arms"]
+    assert "shielding" not in arms and "lazy" not in arms and "deployable" in arms
+
+
+class _SeededWorker(_FixedOutcomeWorker):
+    """Success depends on the trial's seed words; the learner drives half the steps, and every
+    spec is recorded by its arm's threshold."""
+
+    seen: dict = {}
+
+    def __call__(self, spec):
+        from diagrams.runtime.pool import RolloutOutcome
+
+        _SeededWorker.seen.setdefault(spec.threshold, []).append(spec.seed_words)
+        success = (sum(spec.seed_words) % 3) != 0
+        return RolloutOutcome(spec.threshold, 0.0, success, 0.5, 0.5, float("nan"), 0.0)
+
+
+def test_the_oracle_is_the_learner_alone_on_each_arms_own_trials():
+    import math
+
+    from diagrams.algorithms.deployable import evaluate_families
+    from diagrams.algorithms.rules import Calibration
+    from diagrams.runtime.pool import RolloutPool
+
+    _SeededWorker.seen = {}
+    pool = RolloutPool(lambda: None, worker=_SeededWorker)
+    config, context = _study({loop: pool for loop in LOOPS}, trials=4, safety_trials=6)
+    calibrations = _calibrations(config, context)
+    calibrations["deployable"] = Calibration(7.0, armed_from_start=True)
+    calibrations["fixed"] = Calibration(3.0)
+    calibrations["learner_only"] = Calibration(math.inf)
+    family = evaluate_families(config, context, calibrations)["m"]
+    seen = _SeededWorker.seen
+    assert seen[math.inf] == seen[7.0]  # the oracle's trials are the safety arm's
+    assert seen[math.inf][:4] == seen[3.0]  # ... and the first of them the other arms'
+    wins = [(sum(words) % 3) != 0 for words in seen[math.inf]]
+    arms = family["arms"]
+    assert arms["fixed"]["oracle_share"] == pytest.approx(np.mean(wins[:4]))
+    assert arms["deployable"]["oracle_share"] == pytest.approx(np.mean(wins))
+    assert arms["fixed"]["efficiency"] == pytest.approx(0.5 / np.mean(wins[:4]))
+    assert family["oracle_share"] == arms["learner_only"]["oracle_share"]
 
 
 def test_a_novel_object_family_draws_the_jobs_objects_and_refuses_parameter_values_too():

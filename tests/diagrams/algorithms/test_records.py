@@ -29,10 +29,12 @@ def test_a_record_round_trips_and_reads_older_or_richer_json():
 def test_the_parts_of_a_summary_are_its_own_figures():
     summary = ArmSummary(math.inf, 4, 0.75, 0.5, 10.0, 1, 0.5, 0.5, 3.0, 0.1, 2.0)
     assert ScenarioArm.of(summary).success_rate == 0.75
-    deployable = DeployableArm.of(summary, 0.6)
+    extra = {"failure_rate_upper_bound": 0.6, "oracle_share": 0.8, "efficiency": 0.625}
+    deployable = DeployableArm.of(summary, **extra, loop="policy")
     assert deployable.failure_rate_upper_bound == 0.6 and deployable.trials == 4
+    assert deployable.efficiency == 0.625 and deployable.loop == "policy"
     assert _fields(ScenarioArm) < _fields(ArmSummary)
-    assert _fields(DeployableArm) - _fields(ArmSummary) == {"failure_rate_upper_bound"}
+    assert _fields(DeployableArm) - _fields(ArmSummary) == {*extra, "loop"}
 
 
 def test_the_main_jobs_metrics_hold_exactly_the_records_names(tiny_state_run):

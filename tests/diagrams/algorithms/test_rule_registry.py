@@ -10,9 +10,11 @@ import pytest
 
 import diagrams.algorithms.rules as rules_package
 from diagrams.algorithms.cem import CemConfig
-from diagrams.algorithms.deployable import StudyContext, evaluate_families
+from diagrams.algorithms.deployable import LoopPools, StudyContext, evaluate_families
 from diagrams.algorithms.deployable_config import DeployableConfig, FamilyConfig
 from diagrams.algorithms.rules import (
+    LOOPS,
+    SWITCH_LOOP,
     Calibration,
     RuleInputs,
     arm_names,
@@ -31,8 +33,10 @@ BUILT_IN = (
     "learner_only",
     "fixed",
     "thrifty",
+    "lazy",
     "conformal",
     "paper_cem",
+    "shielding",
     "mixture_cem",
     "deployable",
 )
@@ -50,7 +54,7 @@ class TwiceFixed:
     name: str = "twice_fixed"
     label: str = "twice the fixed threshold"
     order: int = 25
-    uses_signal: bool = False
+    loop: str = "policy"
     safety_arm: bool = False
 
     def calibrate(self, inputs):
@@ -64,8 +68,7 @@ register(TwiceFixed())
 def _context(config: DeployableConfig) -> StudyContext:
     pool = RolloutPool(lambda: None, worker=_FixedOutcomeWorker)
     return StudyContext(
-        pool=pool,
-        signal_pool=pool,
+        pools=LoopPools(pools={loop: pool for loop in LOOPS}),
         cem=CemConfig(),
         start=(1.0, 1.0),
         heldout_signal=np.ones(10),
@@ -78,8 +81,9 @@ def _context(config: DeployableConfig) -> StudyContext:
 
 def test_the_built_in_rules_are_the_studys_arms_in_table_order():
     assert arm_names() == BUILT_IN
-    assert arm_names(uses_signal=True) == ("mixture_cem", "deployable")
-    assert arm_names(safety_arm=True) == ("expert_only", "deployable")
+    assert arm_names(loop=SWITCH_LOOP) == ("mixture_cem", "deployable")
+    assert arm_names(safety_arm=True) == ("expert_only", "learner_only", "deployable")
+    assert "shielding" not in arm_names(loops={"policy", "forecast"})
     assert len({r.label for r in rules()}) == len(BUILT_IN)
 
 
@@ -135,7 +139,7 @@ def test_a_rule_needs_the_protocol_and_a_free_name():
         name: str = "broken"
         label: str = "broken"
         order: int = 99
-        uses_signal: bool = False
+        loop: str = "policy"
         safety_arm: bool = False
 
     with pytest.raises(TypeError, match="SwitchingRule"):

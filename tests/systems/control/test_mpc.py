@@ -21,7 +21,14 @@ def test_ports_and_no_direct_feedthrough():
     mpc = DdpMpcController(CartPoleModel(), MpcConfig(horizon=20))
     assert mpc.get_state_input_port().get_name() == "state"
     assert mpc.get_control_output_port().get_name() == "control"
-    assert not mpc.HasAnyDirectFeedthrough()
+    # The control is a discrete state: nothing reaches it within a tick. Only the reported
+    # planning parameters follow the model_parameters input directly.
+    control = mpc.get_control_output_port().get_index()
+    for port in range(mpc.num_input_ports()):
+        assert not mpc.HasDirectFeedthrough(port, control)
+    model = mpc.get_model_parameters_input_port().get_index()
+    planning = mpc.GetOutputPort("planning_parameters").get_index()
+    assert mpc.HasDirectFeedthrough(model, planning)
     loop = MakeClosedLoopDiagram(CartPoleTask(), mpc)
     names = {system.get_name() for system in loop.diagram.GetSystems()}
     assert names == {"plant", "controller", "state_logger", "control_logger"}
