@@ -4,8 +4,9 @@ A forecast rolls the learner's mean policy (``systems.learning.mean_network``) f
 a plant model (any ``DynamicsModel`` with compiled dynamics, at the parameters the expert plans
 with) by explicit Euler steps of the control period, the integration the cart-pole plant itself
 uses. ``forecast_risk`` scores the forecast against the task's limits, widened by a tube: at
-step ``j`` every coordinate ``i`` may be off by ``j * radius[i]`` (the one-step residual's
-quantile ``radius``, accumulated), so 1 means "the tube touches a limit".
+step ``j`` every coordinate ``i`` may be off by ``min(j, tube_steps) * radius[i]`` (the
+one-step residual's quantile ``radius``, accumulated while the model is still wrong), so 1
+means "the tube touches a limit".
 
 A ``StateLimit`` bounds ``|x_i|`` (angles wrapped); with a velocity coordinate and a
 deceleration it bounds the stopping point instead, ``|x_i| + v_out^2 / (2 a)`` while the
@@ -161,8 +162,8 @@ def forecast_states(dynamics, parameters, time_step, x0, steps, angles, bound, n
 
 @numba.njit(cache=True)
 def _limit_use(state, j, radius, index, limit, angle, velocity, deceleration):
-    """The largest ``(|x_i| + tube + stopping distance) / limit`` over the limits at step
-    ``j`` of a forecast."""
+    """The largest ``(|x_i| + tube + stopping distance) / limit`` over the limits, the tube
+    ``j * radius`` wide."""
     worst = 0.0
     for c in range(index.size):
         i = index[c]
@@ -184,12 +185,13 @@ def _limit_use(state, j, radius, index, limit, angle, velocity, deceleration):
 
 
 @numba.njit(cache=True)
-def forecast_risk(states, radius, path, terminal, terminal_from, last):
+def forecast_risk(states, radius, path, terminal, terminal_from, last, tube_steps):
     """How close the tube round ``states`` comes to the limits (1: it touches one).
 
     Args:
         states: ``forecast_states``'s output.
         radius: The tube's growth per step, per state coordinate.
+        tube_steps: The tube grows over the first this many steps and then holds.
         path: ``limit_arrays`` of the limits at every step.
         terminal: ``limit_arrays`` of the limits from step ``terminal_from`` on.
         terminal_from: The first step the terminal limits hold at (beyond ``last``: none).
@@ -199,10 +201,11 @@ def forecast_risk(states, radius, path, terminal, terminal_from, last):
     p_index, p_limit, p_angle, p_velocity, p_decel = path
     t_index, t_limit, t_angle, t_velocity, t_decel = terminal
     for j in range(min(last, states.shape[0] - 1) + 1):
-        use = _limit_use(states[j], j, radius, p_index, p_limit, p_angle, p_velocity, p_decel)
+        k = min(j, tube_steps)
+        use = _limit_use(states[j], k, radius, p_index, p_limit, p_angle, p_velocity, p_decel)
         worst = max(worst, use)
         if j >= terminal_from:
-            use = _limit_use(states[j], j, radius, t_index, t_limit, t_angle, t_velocity, t_decel)
+            use = _limit_use(states[j], k, radius, t_index, t_limit, t_angle, t_velocity, t_decel)
             worst = max(worst, use)
     return worst
 

@@ -16,11 +16,13 @@ tracks its ``1 - alpha`` quantile online with the quantile tracker of conformal 
 (Angelopoulos, Candes and Tibshirani 2023; the online form of adaptive conformal prediction,
 Gibbs and Candes 2021): ``q <- q + eta (1[e > q] - alpha)``, with a step ``eta`` proportional
 to the larger of ``e`` and ``q`` (``tube_rate``), so a residual far above the tube widens it at
-once and a tube that covers decays by ``1 - tube_rate * alpha`` a tick. ``residual_floor`` is
-the split-conformal quantile of nominal residuals, below which the tube does not shrink. A
-change the expert's model already knows leaves the residuals at the floor (the learner keeps
-control where its forecast is safe); a change nobody reported widens the tube only until the
-expert's identifier has caught up.
+once and a tube that covers decays by ``1 - tube_rate * alpha`` a tick. The tube round the
+forecast grows by that quantile a step over the first ``tube_steps`` steps, the ticks the
+expert's model stays wrong (an identifier corrects it within a few), and then holds.
+``residual_floor`` is the split-conformal quantile of nominal residuals, below which the tube
+does not shrink. A change the expert's model already knows leaves the residuals at the floor
+(the learner keeps control where its forecast is safe); a change nobody reported widens the
+tube, by as much as its residuals, until the expert's identifier has caught up.
 
 Ports: inputs ``state`` (n), ``control`` (m, the control the plant received), ``uncertainty``
 (3, the policy's) and optional ``model_parameters`` (p: the expert's ``planning_parameters``;
@@ -64,10 +66,16 @@ class ForecastConfig:
         alpha: The tube's miscoverage: the residual quantile it tracks is ``1 - alpha``.
         tube_rate: The tracker's step as a fraction of the residual's scale.
         residual_floor: The smallest tube radius per step (the state's units).
+        tube_steps: The ticks a one-step error accumulates over: how long the model the
+            expert plans with stays wrong once the plant changes. An identifying expert's
+            settles within a few ticks of motion (the default); for a model nobody corrects
+            (nominal, or a stale told one) set the horizon's ticks.
         recovery_time: How long the expert needs to reach the terminal limits from where a
             learner leaves it (s): they hold on the forecast from ``episode_end`` minus this.
         path_limits: Limits at every forecast step.
         terminal_limits: The task's success test.
+        largest_threshold: The largest threshold a study may learn for this signal: above 1 a
+            switch would leave the learner in control of a forecast that breaks a limit.
     """
 
     horizon: float = 1.0  # 50 ticks: the stopping distance of a fast cart and some
@@ -76,17 +84,24 @@ class ForecastConfig:
     alpha: float = 0.1
     tube_rate: float = 1.0  # a covered tick shrinks the tube by 10%
     residual_floor: float = 1e-6  # nominal residuals of an exact model are rounding
+    tube_steps: int = 5  # the identifier settles within about three ticks of motion
     recovery_time: float = 1.5  # the cart-pole expert swings up from rest in 1.5-1.6 s
     path_limits: list[StateLimit] = dataclasses.field(default_factory=list)
     terminal_limits: list[StateLimit] = dataclasses.field(default_factory=list)
+    largest_threshold: float = 1.0  # the tube touches a limit
 
     def validate(self, num_states: int | None = None) -> None:
         """Raises ValueError naming the bad field."""
         owner = "ForecastConfig"
-        check_positive(owner, horizon=self.horizon, tube_rate=self.tube_rate)
+        check_positive(
+            owner,
+            horizon=self.horizon,
+            tube_rate=self.tube_rate,
+            largest_threshold=self.largest_threshold,
+        )
         if not (math.isfinite(self.recovery_time) and self.recovery_time >= 0):
             raise ValueError(f"{owner}.recovery_time must be finite and >= 0")
-        check_count(owner, check_every=self.check_every)
+        check_count(owner, check_every=self.check_every, tube_steps=self.tube_steps)
         check_probability(owner, alpha=self.alpha)
         if not (math.isfinite(self.residual_floor) and self.residual_floor >= 0):
             raise ValueError(f"{owner}.residual_floor must be finite and >= 0")
@@ -213,7 +228,8 @@ class RecoverabilityMonitor(LeafSystem):
         states = self.forecast(context, state)
         zero = np.zeros(self.model.num_states)
         steps = self._steps
-        return float(forecast_risk(states, zero, self._path, self._terminal, steps + 1, steps))
+        terminal = self._terminal
+        return float(forecast_risk(states, zero, self._path, terminal, steps + 1, steps, 0))
 
     # -- the update -------------------------------------------------------------------------
 
@@ -264,7 +280,9 @@ class RecoverabilityMonitor(LeafSystem):
         states = self.forecast(context, state)
         terminal_from, last = self._terminal_steps(context)
         tube = radius if self.config.tube else np.zeros_like(radius)
-        risk = forecast_risk(states, tube, self._path, self._terminal, terminal_from, last)
+        risk = forecast_risk(
+            states, tube, self._path, self._terminal, terminal_from, last, self.config.tube_steps
+        )
         return float(risk), 0
 
     def _terminal_steps(self, context) -> tuple[int, int]:

@@ -27,6 +27,7 @@ Parallelism: rollouts run in a ``diagrams.runtime.pool.RolloutPool``.
 
 import dataclasses
 import json
+import math
 from collections.abc import Callable, Sequence
 from pathlib import Path
 
@@ -133,15 +134,17 @@ def initial_distribution(
     return float(0.5 * (low + high)), float(max(0.5 * (high - low), 1e-12))
 
 
-def draw_thresholds(mu: float, sigma: float, count: int, rng: np.random.Generator) -> np.ndarray:
-    """``count`` draws of ``N(mu, sigma^2)`` truncated to ``(0, inf)`` by redrawing."""
+def draw_thresholds(
+    mu: float, sigma: float, count: int, rng: np.random.Generator, upper: float = math.inf
+) -> np.ndarray:
+    """``count`` draws of ``N(mu, sigma^2)`` truncated to ``(0, upper]`` by redrawing."""
     draws = np.empty(0)
     for _ in range(10_000):
         batch = rng.normal(mu, sigma, size=count)
-        draws = np.concatenate([draws, batch[batch > 0]])
+        draws = np.concatenate([draws, batch[(batch > 0) & (batch <= upper)]])
         if draws.size >= count:
             return draws[:count]
-    raise ValueError(f"N({mu}, {sigma}^2) has almost no mass above 0")
+    raise ValueError(f"N({mu}, {sigma}^2) has almost no mass above 0 (and at most {upper})")
 
 
 def elite_order(rewards: np.ndarray, thresholds: np.ndarray) -> np.ndarray:
@@ -161,12 +164,14 @@ ScoreFunction = Callable[[Sequence[float], Sequence[tuple[int, ...]]], list[dict
 ``success``, ``learner_share``) per (threshold, environment) pair, threshold-major."""
 
 
-def _episode_attempts(score: ScoreFunction, config: CemConfig, mu, sigma, stream, episode):
+def _episode_attempts(
+    score: ScoreFunction, config: CemConfig, mu, sigma, stream, episode, upper=math.inf
+):
     """Draws and scores an episode's thresholds, redrawing while too few succeed."""
     attempts = []
     for attempt in range(config.max_attempts):
         rng = np.random.default_rng(np.random.SeedSequence([config.seed, stream, episode, attempt]))
-        thresholds = draw_thresholds(mu, sigma, config.rollouts_per_episode, rng)
+        thresholds = draw_thresholds(mu, sigma, config.rollouts_per_episode, rng, upper)
         environments = [
             (config.seed, stream, episode, attempt, environment)
             for environment in range(config.environments_per_episode)
@@ -250,6 +255,7 @@ def run_cem(
     label: str = "",
     stream: int = 0,
     depends_on: dict | None = None,
+    upper: float = math.inf,
 ) -> dict:
     """Runs Algorithm 2 on ``score``; returns the whole history. Resumes from ``checkpoint``.
 
@@ -265,6 +271,7 @@ def run_cem(
             environments): scenarios of one job pass different streams.
         depends_on: What else the score depends on (e.g. the disturbance), for the resume
             check.
+        upper: The largest threshold drawn (the search is ``(0, upper]``).
 
     Returns:
         ``{"mu0", "sigma0", "mu", "sigma", "learned_threshold", "episodes": [{"episode",
@@ -272,8 +279,9 @@ def run_cem(
         "total_reward", ...}...], "converged_episode", "sigma_shrink"}``.
     """
     config.validate()
+    bounded = {} if math.isinf(upper) else {"upper": upper}
     key = settings_key(
-        config=config, mu0=mu0, sigma0=sigma0, stream=stream, depends_on=depends_on or {}
+        config=config, mu0=mu0, sigma0=sigma0, stream=stream, depends_on=depends_on or {}, **bounded
     )
     state = _load_state(checkpoint, key, mu0, sigma0)
     mu, sigma = state["mu"], state["sigma"]
@@ -281,7 +289,7 @@ def run_cem(
     bar = tqdm(range(config.episodes), desc=f"CEM {label}".strip(), disable=not progress)
     bar.update(done)
     for episode in range(done, config.episodes):
-        attempts = _episode_attempts(score, config, mu, sigma, stream, episode)
+        attempts = _episode_attempts(score, config, mu, sigma, stream, episode, upper)
         record = _episode_record(config, episode, attempts, mu, sigma)
         rewards, thresholds = np.array(record["rewards"]), np.array(record["thresholds"])
         mu, sigma = refit(config, mu, sigma, sigma0, rewards, thresholds)

@@ -136,9 +136,11 @@ def certify(
     tolerance: float,
     progress: bool = False,
     armed: bool = False,
+    upper: float = math.inf,
 ) -> dict:
     """Calibrates ``learned`` (see the module's docstring); ``progress`` shows a bar per set;
-    ``armed`` arms every candidate's switch from t = 0 (a switch that does not know ``t'``).
+    ``armed`` arms every candidate's switch from t = 0 (a switch that does not know ``t'``);
+    no candidate exceeds ``upper`` (the switch's largest meaningful threshold).
 
     Returns:
         ``{"risk", "expert_failures", "candidates": [...tested, smallest first],
@@ -157,7 +159,7 @@ def certify(
     expert = run_trials(pool, trials, 0.0, calibration, True, label("expert"))
     expert_failures = _failures(expert)
     risk = min(expert_failures / config.trials + tolerance, 1.0 - 1e-12)
-    ladder = sorted({float(learned) * factor for factor in config.ladder_factors})
+    ladder = sorted({min(float(learned) * factor, upper) for factor in config.ladder_factors})
     tested: dict[float, dict] = {}
     chosen = None
     for threshold in ladder:

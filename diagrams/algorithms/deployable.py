@@ -167,6 +167,7 @@ def learn_over_mixture(config: DeployableConfig, context: StudyContext) -> dict:
         progress=context.progress,
         label="mixture",
         stream=DEPLOYABLE_STREAM,
+        upper=config.largest_threshold(),
         depends_on={
             "mixture": [dataclasses.asdict(f) for f in config.families if f.weight > 0],
             "objective": dataclasses.asdict(config.objective),
@@ -396,6 +397,7 @@ def study_deployable(config: DeployableConfig, context: StudyContext) -> dict:
         config.objective.tolerance,
         context.progress,
         armed=True,
+        upper=config.largest_threshold(),
     )
     inputs = RuleInputs(config, context, learned, certification)
     runnable = arm_names(loops=context.pools.loops)

@@ -2,6 +2,7 @@
 sizes (the arms it compares are the registered rules, ``diagrams.algorithms.rules``)."""
 
 import dataclasses
+import math
 from collections.abc import Sequence
 
 from diagrams.algorithms.certification import CertificationConfig
@@ -172,6 +173,12 @@ class DeployableConfig:
     switch_loop: str = "forecast"
     forecast: ForecastConfig = dataclasses.field(default_factory=ForecastConfig)
     hand_back: HandBackConfig = dataclasses.field(default_factory=HandBackConfig)
+
+    def largest_threshold(self) -> float:
+        """The largest threshold the study's switch may learn (``inf``: no bound)."""
+        if self.switch_loop in ("forecast", "point_forecast"):
+            return self.forecast.largest_threshold
+        return math.inf
 
     def switch_description(self) -> dict:
         """What determines the study's switch (part of CEM's cache key)."""

@@ -413,7 +413,8 @@ def _deployable(config: CartPoleStateConfig, factory, model, heldout, metrics, p
             config.control_period,
             config.plant.force_limit,
         )
-        start = initial_distribution(risks, config.cem.initial_quantiles)
+        mu0, sigma0 = initial_distribution(risks, config.cem.initial_quantiles)
+        start = (min(mu0, study.largest_threshold()), sigma0)
     else:
         start = (metrics["initial_distribution"]["mu0"], metrics["initial_distribution"]["sigma0"])
     return run_deployable_stage(

@@ -213,3 +213,13 @@ def test_traces_record_the_uncertainty_the_switch_compares():
     np.testing.assert_array_equal(traces["total"][:, 0], traces["epistemic"][:, 0])
     assert bool((traces["epistemic"][:, 1] < traces["total"][:, 1]).all())
     assert bool((traces["epistemic"][:, 1] > 0).all())
+
+
+def test_draws_respect_an_upper_bound_and_an_unbounded_search_draws_as_before():
+    from diagrams.algorithms.cem import draw_thresholds
+
+    bounded = draw_thresholds(0.9, 0.5, 5000, np.random.default_rng(1), upper=1.0)
+    assert np.all((bounded > 0) & (bounded <= 1.0))
+    free = draw_thresholds(0.9, 0.5, 50, np.random.default_rng(2))
+    again = draw_thresholds(0.9, 0.5, 50, np.random.default_rng(2), upper=float("inf"))
+    np.testing.assert_array_equal(free, again)

@@ -88,7 +88,7 @@ def test_the_verdict_is_the_worst_gap_to_the_expert_against_the_tolerance():
     families["c"] = _family(0.95, 1.0)
     assert not _safety(families, 0.02)["within_tolerance_on_every_family"]
     rows = family_rows(families["c"])
-    assert len(rows) == len(arm_names()) and rows[-1][2] == "0.950"
+    assert len(rows) == len(arm_names()) and rows[-1][3] == "0.950"
     assert np.all([len(row) == 11 for row in rows])
 
 
