@@ -424,6 +424,7 @@ def study_deployable(config: DeployableConfig, context: StudyContext) -> dict:
         "detection": detected,
         "safety": _safety(families, config.objective.tolerance),
         "criteria": criteria(families, config.objective.tolerance),
+        "rules": {name: dict(c.study_notes) for name, c in calibrations.items() if c.study_notes},
         "switch": config.switch_description(),
     }
 

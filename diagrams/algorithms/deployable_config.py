@@ -102,12 +102,20 @@ class SwitchingRulesConfig:
         thrifty_target_rate: ThriftyDAgger's target rate of help requests on held-out states.
         conformal_alpha: Split conformal's allowed rate of hand-overs on nominal episodes.
         conformal_episodes: Nominal learner-only episodes that calibrate it.
+        risk_episodes: Learner-only episodes of the mixture that ThriftyDAgger's risk and
+            SafeDAgger's classifier are fitted on.
+        risk_discount: ThriftyDAgger's discount per tick of its risk's targets.
+        discrepancy_quantile: SafeDAgger's "strays" level: this quantile of the learner's
+            distance from the expert on held-out demonstrations.
     """
 
     fixed_threshold: float = 3.0  # the middle of the paper-study grid
     thrifty_target_rate: float = 0.01  # ThriftyDAgger's default-scale target
     conformal_alpha: float = 0.1
     conformal_episodes: int = 50  # ceil(51 * 0.9) = 46th of 50 scores
+    risk_episodes: int = 40  # about 8000 visited states
+    risk_discount: float = 0.99  # a failure 1.4 s ahead counts half
+    discrepancy_quantile: float = 0.9
 
     def validate(self) -> None:
         """Raises ValueError naming the bad field."""
@@ -119,6 +127,12 @@ class SwitchingRulesConfig:
             conformal_alpha=self.conformal_alpha,
         )
         check_count(owner, conformal_episodes=self.conformal_episodes)
+        check_count(owner, risk_episodes=self.risk_episodes)
+        check_probability(
+            owner,
+            risk_discount=self.risk_discount,
+            discrepancy_quantile=self.discrepancy_quantile,
+        )
 
 
 @dataclasses.dataclass

@@ -10,24 +10,39 @@ switch's settings (with the study's hand-back where the loop hands control back)
   (``systems.model_surprise``), latched;
 * ``forecast``: the risk of the learner's forecast in its residual tube
   (``systems.recoverability``), with the hand-back;
-* ``point_forecast``: the same forecast without the tube (model predictive shielding).
+* ``point_forecast``: the same forecast without the tube (model predictive shielding);
+* ``learned_risk``, ``discrepancy``: a classifier trained on the job's rollouts
+  (``systems.learned_risk``: ThriftyDAgger's risk, SafeDAgger's discrepancy), with the
+  hand-back.
 """
 
 import dataclasses
+from pathlib import Path
 
 import numpy as np
 from torch import nn
 
 from diagrams.algorithms.deployable_config import DeployableConfig
+from diagrams.algorithms.learned_risk import load_signal
 from diagrams.algorithms.rules import LOOPS
 from diagrams.tasks.base import Task
+from systems.learned_risk import LearnedRiskSignal
 from systems.learning.mean_network import MeanNetwork
 from systems.model_surprise import ModelSurpriseSignal
 from systems.recoverability import ForecastConfig, RecoverabilityMonitor
 from systems.switch import SwitchConfig
 
-HAND_BACK_LOOPS = ("policy_hand_back", "forecast", "point_forecast")
+HAND_BACK_LOOPS = (
+    "policy_hand_back",
+    "forecast",
+    "point_forecast",
+    "learned_risk",
+    "discrepancy",
+)
 """The loops whose switch hands control back."""
+
+LEARNED_LOOPS = ("learned_risk", "discrepancy")
+"""The loops whose signal is a classifier trained on the job's rollouts."""
 
 
 def forecast_config(task: Task, config: DeployableConfig, tube: bool) -> ForecastConfig:
@@ -51,11 +66,14 @@ def loop_boxes(
     network: nn.Module,
     switch: SwitchConfig,
     period: float,
+    artifacts: Path | None = None,
 ):
-    """``(signal box or None, switch settings)`` of ``loop`` around the trained ``network``.
+    """``(signal box or None, switch settings)`` of ``loop`` around the trained ``network``;
+    the learned signals' loops read their classifier from ``artifacts`` (the job's output
+    folder, where their rule saved it: ``learned_signal_path``).
 
     Raises:
-        ValueError: ``loop`` is not a loop kind.
+        ValueError: ``loop`` is not a loop kind, or a learned signal's loop has no folder.
     """
     if loop not in LOOPS:
         raise ValueError(f"loop {loop!r} is none of {sorted(LOOPS)}")
@@ -75,7 +93,21 @@ def loop_boxes(
             switch.force_limit,
         )
         return monitor, switch
+    if loop in LEARNED_LOOPS:
+        if artifacts is None:
+            raise ValueError(f"the {loop!r} loop reads its classifier from the job's folder")
+        classifier, levels = load_signal(learned_signal_path(artifacts, loop))
+        model = task.expert_model()
+        box = LearnedRiskSignal(
+            classifier, model.num_states, model.num_controls, model.angle_indices, **levels
+        )
+        return box, switch
     return None, switch
+
+
+def learned_signal_path(artifacts: Path, loop: str) -> Path:
+    """Where a learned signal's rule saves its classifier and levels."""
+    return Path(artifacts) / f"signal_{loop}.npz"
 
 
 def point_risks(

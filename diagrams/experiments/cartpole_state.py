@@ -205,7 +205,13 @@ def assemble_rollout(
     paper's told expert, or with ``deployable`` the deployable study's."""
     task = CartPoleTask(config.plant)
     signal, switch = loop_boxes(
-        task, config.deployable, loop, model, config.switch, config.control_period
+        task,
+        config.deployable,
+        loop,
+        model,
+        config.switch,
+        config.control_period,
+        Path(config.output_dir),
     )
     return MakeHybridRollout(
         task,

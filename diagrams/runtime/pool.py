@@ -9,7 +9,8 @@ others unchanged.
 The outcome is the core every consumer needs (reward, success, learner share, hand-over delay,
 summaries of the switching signal around ``t'``); a caller that needs more asks for probes by
 name (``PROBES``): ``"uncertainty_trace"`` (the switching signal over time), ``"relabel"``
-(the visited states and the expert's labels, for DAgger) and ``"signal_peaks"`` (each
+(the visited states and the expert's labels, for DAgger), ``"trajectory"`` (the visited states
+and their times) and ``"signal_peaks"`` (each
 signal's peak before and after ``t'``, for detection AUROCs).
 
 ``RolloutPool`` runs specs over the workers of a backend (``diagrams.runtime.backends``: local
@@ -135,11 +136,25 @@ def _uncertainty_trace(rollout, result, times: np.ndarray, signal: np.ndarray, w
     return np.stack([times, signal], axis=1).tolist()
 
 
+def _trajectory(rollout, result, times: np.ndarray, signal: np.ndarray, windows) -> dict:
+    # The state each control tick decided from, its time and the control applied then.
+    logs = result.logs
+    count = logs["control"].shape[0]
+    return {
+        "times": logs["time"][:count].copy(),
+        "states": logs["state"][:count].copy(),
+        "controls": logs["control"][:count].copy(),
+        "angles": tuple(rollout.task.expert_model().angle_indices),
+    }
+
+
 def _relabel(rollout, result, times: np.ndarray, signal: np.ndarray, windows) -> dict:
     # The state each control tick decided from, and what the expert would have done.
-    logs = result.logs
-    states = logs["state"][: logs["control"].shape[0]]
-    return {"states": states, "labels": rollout.expert.label_states(states)}
+    return _trajectory(rollout, result, times, signal, windows) | {
+        "labels": rollout.expert.label_states(
+            result.logs["state"][: result.logs["control"].shape[0]]
+        )
+    }
 
 
 SIGNAL_NAMES = ("policy", "surprise")
@@ -169,6 +184,7 @@ def _signal_peaks(rollout, result, times: np.ndarray, signal: np.ndarray, window
 PROBES: dict[str, Callable] = {
     "uncertainty_trace": _uncertainty_trace,
     "relabel": _relabel,
+    "trajectory": _trajectory,
     "signal_peaks": _signal_peaks,
 }
 """Optional measurements a ``RolloutSpec`` may ask for: ``(rollout, result, times, signal,

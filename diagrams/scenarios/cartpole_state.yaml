@@ -46,7 +46,7 @@ tiny:
       - {label: gravity=12.25, values: {gravity: 12.25}, disturbance_time_range: [0.5, 1.0]}
     environments_per_episode: 1
     certification: {trials: 2, confirmation_trials: 2, ladder_factors: [0.5, 1.0]}
-    rules: {conformal_episodes: 2}
+    rules: {conformal_episodes: 2, risk_episodes: 3}
     detection_trials: 2
     trials: 2
     safety_trials: 3

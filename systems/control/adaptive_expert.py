@@ -84,6 +84,11 @@ class AdaptiveExpert(Diagram):
         identifier = getattr(self.identifier, "update_ms", [0.0] * len(expert))
         return [a + b for a, b in zip(expert, identifier, strict=True)]
 
+    def label_states(self, states):
+        """The forces the expert commands along ``states`` with its nominal model
+        (``DdpMpcController.label_states``)."""
+        return self.expert.label_states(states)
+
     def solve_statistics(self) -> dict[str, float]:
         """The expert's solve summary."""
         return self.expert.solve_statistics()

@@ -23,6 +23,10 @@ LOOPS = {
     "surprise": "the policy's uncertainty combined with the expert model's surprise, latched",
     "forecast": "the forecast's risk in its residual tube, with the study's hand-back",
     "point_forecast": "the forecast's risk without the tube, with the study's hand-back",
+    "learned_risk": "the policy's novelty or a learned risk of failing (ThriftyDAgger), with "
+    "the study's hand-back",
+    "discrepancy": "a classifier of the learner straying from the expert (SafeDAgger), with the "
+    "study's hand-back",
 }
 """The loops a rule's switch can run in, by name (a job builds those it supports)."""
 
@@ -58,12 +62,14 @@ class Calibration:
         armed_from_start: The switch is armed from t = 0 instead of from ``t'``.
         family_thresholds: Family label -> threshold, where ``threshold`` is ``None``.
         family_notes: Family label -> what the metrics say of the rule on that family.
+        study_notes: What the metrics say of the rule's calibration (``rules.<name>``).
     """
 
     threshold: float | None
     armed_from_start: bool = False
     family_thresholds: Mapping[str, float] = dataclasses.field(default_factory=dict)
     family_notes: Mapping[str, Mapping[str, Any]] = dataclasses.field(default_factory=dict)
+    study_notes: Mapping[str, Any] = dataclasses.field(default_factory=dict)
 
     def for_family(self, label: str) -> float:
         """The threshold on the family ``label``."""
