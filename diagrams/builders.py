@@ -353,6 +353,13 @@ def _export_hybrid(builder, state, policy, switch) -> None:
     builder.ExportOutput(policy.GetOutputPort("uncertainty"), "policy.uncertainty")
 
 
+def _add_scene(builder: DiagramBuilder, task: Task, state) -> SceneGraph:
+    """A SceneGraph with the task's geometry posed by ``state``."""
+    scene_graph = builder.AddNamedSystem("scene_graph", SceneGraph())
+    task.add_geometry(builder, state, scene_graph)
+    return scene_graph
+
+
 def _add_named(builder: DiagramBuilder, **systems: System | None) -> None:
     """Adds each system that is not ``None`` under its name."""
     for name, system in systems.items():
@@ -416,10 +423,7 @@ def MakeHybridDiagram(  # noqa: N802 (Drake naming)
     if expert.HasOutputPort("model_parameters"):  # an adaptive expert's estimate
         ports["model_parameters"] = expert.GetOutputPort("model_parameters")
     loggers = _add_loggers(builder, ports, log_period)
-    scene_graph = None
-    if with_geometry:
-        scene_graph = builder.AddNamedSystem("scene_graph", SceneGraph())
-        task.add_geometry(builder, state, scene_graph)
+    scene_graph = _add_scene(builder, task, state) if with_geometry else None
     _export_hybrid(builder, state, policy, switch)
     diagram = builder.Build()
     diagram.set_name(f"{task.name}_hybrid_loop")

@@ -128,6 +128,22 @@ def _candidate(threshold: float, failures: int, trials: int, risk: float, delta:
     }
 
 
+def _test_ladder(run, ladder: list[float], config: CertificationConfig, risk: float):
+    """``(tested, chosen)``: the candidates tested in order, smallest first, until the first
+    that is not certified (fixed-sequence testing), and the last certified one (``None``)."""
+    tested: dict[float, dict] = {}
+    chosen = None
+    for threshold in ladder:
+        failures = _failures(run(threshold, f"{threshold:.4g}"))
+        tested[threshold] = _candidate(threshold, failures, config.trials, risk, config.delta)
+        counts = [entry["failures"] for entry in tested.values()]
+        index = learn_then_test(list(tested), counts, config.trials, risk, config.delta)
+        if index != len(tested) - 1:
+            break  # nothing above the first rejection is tested
+        chosen = threshold
+    return tested, chosen
+
+
 def certify(
     pool: RolloutPool,
     trials: Trials,
@@ -160,22 +176,13 @@ def certify(
     expert_failures = _failures(expert)
     risk = min(expert_failures / config.trials + tolerance, 1.0 - 1e-12)
     ladder = sorted({min(float(learned) * factor, upper) for factor in config.ladder_factors})
-    tested: dict[float, dict] = {}
-    chosen = None
-    for threshold in ladder:
-        outcomes = run_trials(
-            pool, trials, threshold, calibration, armed, desc=label(f"{threshold:.4g}")
-        )
-        failures = _failures(outcomes)
-        tested[threshold] = _candidate(threshold, failures, config.trials, risk, config.delta)
-        counts = [entry["failures"] for entry in tested.values()]
-        index = learn_then_test(list(tested), counts, config.trials, risk, config.delta)
-        if index != len(tested) - 1:
-            break  # fixed-sequence testing: nothing above the first rejection is tested
-        chosen = threshold
+
+    def run(threshold: float, name: str) -> list:
+        return run_trials(pool, trials, threshold, calibration, armed, desc=label(name))
+
+    tested, chosen = _test_ladder(run, ladder, config, risk)
     if float(learned) not in tested:
-        outcomes = run_trials(pool, trials, learned, calibration, armed, desc=label("learned"))
-        failures = _failures(outcomes)
+        failures = _failures(run(learned, "learned"))
         tested[float(learned)] = _candidate(learned, failures, config.trials, risk, config.delta)
     chosen_threshold = 0.0 if chosen is None else chosen
     if chosen is None:

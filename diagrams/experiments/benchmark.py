@@ -45,7 +45,7 @@ Each section adds its keys to the file (existing keys from other sections are ke
 * ``switch_decision_ms`` (with its mean, p99 and forecasting ticks),
   ``learner_episode_realtime_factor`` (with the deployable switch) and
   ``learner_episode_realtime_factor_plain_loop`` (the paper's loop, same process):
-  ``diagrams.experiments.switch_benchmark``.
+  ``diagrams.experiments.switching.benchmark``.
 
 * ``vision_decision_ms``: median of one camera decision with the fast scheme: a new state
   rendered (``RenderEngineVtk``, EGL) and stacked, then K = 32 samples with the trunk once and MC
@@ -94,7 +94,7 @@ from diagrams.algorithms.expert_trials import (
 from diagrams.builders import MakeClosedLoopDiagram
 from diagrams.disturbances import ParameterChangeFamily
 from diagrams.experiments.driving.benchmark import benchmark_driving
-from diagrams.experiments.switch_benchmark import benchmark_switch
+from diagrams.experiments.switching.benchmark import benchmark_switch
 from diagrams.expert_models import ExpertConfig, IdentifiedModel, is_told
 from diagrams.runtime.outputs import write_json
 from diagrams.runtime.pool import RolloutSpec
@@ -300,7 +300,7 @@ def _policy_model(checkpoint: str | None):
 
 def benchmark_policy(checkpoint: str | None = None, repeats: int = 300) -> dict:
     """Policy decision latency, batched-vs-sequential MC speedup, the deployable switch's tick
-    and a learner episode with it (``diagrams.experiments.switch_benchmark``)."""
+    and a learner episode with it (``diagrams.experiments.switching.benchmark``)."""
     import torch
 
     from systems.learning import MonteCarloDropout, mc_predict, mc_predict_sequential

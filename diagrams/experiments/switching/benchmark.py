@@ -18,19 +18,36 @@ on the weights) unless a checkpoint is given.
 
 import numpy as np
 
-from diagrams.experiments.cartpole_state import CartPoleStateConfig, assemble_rollout
+from diagrams.algorithms.deployable_config import DeployableConfig
+from diagrams.algorithms.loops import loop_boxes
+from diagrams.hybrid import MakeHybridRollout
+from diagrams.tasks.cartpole import CartPoleTask, gym_simulator_config
+from systems.switch import SwitchConfig
 
 EPISODE_S = 8.0
 """The episodes' length (s)."""
 
 
+def deployable_loop(model, study: DeployableConfig):
+    """The main job's deployable loop around ``model``: the study's switch and expert."""
+    task = CartPoleTask()
+    signal, switch = loop_boxes(task, study, study.switch_loop, model, SwitchConfig(), 0.02)
+    return MakeHybridRollout(
+        task,
+        model,
+        switch=switch,
+        signal=signal,
+        expert_model=study.expert_model,
+        simulator_config=gym_simulator_config(),
+    )
+
+
 def benchmark_switch(model, episodes: int = 3) -> dict:
     """The keys above, for ``model`` (a trained policy network or an untrained one)."""
-    config = CartPoleStateConfig()
-    config.validate()
+    study = DeployableConfig()
     hanging = np.array([0.0, 0.0, np.pi, 0.0])
-    deployable = assemble_rollout(config, model, config.deployable.switch_loop, deployable=True)
-    plain = assemble_rollout(config, model)
+    deployable = deployable_loop(model, study)
+    plain = MakeHybridRollout(CartPoleTask(), model, simulator_config=gym_simulator_config())
     monitor = deployable.loop.signal
     monitor.update_ms.clear()
     walls = {"deployable": [], "plain": []}
@@ -39,7 +56,7 @@ def benchmark_switch(model, episodes: int = 3) -> dict:
             result = rollout.run(hanging, EPISODE_S, arm_time=0.0, policy_seed=episode)
             walls[name].append(result.wall_s)
     ticks = np.array(monitor.update_ms)
-    every = config.deployable.forecast.check_every
+    every = study.forecast.check_every
     forecasting = ticks[::every]  # each episode forecasts on its first tick, then every few
     realtime = {name: EPISODE_S / float(np.median(w)) for name, w in walls.items()}
     return {

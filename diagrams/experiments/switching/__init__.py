@@ -1,0 +1,1 @@
+"""The deployable switch's own stages outside the studies (its benchmark)."""
