@@ -20,20 +20,30 @@ SCENARIO_ARMS = ("learned", "learner_only", "expert_only", "sweep_best")
 FIGURES = ("success_rate", "learner_share")
 """The figures summarised per arm."""
 
+DEPLOYABLE_FIGURES = (*FIGURES, "efficiency", "takeovers_per_episode")
+"""The figures summarised per arm of the deployable study (efficiency: ``None`` where the
+oracle's share is 0)."""
 
-def _spread(values: Sequence[float]) -> dict:
-    array = np.asarray(values, dtype=float)
+
+def _spread(values: Sequence[float | None]) -> dict:
+    """Values, mean, min and max (over the values that are not ``None``; all ``None``: the
+    summaries are ``None`` too)."""
+    present = np.asarray([v for v in values if v is not None], dtype=float)
+    summary = (
+        {"mean": None, "min": None, "max": None}
+        if present.size == 0
+        else {
+            "mean": float(present.mean()),
+            "min": float(present.min()),
+            "max": float(present.max()),
+        }
+    )
+    return {"values": [None if v is None else float(v) for v in values], **summary}
+
+
+def _arms_spread(arm_sets: Sequence[dict], names: Sequence[str], figures=FIGURES) -> dict:
     return {
-        "values": [float(v) for v in array],
-        "mean": float(array.mean()),
-        "min": float(array.min()),
-        "max": float(array.max()),
-    }
-
-
-def _arms_spread(arm_sets: Sequence[dict], names: Sequence[str]) -> dict:
-    return {
-        name: {figure: _spread([arms[name][figure] for arms in arm_sets]) for figure in FIGURES}
+        name: {figure: _spread([arms[name].get(figure) for arms in arm_sets]) for figure in figures}
         for name in names
     }
 
@@ -68,8 +78,17 @@ def _deployable_spread(studies: Sequence[dict]) -> dict:
     arms = list(studies[0]["families"][labels[0]]["arms"])
     return {
         "families": {
-            label: _arms_spread([study["families"][label]["arms"] for study in studies], arms)
+            label: _arms_spread(
+                [study["families"][label]["arms"] for study in studies], arms, DEPLOYABLE_FIGURES
+            )
             for label in labels
+        },
+        "meets_all_demands": {
+            arm: [
+                ((study.get("criteria") or {}).get("arms") or {}).get(arm, {}).get("all")
+                for study in studies
+            ]
+            for arm in arms
         },
         "worst_gap": _spread([study["safety"]["worst_gap"] for study in studies]),
         "within_tolerance_on_every_family": [
@@ -84,8 +103,31 @@ def _deployable_spread(studies: Sequence[dict]) -> dict:
     }
 
 
-def _cell(spread: dict, spec: str) -> str:
+def _cell(spread: dict | None, spec: str) -> str:
+    if spread is None or spread.get("mean") is None:
+        return fmt(None)
     return f"{fmt(spread['mean'], spec)} [{fmt(spread['min'], spec)}, {fmt(spread['max'], spec)}]"
+
+
+def _deployable_spread_lines(deployable: dict) -> list[str]:
+    """Each deployable arm's efficiency and take-overs per family over the seeds, and whether
+    it met the three demands in each seed's run."""
+    rows = [
+        [
+            label,
+            arm,
+            _cell(f.get("efficiency"), ".2f"),
+            _cell(f.get("takeovers_per_episode"), ".2f"),
+        ]
+        for label, arms in deployable["families"].items()
+        for arm, f in arms.items()
+    ]
+    lines = table(["family", "arm", "efficiency: mean [min, max]", "take-overs / episode"], rows)
+    demands = deployable.get("meets_all_demands") or {}
+    if demands:
+        rows = [[arm, ", ".join(fmt(v) for v in seeds)] for arm, seeds in demands.items()]
+        lines += ["", *table(["arm", "meets all three demands, per seed"], rows)]
+    return lines
 
 
 def spread_lines(spread: dict, level: int = 2) -> list[str]:
@@ -111,6 +153,8 @@ def spread_lines(spread: dict, level: int = 2) -> list[str]:
             for arm, f in arms.items()
         ]
     lines += table(header, rows)
+    if deployable:
+        lines += ["", *_deployable_spread_lines(deployable)]
     if deployable:
         lines += [
             "",
