@@ -199,7 +199,7 @@ class DeployableConfig:
         description = {"loop": self.switch_loop}
         if self.switch_loop in ("forecast", "point_forecast"):
             description["forecast"] = dataclasses.asdict(self.forecast)
-        if self.switch_loop in ("forecast", "point_forecast", "policy_hand_back"):
+        if self.switch_loop in ("forecast", "point_forecast"):
             description["hand_back"] = dataclasses.asdict(self.hand_back)
         if self.switch_loop == "surprise":
             description["signal"] = None if self.signal is None else dataclasses.asdict(self.signal)

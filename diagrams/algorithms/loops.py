@@ -5,15 +5,14 @@ between the policy and the switch (``None``: the switch reads the policy's uncer
 switch's settings (with the study's hand-back where the loop hands control back):
 
 * ``policy``: the policy's uncertainty, latched (the paper's switch);
-* ``policy_hand_back``: the same signal with the hand-back (LazyDAgger);
 * ``surprise``: the policy's uncertainty combined with the expert model's one-step surprise
   (``systems.model_surprise``), latched;
 * ``forecast``: the risk of the learner's forecast in its residual tube
   (``systems.recoverability``), with the hand-back;
 * ``point_forecast``: the same forecast without the tube (model predictive shielding);
-* ``learned_risk``, ``discrepancy``: a classifier trained on the job's rollouts
-  (``systems.learned_risk``: ThriftyDAgger's risk, SafeDAgger's discrepancy), with the
-  hand-back.
+* ``learned_risk``, ``discrepancy``, ``discrepancy_immediate``: a classifier trained on the
+  job's rollouts (``systems.learned_risk``: ThriftyDAgger's risk, the discrepancy classifier of
+  LazyDAgger and SafeDAgger), with the study's hand-back, or SafeDAgger's at once.
 """
 
 import dataclasses
@@ -30,19 +29,19 @@ from systems.learned_risk import LearnedRiskSignal
 from systems.learning.mean_network import MeanNetwork
 from systems.model_surprise import ModelSurpriseSignal
 from systems.recoverability import ForecastConfig, RecoverabilityMonitor
-from systems.switch import SwitchConfig
+from systems.switch import HandBackConfig, SwitchConfig
 
-HAND_BACK_LOOPS = (
-    "policy_hand_back",
-    "forecast",
-    "point_forecast",
-    "learned_risk",
-    "discrepancy",
-)
-"""The loops whose switch hands control back."""
+HAND_BACK_LOOPS = ("forecast", "point_forecast", "learned_risk", "discrepancy")
+"""The loops whose switch hands control back as the study's hand-back says."""
 
-LEARNED_LOOPS = ("learned_risk", "discrepancy")
+IMMEDIATE_HAND_BACK = HandBackConfig(margin=1.0, dwell=0.0)
+"""SafeDAgger's: control returns at the first tick the signal is back at the threshold."""
+
+LEARNED_LOOPS = ("learned_risk", "discrepancy", "discrepancy_immediate")
 """The loops whose signal is a classifier trained on the job's rollouts."""
+
+SIGNAL_FILES = {"discrepancy_immediate": "discrepancy"}
+"""Loops that read another loop's classifier."""
 
 
 def forecast_config(task: Task, config: DeployableConfig, tube: bool) -> ForecastConfig:
@@ -79,6 +78,8 @@ def loop_boxes(
         raise ValueError(f"loop {loop!r} is none of {sorted(LOOPS)}")
     if loop in HAND_BACK_LOOPS:
         switch = dataclasses.replace(switch, hand_back=config.hand_back)
+    if loop == "discrepancy_immediate":
+        switch = dataclasses.replace(switch, hand_back=IMMEDIATE_HAND_BACK)
     if loop == "surprise":
         if config.signal is None:
             return None, switch
@@ -107,7 +108,7 @@ def loop_boxes(
 
 def learned_signal_path(artifacts: Path, loop: str) -> Path:
     """Where a learned signal's rule saves its classifier and levels."""
-    return Path(artifacts) / f"signal_{loop}.npz"
+    return Path(artifacts) / f"signal_{SIGNAL_FILES.get(loop, loop)}.npz"
 
 
 def point_risks(

@@ -46,7 +46,7 @@ def test_the_forecast_reads_the_parameters_the_expert_plans_with(deployable):
 
 
 def test_the_deployable_switch_never_reads_t_prime():
-    for name in ("deployable", "mixture_cem", "shielding", "lazy"):
+    for name in ("deployable", "mixture_cem", "shielding"):
         calibration = rule(name).calibrate(_inputs())
         assert calibration.armed_from_start, name
     rollout = _told_loop()

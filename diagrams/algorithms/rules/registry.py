@@ -19,14 +19,15 @@ from typing import Any, Protocol, runtime_checkable
 
 LOOPS = {
     "policy": "the switch compares the policy's uncertainty and latches",
-    "policy_hand_back": "the policy's uncertainty, with the study's hand-back",
     "surprise": "the policy's uncertainty combined with the expert model's surprise, latched",
     "forecast": "the forecast's risk in its residual tube, with the study's hand-back",
     "point_forecast": "the forecast's risk without the tube, with the study's hand-back",
     "learned_risk": "the policy's novelty or a learned risk of failing (ThriftyDAgger), with "
     "the study's hand-back",
-    "discrepancy": "a classifier of the learner straying from the expert (SafeDAgger), with the "
-    "study's hand-back",
+    "discrepancy": "a classifier of the learner straying from the expert, with the study's "
+    "hand-back (LazyDAgger)",
+    "discrepancy_immediate": "the same classifier, handing back as soon as it says the learner "
+    "agrees (SafeDAgger)",
 }
 """The loops a rule's switch can run in, by name (a job builds those it supports)."""
 
