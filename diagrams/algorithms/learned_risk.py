@@ -24,10 +24,11 @@ from systems.learning.models.mlp import BayesianMLP
 
 
 def learner_visits(
-    pool: RolloutPool, trials: Trials, seeds: list[tuple], probe: str = "trajectory"
+    pool: RolloutPool, trials: Trials, seeds: list[tuple], probes=("trajectory",)
 ) -> list:
-    """Learner-alone outcomes of ``trials`` under ``seeds`` with ``probe``'s data."""
-    return run_trials(pool, trials, math.inf, seeds, probes=(probe,))
+    """Learner-alone outcomes of ``trials`` under ``seeds`` with the ``probes``' data."""
+    probes = (probes,) if isinstance(probes, str) else tuple(probes)
+    return run_trials(pool, trials, math.inf, seeds, probes=probes)
 
 
 def failure_labels(times: np.ndarray, failed: bool, discount: float, period: float) -> np.ndarray:

@@ -22,7 +22,7 @@ full:
 
 # The deployable switch measured in full: the main job's pipeline for three training seeds, the
 # expert alone and the deployable switch on 200 fresh trials per family (the other arms on the
-# first 25 of them).
+# first 20 of them).
 deployable_full:
   output_dir: results/cartpole_state_deployable_full
   training_seeds: 3

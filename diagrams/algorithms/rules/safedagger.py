@@ -50,7 +50,7 @@ def fit_discrepancy(inputs: RuleInputs) -> dict:
     window = tuple(context.cem.disturbance_time_range)
     trials = Trials(config.mixture(context.expert_knows), window, context.cem.duration)
     seeds = [(config.seed, DISCREPANCY_TAG, i) for i in range(config.rules.risk_episodes)]
-    outcomes = learner_visits(context.pools("policy"), trials, seeds, probe="relabel")
+    outcomes = learner_visits(context.pools("policy"), trials, seeds, ("relabel",))
     features, _, _, successes = visit_features(outcomes, context.cem.duration, "relabel")
     distances = discrepancies(outcomes)
     calm = [d for d, ok in zip(distances, successes, strict=True) if ok] or distances

@@ -1,10 +1,12 @@
 """ThriftyDAgger in full (Hoque et al. 2021): the expert takes over when the policy's novelty
-exceeds ``delta`` (the held-out quantile, as ``thrifty``) or a learned risk ``Q(s, pi(s))``, the
-discounted chance of failing from here under the learner, exceeds ``beta_H``, and hands back
-once both are at the study's hand-back level below them for its dwell (ThriftyDAgger's
-``beta_R``). ``Q`` is fitted to Monte-Carlo targets on the job's own learner-alone rollouts of
-the mixture (``diagrams.algorithms.learned_risk``); ``beta_H`` is its ``1 - target_rate``
-quantile on the states of those rollouts that succeeded. Armed from t = 0."""
+exceeds ``delta`` or a learned risk ``Q(s, pi(s))``, the discounted chance of failing from here
+under the learner, exceeds ``beta_H``, and hands back once both are at the study's hand-back
+level below them for its dwell (ThriftyDAgger's ``beta_R``). ``Q`` is fitted to Monte-Carlo
+targets on the job's own learner-alone rollouts of the mixture
+(``diagrams.algorithms.learned_risk``). As ThriftyDAgger sets its levels from the states the
+robot visits, ``delta`` is the ``1 - target_rate`` quantile of the policy's uncertainty over the
+states of those rollouts and ``beta_H`` that quantile of the risk on the states of the ones that
+succeeded. Armed from t = 0."""
 
 import dataclasses
 from pathlib import Path
@@ -48,7 +50,9 @@ class ThriftyRisk:
         window = tuple(context.cem.disturbance_time_range)
         trials = Trials(config.mixture(context.expert_knows), window, context.cem.duration)
         seeds = [(config.seed, RISK_TAG, i) for i in range(settings.risk_episodes)]
-        outcomes = learner_visits(context.pools("policy"), trials, seeds)
+        outcomes = learner_visits(
+            context.pools("policy"), trials, seeds, ("trajectory", "uncertainty_trace")
+        )
         features, times, _, successes = visit_features(outcomes, context.cem.duration)
         period = float(np.median(np.diff(times[0])))
         labels = [
@@ -59,11 +63,17 @@ class ThriftyRisk:
         calm = [f for f, ok in zip(features, successes, strict=True) if ok]
         familiar = _probability(network, np.vstack(calm)) if calm else np.array([0.5])
         beta = max(float(np.quantile(familiar, 1.0 - settings.thrifty_target_rate)), 1e-6)
-        delta = thrifty_quantile(context.heldout_signal, settings.thrifty_target_rate)
+        visited = np.concatenate([np.asarray(o.uncertainty_trace)[:, 1] for o in outcomes])
+        delta = thrifty_quantile(visited, settings.thrifty_target_rate)
         path = learned_signal_artifact(context, self.loop)
         save_signal(path, network, risk_scale=beta, novelty_scale=delta)
         failed = sum(not ok for ok in successes)
-        notes = {"risk_episodes": len(outcomes), "risk_failed_episodes": failed, "beta_H": beta}
+        notes = {
+            "risk_episodes": len(outcomes),
+            "risk_failed_episodes": failed,
+            "beta_H": beta,
+            "delta": delta,
+        }
         return Calibration(1.0, armed_from_start=True, study_notes=notes)
 
 
