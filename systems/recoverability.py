@@ -152,7 +152,8 @@ class RecoverabilityMonitor(LeafSystem):
         self._bound = float(force_limit)
         self._nominal = np.asarray(model.default_parameters(), dtype=float)
         p = self._nominal.size
-        self.update_ms: list[float] = []
+        self.update_ms: list[float] = []  # every tick's update (wall clock)
+        self.forecast_ms: list[float] = []  # the forecasts' part of the ticks that forecast
         self._state_port = self.DeclareVectorInputPort("state", n)
         self._control_port = self.DeclareVectorInputPort("control", m)
         self._uncertainty_port = self.DeclareVectorInputPort("uncertainty", 3)
@@ -277,12 +278,14 @@ class RecoverabilityMonitor(LeafSystem):
             return self.risk(context), ticks + 1
         if not (np.all(np.isfinite(state)) and np.all(np.isfinite(radius))):
             return math.inf, 0
+        start = time.perf_counter()
         states = self.forecast(context, state)
         terminal_from, last = self._terminal_steps(context)
         tube = radius if self.config.tube else np.zeros_like(radius)
         risk = forecast_risk(
             states, tube, self._path, self._terminal, terminal_from, last, self.config.tube_steps
         )
+        self.forecast_ms.append((time.perf_counter() - start) * 1e3)
         return float(risk), 0
 
     def _terminal_steps(self, context) -> tuple[int, int]:

@@ -5,8 +5,8 @@
   ``check_every`` ticks, the compiled forecast and its risk; the switch's comparison after it
   is a few scalar operations), over 8 s learner-only episodes of the deployable loop (the
   adaptive expert identifying the plant); ``switch_decision_mean_ms`` and
-  ``switch_decision_p99_ms`` beside it, and ``switch_forecast_ms``, the median of the ticks
-  that forecast.
+  ``switch_decision_p99_ms`` beside it, and ``switch_forecast_ms``, the median of one forecast
+  and its risk (the ticks that forecast).
 * ``learner_episode_realtime_factor``: simulated over wall seconds of that episode, with the
   deployable switch; ``learner_episode_realtime_factor_plain_loop`` is the paper's loop
   (the policy's uncertainty, the told expert) in the same process, and
@@ -50,20 +50,19 @@ def benchmark_switch(model, episodes: int = 3) -> dict:
     plain = MakeHybridRollout(CartPoleTask(), model, simulator_config=gym_simulator_config())
     monitor = deployable.loop.signal
     monitor.update_ms.clear()
+    monitor.forecast_ms.clear()
     walls = {"deployable": [], "plain": []}
     for episode in range(episodes):
         for name, rollout in (("deployable", deployable), ("plain", plain)):
             result = rollout.run(hanging, EPISODE_S, arm_time=0.0, policy_seed=episode)
             walls[name].append(result.wall_s)
     ticks = np.array(monitor.update_ms)
-    every = study.forecast.check_every
-    forecasting = ticks[::every]  # each episode forecasts on its first tick, then every few
     realtime = {name: EPISODE_S / float(np.median(w)) for name, w in walls.items()}
     return {
         "switch_decision_ms": float(np.median(ticks)),
         "switch_decision_mean_ms": float(np.mean(ticks)),
         "switch_decision_p99_ms": float(np.percentile(ticks, 99)),
-        "switch_forecast_ms": float(np.median(forecasting)),
+        "switch_forecast_ms": float(np.median(monitor.forecast_ms)),
         "learner_episode_realtime_factor": realtime["deployable"],
         "learner_episode_realtime_factor_plain_loop": realtime["plain"],
         "learner_episode_realtime_factor_vs_plain_loop": realtime["deployable"] / realtime["plain"],
