@@ -44,7 +44,7 @@ from diagrams.algorithms.records import ArmSummary, CemSummary, DeployableArm, S
 from diagrams.algorithms.rules import SWITCH_LOOP, Calibration, RuleInputs, arm_names, rules
 from diagrams.algorithms.statistics import auroc, clopper_pearson_upper
 from diagrams.algorithms.threshold import evaluate_thresholds, rollout_score
-from diagrams.runtime.pool import RolloutPool
+from diagrams.runtime.pool import LoopView, LoopWorker, RolloutPool
 from diagrams.tasks.base import Task
 from systems.model_surprise import ModelSurpriseSignal
 from systems.perception.novel_object import NovelObjectConfig
@@ -64,13 +64,14 @@ DEPLOYABLE_STREAM = 999_983
 
 
 class LoopPools:
-    """One ``RolloutPool`` per loop kind (``diagrams.algorithms.rules.LOOPS``), each started
-    the first time a study asks for it and all stopped together.
+    """The study's rollout workers for every loop kind (``diagrams.algorithms.rules.LOOPS``)
+    the job builds: one pool of ``LoopWorker`` processes, started the first time a study asks
+    for a loop, each building a loop's rollout the first time a spec names it.
 
     Args:
         factories: Loop name -> a picklable factory of a worker's rollout in that loop (the
             loops the job supports).
-        workers: Processes per pool.
+        workers: Processes of the pool.
         pools: Loop name -> a pool already running (tests, or a job that shares one).
     """
 
@@ -81,8 +82,8 @@ class LoopPools:
         pools: Mapping[str, RolloutPool] | None = None,
     ) -> None:
         self._factories = dict(factories or {})
-        self._pools: dict[str, RolloutPool] = dict(pools or {})
-        self._owned: list[RolloutPool] = []
+        self._pools = dict(pools or {})
+        self._shared: RolloutPool | None = None
         self.workers = workers
 
     @property
@@ -90,20 +91,21 @@ class LoopPools:
         """The loops this study can run."""
         return frozenset(self._factories) | frozenset(self._pools)
 
-    def __call__(self, loop: str) -> RolloutPool:
-        """The pool of ``loop`` (started now if it is not running)."""
-        if loop not in self._pools:
-            if loop not in self._factories:
-                raise KeyError(f"this job runs no {loop!r} loop; it runs {sorted(self.loops)}")
-            self._pools[loop] = RolloutPool(self._factories[loop], self.workers)
-            self._owned.append(self._pools[loop])
-        return self._pools[loop]
+    def __call__(self, loop: str):
+        """A pool running ``loop``'s specs (the shared one, started now if it is not)."""
+        if loop in self._pools:
+            return self._pools[loop]
+        if loop not in self._factories:
+            raise KeyError(f"this job runs no {loop!r} loop; it runs {sorted(self.loops)}")
+        if self._shared is None:
+            self._shared = RolloutPool(self._factories, self.workers, worker=LoopWorker)
+        return LoopView(self._shared, loop)
 
     def close(self) -> None:
-        """Stops the pools this object started."""
-        for pool in self._owned:
-            pool.close()
-        self._owned.clear()
+        """Stops the pool this object started."""
+        if self._shared is not None:
+            self._shared.close()
+            self._shared = None
 
     def __enter__(self) -> "LoopPools":
         return self

@@ -48,6 +48,7 @@ class RolloutSpec:
         armed_from_start: Arm the switch at t = 0 instead of ``t'`` (the expert-only arm).
         uncertainty_window: ``mean_uncertainty_after`` averages over ``[t', t' + this)``.
         probes: Names of the extra measurements to return (keys of ``PROBES``).
+        loop: Which of a ``LoopWorker``'s loops runs it (empty: a ``RolloutWorker``'s one).
     """
 
     threshold: float
@@ -58,6 +59,7 @@ class RolloutSpec:
     armed_from_start: bool = False
     uncertainty_window: float = 1.0
     probes: tuple[str, ...] = ()
+    loop: str = ""
 
 
 @dataclasses.dataclass(frozen=True)
@@ -236,6 +238,37 @@ class RolloutWorker:
                 for name in spec.probes
             },
         )
+
+
+class LoopWorker(RolloutWorker):
+    """A ``RolloutWorker`` over several loops: ``factories`` maps a loop's name to the factory
+    of its rollout, each built the first time a spec names it (``RolloutSpec.loop``), so one
+    pool of processes serves every loop of a study."""
+
+    def __init__(self, factories: dict[str, Callable[[], object]]) -> None:
+        self._factories = dict(factories)
+        self._built: dict[str, object] = {}
+
+    def __call__(self, spec: RolloutSpec) -> RolloutOutcome:
+        if spec.loop not in self._factories:
+            raise ValueError(
+                f"RolloutSpec.loop {spec.loop!r}: this pool runs {sorted(self._factories)}"
+            )
+        if spec.loop not in self._built:
+            self._built[spec.loop] = self._factories[spec.loop]()
+        self.rollout = self._built[spec.loop]
+        return super().__call__(spec)
+
+
+class LoopView:
+    """One loop of a ``LoopWorker`` pool, used as a pool: ``map`` tags the specs with it."""
+
+    def __init__(self, pool: "RolloutPool", loop: str) -> None:
+        self.pool, self.loop, self.workers = pool, loop, pool.workers
+
+    def map(self, specs: Sequence[RolloutSpec], desc: str | None = None) -> list:
+        """The outcomes of ``specs`` in this loop, in their order."""
+        return self.pool.map([dataclasses.replace(s, loop=self.loop) for s in specs], desc)
 
 
 class RolloutPool:

@@ -266,6 +266,7 @@ def test_perception_learner_runs_the_whole_job(tmp_path):
     assert not [p for p in output.iterdir() if p.name.startswith(".")]
     # The deployable switch: learned over the object and a mass change, the peers beside it.
     from diagrams.algorithms.rules import arm_names
+    from diagrams.experiments.vision.learners import VISION_LOOPS
 
     deployable = metrics["deployable"]
     assert deployable["family_order"] == ["novel object", "cart_mass=0.1"]
@@ -273,7 +274,8 @@ def test_perception_learner_runs_the_whole_job(tmp_path):
         {"label": "novel object", "weight": 1.0, "values": {}, "novel_object": True}
     ]
     for label, family in deployable["families"].items():
-        assert set(family["arms"]) == set(arm_names()), label
+        assert set(family["arms"]) == set(arm_names(loops=VISION_LOOPS)), label
+        assert family["arms"]["deployable"]["loop"] == "surprise"
         assert family["arms"]["expert_only"]["learner_share"] == 0.0
         assert family["arms"]["paper_cem"]["threshold"] == metrics["scenario"]["learned_threshold"]
     assert deployable["families"]["novel object"]["paper_threshold_is_its_own"]

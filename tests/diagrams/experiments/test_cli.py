@@ -88,8 +88,9 @@ def _check_deployable(deployable: dict, scenarios: dict, output) -> None:
         assert arms["learner_only"]["mean_expert_solves"] == 0.0
         for name, arm in arms.items():
             assert 0.0 <= arm["failure_rate_upper_bound"] <= 1.0
-            # The tiny config's safety_trials: the verdict's two arms on more trials.
-            assert arm["trials"] == (3 if name in ("expert_only", "deployable") else 2), name
+            # The tiny config's safety_trials: the verdict's two arms and the oracle on more.
+            safety = ("expert_only", "learner_only", "deployable")
+            assert arm["trials"] == (3 if name in safety else 2), name
     # The paper's arm: its own scenario's threshold, else the median of the scenarios'.
     paper = [s["learned_threshold"] for s in scenarios.values()]
     families = deployable["families"]
