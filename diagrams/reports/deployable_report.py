@@ -127,16 +127,17 @@ def criteria_lines(metrics: dict) -> list[str]:
     if not criteria:
         return []
     demands = criteria["demands"]
-    labels = {rule.name: rule.label for rule in rules()}
+    arms = criteria["arms"]
     rows = [
         [
-            labels.get(name, name),
-            "yes" if entry["safe"] else "no",
-            "yes" if entry["efficient"] else "no",
-            "yes" if entry["few_takeovers"] else "no",
-            "**yes**" if entry["all"] else "no",
+            rule.label,
+            "yes" if arms[rule.name]["safe"] else "no",
+            "yes" if arms[rule.name]["efficient"] else "no",
+            "yes" if arms[rule.name]["few_takeovers"] else "no",
+            "**yes**" if arms[rule.name]["all"] else "no",
         ]
-        for name, entry in criteria["arms"].items()
+        for rule in rules()  # the tables' order (the metrics sort their keys)
+        if rule.name in arms
     ]
     header = (
         "arm",
@@ -183,15 +184,18 @@ def plot_deployable(metrics: dict, path: Path) -> None:
     shown = _arms_in(metrics["families"][labels[0]])
     width = 0.8 / len(shown)
     positions = np.arange(len(labels))
+    colours = plt.get_cmap("tab20")  # one colour per arm (tab10 repeats after ten)
     for index, rule in enumerate(shown):
         arms = [
             DeployableArm.from_json(metrics["families"][label]["arms"][rule.name])
             for label in labels
         ]
         offset = positions + (index - (len(shown) - 1) / 2) * width
-        axes[0].bar(offset, [a.success_rate for a in arms], width, label=rule.label)
-        axes[1].bar(offset, [a.learner_share for a in arms], width)
-        axes[2].bar(offset, [np.nan if a.efficiency is None else a.efficiency for a in arms], width)
+        colour = colours(index % 20)
+        axes[0].bar(offset, [a.success_rate for a in arms], width, label=rule.label, color=colour)
+        axes[1].bar(offset, [a.learner_share for a in arms], width, color=colour)
+        efficiency = [np.nan if a.efficiency is None else a.efficiency for a in arms]
+        axes[2].bar(offset, efficiency, width, color=colour)
     oracle = [metrics["families"][label].get("oracle_share") for label in labels]
     if all(share is not None for share in oracle):
         axes[1].hlines(oracle, positions - 0.45, positions + 0.45, colors="black", label="oracle")
