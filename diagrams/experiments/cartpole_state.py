@@ -234,7 +234,8 @@ def loop_picture(config: CartPoleStateConfig):
     from systems.learning import BayesianMLP
 
     network = BayesianMLP(5, 1, hidden_sizes=tuple(config.imitation.network.hidden_sizes))
-    return assemble_rollout(config, network.eval(), config.deployable.switch_loop).loop.diagram
+    loop = config.deployable.switch_loop
+    return assemble_rollout(config, network.eval(), loop, deployable=True).loop.diagram
 
 
 def heldout_uncertainty(model, heldout, num_samples: int, seed: int) -> np.ndarray:
