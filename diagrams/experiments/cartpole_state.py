@@ -78,18 +78,17 @@ def _main_job_imitation() -> ImitationConfig:
 
 
 def _main_job_deployable() -> DeployableConfig:
-    """The deployable study of the main job, sized for its 15 minutes beside the paper's: 20
+    """The deployable study of the main job, sized for its 15 minutes beside the paper's: 16
     trials per family and arm on the paper study's trial seeds, 150 + 150 calibration trials
-    (the fewest that can certify a 2 % risk at delta 0.05) on the learned threshold and twice
-    it (the forecast switch's ladder stops at 1), 2 environments per CEM episode, 30
-    learner-alone episodes for the learned peers' classifiers (``full`` and
-    ``deployable_full`` size them up)."""
+    (the fewest that can certify a 2 % risk at delta 0.05) on the learned threshold, 2
+    environments per CEM episode, 30 learner-alone episodes for the learned peers'
+    classifiers (``full`` sizes them up; ``deployable_full`` runs the safety arms on 200)."""
     return DeployableConfig(
-        trials=20,
+        trials=16,
         seed=ThresholdEvaluationConfig.seed,
         environments_per_episode=2,
         certification=CertificationConfig(
-            trials=150, confirmation_trials=150, ladder_factors=[1.0, 2.0]
+            trials=150, confirmation_trials=150, ladder_factors=[1.0]
         ),
         detection_trials=10,
         rules=SwitchingRulesConfig(conformal_episodes=20, risk_episodes=30),
