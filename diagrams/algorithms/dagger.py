@@ -18,6 +18,7 @@ import numpy as np
 
 from diagrams.runtime.cache import ArtifactCache, settings_key
 from diagrams.runtime.pool import RolloutPool, RolloutSpec
+from diagrams.runtime.profile import stage
 
 _LOG = logging.getLogger(__name__)
 
@@ -137,7 +138,8 @@ def run_rounds(
     for round_index in range(count):
         key = settings_key(previous=key, round=f"{tag} {round_index}", where=_where(rounds))
         path = Path(rounds.output_dir) / f"{stem}_{round_index}.npz"
-        visits = learner_visits(rounds, factory, checkpoint, round_index, path, key)
+        with stage("round"), stage("drive"):
+            visits = learner_visits(rounds, factory, checkpoint, round_index, path, key)
         success = float(np.mean(visits["success"]))
         _LOG.info(
             "%s %d: learner alone %.2f on its starts, %d states added",
@@ -146,7 +148,8 @@ def run_rounds(
             success,
             len(visits["states"]),
         )
-        model, checkpoint, summary, samples = refit(round_index, visits, key)
+        with stage("round"), stage("refit"):
+            model, checkpoint, summary, samples = refit(round_index, visits, key)
         summaries.append(
             {
                 "round": round_index,

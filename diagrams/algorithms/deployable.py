@@ -45,6 +45,7 @@ from diagrams.algorithms.rules import SWITCH_LOOP, Calibration, RuleInputs, arm_
 from diagrams.algorithms.statistics import auroc, clopper_pearson_upper
 from diagrams.algorithms.threshold import evaluate_thresholds, rollout_score
 from diagrams.runtime.pool import LoopView, LoopWorker, RolloutPool
+from diagrams.runtime.profile import stage
 from diagrams.tasks.base import Task
 from systems.model_surprise import ModelSurpriseSignal
 from systems.perception.novel_object import NovelObjectConfig
@@ -384,29 +385,37 @@ def criteria(families: dict, tolerance: float) -> dict:
 
 def study_deployable(config: DeployableConfig, context: StudyContext) -> dict:
     """Learns, certifies and compares the deployable switch; returns its metrics."""
-    cem = learn_over_mixture(config, context)
+    with stage("cem"):
+        cem = learn_over_mixture(config, context)
     learned = cem["learned_threshold"]
     trials = Trials(
         config.mixture(context.expert_knows, context.novel_objects),
         tuple(context.cem.disturbance_time_range),
         context.cem.duration,
     )
-    certification = certify(
-        context.pools(config.switch_loop),
-        trials,
-        learned,
-        config.certification,
-        config.objective.tolerance,
-        context.progress,
-        armed=True,
-        upper=config.largest_threshold(),
-    )
+    with stage("certification"):
+        certification = certify(
+            context.pools(config.switch_loop),
+            trials,
+            learned,
+            config.certification,
+            config.objective.tolerance,
+            context.progress,
+            armed=True,
+            upper=config.largest_threshold(),
+        )
     inputs = RuleInputs(config, context, learned, certification)
     runnable = arm_names(loops=context.pools.loops)
-    calibrations = {rule.name: rule.calibrate(inputs) for rule in rules() if rule.name in runnable}
+    calibrations = {}
+    for rule in rules():
+        if rule.name in runnable:
+            with stage("rules"), stage(rule.name):
+                calibrations[rule.name] = rule.calibrate(inputs)
     thresholds = {name: c.threshold for name, c in calibrations.items() if c.threshold is not None}
-    families = evaluate_families(config, context, calibrations)
-    detected = detection(config, context)
+    with stage("families"):
+        families = evaluate_families(config, context, calibrations)
+    with stage("detection"):
+        detected = detection(config, context)
     return {
         "mixture": [
             {"label": f.label, "weight": f.weight, **f.description()}

@@ -24,6 +24,7 @@ from diagrams.algorithms.records import ArmSummary, CemSummary, ScenarioArm
 from diagrams.disturbances import DisturbanceFamily
 from diagrams.runtime.outputs import save_figure
 from diagrams.runtime.pool import RolloutOutcome, RolloutPool, RolloutSpec
+from diagrams.runtime.profile import stage
 from systems.validation import check_count, check_non_negative, check_positive, check_window
 
 _LOG = logging.getLogger(__name__)
@@ -239,16 +240,17 @@ def study_scenario(
     """
     began = time.perf_counter()
     window, duration = cem_config.disturbance_time_range, cem_config.duration
-    cem = run_cem(
-        rollout_score(pool, scenario.disturbance, window, duration),
-        cem_config,
-        *start,
-        checkpoint=scenario.checkpoint,
-        progress=progress,
-        label=scenario.label,
-        stream=scenario.stream,
-        depends_on={"disturbance": _settings(scenario.disturbance), "window": list(window)},
-    )
+    with stage("cem"):
+        cem = run_cem(
+            rollout_score(pool, scenario.disturbance, window, duration),
+            cem_config,
+            *start,
+            checkpoint=scenario.checkpoint,
+            progress=progress,
+            label=scenario.label,
+            stream=scenario.stream,
+            depends_on={"disturbance": _settings(scenario.disturbance), "window": list(window)},
+        )
     cem_seconds = time.perf_counter() - began
     evaluate = functools.partial(
         evaluate_thresholds,
@@ -259,15 +261,20 @@ def study_scenario(
     )
     _LOG.info("%s: sweep over %d thresholds", scenario.label, len(sweep_thresholds))
     label = (lambda name: f"{scenario.label} {name}") if progress else (lambda name: None)
-    sweep, _ = evaluate(
-        list(sweep_thresholds),
-        evaluation.sweep_trials,
-        seed=evaluation.seed + 1,
-        desc=label("sweep"),
-    )
-    arms, outcomes = _run_arms(
-        functools.partial(evaluate, desc=label("arms")), evaluation, cem["learned_threshold"], sweep
-    )
+    with stage("sweep"):
+        sweep, _ = evaluate(
+            list(sweep_thresholds),
+            evaluation.sweep_trials,
+            seed=evaluation.seed + 1,
+            desc=label("sweep"),
+        )
+    with stage("arms"):
+        arms, outcomes = _run_arms(
+            functools.partial(evaluate, desc=label("arms")),
+            evaluation,
+            cem["learned_threshold"],
+            sweep,
+        )
     timings = {
         "cem_seconds": cem_seconds,
         "mean_expert_solve_ms": {name: arm["mean_expert_solve_ms"] for name, arm in arms.items()},

@@ -83,6 +83,7 @@ from diagrams.runtime.outputs import (
     write_json,
 )
 from diagrams.runtime.pool import RolloutPool
+from diagrams.runtime.profile import StageProfile, stage, stage_lines
 from diagrams.tasks.cartpole import CartPoleTask
 from systems.atomic import remove_stale_temporaries
 from systems.policy import SAMPLING_SCHEMES, uncertainty_columns
@@ -141,6 +142,10 @@ def _report(metrics: dict, timings: dict) -> str:
         "",
         *table(["sampling", "decision ms"], decisions),
         "",
+        "Where the wall time went (`timings.json` `stages`):",
+        "",
+        *stage_lines(timings["stages"]),
+        "",
         "Figures: `cem_vision.png` (panels a-d as in the paper), `uncertainty_vs_size.png`,"
         " `uncertainty_auroc.png`, `frames.png`"
         + (", `deployable.png`." if "deployable" in metrics else "."),
@@ -153,25 +158,27 @@ def _report(metrics: dict, timings: dict) -> str:
 
 def _train(config: CartPoleVisionConfig, observations, demonstrations, timings, progress):
     """The configured learner with its DAgger rounds: ``(model, checkpoint, training, rounds)``."""
-    stage = time.perf_counter()
+    began = time.perf_counter()
     if isinstance(config.learner, PerceptionLearnerConfig):
         model, checkpoint, training, rounds = perception_stage(
             config, observations, demonstrations, progress
         )
         timings["training_seconds"] = training["train_seconds"]
         timings["dagger_seconds"] = sum(r["training"]["train_seconds"] for r in rounds)
-        timings["perception_stage_seconds"] = time.perf_counter() - stage
+        timings["perception_stage_seconds"] = time.perf_counter() - began
         return model, checkpoint, training, rounds
     checkpoint = Path(config.output_dir) / "policy.pt"
-    model, training = train_vision_policy(
-        config, observations, demonstrations, checkpoint, progress
-    )
+    with stage("cloning"):
+        model, training = train_vision_policy(
+            config, observations, demonstrations, checkpoint, progress
+        )
     timings["training_seconds"] = training["train_seconds"]
-    stage = time.perf_counter()
-    model, checkpoint, rounds = dagger_stage(
-        config, model, checkpoint, observations, demonstrations, progress
-    )
-    timings["dagger_seconds"] = time.perf_counter() - stage
+    began = time.perf_counter()
+    with stage("dagger"):
+        model, checkpoint, rounds = dagger_stage(
+            config, model, checkpoint, observations, demonstrations, progress
+        )
+    timings["dagger_seconds"] = time.perf_counter() - began
     return model, checkpoint, training, rounds
 
 
@@ -195,15 +202,16 @@ def _threshold_study(pool, config: CartPoleVisionConfig, start, sweep, metrics, 
     """Learner alone without objects, then CEM and the arms with a novel object at ``t'``;
     returns the replays' ``(name, caption, spec)``."""
     checks = config.checks
-    (nominal,), _ = threshold.evaluate_thresholds(
-        pool,
-        [math.inf],
-        checks.learner_alone_trials,
-        None,
-        config.cem.disturbance_time_range,
-        checks.learner_alone_duration,
-        checks.seed,
-    )
+    with stage("learner_alone"):
+        (nominal,), _ = threshold.evaluate_thresholds(
+            pool,
+            [math.inf],
+            checks.learner_alone_trials,
+            None,
+            config.cem.disturbance_time_range,
+            checks.learner_alone_duration,
+            checks.seed,
+        )
     metrics["learner_alone"] = threshold.success_count(nominal)
     metrics["learner_alone_success_rate"] = nominal["success_rate"]
     _LOG.info("learner alone without objects: %s", metrics["learner_alone"])
@@ -214,9 +222,10 @@ def _threshold_study(pool, config: CartPoleVisionConfig, start, sweep, metrics, 
         checkpoint=Path(config.output_dir) / "cem_vision.json",
         description={"cart_mass": None},
     )
-    timings["scenario"], result, outcomes = threshold.study_scenario(
-        pool, config.cem, config.evaluation, start, sweep, scenario, progress
-    )
+    with stage("threshold_study"):
+        timings["scenario"], result, outcomes = threshold.study_scenario(
+            pool, config.cem, config.evaluation, start, sweep, scenario, progress
+        )
     metrics["scenario"] = result | {"novel_objects": dataclasses.asdict(config.novel_objects)}
     metrics["uncertainty_vs_object_size"] = size_relation(outcomes["learner_only"])
     window, duration = config.cem.disturbance_time_range, config.cem.duration
@@ -259,26 +268,29 @@ def _closed_loop(config, checkpoint, start, sweep, uncertainty, metrics, timings
     for scheme in schemes:
         factory = functools.partial(build_vision_rollout, str(checkpoint), config_yaml, scheme)
         with RolloutPool(factory, config.workers) as pool:
-            stage = time.perf_counter()
-            separation, runs, twins = uncertainty_separation(pool, config, scheme)
+            began = time.perf_counter()
+            with stage(f"auroc_{scheme}"):
+                separation, runs, twins = uncertainty_separation(pool, config, scheme)
             metrics["uncertainty_separation"][scheme] = separation
             _LOG.info("%s sampling: AUROC %.3f", scheme, separation["auroc"])
             decisions = [r.median_decision_ms for r in runs + twins]
             timings["decision_ms"][scheme] = float(np.median(decisions))
-            timings[f"auroc_seconds_{scheme}"] = time.perf_counter() - stage
+            timings[f"auroc_seconds_{scheme}"] = time.perf_counter() - began
             if scheme != config.policy.sampling:
                 continue
             object_runs = runs
             chosen = _threshold_study(pool, config, start, sweep, metrics, timings, progress)
             write_json(Path(config.output_dir) / "metrics.json", metrics)  # survives a crash
             if config.replays:
-                replays = write_replays(factory(), chosen, Path(config.output_dir))
+                with stage("replays"):
+                    replays = write_replays(factory(), chosen, Path(config.output_dir))
             if config.deployable.enabled:
-                stage = time.perf_counter()
-                metrics["deployable"] = _deployable(
-                    factory, config, start, uncertainty, metrics, progress
-                )
-                timings["deployable_seconds"] = time.perf_counter() - stage
+                began = time.perf_counter()
+                with stage("deployable"):
+                    metrics["deployable"] = _deployable(
+                        factory, config, start, uncertainty, metrics, progress
+                    )
+                timings["deployable_seconds"] = time.perf_counter() - began
     separation = metrics["uncertainty_separation"]
     gap = abs(separation["full"]["auroc"] - separation["head"]["auroc"])
     metrics["fast_scheme_auroc_gap"] = gap
@@ -305,29 +317,43 @@ def _data(config: CartPoleVisionConfig, timings: dict, progress: bool):
     """Demonstrations and held-out episodes, and their rendered, stacked frames."""
     output = Path(config.output_dir)
     task, loop = CartPoleTask(config.plant), (config.mpc, config.simulator)
-    demonstrations, heldout = (
-        demonstrations_stage(
-            task, part, loop, output / name, config.reuse, progress, config.workers
+    with stage("demonstrations"):
+        demonstrations, heldout = (
+            demonstrations_stage(
+                task, part, loop, output / name, config.reuse, progress, config.workers
+            )
+            for part, name in (
+                (config.demonstrations, "demonstrations.npz"),
+                (config.heldout, "heldout_demonstrations.npz"),
+            )
         )
-        for part, name in (
-            (config.demonstrations, "demonstrations.npz"),
-            (config.heldout, "heldout_demonstrations.npz"),
-        )
-    )
-    stage = time.perf_counter()
-    frames = image_observations(demonstrations, config, progress)
-    heldout_frames = image_observations(heldout, config, progress)
-    timings["render_seconds"] = time.perf_counter() - stage
+    began = time.perf_counter()
+    with stage("frames"):
+        frames = image_observations(demonstrations, config, progress)
+        heldout_frames = image_observations(heldout, config, progress)
+    timings["render_seconds"] = time.perf_counter() - began
     return demonstrations, heldout, frames, heldout_frames
 
 
 def run_cartpole_vision(config: CartPoleVisionConfig, progress: bool = True) -> dict:
-    """The whole vision reproduction; writes the outputs and returns the metrics."""
+    """The whole vision reproduction; writes the outputs and returns the metrics
+    (``timings.json`` holds where the time went: ``stages``, ``diagrams.runtime.profile``)."""
     config.validate()
     started = time.perf_counter()
     output = Path(config.output_dir)
     output.mkdir(parents=True, exist_ok=True)
     remove_stale_temporaries(output)  # a killed run's half-written files
+    profile = StageProfile()
+    with profile.active():
+        metrics, timings, replays = _run(config, progress)
+    timings["stages"] = profile.summary()
+    timings["wall_seconds"] = time.perf_counter() - started
+    report = _report(metrics, timings) + "\n" + replay_section(replays)
+    return write_job_outputs(output, metrics, timings, yaml_dump_typed(config), report)
+
+
+def _run(config: CartPoleVisionConfig, progress: bool) -> tuple[dict, dict, list]:
+    """The pipeline's stages: ``(metrics, timings, replays)``."""
     torch.set_num_threads(max(1, config.training_threads))
     timings: dict = {"workers": config.workers}
     demonstrations, heldout, frames, heldout_frames = _data(config, timings, progress)
@@ -336,11 +362,13 @@ def run_cartpole_vision(config: CartPoleVisionConfig, progress: bool = True) -> 
         heldout_frames,
     )
     del frames, heldout_frames
-    model, checkpoint, training, rounds = _train(
-        config, observations, demonstrations, timings, progress
-    )
+    with stage("training"):
+        model, checkpoint, training, rounds = _train(
+            config, observations, demonstrations, timings, progress
+        )
     del observations
-    held, uncertainty = _calibration(config, model, heldout_observations, heldout)
+    with stage("calibration"):
+        held, uncertainty = _calibration(config, model, heldout_observations, heldout)
     del heldout_observations
     mu0, sigma0, sweep = threshold.start_and_sweep(uncertainty, config.cem, config.evaluation)
     torch.set_num_threads(1)
@@ -361,10 +389,9 @@ def run_cartpole_vision(config: CartPoleVisionConfig, progress: bool = True) -> 
     object_runs, replays = _closed_loop(
         config, checkpoint, start, sweep, uncertainty, metrics, timings, progress
     )
-    _figures(config, metrics, object_runs, heldout)
-    timings["wall_seconds"] = time.perf_counter() - started
-    report = _report(metrics, timings) + "\n" + replay_section(replays)
-    return write_job_outputs(output, metrics, timings, yaml_dump_typed(config), report)
+    with stage("figures"):
+        _figures(config, metrics, object_runs, heldout)
+    return metrics, timings, replays
 
 
 def _summary(metrics: dict) -> list[str]:

@@ -4,8 +4,9 @@ A job's typed config starts from its defaults, then a YAML file (``--config``; w
 ``--config_name`` one named entry of it, by default of the job's shipped scenarios in
 ``diagrams/scenarios/<job>.yaml``), then inline YAML (``--config_text``), each loaded with
 ``yaml_load_typed``, so an unknown key or a value of the wrong type is an error that names it.
-``--output``, ``--workers`` and ``--quiet`` are the everyday overrides; ``--backend ray
-[--address ADDRESS]`` runs the workers as Ray actors (``diagrams.runtime.backends``);
+``--output``, ``--workers``, ``--device`` and ``--quiet`` are the everyday overrides;
+``--backend ray [--address ADDRESS]`` runs the workers as Ray actors
+(``diagrams.runtime.backends``);
 ``--graphviz FILE`` writes the job's loop as Graphviz (and SVG where ``dot`` exists) and exits.
 """
 
@@ -190,6 +191,11 @@ def parse_job_arguments(argv, description: str, schema: type[Config], job: str):
     parser.add_argument("--workers", type=int, help="rollout processes (default: config)")
     parser.add_argument("--quiet", action="store_true", help="no progress bars")
     parser.add_argument(
+        "--device",
+        help="where the job's networks train: auto (CUDA where present, else the CPU), cpu, "
+        "cuda or cuda:N (default: config's training_device; jobs that have one)",
+    )
+    parser.add_argument(
         "--backend",
         choices=BACKENDS,
         default="process",
@@ -219,6 +225,10 @@ def parse_job_arguments(argv, description: str, schema: type[Config], job: str):
         config.output_dir = args.output
     if args.workers:
         config.workers = args.workers
+    if args.device is not None:
+        if not hasattr(config, "training_device"):
+            parser.error(f"--device: the {job} job has no training_device (it trains on the CPU)")
+        config.training_device = args.device
     return config, args
 
 

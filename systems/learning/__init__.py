@@ -6,8 +6,9 @@ variance, the log-variance head the aleatoric one, and the policy system compare
 one of them) with the switch's threshold.
 
 Modules: ``dropout`` (the layers), ``losses``, ``prediction`` (MC dropout), ``models/`` (MLP,
-DropoutVGG, perception ensemble, perception-then-control), ``training``, ``checkpoints``
-(atomic, weights-only, one registry of model types) and ``protocols`` (what a model offers).
+DropoutVGG, perception ensemble, perception-then-control), ``training``, ``devices`` (where a
+fit runs), ``checkpoints`` (atomic, weights-only, one registry of model types) and
+``protocols`` (what a model offers).
 The names below are re-exported for convenience.
 """
 
@@ -19,6 +20,7 @@ from systems.learning.checkpoints import (
     register_model_type,
     save_checkpoint,
 )
+from systems.learning.devices import DEVICE_NAMES, device_key, resolve_device
 from systems.learning.dropout import (
     ConcreteDropout,
     SpatialConcreteDropout,
@@ -91,4 +93,7 @@ __all__ = [
     "set_regularizers",
     "total_regularization",
     "train_bayesian_policy",
+    "DEVICE_NAMES",
+    "device_key",
+    "resolve_device",
 ]

@@ -10,6 +10,7 @@ import torch
 from torch import nn
 from tqdm import tqdm
 
+from systems.learning.devices import random_devices, resolve_device
 from systems.learning.dropout import (
     concrete_dropout_layers,
     dropout_sampling,
@@ -254,6 +255,7 @@ def train_bayesian_policy(
     config: TrainingConfig,
     seed: int,
     progress: bool = True,
+    device: str | torch.device = "cpu",
 ) -> TrainingResult:
     """Train a concrete-dropout heteroscedastic policy by imitation.
 
@@ -279,6 +281,10 @@ def train_bayesian_policy(
         config: Training hyper-parameters.
         seed: Seed for all randomness.
         progress: Show a tqdm progress bar over epochs.
+        device: Where the fit runs (``systems.learning.devices``: ``"auto"``, ``"cpu"``,
+            ``"cuda"``, ``"cuda:N"``); the trained policy and its snapshots come back on the
+            CPU (a fine-tuned policy's network too). Floating-point results differ between
+            devices; the CPU is the reference.
 
     Returns:
         :class:`TrainingResult`.
@@ -299,16 +305,17 @@ def train_bayesian_policy(
     perm = rng.permutation(n_total)
     train_idx, val_idx = perm[:n_train], perm[n_train:]
     model, scaling = _scaling(model, obs_np, tgt_np, train_idx, config)
-    with torch.random.fork_rng(devices=[]):
+    target = device if isinstance(device, torch.device) else resolve_device(device)
+    with torch.random.fork_rng(devices=random_devices(target)):
         torch.manual_seed(seed)
         core = _build_core(model, config.length_scale**2 / n_train, 2.0 / n_train)
-        trainer = Trainer(core, scaling, config, seed)
+        trainer = Trainer(core.to(target), scaling, config, seed)
         trainer.set_data(obs_np, tgt_np, train_idx, val_idx)
         trainer.fit(progress)
     if trainer.best_state is not None:
         core.load_state_dict(trainer.best_state)
     core.eval()
-    trainer.policy.eval()
+    trainer.policy.eval().to("cpu")
     return TrainingResult(
         model=trainer.policy,
         history=trainer.history,
@@ -321,7 +328,10 @@ def train_bayesian_policy(
         num_val=n_val,
         train_indices=train_idx,
         val_indices=val_idx,
-        snapshots=trainer.snapshots,
+        snapshots={
+            epoch: {name: tensor.cpu() for name, tensor in state.items()}
+            for epoch, state in trainer.snapshots.items()
+        },
     )
 
 

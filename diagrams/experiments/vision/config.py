@@ -24,6 +24,7 @@ from diagrams.tasks.cartpole import CartPoleTask, gym_simulator_config
 from systems.control.mpc import MpcConfig
 from systems.learning import (
     TrainingConfig,
+    resolve_device,
 )
 from systems.perception.camera import CameraObservationConfig
 from systems.perception.novel_object import NovelObjectConfig
@@ -390,6 +391,10 @@ class CartPoleVisionConfig:
         workers: Rollout and rendering processes (results do not depend on it).
         training_threads: Torch threads for training (a config value, not ``workers``:
             floating-point reductions depend on the thread count, results must not).
+        training_device: Where the networks train (``systems.learning.devices``: ``"auto"``
+            is CUDA where present, else the CPU; ``"cpu"``, ``"cuda"``, ``"cuda:N"``). The
+            loop runs them on the CPU; results differ between devices, and the CPU's are the
+            published ones. ``--device`` sets it.
         reuse: Reuse the demonstrations and the trained network when their configs match.
         replays: Write ``replay_<name>.html`` (``diagrams.reports.replays``) for three of the
             novel-object scenario's evaluation trials, the object shown.
@@ -455,6 +460,7 @@ class CartPoleVisionConfig:
     expert_knows_disturbance: bool = True  # as the state job: the expert has the plant's model
     workers: int = 2  # this machine's cores
     training_threads: int = 2  # this machine's cores
+    training_device: str = "auto"
     reuse: bool = True
     replays: bool = True  # Meshcat replays of a hand-over, the learner alone, the expert alone
 
@@ -484,6 +490,7 @@ class CartPoleVisionConfig:
             raise ValueError(
                 f"CartPoleVisionConfig.training_subsample must be an integer >= 1, got {subsample}"
             )
+        resolve_device(self.training_device, f"{owner}.training_device")
         self.learner.validate()
         self.policy.validate()
         self.switch.validate()

@@ -32,6 +32,7 @@ from diagrams.imitation.cloning import (
 )
 from diagrams.runtime.cache import ArtifactCache, settings_key
 from diagrams.runtime.pool import RolloutPool
+from diagrams.runtime.profile import stage
 from diagrams.tasks.cartpole import CartPoleTask
 from diagrams.tasks.cartpole_camera import stack_frames
 from systems.learning import (
@@ -42,6 +43,7 @@ from systems.learning import (
     NormalizedPolicy,
     PerceptionControlPolicy,
     PerceptionEnsemble,
+    device_key,
     load_checkpoint,
     save_checkpoint,
     train_bayesian_policy,
@@ -174,18 +176,20 @@ def image_observations(demonstrations, config: CartPoleVisionConfig, progress: b
     Raises RuntimeError if any frame's label image shows the novel object: the learner must
     never have seen it.
     """
-    rendered = render_frames(
-        demonstrations.states,
-        config.camera,
-        config.plant,
-        check_labels=True,
-        workers=config.workers,
-        progress=progress,
-    )
+    with stage("render"):
+        rendered = render_frames(
+            demonstrations.states,
+            config.camera,
+            config.plant,
+            check_labels=True,
+            workers=config.workers,
+            progress=progress,
+        )
     camera = config.camera
-    observations = stack_frames(
-        rendered.frames, demonstrations.episodes, camera.frames, camera.frame_interval
-    )
+    with stage("stack"):
+        observations = stack_frames(
+            rendered.frames, demonstrations.episodes, camera.frames, camera.frame_interval
+        )
     with_object = int(np.count_nonzero(rendered.novel_object_pixels != 0))
     if with_object:
         raise RuntimeError(f"{with_object} demonstration frames show the novel object")
@@ -200,6 +204,7 @@ def data_key(config: CartPoleVisionConfig, demonstrations) -> str:
         seed=config.training_seed,
         subsample=config.training_subsample,
         threads=config.training_threads,
+        device=device_key(config.training_device),
     )
 
 
@@ -354,6 +359,7 @@ def train_vision_policy(
             config.learner.training,
             seed=config.training_seed,
             progress=progress,
+            device=config.training_device,
         ),
         lambda result: select_weights(config, result, path, config.learner.selection.first_epoch),
     )
@@ -361,18 +367,22 @@ def train_vision_policy(
 
 def render_visits(config: CartPoleVisionConfig, visits: dict, progress: bool) -> np.ndarray:
     """The stacked observations of a round's visited states (no frame may show the object)."""
-    camera = config.camera
-    rendered = render_frames(
-        visits["states"],
-        camera,
-        config.plant,
-        check_labels=True,
-        workers=config.workers,
-        progress=progress,
-    )
-    if np.count_nonzero(rendered.novel_object_pixels != 0):
-        raise RuntimeError("a DAgger frame shows the novel object")
-    return stack_frames(rendered.frames, visits["episodes"], camera.frames, camera.frame_interval)
+    with stage("render"):
+        camera = config.camera
+        rendered = render_frames(
+            visits["states"],
+            camera,
+            config.plant,
+            check_labels=True,
+            workers=config.workers,
+            progress=progress,
+        )
+        if np.count_nonzero(rendered.novel_object_pixels != 0):
+            raise RuntimeError("a DAgger frame shows the novel object")
+    with stage("stack"):
+        return stack_frames(
+            rendered.frames, visits["episodes"], camera.frames, camera.frame_interval
+        )
 
 
 def rounds_of(config: CartPoleVisionConfig) -> Rounds:
@@ -435,6 +445,7 @@ def dagger_stage(
                 learner.dagger_training,
                 seed=config.training_seed + 1 + round_index,
                 progress=progress,
+                device=config.training_device,
             ),
             # The refit may be worse than the network it started from: that one competes too.
             lambda result: select_weights(config, result, path, 1, starting_model=starting_network),

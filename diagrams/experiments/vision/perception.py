@@ -22,6 +22,7 @@ from diagrams.experiments.vision.learners import (
     vgg_config,
 )
 from diagrams.runtime.cache import KEY_ENTRY, settings_key
+from diagrams.runtime.profile import stage
 from diagrams.tasks.cartpole import state_to_observation
 from systems.learning import (
     BayesianMLPConfig,
@@ -77,12 +78,13 @@ def _fit_members(config, stem: str, key: str, fits) -> tuple[list, list]:
     members, summaries = [], []
     output = Path(config.output_dir)
     for member, fit in enumerate(fits):
-        network, summary = fit_or_reuse(
-            _member_path(output, stem, member),
-            _member_key(key, member),
-            config.reuse,
-            fit,
-        )
+        with stage("member"):
+            network, summary = fit_or_reuse(
+                _member_path(output, stem, member),
+                _member_key(key, member),
+                config.reuse,
+                fit,
+            )
         members.append(network)
         summaries.append(summary)
     return members, summaries
@@ -108,6 +110,7 @@ def _fit_controller(config: CartPoleVisionConfig, demonstrations, key: str, prog
             settings.controller_training,
             seed=config.training_seed,
             progress=progress,
+            device=config.training_device,
         ),
     )
 
@@ -141,6 +144,7 @@ def _perception_refit(config: CartPoleVisionConfig, frames, states, members, con
                 settings.dagger_training,
                 seed=seed + 100 * index,
                 progress=progress,
+                device=config.training_device,
             )
             for index, member in enumerate(members)
         ]
@@ -187,12 +191,15 @@ def perception_stage(
             settings.training,
             seed=config.training_seed + 100 * member,
             progress=progress,
+            device=config.training_device,
         )
         for member in range(size)
     ]
-    members, summaries = _fit_members(config, "perception", key, fits)
+    with stage("perception"):
+        members, summaries = _fit_members(config, "perception", key, fits)
     perception_summary = _ensemble_summary(summaries)
-    controller, controller_summary = _fit_controller(config, demonstrations, key, progress)
+    with stage("controller"):
+        controller, controller_summary = _fit_controller(config, demonstrations, key, progress)
     checkpoint = Path(config.output_dir) / "policy.pt"
     if size > 1:
         key = settings_key(fit=key, ensemble_size=size)
@@ -200,15 +207,16 @@ def perception_stage(
     save_checkpoint(checkpoint, model, {KEY_ENTRY: key})
 
     refit = _perception_refit(config, frames, states, members, controller, progress)
-    model, checkpoint, rounds = run_rounds(
-        rounds_of(config),
-        rollout_factory(config),
-        settings.dagger_rounds,
-        (model, checkpoint),
-        key,
-        "perception round",
-        refit,
-    )
+    with stage("dagger"):
+        model, checkpoint, rounds = run_rounds(
+            rounds_of(config),
+            rollout_factory(config),
+            settings.dagger_rounds,
+            (model, checkpoint),
+            key,
+            "perception round",
+            refit,
+        )
     training = {
         "learner": "perception",
         "ensemble_size": size,

@@ -248,6 +248,17 @@ def test_perception_learner_runs_the_whole_job(tmp_path):
     assert model.input_shape == (4, 32, 64) and model.output_dim == 1
     assert metrics["training"]["ensemble_size"] == 2
     assert len(metrics["training"]["perception"]["members"]) == 2
+    # Where the time went, by stage: each member's fit, each round's drive and refit.
+    stages = json.loads((output / "timings.json").read_text())["stages"]
+    assert stages["training/perception/member"]["calls"] == 2
+    assert stages["training/dagger/round/drive"]["calls"] == 1
+    assert stages["training/dagger/round/refit/render"]["calls"] == 1
+    assert stages["training/dagger/round/refit/member"]["calls"] == 2
+    for name in ("frames/render", "threshold_study/cem", "threshold_study/arms", "deployable"):
+        assert stages[name]["seconds"] > 0
+    top = [entry["share"] for path, entry in stages.items() if "/" not in path]
+    assert sum(top) == pytest.approx(1.0)
+    assert "Where the wall time went" in (output / "report.md").read_text()
     assert len(round_0["training"]["members"]) == 2
     for name in (
         "perception.pt",
