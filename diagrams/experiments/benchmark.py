@@ -63,6 +63,9 @@ Each section adds its keys to the file (existing keys from other sections are ke
   ``..._batched_vs_loop_ratio`` is batched over loop, ``..._max_abs_difference`` their largest
   difference.
 
+* ``vision_train_step_ms`` (with its per-sample time, counted GFLOP/s and the
+  ``channels_last`` step beside it): ``diagrams.experiments.vision.benchmark``.
+
 * ``drive_mpc_update_ms``, ``drive_render_ms``, ``drive_expert_realtime_factor`` (and their
   baselines): the driving expert's tick, camera frame and loop
   (``diagrams.experiments.driving.benchmark``).
@@ -95,6 +98,7 @@ from diagrams.builders import MakeClosedLoopDiagram
 from diagrams.disturbances import ParameterChangeFamily
 from diagrams.experiments.driving.benchmark import benchmark_driving
 from diagrams.experiments.switching.benchmark import benchmark_switch
+from diagrams.experiments.vision.benchmark import benchmark_vision_training
 from diagrams.expert_models import ExpertConfig, IdentifiedModel, is_told
 from diagrams.runtime.outputs import write_json
 from diagrams.runtime.pool import RolloutSpec
@@ -535,6 +539,7 @@ SECTIONS = {
     "expert": benchmark_expert,
     "policy": benchmark_policy,
     "vision": benchmark_vision,
+    "vision_training": benchmark_vision_training,
     "ensemble": benchmark_ensemble_trunk,
     "driving": benchmark_driving,
 }

@@ -428,7 +428,8 @@ class Trainer:
                 f"targets have shape ({tgt_np.shape[1]},)"
             )
 
-    def _optimizer(self):
+    def make_optimizer(self):
+        """Adam (multi-tensor) and the configured learning-rate schedule (or None)."""
         config = self.config
         # The multi-tensor ("foreach") step: the same arithmetic per parameter as the per-tensor
         # loop (bit-identical weights, checked over a training run), in fewer tensor operations.
@@ -455,14 +456,14 @@ class Trainer:
         """Epochs until ``max_epochs`` or ``patience`` epochs without a better validation NLL."""
         config = self.config
         generator = torch.Generator(device="cpu").manual_seed(self.seed)
-        optimizer, scheduler = self._optimizer()
+        optimizer, scheduler = self.make_optimizer()
         self.core.train()
         set_dropout_sampling(self.core, True)
         bar = tqdm(range(1, config.max_epochs + 1), disable=not progress, desc="train policy")
         for epoch in bar:
             self.epoch = epoch
             order = torch.randperm(self.x_train.shape[0], generator=generator).to(self.device)
-            loss, nll = self._epoch(order, optimizer, scheduler)
+            loss, nll = self.run_epoch(order, optimizer, scheduler)
             self._record(epoch, loss, nll, optimizer)
             bar.set_postfix(val_nll=f"{self.history.val_nll[-1]:.4f}", best=self.best_epoch)
             if epoch - self.best_epoch >= config.patience:
@@ -470,7 +471,7 @@ class Trainer:
                 break
         bar.close()
 
-    def _epoch(self, order, optimizer, scheduler) -> tuple[float, float]:
+    def run_epoch(self, order, optimizer, scheduler) -> tuple[float, float]:
         """One pass over the shuffled training set; the mean loss and NLL per batch."""
         loss_sum = nll_sum = 0.0
         batches = 0

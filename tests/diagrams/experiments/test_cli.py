@@ -116,6 +116,16 @@ def test_vision_benchmark_reports_its_keys():
     assert results["vision_model"].startswith("untrained")
 
 
+def test_vision_training_benchmark_times_the_default_recipes_step_both_ways():
+    results = benchmark.SECTIONS["vision_training"](steps=2)
+    assert results["vision_train_step_batch"] == 64
+    for key in ("vision_train_step_ms", "vision_train_step_channels_last_ms"):
+        assert results[key] > 0
+    assert results["vision_train_step_gflops"] > 0
+    # The same weights and masks give the same first loss in either memory format.
+    assert results["vision_train_step_channels_last_first_loss_difference"] < 1e-4
+
+
 def test_cartpole_state_repeats_the_pipeline_per_training_seed(tmp_path):
     from diagrams.experiments import cartpole_state
 
