@@ -30,8 +30,9 @@ unconnected: the model's nominal ones). Outputs ``uncertainty`` (3: the risk in 
 where the policy's uncertainty is not finite, so the switch hands over) and ``signals`` (3: the
 policy's total uncertainty, the one-step surprise ``max_i e_i / h`` and the tube's largest
 radius). A numeric parameter ``episode_end`` (s; ``inf``: none) adds the task's terminal limits
-from ``recovery_time`` before it: the learner keeps control only while its forecast reaches
-them before the expert would no longer have time to. The monitor never reads ``t'``.
+at the end: once the end is within the horizon plus ``recovery_time``, the forecast runs to it,
+and the learner keeps control only while it is forecast to meet them there (else the expert
+takes over with at least ``recovery_time`` left). The monitor never reads ``t'``.
 """
 
 import dataclasses
@@ -70,8 +71,11 @@ class ForecastConfig:
             expert plans with stays wrong once the plant changes. An identifying expert's
             settles within a few ticks of motion (the default); for a model nobody corrects
             (nominal, or a stale told one) set the horizon's ticks.
-        recovery_time: How long the expert needs to reach the terminal limits from where a
-            learner leaves it (s): they hold on the forecast from ``episode_end`` minus this.
+        recovery_time: How long the expert needs to reach the terminal limits from anywhere
+            a learner leaves it (s). Once the episode's end is within ``horizon`` plus this,
+            the forecast runs to the end and the terminal limits hold there, where the task
+            judges success: a learner forecast to miss them hands over while the expert still
+            has at least this long.
         path_limits: Limits at every forecast step.
         terminal_limits: The task's success test.
         largest_threshold: The largest threshold a study may learn for this signal: above 1 a
@@ -149,6 +153,7 @@ class RecoverabilityMonitor(LeafSystem):
         self._path = limit_arrays(config.path_limits)
         self._terminal = limit_arrays(config.terminal_limits)
         self._steps = max(1, int(round(config.horizon / self.period)))
+        self._reach = self._steps + int(round(config.recovery_time / self.period))
         self._bound = float(force_limit)
         self._nominal = np.asarray(model.default_parameters(), dtype=float)
         p = self._nominal.size
@@ -207,9 +212,11 @@ class RecoverabilityMonitor(LeafSystem):
             return np.asarray(self._parameters_port.Eval(context), dtype=float)
         return self._nominal
 
-    def forecast(self, context, state: np.ndarray | None = None) -> np.ndarray:
+    def forecast(
+        self, context, state: np.ndarray | None = None, steps: int | None = None
+    ) -> np.ndarray:
         """The learner's forecast from ``state`` (default: the input) with this context's
-        parameters: ``(steps + 1, n)``."""
+        parameters, ``steps`` ticks (default: the horizon's): ``(steps + 1, n)``."""
         state = self._state_port.Eval(context) if state is None else state
         x0 = np.ascontiguousarray(state, dtype=float)
         parameters = np.ascontiguousarray(self.planning_parameters(context))
@@ -218,7 +225,7 @@ class RecoverabilityMonitor(LeafSystem):
             parameters,
             self.period,
             x0,
-            self._steps,
+            self._steps if steps is None else steps,
             self._angles,
             self._bound,
             self._network,
@@ -279,8 +286,8 @@ class RecoverabilityMonitor(LeafSystem):
         if not (np.all(np.isfinite(state)) and np.all(np.isfinite(radius))):
             return math.inf, 0
         start = time.perf_counter()
-        states = self.forecast(context, state)
-        terminal_from, last = self._terminal_steps(context)
+        steps, terminal_from, last = self._span(context)
+        states = self.forecast(context, state, steps)
         tube = radius if self.config.tube else np.zeros_like(radius)
         risk = forecast_risk(
             states, tube, self._path, self._terminal, terminal_from, last, self.config.tube_steps
@@ -288,15 +295,17 @@ class RecoverabilityMonitor(LeafSystem):
         self.forecast_ms.append((time.perf_counter() - start) * 1e3)
         return float(risk), 0
 
-    def _terminal_steps(self, context) -> tuple[int, int]:
-        """``(terminal_from, last)`` of ``forecast_risk`` at this context's time."""
+    def _span(self, context) -> tuple[int, int, int]:
+        """``(steps, terminal_from, last)`` at this context's time: the forecast's ticks, the
+        step the terminal limits hold at (beyond ``last``: none) and the last step that
+        counts. The horizon's ticks while the episode's end is further than the horizon plus
+        ``recovery_time``; then to the end, where the terminal limits hold."""
         end = context.get_numeric_parameter(self._end_index).GetAtIndex(0)
-        if not math.isfinite(end):
-            return self._steps + 1, self._steps
-        now, h = context.get_time(), self.period
-        last = int(np.clip(round((end - now) / h), 0, self._steps))
-        start = int(np.clip(round((end - self.config.recovery_time - now) / h), 0, self._steps + 1))
-        return start, last
+        remaining = (end - context.get_time()) / self.period
+        if not math.isfinite(end) or remaining > self._reach:
+            return self._steps, self._steps + 1, self._steps
+        to_end = max(0, int(round(remaining)))
+        return max(1, to_end), to_end, to_end
 
     def _update(self, context, discrete_state) -> EventStatus:
         start = time.perf_counter()

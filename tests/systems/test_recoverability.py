@@ -93,18 +93,18 @@ def _tick(monitor, context, state, control=0.0, policy=(0.1, 0.1, 0.0)):
     context.SetDiscreteState(monitor.EvalUniquePeriodicDiscreteUpdate(context))
 
 
-def test_the_pole_must_be_up_once_the_expert_could_no_longer_swing_it_up():
+def test_the_pole_must_be_forecast_up_at_the_end_once_the_end_is_in_reach():
     monitor = _monitor(constant_force(0.0), horizon=1.0, recovery_time=1.5, check_every=1)
     hanging, upright = np.array([0.0, 0.0, math.pi, 0.0]), np.zeros(4)
     for state, expected_high in ((hanging, True), (upright, False)):
         context = monitor.CreateDefaultContext()
         monitor.set_episode_end(context, 4.0)
-        context.SetTime(2.0)  # the terminal limits hold from 2.5 s: within the horizon
+        context.SetTime(2.0)  # the end is within the horizon and the recovery time: in reach
         _tick(monitor, context, state)
         assert (monitor.risk(context) > 1.0) == expected_high
         early = monitor.CreateDefaultContext()
         monitor.set_episode_end(early, 4.0)
-        early.SetTime(0.5)  # ... but not from 0.5 s
+        early.SetTime(0.5)  # ... but not from 0.5 s (the expert can still take over later)
         _tick(monitor, early, state)
         assert monitor.risk(early) < 0.01
 
