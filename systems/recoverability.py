@@ -286,7 +286,7 @@ class RecoverabilityMonitor(LeafSystem):
         if not (np.all(np.isfinite(state)) and np.all(np.isfinite(radius))):
             return math.inf, 0
         start = time.perf_counter()
-        steps, terminal_from, last = self._span(context)
+        steps, terminal_from, last = self.forecast_span(context)
         states = self.forecast(context, state, steps)
         tube = radius if self.config.tube else np.zeros_like(radius)
         risk = forecast_risk(
@@ -295,7 +295,7 @@ class RecoverabilityMonitor(LeafSystem):
         self.forecast_ms.append((time.perf_counter() - start) * 1e3)
         return float(risk), 0
 
-    def _span(self, context) -> tuple[int, int, int]:
+    def forecast_span(self, context) -> tuple[int, int, int]:
         """``(steps, terminal_from, last)`` at this context's time: the forecast's ticks, the
         step the terminal limits hold at (beyond ``last``: none) and the last step that
         counts. The horizon's ticks while the episode's end is further than the horizon plus

@@ -109,6 +109,20 @@ def test_the_pole_must_be_forecast_up_at_the_end_once_the_end_is_in_reach():
         assert monitor.risk(early) < 0.01
 
 
+def test_the_terminal_limits_hold_at_the_end_and_not_before_it():
+    # The task judges success at the end: a learner that has the pole up only by then keeps
+    # control; once the end is within the horizon plus the recovery time the forecast runs
+    # to it, so a learner forecast to miss it still leaves the expert the recovery time.
+    monitor = _monitor(constant_force(0.0), horizon=1.0, recovery_time=1.5)
+    context = monitor.CreateDefaultContext()
+    monitor.set_episode_end(context, 4.0)
+    for now, expected in ((0.5, (50, 51, 50)), (1.6, (120, 120, 120)), (3.9, (5, 5, 5))):
+        context.SetTime(now)
+        assert monitor.forecast_span(context) == expected, now
+    monitor.set_episode_end(context, math.inf)
+    assert monitor.forecast_span(context) == (50, 51, 50)
+
+
 def test_the_tube_follows_the_residuals_and_widens_the_risk():
     network = constant_force(0.0)
     with_tube, without = (
