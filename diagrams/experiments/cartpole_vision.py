@@ -73,7 +73,7 @@ from diagrams.imitation.cloning import (
     prediction_metrics,
 )
 from diagrams.reports.deployable_report import plot_deployable
-from diagrams.reports.markdown import fmt, table
+from diagrams.reports.markdown import fmt, stage_lines, table
 from diagrams.reports.replays import replay_section, representative_specs, write_replays
 from diagrams.reports.results_tables import vision_section
 from diagrams.runtime.cli import arms_summary, run_job
@@ -83,7 +83,7 @@ from diagrams.runtime.outputs import (
     write_json,
 )
 from diagrams.runtime.pool import RolloutPool
-from diagrams.runtime.profile import StageProfile, stage, stage_lines
+from diagrams.runtime.profile import StageProfile, stage
 from diagrams.tasks.cartpole import CartPoleTask
 from systems.atomic import remove_stale_temporaries
 from systems.policy import SAMPLING_SCHEMES, uncertainty_columns

@@ -85,19 +85,3 @@ def stage(name: str) -> Iterator[None]:
         return
     with profile.stage(name):
         yield
-
-
-def stage_lines(stages: dict[str, dict]) -> list[str]:
-    """A markdown table of a profile's summary, indented by depth, for a job's report."""
-    from diagrams.reports.markdown import table
-
-    rows = [
-        [
-            "&nbsp;&nbsp;" * path.count("/") + path.rsplit("/", 1)[-1],
-            f"{entry['seconds']:.1f}",
-            str(entry["calls"]),
-            f"{entry['share']:.1%}" if "/" not in path else "",
-        ]
-        for path, entry in stages.items()
-    ]
-    return table(["stage", "seconds", "runs", "share of the job"], rows)

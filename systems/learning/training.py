@@ -281,10 +281,8 @@ def train_bayesian_policy(
         config: Training hyper-parameters.
         seed: Seed for all randomness.
         progress: Show a tqdm progress bar over epochs.
-        device: Where the fit runs (``systems.learning.devices``: ``"auto"``, ``"cpu"``,
-            ``"cuda"``, ``"cuda:N"``); the trained policy and its snapshots come back on the
-            CPU (a fine-tuned policy's network too). Floating-point results differ between
-            devices; the CPU is the reference.
+        device: Where the fit runs (``systems.learning.devices``); the policy and its
+            snapshots come back on the CPU. Other devices give other rounding.
 
     Returns:
         :class:`TrainingResult`.
@@ -328,11 +326,12 @@ def train_bayesian_policy(
         num_val=n_val,
         train_indices=train_idx,
         val_indices=val_idx,
-        snapshots={
-            epoch: {name: tensor.cpu() for name, tensor in state.items()}
-            for epoch, state in trainer.snapshots.items()
-        },
+        snapshots={epoch: _on_cpu(state) for epoch, state in trainer.snapshots.items()},
     )
+
+
+def _on_cpu(state: dict[str, torch.Tensor]) -> dict[str, torch.Tensor]:
+    return {name: tensor.cpu() for name, tensor in state.items()}
 
 
 def _checked_data(observations, targets) -> tuple[np.ndarray, np.ndarray]:

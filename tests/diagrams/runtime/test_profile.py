@@ -4,7 +4,8 @@ import time
 
 import pytest
 
-from diagrams.runtime.profile import StageProfile, stage, stage_lines
+from diagrams.reports.markdown import stage_lines
+from diagrams.runtime.profile import StageProfile, stage
 
 
 def test_nested_and_repeated_stages_add_up_under_their_parents():
