@@ -176,21 +176,9 @@ def image_observations(demonstrations, config: CartPoleVisionConfig, progress: b
     Raises RuntimeError if any frame's label image shows the novel object: the learner must
     never have seen it.
     """
-    with stage("render"):
-        rendered = render_frames(
-            demonstrations.states,
-            config.camera,
-            config.plant,
-            check_labels=True,
-            workers=config.workers,
-            progress=progress,
-        )
-    camera = config.camera
-    with stage("stack"):
-        observations = stack_frames(
-            rendered.frames, demonstrations.episodes, camera.frames, camera.frame_interval
-        )
-    with_object = int(np.count_nonzero(rendered.novel_object_pixels != 0))
+    observations, with_object = _render_and_stack(
+        demonstrations.states, demonstrations.episodes, config, progress
+    )
     if with_object:
         raise RuntimeError(f"{with_object} demonstration frames show the novel object")
     return observations, with_object
@@ -367,22 +355,30 @@ def train_vision_policy(
 
 def render_visits(config: CartPoleVisionConfig, visits: dict, progress: bool) -> np.ndarray:
     """The stacked observations of a round's visited states (no frame may show the object)."""
+    observations, with_object = _render_and_stack(
+        visits["states"], visits["episodes"], config, progress
+    )
+    if with_object:
+        raise RuntimeError("a DAgger frame shows the novel object")
+    return observations
+
+
+def _render_and_stack(states, episodes, config: CartPoleVisionConfig, progress: bool):
+    """``(stacks, frames showing the novel object)``: each state rendered by the job's camera
+    (its label image checked) and stacked per episode as in the loop."""
+    camera = config.camera
     with stage("render"):
-        camera = config.camera
         rendered = render_frames(
-            visits["states"],
+            states,
             camera,
             config.plant,
             check_labels=True,
             workers=config.workers,
             progress=progress,
         )
-        if np.count_nonzero(rendered.novel_object_pixels != 0):
-            raise RuntimeError("a DAgger frame shows the novel object")
     with stage("stack"):
-        return stack_frames(
-            rendered.frames, visits["episodes"], camera.frames, camera.frame_interval
-        )
+        observations = stack_frames(rendered.frames, episodes, camera.frames, camera.frame_interval)
+    return observations, int(np.count_nonzero(rendered.novel_object_pixels != 0))
 
 
 def rounds_of(config: CartPoleVisionConfig) -> Rounds:
