@@ -329,8 +329,8 @@ def _data(config: CartPoleVisionConfig, timings: dict, progress: bool):
         )
     began = time.perf_counter()
     with stage("frames"):
-        frames = image_observations(demonstrations, config, progress)
-        heldout_frames = image_observations(heldout, config, progress)
+        frames = image_observations(demonstrations, config, progress, "demonstrations")
+        heldout_frames = image_observations(heldout, config, progress, "heldout_demonstrations")
     timings["render_seconds"] = time.perf_counter() - began
     return demonstrations, heldout, frames, heldout_frames
 

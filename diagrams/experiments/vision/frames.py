@@ -1,14 +1,18 @@
 """Offline frames of the camera cart-pole: ``render_frames`` renders the frame of each recorded
 state with ``CartPoleCameraObservation`` (the frame is a function of the state alone: the poses of
 cart, pole and rail), in parallel through the runtime's backends; the label image of every
-rendered frame can be checked for novel-object pixels at the same time."""
+rendered frame can be checked for novel-object pixels at the same time. ``cached_frames`` keeps
+them in a file keyed by everything that determines them, so a rerun renders nothing it has."""
 
 import dataclasses
 import functools
+import hashlib
+from pathlib import Path
 
 import numpy as np
 
 from diagrams.runtime.backends import run_ordered
+from diagrams.runtime.cache import ArtifactCache, settings_key
 from diagrams.tasks.cartpole_camera import CartPoleCameraObservation
 from systems.perception.camera import CameraObservationConfig
 from systems.perception.novel_object import NovelObjectSpec
@@ -90,3 +94,47 @@ def render_frames(
     return RenderedFrames(
         np.concatenate([r[0] for r in results]), np.concatenate([r[1] for r in results])
     )
+
+
+def frames_key(
+    states: np.ndarray,
+    camera: CameraObservationConfig,
+    plant_params: CartPoleParams | None,
+    check_labels: bool,
+) -> str:
+    """What the frames of ``states`` depend on: the camera, the plant's geometry, whether labels
+    were counted, the renderer's code (``settings_key`` covers the source) and every state's
+    exact bits (a frame is never reused for a state it was not rendered from)."""
+    states = np.ascontiguousarray(states, dtype=np.float64)
+    digest = hashlib.sha256(f"{states.shape}".encode() + states.tobytes()).hexdigest()
+    return settings_key(
+        camera=camera,
+        plant=CartPoleParams() if plant_params is None else plant_params,
+        check_labels=bool(check_labels),
+        states=digest,
+    )
+
+
+def cached_frames(
+    path: Path,
+    states: np.ndarray,
+    camera: CameraObservationConfig,
+    plant_params: CartPoleParams | None = None,
+    check_labels: bool = True,
+    workers: int = 1,
+    progress: bool = True,
+    reuse: bool = True,
+) -> RenderedFrames:
+    """``render_frames`` of ``states``, kept in ``path`` (compressed ``.npz``, written
+    atomically) under ``frames_key``: a file whose key differs (other states, camera, plant or
+    code) is rendered again and overwritten; ``reuse=False`` always renders."""
+
+    def render() -> dict[str, np.ndarray]:
+        rendered = render_frames(
+            states, camera, plant_params, check_labels, workers=workers, progress=progress
+        )
+        return {"frames": rendered.frames, "novel_object_pixels": rendered.novel_object_pixels}
+
+    key = frames_key(states, camera, plant_params, check_labels)
+    arrays = ArtifactCache(reuse).arrays(Path(path), key, render)
+    return RenderedFrames(arrays["frames"], arrays["novel_object_pixels"])

@@ -25,7 +25,7 @@ from diagrams.experiments.vision.config import (
     EndToEndLearnerConfig,
     VisionNetworkConfig,
 )
-from diagrams.experiments.vision.frames import render_frames
+from diagrams.experiments.vision.frames import cached_frames
 from diagrams.hybrid import MakeHybridRollout
 from diagrams.imitation.cloning import (
     training_summary,
@@ -170,14 +170,15 @@ def vision_loop_picture(config: CartPoleVisionConfig):
     return rollout.loop.diagram
 
 
-def image_observations(demonstrations, config: CartPoleVisionConfig, progress: bool):
-    """Renders every demonstration state; returns ``(observations, frames_with_object)``.
+def image_observations(demonstrations, config: CartPoleVisionConfig, progress: bool, name: str):
+    """Renders every demonstration state (kept in ``<name>_frames.npz``); returns
+    ``(observations, frames_with_object)``.
 
     Raises RuntimeError if any frame's label image shows the novel object: the learner must
     never have seen it.
     """
     observations, with_object = _render_and_stack(
-        demonstrations.states, demonstrations.episodes, config, progress
+        demonstrations.states, demonstrations.episodes, config, progress, name
     )
     if with_object:
         raise RuntimeError(f"{with_object} demonstration frames show the novel object")
@@ -353,28 +354,34 @@ def train_vision_policy(
     )
 
 
-def render_visits(config: CartPoleVisionConfig, visits: dict, progress: bool) -> np.ndarray:
-    """The stacked observations of a round's visited states (no frame may show the object)."""
+def render_visits(
+    config: CartPoleVisionConfig, visits: dict, progress: bool, name: str
+) -> np.ndarray:
+    """The stacked observations of a round's visited states (no frame may show the object;
+    the frames are kept in ``<name>_frames.npz``)."""
     observations, with_object = _render_and_stack(
-        visits["states"], visits["episodes"], config, progress
+        visits["states"], visits["episodes"], config, progress, name
     )
     if with_object:
         raise RuntimeError("a DAgger frame shows the novel object")
     return observations
 
 
-def _render_and_stack(states, episodes, config: CartPoleVisionConfig, progress: bool):
+def _render_and_stack(states, episodes, config: CartPoleVisionConfig, progress: bool, name: str):
     """``(stacks, frames showing the novel object)``: each state rendered by the job's camera
-    (its label image checked) and stacked per episode as in the loop."""
+    (its label image checked; the frames kept in ``<output_dir>/<name>_frames.npz``, reused
+    while their key matches) and stacked per episode as in the loop."""
     camera = config.camera
     with stage("render"):
-        rendered = render_frames(
+        rendered = cached_frames(
+            Path(config.output_dir) / f"{name}_frames.npz",
             states,
             camera,
             config.plant,
             check_labels=True,
             workers=config.workers,
             progress=progress,
+            reuse=config.reuse,
         )
     with stage("stack"):
         observations = stack_frames(rendered.frames, episodes, camera.frames, camera.frame_interval)
@@ -424,7 +431,9 @@ def dagger_stage(
     output = Path(config.output_dir)
 
     def refit(round_index: int, visits: dict, key: str):
-        observation_parts.append(render_visits(config, visits, progress))
+        observation_parts.append(
+            render_visits(config, visits, progress, f"dagger_round_{round_index}")
+        )
         label_parts.append(visits["labels"][:, None])
         network = model_box[0]  # fine-tuned in place, with its observation and force scaling
         starting_network = copy.deepcopy(network)  # a selection candidate the refit leaves

@@ -131,7 +131,7 @@ def _perception_refit(config: CartPoleVisionConfig, frames, states, members, con
     checkpoint = Path(config.output_dir) / "policy.pt"
 
     def refit(round_index: int, visits: dict, round_key: str):
-        frames.append(render_visits(config, visits, progress))
+        frames.append(render_visits(config, visits, progress, f"perception_round_{round_index}"))
         states.append(state_to_observation(visits["states"]))
         round_frames, round_states = np.concatenate(frames), np.concatenate(states)
         seed = config.training_seed + 1 + round_index
