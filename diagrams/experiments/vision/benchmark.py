@@ -14,6 +14,9 @@
   from the same weights and masks (the same arithmetic in another order; the weights then
   drift apart, as Adam's first steps move a weight whose gradient is near zero by the
   learning rate whichever its sign).
+* ``vision_train_step_two_threads_ms`` / ``..._two_threads_speedup``: the default step on two
+  torch threads (what the job's fits use on this machine's two cores) and its speedup over one
+  thread; below 2, two single-threaded fits side by side would do more work per second.
 """
 
 import dataclasses
@@ -75,10 +78,22 @@ def _step(trainer: Trainer, arguments: tuple, step: int) -> tuple[float, float]:
         return time.perf_counter() - began, loss
 
 
+def _two_threads_step_seconds(trainer: Trainer, arguments: tuple, steps: int) -> float:
+    """The median step of ``trainer`` on two torch threads (the caller's count restored)."""
+    threads = torch.get_num_threads()
+    torch.set_num_threads(2)
+    try:
+        return float(np.median([_step(trainer, arguments, s)[0] for s in range(1, steps + 1)]))
+    finally:
+        torch.set_num_threads(threads)
+
+
 def benchmark_vision_training(steps: int = 20) -> dict:
-    """The default recipe's training step, with ``channels_last`` beside it, interleaved."""
+    """The default recipe's training step, with ``channels_last`` beside it, interleaved, and on
+    two threads after them."""
     torch.set_num_threads(1)
-    default, default_arguments = _trainer(channels_last=False, steps=steps + 2)
+    # The default trainer's schedule covers its two-thread steps too.
+    default, default_arguments = _trainer(channels_last=False, steps=2 * steps + 2)
     other, other_arguments = _trainer(channels_last=True, steps=steps + 2)
     with FlopCounterMode(display=False) as counter:
         _, first_loss = _step(default, default_arguments, 0)
@@ -89,6 +104,7 @@ def benchmark_vision_training(steps: int = 20) -> dict:
         times["channels_last"].append(_step(other, other_arguments, step)[0])
     median = {name: float(np.median(values)) for name, values in times.items()}
     batch = default.x_train.shape[0]
+    two_threads = _two_threads_step_seconds(default, default_arguments, steps)
     return {
         "vision_train_step_ms": median["default"] * 1e3,
         "vision_train_step_per_sample_us": median["default"] / batch * 1e6,
@@ -98,4 +114,6 @@ def benchmark_vision_training(steps: int = 20) -> dict:
         "vision_train_step_channels_last_vs_default_ratio": median["channels_last"]
         / median["default"],
         "vision_train_step_channels_last_first_loss_difference": abs(first_loss - other_first_loss),
+        "vision_train_step_two_threads_ms": two_threads * 1e3,
+        "vision_train_step_two_threads_speedup": median["default"] / two_threads,
     }

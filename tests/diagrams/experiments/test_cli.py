@@ -119,7 +119,11 @@ def test_vision_benchmark_reports_its_keys():
 def test_vision_training_benchmark_times_the_default_recipes_step_both_ways():
     results = benchmark.SECTIONS["vision_training"](steps=2)
     assert results["vision_train_step_batch"] == 64
-    for key in ("vision_train_step_ms", "vision_train_step_channels_last_ms"):
+    for key in (
+        "vision_train_step_ms",
+        "vision_train_step_channels_last_ms",
+        "vision_train_step_two_threads_ms",
+    ):
         assert results[key] > 0
     assert results["vision_train_step_gflops"] > 0
     # The same weights and masks give the same first loss in either memory format.
