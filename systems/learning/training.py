@@ -71,6 +71,13 @@ class TrainingConfig:
         loss: ``"heteroscedastic"``: the paper's loss (or beta-NLL, see ``nll_beta``);
             ``"faithful"``: :func:`faithful_heteroscedastic_loss` (``nll_beta`` must be 0),
             for a network whose variance reads its features through a stop-gradient.
+        memory_format: ``"contiguous"``: image batches in torch's default NCHW layout;
+            ``"channels_last"``: the network's convolution weights and the image tensors in
+            NHWC (``torch.channels_last``), where the CPU's convolution and pooling kernels
+            are faster (``safe-mpc-benchmark --sections vision_training``). The same
+            arithmetic summed in another order: the first step's loss agrees to rounding,
+            the weights then drift apart as any two runs' on different hardware would. Only
+            4-D (image) inputs are affected.
     """
 
     validation_fraction: float = 0.2  # standard 80/20 split; enough held-out data for a stable NLL
@@ -87,6 +94,7 @@ class TrainingConfig:
     snapshot_interval: int = 0  # no snapshots: the best validation NLL is returned
     nll_beta: float = 0.0  # the paper's loss
     loss: str = "heteroscedastic"  # the paper's loss
+    memory_format: str = "contiguous"  # torch's default layout
 
     def __post_init__(self) -> None:
         self.validate()
@@ -119,6 +127,7 @@ class TrainingConfig:
         )
         check_between(owner, 0.0, 1.0, nll_beta=self.nll_beta)
         check_choice(owner, "loss", self.loss, ("heteroscedastic", "faithful"))
+        check_choice(owner, "memory_format", self.memory_format, ("contiguous", "channels_last"))
         if self.loss == "faithful" and self.nll_beta != 0:
             raise ValueError(
                 f"{owner}.nll_beta must be 0 with loss 'faithful', got {self.nll_beta!r}"
@@ -393,6 +402,8 @@ class Trainer:
         self.core, self.config, self.seed = core, config, seed
         param = next(core.parameters())
         self.device, self.dtype = param.device, param.dtype
+        if config.memory_format == "channels_last":
+            core.to(memory_format=torch.channels_last)  # only 4-D (convolution) weights change
         self.policy = NormalizedPolicy(core, *scaling).to(self.device)
         self.scaling = scaling
         self.history = TrainingHistory()
@@ -404,7 +415,10 @@ class Trainer:
         self.epoch = 0
 
     def _tensor(self, array: np.ndarray) -> torch.Tensor:
-        return torch.as_tensor(array, dtype=self.dtype, device=self.device)
+        tensor = torch.as_tensor(array, dtype=self.dtype, device=self.device)
+        if tensor.ndim == 4 and self.config.memory_format == "channels_last":
+            return tensor.contiguous(memory_format=torch.channels_last)
+        return tensor
 
     def set_data(self, obs_np, tgt_np, train_idx, val_idx) -> None:
         """Normalised training tensors and raw validation tensors; checks the output shape."""

@@ -192,10 +192,12 @@ class EndToEndLearnerConfig:
             learning_rate=1e-3,
             patience=6,
             observation_normalization="global",
+            memory_format="channels_last",
             snapshot_interval=2,
         )
     )  # CNN epochs are costly on CPU: small batches (more steps per second), early stopping;
-    # images are normalised globally; snapshots every 2 epochs for the closed-loop selection
+    # images are normalised globally; snapshots every 2 epochs for the closed-loop selection;
+    # NHWC, where this CPU's convolutions and pooling are faster
     selection: CheckpointSelectionConfig = dataclasses.field(
         default_factory=CheckpointSelectionConfig
     )
@@ -207,6 +209,7 @@ class EndToEndLearnerConfig:
             learning_rate=5e-4,
             patience=3,
             observation_normalization="global",
+            memory_format="channels_last",
             snapshot_interval=2,
         )
     )  # fine-tuning: the weights start from the last round
@@ -266,10 +269,12 @@ class PerceptionLearnerConfig:
             learning_rate=3e-3,
             patience=6,
             observation_normalization="global",
+            memory_format="channels_last",
             learning_rate_schedule="one_cycle",
             loss="faithful",
         )
-    )  # 6 one-cycle epochs: about 2 minutes on 2 cores; validation NLL still falls at the end
+    )  # 6 one-cycle epochs: about 2 minutes on 2 cores; validation NLL still falls at the end;
+    # NHWC: a step takes 0.73-0.96 of the NCHW one (safe-mpc-benchmark --sections vision_training)
     controller_hidden_sizes: list[int] = dataclasses.field(default_factory=lambda: [256, 256])
     controller_training: TrainingConfig = dataclasses.field(
         default_factory=lambda: TrainingConfig(
@@ -288,6 +293,7 @@ class PerceptionLearnerConfig:
             learning_rate=1.5e-3,
             patience=3,
             observation_normalization="global",
+            memory_format="channels_last",
             learning_rate_schedule="one_cycle",
             loss="faithful",
         )
