@@ -21,12 +21,14 @@ from diagrams.experiments.vision.learners import (
     rounds_of,
     vgg_config,
 )
+from diagrams.experiments.vision.members import MemberFit, fit_members, threads_per_member
 from diagrams.runtime.cache import KEY_ENTRY, settings_key
 from diagrams.runtime.profile import stage
 from diagrams.tasks.cartpole import state_to_observation
 from systems.learning import (
     BayesianMLPConfig,
     DropoutVGG,
+    DropoutVGGConfig,
     PerceptionControlPolicy,
     save_checkpoint,
     train_bayesian_policy,
@@ -50,22 +52,18 @@ def _ensemble_summary(summaries: list[dict]) -> dict:
     }
 
 
-def _perception_factory(config: CartPoleVisionConfig, output_dim: int):
-    """``(weight_regularizer, dropout_regularizer) -> DropoutVGG`` of the perception's network."""
-    settings = config.learner
-
-    def factory(weight_regularizer: float, dropout_regularizer: float) -> DropoutVGG:
-        return DropoutVGG(
-            vgg_config(
-                config,
-                settings.network,
-                output_dim=output_dim,
-                weight_regularizer=weight_regularizer,
-                dropout_regularizer=dropout_regularizer,
-            )
+def _perception_network(
+    template: DropoutVGGConfig, weight_regularizer: float, dropout_regularizer: float
+) -> DropoutVGG:
+    """The perception's ``DropoutVGG`` with the fit's regularisers (a picklable factory, so a
+    member can be fitted in another process)."""
+    return DropoutVGG(
+        dataclasses.replace(
+            template,
+            weight_regularizer=weight_regularizer,
+            dropout_regularizer=dropout_regularizer,
         )
-
-    return factory
+    )
 
 
 def _member_key(key: str, member: int) -> str:
@@ -73,21 +71,22 @@ def _member_key(key: str, member: int) -> str:
     return key if member == 0 else settings_key(fit=key, member=member)
 
 
-def _fit_members(config, stem: str, key: str, fits) -> tuple[list, list]:
-    """Fits (or reuses) each ensemble member: ``fits[m]()`` trains member ``m``."""
-    members, summaries = [], []
+def _fit_members(config, stem: str, key: str, fits, frames, states, progress):
+    """Fits (or reuses) each ensemble member (``fits[m]``, a ``MemberFit``), side by side in
+    ``training_processes`` processes (``diagrams.experiments.vision.members``)."""
     output = Path(config.output_dir)
-    for member, fit in enumerate(fits):
-        with stage("member"):
-            network, summary = fit_or_reuse(
-                _member_path(output, stem, member),
-                _member_key(key, member),
-                config.reuse,
-                fit,
-            )
-        members.append(network)
-        summaries.append(summary)
-    return members, summaries
+    places = [(_member_path(output, stem, m), _member_key(key, m)) for m in range(len(fits))]
+    with stage("members"):
+        return fit_members(
+            fits,
+            frames,
+            states,
+            places,
+            config.training_processes,
+            config.training_threads,
+            config.reuse,
+            progress,
+        )
 
 
 def _fit_controller(config: CartPoleVisionConfig, demonstrations, key: str, progress: bool):
@@ -120,7 +119,10 @@ def _perception_key(config: CartPoleVisionConfig, demonstrations) -> str:
     ensemble reuses them (the ensemble size is left out of the settings)."""
     settings = dataclasses.asdict(config.learner)
     del settings["ensemble_size"]
-    return settings_key(data=data_key(config, demonstrations), perception=settings)
+    threads = threads_per_member(config.training_processes, config.training_threads)
+    return settings_key(
+        data=data_key(config, demonstrations), perception=settings, member_threads=threads
+    )
 
 
 def _perception_refit(config: CartPoleVisionConfig, frames, states, members, controller, progress):
@@ -136,20 +138,13 @@ def _perception_refit(config: CartPoleVisionConfig, frames, states, members, con
         round_frames, round_states = np.concatenate(frames), np.concatenate(states)
         seed = config.training_seed + 1 + round_index
         refits = [
-            functools.partial(
-                train_bayesian_policy,
-                member,
-                round_frames,
-                round_states,
-                settings.dagger_training,
-                seed=seed + 100 * index,
-                progress=progress,
-                device=config.training_device,
-            )
+            MemberFit(member, settings.dagger_training, seed + 100 * index, config.training_device)
             for index, member in enumerate(members)
         ]
         stem = f"perception_round_{round_index}"
-        members[:], round_summaries = _fit_members(config, stem, round_key, refits)
+        members[:], round_summaries = _fit_members(
+            config, stem, round_key, refits, round_frames, round_states, progress
+        )
         composed = PerceptionControlPolicy(as_perception(members), controller)
         save_checkpoint(checkpoint, composed, {KEY_ENTRY: round_key})
         samples = sum(len(part) for part in states)
@@ -181,22 +176,18 @@ def perception_stage(
     states = [state_to_observation(demonstrations.states[keep])]
     size = int(settings.ensemble_size)
     key = _perception_key(config, demonstrations)
-    factory = _perception_factory(config, states[0].shape[1])
+    template = vgg_config(config, settings.network, output_dim=states[0].shape[1])
+    factory = functools.partial(_perception_network, template)
     fits = [
-        functools.partial(
-            train_bayesian_policy,
-            factory,
-            frames[0],
-            states[0],
-            settings.training,
-            seed=config.training_seed + 100 * member,
-            progress=progress,
-            device=config.training_device,
+        MemberFit(
+            factory, settings.training, config.training_seed + 100 * m, config.training_device
         )
-        for member in range(size)
+        for m in range(size)
     ]
     with stage("perception"):
-        members, summaries = _fit_members(config, "perception", key, fits)
+        members, summaries = _fit_members(
+            config, "perception", key, fits, frames[0], states[0], progress
+        )
     perception_summary = _ensemble_summary(summaries)
     with stage("controller"):
         controller, controller_summary = _fit_controller(config, demonstrations, key, progress)

@@ -250,10 +250,10 @@ def test_perception_learner_runs_the_whole_job(tmp_path):
     assert len(metrics["training"]["perception"]["members"]) == 2
     # Where the time went, by stage: each member's fit, each round's drive and refit.
     stages = json.loads((output / "timings.json").read_text())["stages"]
-    assert stages["training/perception/member"]["calls"] == 2
+    assert stages["training/perception/members"]["calls"] == 1  # both members at once
     assert stages["training/dagger/round/drive"]["calls"] == 1
     assert stages["training/dagger/round/refit/render"]["calls"] == 1
-    assert stages["training/dagger/round/refit/member"]["calls"] == 2
+    assert stages["training/dagger/round/refit/members"]["calls"] == 1
     for name in ("frames/render", "threshold_study/cem", "threshold_study/arms", "deployable"):
         assert stages[name]["seconds"] > 0
     top = [entry["share"] for path, entry in stages.items() if "/" not in path]
