@@ -22,6 +22,7 @@
 """
 
 import dataclasses
+import os
 import time
 
 import numpy as np
@@ -78,13 +79,22 @@ def _step(trainer: Trainer, arguments: tuple, step: int) -> tuple[float, float]:
 
 
 def _two_threads_step_seconds(trainer: Trainer, arguments: tuple, steps: int) -> float:
-    """The median step of ``trainer`` on two torch threads (the caller's count restored)."""
+    """The median step of ``trainer`` on two torch threads, the process allowed two cores for
+    it (``safe-mpc-benchmark`` pins itself to one; the caller's threads and cores restored)."""
     threads = torch.get_num_threads()
+    cores = os.sched_getaffinity(0) if hasattr(os, "sched_setaffinity") else None
+    if cores is not None and len(cores) < 2 and (os.cpu_count() or 1) >= 2:
+        try:
+            os.sched_setaffinity(0, set(range(os.cpu_count() or 1)))
+        except OSError:  # the machine does not let this process have them
+            pass
     torch.set_num_threads(2)
     try:
         return float(np.median([_step(trainer, arguments, s)[0] for s in range(1, steps + 1)]))
     finally:
         torch.set_num_threads(threads)
+        if cores is not None:
+            os.sched_setaffinity(0, cores)
 
 
 def benchmark_vision_training(steps: int = 20) -> dict:
