@@ -301,11 +301,11 @@ def fit_or_reuse(
     ``select(result) -> (model, selection summary)`` picks the weights to keep (default: the
     fit's best validation NLL).
     """
-    model, extra = ArtifactCache(reuse).checkpoint(path, key, lambda: _fitted(fit, select))
+    model, extra = ArtifactCache(reuse).checkpoint(path, key, lambda: fitted(fit, select))
     return model, extra["summary"]
 
 
-def _fitted(fit, select) -> tuple[torch.nn.Module, dict]:
+def fitted(fit, select) -> tuple[torch.nn.Module, dict]:
     """Runs ``fit()`` and ``select``; ``(model, {"summary": ...})``."""
     start = time.perf_counter()
     result = fit()

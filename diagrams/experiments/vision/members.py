@@ -14,7 +14,6 @@ run's weights).
 
 import dataclasses
 import tempfile
-import time
 from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
@@ -22,7 +21,7 @@ from typing import Any
 import numpy as np
 import torch
 
-from diagrams.imitation.cloning import training_summary
+from diagrams.experiments.vision.learners import fitted
 from diagrams.runtime.backends import CallEach, run_ordered
 from diagrams.runtime.cache import KEY_ENTRY
 from systems.learning import TrainingConfig, train_bayesian_policy
@@ -62,18 +61,17 @@ def _run(job: _Job) -> tuple[torch.nn.Module, dict]:
         frames, states = np.load(frames, mmap_mode="r"), np.load(states)
     threads = torch.get_num_threads()
     torch.set_num_threads(job.threads)
-    began = time.perf_counter()
+    fit = job.fit
     try:
-        fit = job.fit
-        result = train_bayesian_policy(
-            fit.model, frames, states, fit.training, fit.seed, progress=False, device=fit.device
+        model, extra = fitted(
+            lambda: train_bayesian_policy(
+                fit.model, frames, states, fit.training, fit.seed, progress=False, device=fit.device
+            ),
+            None,
         )
     finally:
         torch.set_num_threads(threads)
-    summary = training_summary(result, time.perf_counter() - began) | {
-        "val_nll_history": [float(v) for v in result.history.val_nll],
-    }
-    return result.model, summary
+    return model, extra["summary"]
 
 
 def _cached(path: Path, key: str, reuse: bool) -> tuple[torch.nn.Module, dict] | None:
