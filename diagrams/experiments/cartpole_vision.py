@@ -263,7 +263,8 @@ def _closed_loop(config, checkpoint, start, sweep, uncertainty, metrics, timings
     config_yaml = yaml_dump_typed(config)
     timings["decision_ms"] = {}
     schemes = [config.policy.sampling]
-    schemes += [s for s in SAMPLING_SCHEMES if s != config.policy.sampling]
+    if config.checks.compare_sampling:
+        schemes += [s for s in SAMPLING_SCHEMES if s != config.policy.sampling]
     object_runs, replays = None, []
     for scheme in schemes:
         factory = functools.partial(build_vision_rollout, str(checkpoint), config_yaml, scheme)
@@ -292,8 +293,10 @@ def _closed_loop(config, checkpoint, start, sweep, uncertainty, metrics, timings
                     )
                 timings["deployable_seconds"] = time.perf_counter() - began
     separation = metrics["uncertainty_separation"]
-    gap = abs(separation["full"]["auroc"] - separation["head"]["auroc"])
-    metrics["fast_scheme_auroc_gap"] = gap
+    if {"full", "head"} <= separation.keys():
+        metrics["fast_scheme_auroc_gap"] = abs(
+            separation["full"]["auroc"] - separation["head"]["auroc"]
+        )
     return object_runs, replays
 
 
@@ -395,11 +398,13 @@ def _run(config: CartPoleVisionConfig, progress: bool) -> tuple[dict, dict, list
 
 
 def _summary(metrics: dict) -> list[str]:
-    separation = metrics["uncertainty_separation"]
+    aurocs = ", ".join(
+        f"{scheme} {values['auroc']:.3f}"
+        for scheme, values in metrics["uncertainty_separation"].items()
+    )
     return [
         f"learner alone (no objects): {metrics['learner_alone']}",
-        f"AUROC full MC {separation['full']['auroc']:.3f},"
-        f" head-only {separation['head']['auroc']:.3f}",
+        f"AUROC by sampling scheme: {aurocs}",
         arms_summary("", metrics["scenario"]),
     ]
 

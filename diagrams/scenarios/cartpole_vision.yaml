@@ -2,29 +2,31 @@
 # Each entry overrides the job's defaults (diagrams.experiments.vision.config.CartPoleVisionConfig); the
 # learner is a typed variant, tagged with its config's name.
 
-# The paper's camera experiment, as `make vision` runs it (the perception learner; under an
-# hour on two cores).
+# The paper's camera experiment, as `make vision` runs it (the perception learner).
 default: {}
 
 # The full-size training and studies (about three hours on two cores): 5 ensemble members,
-# 6 + 3 x 3 epochs on every other tick, 40 DAgger episodes per round, CEM over 8 shared
-# environments, 100 fresh trials per arm, the deployable study on its own trial seeds with
-# 50 trials per family and arm and 200 + 200 calibration trials at a 0.02 tolerance.
+# 6 + 3 x 3 epochs on every other tick, each refit on every frame so far, 40 DAgger episodes
+# per round, CEM over 8 shared environments for 8 episodes, 100 fresh trials per arm, the
+# deployable study on its own trial seeds with 50 trials per family and arm and 200 + 200
+# calibration trials at a 0.02 tolerance.
 full:
   output_dir: results/cartpole_vision_full
   training_subsample: 2
   learner: !PerceptionLearnerConfig
     ensemble_size: 5
+    dagger_replay: null
     dagger_rounds: 3
     training: {max_epochs: 6}
     dagger_training: {max_epochs: 3}
   dagger: {episodes: 40}
-  cem: {environments_per_episode: 8}
+  cem: {environments_per_episode: 8, episodes: 8}
   evaluation: {trials: 100, sweep_points: 8, sweep_trials: 16}
-  checks: {learner_alone_trials: 100, auroc_runs: 24}
+  checks: {learner_alone_trials: 100, auroc_runs: 24, compare_sampling: true}
   deployable:
     objective: {tolerance: 0.02}
     trials: 50
+    safety_trials: 50
     seed: 8675309
     environments_per_episode: 8
     certification: {trials: 200, confirmation_trials: 200, ladder_factors: [0.25, 0.5, 1.0, 2.0]}
@@ -61,11 +63,13 @@ tiny: &tiny
                       observation_normalization: global}
 
 # The end-to-end learner in a few seconds: it has no state estimate, so its switch reads the
-# force's total variance.
+# force's total variance (and its AUROC under both sampling schemes).
 tiny_end_to_end:
   <<: *tiny
   policy: {num_samples: 8, sampling: head, uncertainty_of: control}
   switch: {uncertainty: total}
+  checks: {learner_alone_trials: 2, learner_alone_duration: 1.0, auroc_runs: 2,
+           compare_sampling: true}
   learner: !EndToEndLearnerConfig
     network: {channels: [4, 8, 8], hidden: 16}
     training: {max_epochs: 2, patience: 2, batch_size: 64, observation_normalization: global}

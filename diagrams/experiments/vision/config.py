@@ -80,6 +80,9 @@ class VisionEvaluationConfig:
         auroc_runs: Runs with an object (and their object-free twins) for the AUROC.
         uncertainty_window: Seconds after ``t'`` that count as "after the object appears".
         seed: Seed of these checks (disjoint from CEM's and the arms').
+        compare_sampling: Measure the AUROC under the other sampling scheme too (full MC
+            beside the fast head-only scheme: ``fast_scheme_auroc_gap``); a full-MC decision
+            costs about four head-only ones, so only the named config ``full`` does.
     """
 
     learner_alone_trials: int = 100  # a success rate to within a few points
@@ -87,6 +90,7 @@ class VisionEvaluationConfig:
     auroc_runs: int = 24  # x 200 ticks on each side: thousands of samples per AUROC
     uncertainty_window: float = 1.0  # the object stays; the first second is the hand-over's
     seed: int = 777
+    compare_sampling: bool = False
 
     def validate(self) -> None:
         """Raises ValueError naming the bad field."""
@@ -254,6 +258,11 @@ class PerceptionLearnerConfig:
         ensemble_size: Perceptions trained from different seeds on the same frames, and
             each refit in every round: with more than one the perception is a
             ``PerceptionEnsemble`` (a Monte-Carlo draw is a member and its dropout masks).
+        dagger_replay: What each refit trains on. ``None``: every frame so far (the
+            demonstrations' and every round's visits). A number ``r``: the round's own visits
+            and ``r`` times as many frames drawn without replacement (seeded by the round)
+            from the earlier ones, so a refit's cost follows the round's visits instead of
+            growing with every round, and the new visits weigh as much as all before them.
     """
 
     network: VisionNetworkConfig = dataclasses.field(
@@ -301,6 +310,7 @@ class PerceptionLearnerConfig:
     controller_init_dropout_p: float = 0.1  # concrete dropout learns the rates from here
     ensemble_size: int = 5  # dropout masks read a novel object alike; differently
     # initialised members read it differently, and their disagreement is the signal
+    dagger_replay: float | None = None  # every frame so far
 
     def validate(self) -> None:
         """Raises ValueError naming the bad field."""
@@ -312,6 +322,8 @@ class PerceptionLearnerConfig:
         for index, width in enumerate(self.controller_hidden_sizes):
             check_count(owner, **{f"controller_hidden_sizes[{index}]": width})
         check_probability(owner, controller_init_dropout_p=self.controller_init_dropout_p)
+        if self.dagger_replay is not None:
+            check_positive(owner, dagger_replay=self.dagger_replay)
         self.network.validate(f"{owner}.network")
         for training in (self.training, self.controller_training, self.dagger_training):
             training.validate()
@@ -321,9 +333,11 @@ def vision_deployable() -> DeployableConfig:
     """The camera job's deployable switch: learned over the novel object and a cart-mass
     change, evaluated on those and on a pole-mass change and a late object it was not learned
     on. Sized for the job's default run (each camera rollout renders every tick): 20 trials per
-    family and arm on the paper study's trial seeds (its arms on the novel object are the same
-    rollouts, run once), 60 + 60 calibration trials, and a 0.05 tolerance (the smallest risk
-    that 60 failure-free trials certify at delta 0.05: 0.95^60 = 0.046). The named config
+    family for the two arms the safety verdict compares (the expert alone and the deployable
+    switch) and the first 12 of them for every other arm, on the paper study's trial seeds (its
+    arms on the novel object are the same rollouts, run once), 60 + 60 calibration trials,
+    and a 0.05 tolerance (the smallest risk that 60 failure-free trials certify at delta
+    0.05: 0.95^60 = 0.046). The named config
     ``full`` has 50 trials, 200 + 200 calibration trials and the 0.02 tolerance."""
     families = [
         FamilyConfig("novel object", novel_object=True, weight=1.0),  # the paper's scenario
@@ -336,7 +350,8 @@ def vision_deployable() -> DeployableConfig:
     return DeployableConfig(
         families=families,
         objective=ObjectiveConfig(name="constrained", tolerance=0.05),
-        trials=20,
+        trials=12,
+        safety_trials=20,
         seed=ThresholdEvaluationConfig.seed,
         environments_per_episode=3,
         certification=CertificationConfig(
@@ -349,12 +364,11 @@ def vision_deployable() -> DeployableConfig:
 
 
 def vision_learner() -> PerceptionLearnerConfig:
-    """The camera job's default learner: the perception recipe with 3 ensemble members, 4
-    one-cycle epochs and 2 perception-DAgger rounds of 2 epochs (``full``: 5 members, 6
-    epochs, 3 rounds of 3 epochs)."""
-    learner = PerceptionLearnerConfig(ensemble_size=3, dagger_rounds=2)
-    learner.training.max_epochs = 4
-    learner.dagger_training.max_epochs = 2
+    """The camera job's default learner: the perception recipe with 2 ensemble members (fitted
+    side by side, one per core), 6 one-cycle epochs and 3 perception-DAgger rounds of 3
+    epochs, each refit on the round's visits and as many earlier frames (``full``: 5 members,
+    every refit on all frames so far)."""
+    learner = PerceptionLearnerConfig(ensemble_size=2, dagger_rounds=3, dagger_replay=1.0)
     return learner
 
 
@@ -425,13 +439,11 @@ class CartPoleVisionConfig:
     # with the pivot, +-2.75 m of rail (the track's +-2.4 m and the cart) fill the 64 px, and
     # the pole is drawn 0.16 m thick (~2 px): held-out NLL 2.09 after 14 epochs against 2.15
     # with the default view and a 0.08 m pole
-    training_subsample: int = 4  # ticks 0.02 s apart are near duplicates (full: 2)
+    training_subsample: int = 2  # ticks 0.02 s apart are near duplicates
     learner: PerceptionLearnerConfig | EndToEndLearnerConfig = dataclasses.field(
         default_factory=vision_learner
     )  # the perception learner drives alone far more reliably than the end-to-end one
-    dagger: DaggerConfig = dataclasses.field(
-        default_factory=lambda: DaggerConfig(episodes=20)
-    )  # 8k visited states per round (full: 40 episodes)
+    dagger: DaggerConfig = dataclasses.field(default_factory=DaggerConfig)
     training_seed: int = 0
     policy: PolicyConfig = dataclasses.field(
         default_factory=lambda: PolicyConfig(
@@ -451,9 +463,10 @@ class CartPoleVisionConfig:
     novel_objects: NovelObjectConfig = dataclasses.field(default_factory=NovelObjectConfig)
     cem: CemConfig = dataclasses.field(
         default_factory=lambda: CemConfig(
-            disturbance_time_range=[0.5, 2.0], environments_per_episode=4
+            disturbance_time_range=[0.5, 2.0], environments_per_episode=4, episodes=6
         )
-    )  # the object may appear during the swing-up or once balancing. 4 shared environments
+    )  # the object may appear during the swing-up or once balancing; 6 episodes (full: 8)
+    # of 10 thresholds. 4 shared environments
     # per threshold (full: 8; with 4 and an earlier learner, CEM once settled where the
     # evaluation's mean reward was below expert-only's: the paper's reward is noisy here)
     evaluation: ThresholdEvaluationConfig = dataclasses.field(
@@ -463,7 +476,7 @@ class CartPoleVisionConfig:
     )  # the state job's arms; its grid (0.3 / 3 / 30 N^2) moved to the decades of the
     # switching signal, the state's epistemic variance (held-out quantiles: mu0 0.16)
     checks: VisionEvaluationConfig = dataclasses.field(
-        default_factory=lambda: VisionEvaluationConfig(learner_alone_trials=25, auroc_runs=12)
+        default_factory=lambda: VisionEvaluationConfig(auroc_runs=12)
     )
     deployable: DeployableConfig = dataclasses.field(default_factory=vision_deployable)
     expert_knows_disturbance: bool = True  # as the state job: the expert has the plant's model

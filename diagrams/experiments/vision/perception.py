@@ -125,18 +125,36 @@ def _perception_key(config: CartPoleVisionConfig, demonstrations) -> str:
     )
 
 
+def refit_data(frames: list, states: list, replay: float | None, seed: int):
+    """A refit's ``(frames, states)``: all of ``frames`` and ``states`` (lists of arrays, the
+    round's visits last) with ``replay`` ``None``; else the last part and ``replay`` times its
+    length drawn without replacement from the earlier parts (all of them if fewer), in their
+    order (``PerceptionLearnerConfig.dagger_replay``)."""
+    if replay is None or len(frames) == 1:
+        return np.concatenate(frames), np.concatenate(states)
+    earlier = sum(len(part) for part in frames[:-1])
+    count = min(earlier, int(round(replay * len(frames[-1]))))
+    chosen = np.sort(np.random.default_rng(seed).choice(earlier, size=count, replace=False))
+    earlier_frames, earlier_states = np.concatenate(frames[:-1]), np.concatenate(states[:-1])
+    return (
+        np.concatenate([earlier_frames[chosen], frames[-1]]),
+        np.concatenate([earlier_states[chosen], states[-1]]),
+    )
+
+
 def _perception_refit(config: CartPoleVisionConfig, frames, states, members, controller, progress):
     """The perception rounds' refit: the round's rendered visits are added to ``frames`` and
     their states to ``states``, every member is fine-tuned in place (its image and state
-    scaling kept) and the composed policy is saved to ``policy.pt``."""
+    scaling kept) on what ``refit_data`` picks, and the composed policy is saved to
+    ``policy.pt``."""
     settings = config.learner
     checkpoint = Path(config.output_dir) / "policy.pt"
 
     def refit(round_index: int, visits: dict, round_key: str):
         frames.append(render_visits(config, visits, progress, f"perception_round_{round_index}"))
         states.append(state_to_observation(visits["states"]))
-        round_frames, round_states = np.concatenate(frames), np.concatenate(states)
         seed = config.training_seed + 1 + round_index
+        round_frames, round_states = refit_data(frames, states, settings.dagger_replay, seed)
         refits = [
             MemberFit(member, settings.dagger_training, seed + 100 * index, config.training_device)
             for index, member in enumerate(members)
@@ -147,7 +165,7 @@ def _perception_refit(config: CartPoleVisionConfig, frames, states, members, con
         )
         composed = PerceptionControlPolicy(as_perception(members), controller)
         save_checkpoint(checkpoint, composed, {KEY_ENTRY: round_key})
-        samples = sum(len(part) for part in states)
+        samples = len(round_states)
         return composed, checkpoint, _ensemble_summary(round_summaries), samples
 
     return refit

@@ -189,7 +189,7 @@ def test_cartpole_vision_cli_writes_the_contracted_outputs(tmp_path):
     # labelled by the expert and added to the 75 demonstration frames (every fourth tick).
     (dagger_round,) = metrics["dagger"]
     assert 0 < dagger_round["states_added"] <= 2 * 25
-    assert dagger_round["training_samples"] == 300 // 4 + dagger_round["states_added"]
+    assert dagger_round["training_samples"] == 300 // 2 + dagger_round["states_added"]  # every other tick
     assert 0.0 <= dagger_round["learner_success_rate_before_refit"] <= 1.0
     assert (output / "policy_dagger_0.pt").exists()
     # Closed-loop selection: the fit's epochs (snapshots every 2, and the best NLL) compete on
@@ -203,6 +203,7 @@ def test_cartpole_vision_cli_writes_the_contracted_outputs(tmp_path):
     assert 0 in [row["epoch"] for row in refit["candidates"]]
     assert not [p for p in output.iterdir() if "candidate" in p.name]
     assert set(metrics["uncertainty_separation"]) == {"full", "head"}
+    assert 0.0 <= metrics["fast_scheme_auroc_gap"] <= 1.0
     for values in metrics["uncertainty_separation"].values():
         assert 0.0 <= values["auroc"] <= 1.0
     arms = metrics["scenario"]["arms"]
@@ -237,10 +238,11 @@ def test_perception_learner_runs_the_whole_job(tmp_path):
     assert metrics["training"]["learner"] == "perception"
     assert metrics["training"]["perception"]["best_epoch"] == 1
     (round_0,) = metrics["dagger"]
-    # 2 learner episodes of 0.5 s (25 ticks each, or fewer off the rail), rendered and added
-    # to the 75 demonstration frames (every fourth tick) with their states as targets.
+    # 2 learner episodes of 0.5 s (25 ticks each, or fewer off the rail), rendered; the refit
+    # trains on them and as many of the 150 demonstration frames (every other tick), with
+    # their states as targets (dagger_replay 1).
     assert 0 < round_0["states_added"] <= 2 * 25
-    assert round_0["training_samples"] == 300 // 4 + round_0["states_added"]
+    assert round_0["training_samples"] == 2 * round_0["states_added"]
     assert metrics["training_frames_with_object"] == 0
     model, _ = load_checkpoint(output / "policy.pt")
     assert isinstance(model, PerceptionControlPolicy)
@@ -273,7 +275,8 @@ def test_perception_learner_runs_the_whole_job(tmp_path):
     # the same signal, so every AUROC is of that signal.
     assert metrics["initial_distribution"]["mu0"] > 0
     assert 0.0 <= metrics["learner_alone_success_rate"] <= 1.0
-    assert set(metrics["uncertainty_separation"]) == {"full", "head"}
+    assert set(metrics["uncertainty_separation"]) == {"head"}  # one scheme unless compared
+    assert "fast_scheme_auroc_gap" not in metrics
     assert not [p for p in output.iterdir() if p.name.startswith(".")]
     # The deployable switch: learned over the object and a mass change, the peers beside it.
     from diagrams.algorithms.rules import arm_names
