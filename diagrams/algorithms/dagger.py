@@ -39,6 +39,9 @@ class Rounds:
         disturbance_time_range: ``t'`` window of the specs (nothing happens at ``t'``).
         workers: Rollout processes.
         reuse: Reuse a round's saved visits when its key matches.
+        expert_labels: The expert labels every visited state (``labels``: a learner of the
+            expert's controls needs them). ``False`` for a learner whose refit needs only the
+            states (the camera job's perception learns the state itself): no label solves.
     """
 
     output_dir: Path
@@ -48,6 +51,7 @@ class Rounds:
     disturbance_time_range: tuple[float, float]
     workers: int
     reuse: bool = True
+    expert_labels: bool = True
 
 
 def learner_visits(
@@ -60,7 +64,8 @@ def learner_visits(
 ) -> dict[str, np.ndarray]:
     """One round's data: the learner drives alone, the expert labels what it visited.
 
-    Saved to ``path`` (``states``, ``labels``, ``episodes``, ``success``) and reused when its
+    Saved to ``path`` (``states``, ``labels`` unless ``rounds.expert_labels`` is off,
+    ``episodes``, ``success``) and reused when its
     key matches. ``factory(checkpoint)`` builds a worker's rollout (picklable).
     """
     return ArtifactCache(rounds.reuse).arrays(
@@ -69,7 +74,9 @@ def learner_visits(
 
 
 def _drive(rounds: Rounds, factory, checkpoint: Path, index: int) -> dict[str, np.ndarray]:
-    """Round ``index``'s learner-alone episodes, relabelled by the expert."""
+    """Round ``index``'s learner-alone episodes, relabelled by the expert (if
+    ``rounds.expert_labels``)."""
+    probe = "relabel" if rounds.expert_labels else "trajectory"
     specs = [
         RolloutSpec(
             threshold=math.inf,
@@ -77,21 +84,22 @@ def _drive(rounds: Rounds, factory, checkpoint: Path, index: int) -> dict[str, n
             disturbance=None,
             disturbance_time_range=tuple(rounds.disturbance_time_range),
             duration=rounds.duration,
-            probes=("relabel",),
+            probes=(probe,),
         )
         for episode in range(rounds.episodes)
     ]
     with RolloutPool(functools.partial(factory, str(checkpoint)), rounds.workers) as pool:
         outcomes = pool.map(specs)
-    visits = [o.probes["relabel"] for o in outcomes]
+    visits = [o.probes[probe] for o in outcomes]
     data = {
         "states": np.concatenate([v["states"] for v in visits]),
-        "labels": np.concatenate([v["labels"] for v in visits]),
         "episodes": np.concatenate(
             [np.full(len(v["states"]), episode) for episode, v in enumerate(visits)]
         ),
         "success": np.array([o.success for o in outcomes]),
     }
+    if rounds.expert_labels:
+        data["labels"] = np.concatenate([v["labels"] for v in visits])
     return data
 
 
@@ -103,6 +111,7 @@ def _where(rounds: Rounds) -> dict:
         "episodes": rounds.episodes,
         "duration": rounds.duration,
         "disturbance_time_range": list(rounds.disturbance_time_range),
+        "expert_labels": rounds.expert_labels,
     }
 
 

@@ -332,7 +332,9 @@ def _data(config: CartPoleVisionConfig, timings: dict, progress: bool):
         )
     began = time.perf_counter()
     with stage("frames"):
-        frames = image_observations(demonstrations, config, progress, "demonstrations")
+        frames = image_observations(
+            demonstrations, config, progress, "demonstrations", config.training_subsample
+        )
         heldout_frames = image_observations(heldout, config, progress, "heldout_demonstrations")
     timings["render_seconds"] = time.perf_counter() - began
     return demonstrations, heldout, frames, heldout_frames

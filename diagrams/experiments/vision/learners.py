@@ -23,6 +23,7 @@ from diagrams.algorithms.threshold import (
 from diagrams.experiments.vision.config import (
     CartPoleVisionConfig,
     EndToEndLearnerConfig,
+    PerceptionLearnerConfig,
     VisionNetworkConfig,
 )
 from diagrams.experiments.vision.frames import cached_frames
@@ -34,7 +35,7 @@ from diagrams.runtime.cache import ArtifactCache, settings_key
 from diagrams.runtime.pool import RolloutPool
 from diagrams.runtime.profile import stage
 from diagrams.tasks.cartpole import CartPoleTask
-from diagrams.tasks.cartpole_camera import stack_frames
+from diagrams.tasks.cartpole_camera import stack_frames, stack_indices
 from systems.learning import (
     BayesianMLP,
     BayesianMLPConfig,
@@ -170,19 +171,24 @@ def vision_loop_picture(config: CartPoleVisionConfig):
     return rollout.loop.diagram
 
 
-def image_observations(demonstrations, config: CartPoleVisionConfig, progress: bool, name: str):
-    """Renders every demonstration state (kept in ``<name>_frames.npz``); returns
-    ``(observations, frames_with_object)``.
+def image_observations(
+    demonstrations, config: CartPoleVisionConfig, progress: bool, name: str, subsample: int = 1
+):
+    """The stacked observations of every ``subsample``-th demonstration state, as
+    ``[::subsample]`` keeps them: only the frames those stacks hold are rendered (kept in
+    ``<name>_frames.npz``); returns ``(observations, frames_with_object)``.
 
     Raises RuntimeError if any frame's label image shows the novel object: the learner must
     never have seen it.
     """
-    observations, with_object = _render_and_stack(
-        demonstrations.states, demonstrations.episodes, config, progress, name
-    )
+    camera = config.camera
+    stacks = stack_indices(demonstrations.episodes, camera.frames, camera.frame_interval)
+    stacks = stacks[::subsample]
+    needed, positions = np.unique(stacks, return_inverse=True)
+    rendered, with_object = _rendered(demonstrations.states[needed], config, progress, name)
     if with_object:
         raise RuntimeError(f"{with_object} demonstration frames show the novel object")
-    return observations, with_object
+    return rendered.frames[positions.reshape(stacks.shape)], with_object
 
 
 def data_key(config: CartPoleVisionConfig, demonstrations) -> str:
@@ -321,7 +327,8 @@ def fitted(fit, select) -> tuple[torch.nn.Module, dict]:
 def train_vision_policy(
     config: CartPoleVisionConfig, observations: np.ndarray, demonstrations, path: Path, progress
 ):
-    """Trains (or reuses) the DropoutVGG on every ``training_subsample``-th demonstration tick.
+    """Trains (or reuses) the DropoutVGG on every ``training_subsample``-th demonstration tick
+    (``observations`` holds those ticks' stacks only, ``image_observations``).
 
     Returns ``(model, training summary)``.
     """
@@ -343,7 +350,7 @@ def train_vision_policy(
         config.reuse,
         lambda: train_bayesian_policy(
             factory,
-            observations[keep],
+            observations,
             demonstrations.controls[keep],
             config.learner.training,
             seed=config.training_seed,
@@ -367,29 +374,37 @@ def render_visits(
     return observations
 
 
-def _render_and_stack(states, episodes, config: CartPoleVisionConfig, progress: bool, name: str):
-    """``(stacks, frames showing the novel object)``: each state rendered by the job's camera
-    (its label image checked; the frames kept in ``<output_dir>/<name>_frames.npz``, reused
-    while their key matches) and stacked per episode as in the loop."""
-    camera = config.camera
+def _rendered(states, config: CartPoleVisionConfig, progress: bool, name: str):
+    """``(RenderedFrames, frames showing the novel object)`` of ``states``, each rendered by the
+    job's camera with its label image checked (the frames kept in
+    ``<output_dir>/<name>_frames.npz``, reused while their key matches)."""
     with stage("render"):
         rendered = cached_frames(
             Path(config.output_dir) / f"{name}_frames.npz",
             states,
-            camera,
+            config.camera,
             config.plant,
             check_labels=True,
             workers=config.workers,
             progress=progress,
             reuse=config.reuse,
         )
+    return rendered, int(np.count_nonzero(rendered.novel_object_pixels != 0))
+
+
+def _render_and_stack(states, episodes, config: CartPoleVisionConfig, progress: bool, name: str):
+    """``(stacks, frames showing the novel object)``: each state rendered (``_rendered``) and
+    stacked per episode as in the loop."""
+    rendered, with_object = _rendered(states, config, progress, name)
+    camera = config.camera
     with stage("stack"):
         observations = stack_frames(rendered.frames, episodes, camera.frames, camera.frame_interval)
-    return observations, int(np.count_nonzero(rendered.novel_object_pixels != 0))
+    return observations, with_object
 
 
 def rounds_of(config: CartPoleVisionConfig) -> Rounds:
-    """The DAgger settings of ``config`` for ``run_rounds``."""
+    """The DAgger settings of ``config`` for ``run_rounds``: the perception learner's rounds
+    need no expert labels (its targets are the visited states)."""
     dagger = config.dagger
     return Rounds(
         output_dir=Path(config.output_dir),
@@ -399,6 +414,7 @@ def rounds_of(config: CartPoleVisionConfig) -> Rounds:
         disturbance_time_range=tuple(config.cem.disturbance_time_range),
         workers=config.workers,
         reuse=config.reuse,
+        expert_labels=not isinstance(config.learner, PerceptionLearnerConfig),
     )
 
 
@@ -426,7 +442,7 @@ def dagger_stage(
     dagger = config.dagger
     dagger.validate()
     keep = slice(None, None, config.training_subsample)
-    observation_parts = [observations[keep]]
+    observation_parts = [observations]
     label_parts = [np.asarray(demonstrations.controls[keep], dtype=float)]
     output = Path(config.output_dir)
 

@@ -190,7 +190,7 @@ def perception_stage(
     settings.validate()
     config.dagger.validate()
     keep = slice(None, None, config.training_subsample)
-    frames = [observations[keep]]
+    frames = [observations]  # the kept ticks' stacks only (image_observations)
     states = [state_to_observation(demonstrations.states[keep])]
     size = int(settings.ensemble_size)
     key = _perception_key(config, demonstrations)

@@ -189,9 +189,13 @@ def test_cartpole_vision_cli_writes_the_contracted_outputs(tmp_path):
     # labelled by the expert and added to the 75 demonstration frames (every fourth tick).
     (dagger_round,) = metrics["dagger"]
     assert 0 < dagger_round["states_added"] <= 2 * 25
-    assert dagger_round["training_samples"] == 300 // 2 + dagger_round["states_added"]  # every other tick
+    assert (
+        dagger_round["training_samples"] == 300 // 2 + dagger_round["states_added"]
+    )  # every other tick
     assert 0.0 <= dagger_round["learner_success_rate_before_refit"] <= 1.0
     assert (output / "policy_dagger_0.pt").exists()
+    visits = np.load(output / "dagger_round_0.npz")  # the end-to-end refit learns the labels
+    assert visits["labels"].shape == (dagger_round["states_added"],)
     # Closed-loop selection: the fit's epochs (snapshots every 2, and the best NLL) compete on
     # 2 learner-alone runs; the refit also against the network it started from (epoch 0).
     selection = metrics["training"]["selection"]
@@ -243,6 +247,8 @@ def test_perception_learner_runs_the_whole_job(tmp_path):
     # their states as targets (dagger_replay 1).
     assert 0 < round_0["states_added"] <= 2 * 25
     assert round_0["training_samples"] == 2 * round_0["states_added"]
+    # Its targets are the visited states: the expert labels none of them.
+    assert "labels" not in np.load(output / "perception_round_0.npz").files
     assert metrics["training_frames_with_object"] == 0
     model, _ = load_checkpoint(output / "policy.pt")
     assert isinstance(model, PerceptionControlPolicy)

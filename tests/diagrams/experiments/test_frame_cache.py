@@ -60,3 +60,41 @@ def test_the_key_covers_the_camera_the_plant_the_labels_and_every_bit_of_the_sta
         frames_key(STATES, CAMERA, None, False),
     ]
     assert key not in others and len(set(others)) == len(others)
+
+
+def test_subsampled_demonstrations_render_only_the_frames_their_stacks_hold(tmp_path, monkeypatch):
+    import types
+
+    from diagrams.experiments.vision import frames as frames_module
+    from diagrams.experiments.vision.config import CartPoleVisionConfig
+    from diagrams.experiments.vision.learners import image_observations
+    from diagrams.tasks.cartpole_camera import stack_frames
+
+    rng = np.random.default_rng(3)
+    episodes = np.repeat([0, 1], [13, 9])
+    states = np.column_stack(
+        [rng.uniform(-1, 1, 22), np.zeros(22), rng.uniform(-3, 3, 22), np.zeros(22)]
+    )
+    demonstrations = types.SimpleNamespace(states=states, episodes=episodes)
+    config = CartPoleVisionConfig(output_dir=str(tmp_path), workers=1)
+    config.camera.frames, config.camera.frame_interval = 3, 2
+    every = render_frames(states, config.camera, config.plant, progress=False).frames
+    rendered = []
+    real = frames_module.render_frames
+
+    def counting(states, *args, **kwargs):
+        rendered.append(len(states))
+        return real(states, *args, **kwargs)
+
+    monkeypatch.setattr(frames_module, "render_frames", counting)
+    for subsample in (1, 2, 3):
+        observations, with_object = image_observations(
+            demonstrations, config, False, f"demo_{subsample}", subsample
+        )
+        expected = stack_frames(every, episodes, 3, 2)[::subsample]
+        np.testing.assert_array_equal(observations, expected)  # what the loop's stack holds
+        assert with_object == 0
+    # Every other tick with an even frame spacing needs only every other tick of each episode
+    # (the second episode starts on an odd tick: its first frame and odd ticks 1, 3, 5, 7).
+    assert rendered[:2] == [22, 7 + 5]
+    assert rendered[2] < 22
