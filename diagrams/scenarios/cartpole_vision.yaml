@@ -53,6 +53,7 @@ tiny: &tiny
     rules: {conformal_episodes: 2}
     detection_trials: 2
     trials: 2
+    safety_trials: 2
   learner: !PerceptionLearnerConfig
     training: {max_epochs: 1, patience: 1, batch_size: 64, observation_normalization: global}
     controller_hidden_sizes: [16]
