@@ -1,8 +1,10 @@
 """The vision pipeline: camera observation box, offline rendering, the novel-object guarantee,
 the fast sampling scheme in the policy system and the vision experiment's CLI (tiny config)."""
 
+import dataclasses
 import json
 import math
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -233,7 +235,7 @@ def test_cartpole_vision_cli_writes_the_contracted_outputs(tmp_path):
     assert not [p for p in output.iterdir() if p.name.startswith(".")]
 
 
-def test_perception_learner_runs_the_whole_job(tmp_path):
+def test_perception_learner_runs_the_whole_job(tmp_path, monkeypatch):
     # The default learner: a DropoutVGG perception fitted on the states of the rendered
     # frames, a Bayesian MLP controller on the expert's force, one perception DAgger round.
     from systems.learning import PerceptionControlPolicy, PerceptionEnsemble, load_checkpoint
@@ -284,6 +286,7 @@ def test_perception_learner_runs_the_whole_job(tmp_path):
     assert set(metrics["uncertainty_separation"]) == {"head"}  # one scheme unless compared
     assert "fast_scheme_auroc_gap" not in metrics
     assert not [p for p in output.iterdir() if p.name.startswith(".")]
+    _check_rounds_drive_without_expert_labels(output, tmp_path, monkeypatch)
     # The deployable switch: learned over the object and a mass change, the peers beside it.
     from diagrams.algorithms.rules import arm_names
     from diagrams.experiments.vision.learners import VISION_LOOPS
@@ -303,3 +306,33 @@ def test_perception_learner_runs_the_whole_job(tmp_path):
     assert set(deployable["detection"]) == {"novel object", "cart_mass=0.1"}
     assert (output / "deployable.png").stat().st_size > 5_000
     assert "mixture CEM, certified (ours)" in (output / "report.md").read_text()
+
+
+def _check_rounds_drive_without_expert_labels(output, tmp_path, monkeypatch):
+    """The perception's refit learns the visited states: its rounds must not spend a label
+    solve per visited state (the end-to-end learner's must, and do: labels are saved)."""
+    from diagrams.algorithms.dagger import learner_visits
+    from diagrams.experiments.vision.config import CartPoleVisionConfig
+    from diagrams.experiments.vision.learners import rollout_factory, rounds_of
+    from diagrams.runtime.cli import load_config
+    from systems.control.mpc import DdpMpcController
+
+    scenarios = Path(__file__).parents[3] / "diagrams" / "scenarios" / "cartpole_vision.yaml"
+    config = load_config(CartPoleVisionConfig, str(scenarios), "tiny", "")
+    config.output_dir = str(output)
+    rounds = dataclasses.replace(rounds_of(config), episodes=1, duration=0.2, reuse=False)
+    assert not rounds.expert_labels
+
+    def no_labels(self, states):
+        raise AssertionError("the expert labelled a perception round's visits")
+
+    monkeypatch.setattr(DdpMpcController, "label_states", no_labels)
+    visits = learner_visits(
+        rounds, rollout_factory(config), output / "policy.pt", 5, tmp_path / "r.npz", "k"
+    )
+    assert len(visits["states"]) > 0 and "labels" not in visits
+    labelled = dataclasses.replace(rounds, expert_labels=True)
+    with pytest.raises(AssertionError, match="labelled"):
+        learner_visits(
+            labelled, rollout_factory(config), output / "policy.pt", 5, tmp_path / "s.npz", "k"
+        )
