@@ -337,8 +337,8 @@ def vision_deployable() -> DeployableConfig:
     switch) and the first 12 of them for every other arm, on the paper study's trial seeds (its
     arms on the novel object are the same rollouts, run once), 60 + 60 calibration trials,
     and a 0.05 tolerance (the smallest risk that 60 failure-free trials certify at delta
-    0.05: 0.95^60 = 0.046). The named config
-    ``full`` has 50 trials, 200 + 200 calibration trials and the 0.02 tolerance."""
+    0.05: 0.95^60 = 0.046). The named config ``full`` has 50 trials, 200 + 200 calibration
+    trials and the 0.02 tolerance."""
     families = [
         FamilyConfig("novel object", novel_object=True, weight=1.0),  # the paper's scenario
         FamilyConfig("cart_mass=0.1", {"cart_mass": 0.1}, weight=1.0),  # the state job's hardest
@@ -368,8 +368,7 @@ def vision_learner() -> PerceptionLearnerConfig:
     side by side, one per core), 6 one-cycle epochs and 3 perception-DAgger rounds of 3
     epochs, each refit on the round's visits and as many earlier frames (``full``: 5 members,
     every refit on all frames so far)."""
-    learner = PerceptionLearnerConfig(ensemble_size=2, dagger_rounds=3, dagger_replay=1.0)
-    return learner
+    return PerceptionLearnerConfig(ensemble_size=2, dagger_rounds=3, dagger_replay=1.0)
 
 
 @dataclasses.dataclass

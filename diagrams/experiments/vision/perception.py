@@ -135,10 +135,19 @@ def refit_data(frames: list, states: list, replay: float | None, seed: int):
     earlier = sum(len(part) for part in frames[:-1])
     count = min(earlier, int(round(replay * len(frames[-1]))))
     chosen = np.sort(np.random.default_rng(seed).choice(earlier, size=count, replace=False))
-    earlier_frames, earlier_states = np.concatenate(frames[:-1]), np.concatenate(states[:-1])
+    # Each earlier part's picks, taken from the part itself (no copy of every earlier frame).
+    starts = np.cumsum([0] + [len(part) for part in frames[:-1]])
+    picks = [
+        chosen[(chosen >= a) & (chosen < b)] - a
+        for a, b in zip(starts[:-1], starts[1:], strict=True)
+    ]
     return (
-        np.concatenate([earlier_frames[chosen], frames[-1]]),
-        np.concatenate([earlier_states[chosen], states[-1]]),
+        np.concatenate(
+            [part[p] for part, p in zip(frames[:-1], picks, strict=True)] + [frames[-1]]
+        ),
+        np.concatenate(
+            [part[p] for part, p in zip(states[:-1], picks, strict=True)] + [states[-1]]
+        ),
     )
 
 
