@@ -46,17 +46,23 @@ from systems.learning import (
     mc_predict,
     mc_predict_head,
 )
+from systems.learning.perception_sampling import stacked_sampler
 from systems.learning.protocols import StateEstimate, TrunkAndHead
 
 SAMPLING_SCHEMES = {"full": mc_predict, "head": mc_predict_head}
 """The Monte-Carlo schemes ``PolicyConfig.sampling`` selects."""
 
 
-def _bound_scheme(sampling: str, model: torch.nn.Module):
+def _bound_scheme(sampling: str, model: torch.nn.Module, reference: bool = False):
     """``SAMPLING_SCHEMES[sampling]`` bound to ``model``: ``(x, num_samples) -> MCPrediction``
-    (the full scheme looks the model's layers up once, not at every decision)."""
+    (the full scheme looks the model's layers up once, not at every decision). The fast
+    scheme runs a camera policy's perception members side by side
+    (:class:`StackedPerceptionSampler`) where the model allows it, unless ``reference``."""
     if sampling == "full":
         return MonteCarloDropout(model)
+    stacked = None if reference else stacked_sampler(model)
+    if stacked is not None:
+        return stacked
     return functools.partial(SAMPLING_SCHEMES[sampling], model)
 
 
@@ -195,6 +201,9 @@ class BayesianPolicy(LeafSystem):
             (default ``(observation_size,)``; an image stack passes e.g. ``(frames, H, W)``).
         num_controls: The controls the model supplies (e.g. the rally car's steering: 1 of the
             car's 2).
+        reference_sampling: The fast scheme member after member (``mc_predict_head``) even
+            where the members can run side by side: the reference the stacked pass is
+            compared with (the same estimator; other random numbers).
     """
 
     def __init__(
@@ -204,6 +213,7 @@ class BayesianPolicy(LeafSystem):
         config: PolicyConfig | None = None,
         observation_shape: tuple[int, ...] | None = None,
         num_controls: int = 1,
+        reference_sampling: bool = False,
     ) -> None:
         super().__init__()
         self.config = PolicyConfig() if config is None else config
@@ -220,7 +230,7 @@ class BayesianPolicy(LeafSystem):
         self._scale = tuple(float(s) for s in scale) if scale else None
         self.model = model
         self.model.eval()
-        self._predict = _bound_scheme(self.config.sampling, model)
+        self._predict = _bound_scheme(self.config.sampling, model, reference_sampling)
         if self.config.sampling == "head" and not _has_trunk_and_head(model):
             raise ValueError(
                 "PolicyConfig.sampling 'head' needs a model with a convolutional trunk and a "

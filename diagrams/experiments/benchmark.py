@@ -49,7 +49,11 @@ Each section adds its keys to the file (existing keys from other sections are ke
 
 * ``vision_decision_ms``: median of one camera decision with the fast scheme: a new state
   rendered (``RenderEngineVtk``, EGL) and stacked, then K = 32 samples with the trunk once and MC
-  over the dropout head (``PolicyConfig.sampling = "head"``).
+  over the dropout head (``PolicyConfig.sampling = "head"``), the perception members side by
+  side (``StackedPerceptionSampler``).
+* ``vision_decision_members_in_turn_ms`` / ``vision_decision_stacked_vs_in_turn_ratio``: the
+  same decision member after member (``mc_predict_head``, the reference pass), interleaved
+  with the stacked one on the same states, and the stacked over it.
 * ``vision_decision_full_mc_ms``: the same decision with full MC dropout (32 whole passes).
 * ``vision_head_vs_full_mc_speedup``: their ratio (same states, same process).
 * ``vision_episode_realtime_factor``: simulated over wall seconds of an 8 s learner-only episode
@@ -357,6 +361,31 @@ def _vision_model(checkpoint: str | None):
     return model, f"untrained {type(model).__name__} of the vision experiment's default learner"
 
 
+def _decision_times(policies: dict, states, state_port, observation_port, context) -> dict:
+    """Median (and p90) ms of render and stack plus each policy's decision, per key of
+    ``policies``, on the same states with the policies interleaved (machine drift falls on
+    all of them alike); ``vision_render_and_stack_ms`` is the render and stack alone."""
+    times = {key: [] for key in ("vision_render_and_stack_ms", *policies)}
+    for index, state in enumerate(states):
+        start = time.perf_counter()
+        state_port.FixValue(context, state)
+        observation = observation_port.Eval(context)
+        render = (time.perf_counter() - start) * 1e3
+        decisions = {}
+        for key, policy in policies.items():
+            start = time.perf_counter()
+            policy.predict(observation)
+            decisions[key] = render + (time.perf_counter() - start) * 1e3
+        if index >= 10:  # the first calls warm the renderer and torch up
+            times["vision_render_and_stack_ms"].append(render)
+            for key, value in decisions.items():
+                times[key].append(value)
+    results = {key: float(np.median(values)) for key, values in times.items()}
+    for key in policies:
+        results[f"{key.removesuffix('_ms')}_p90_ms"] = float(np.percentile(times[key], 90))
+    return results
+
+
 def benchmark_vision(
     checkpoint: str | None = "results/cartpole_vision/policy.pt", repeats: int = 100
 ) -> dict:
@@ -404,26 +433,19 @@ def benchmark_vision(
         scheme: PolicyConfig(num_samples=32, sampling=scheme, uncertainty_of=uncertainty_of)
         for scheme in ("head", "full")
     }
-    for scheme, key in (("head", "vision_decision_ms"), ("full", "vision_decision_full_mc_ms")):
-        policy = BayesianPolicy(model, size, settings[scheme], shape)
-        times = []
-        for index, state in enumerate(states):
-            start = time.perf_counter()
-            state_port.FixValue(context, state)
-            policy.predict(observation_port.Eval(context))
-            if index >= 10:  # the first calls warm the renderer and torch up
-                times.append((time.perf_counter() - start) * 1e3)
-        results[key] = float(np.median(times))
-        results[f"{key.removesuffix('_ms')}_p90_ms"] = float(np.percentile(times, 90))
-    render = []
-    for state in states[:30]:
-        start = time.perf_counter()
-        state_port.FixValue(context, state)
-        observation_port.Eval(context)
-        render.append((time.perf_counter() - start) * 1e3)
-    results["vision_render_and_stack_ms"] = float(np.median(render[10:]))
+    policies = {
+        "vision_decision_ms": BayesianPolicy(model, size, settings["head"], shape),
+        "vision_decision_members_in_turn_ms": BayesianPolicy(
+            model, size, settings["head"], shape, reference_sampling=True
+        ),
+        "vision_decision_full_mc_ms": BayesianPolicy(model, size, settings["full"], shape),
+    }
+    results |= _decision_times(policies, states, state_port, observation_port, context)
     results["vision_head_vs_full_mc_speedup"] = (
         results["vision_decision_full_mc_ms"] / results["vision_decision_ms"]
+    )
+    results["vision_decision_stacked_vs_in_turn_ratio"] = (
+        results["vision_decision_ms"] / results["vision_decision_members_in_turn_ms"]
     )
     rollout = MakeHybridRollout(
         CartPoleTask(),

@@ -9,10 +9,12 @@ infer the velocities a single frame does not show.
 Timing: ``ImageStack``'s ``observation`` output is a direct feedthrough of the current image plus
 the previous ``frames - 1`` frames kept in discrete state (shifted by a periodic update at the
 control period), so a policy deciding at ``t_k`` sees the frame of ``x(t_k)``. The renderer runs
-once per tick: Drake caches the image per context.
+once per tick: Drake caches the image per context, and ``ImageStack`` its grayscale frame (the
+observation and the shift both read it).
 """
 
 import dataclasses
+import functools
 import math
 
 import numpy as np
@@ -28,7 +30,7 @@ from pydrake.geometry import (
     SceneGraph,
 )
 from pydrake.math import RigidTransform, RotationMatrix
-from pydrake.systems.framework import DiagramBuilder, EventStatus, LeafSystem
+from pydrake.systems.framework import DiagramBuilder, EventStatus, LeafSystem, ValueProducer
 from pydrake.systems.sensors import CameraInfo, ImageRgba8U, RgbdSensor
 
 from systems.validation import check_between, check_positive
@@ -141,14 +143,45 @@ def AddCartPoleCamera(  # noqa: N802 (Drake naming)
     return sensor
 
 
+_LUMA = (0.299, 0.587, 0.114)
+"""ITU-R BT.601 luma weights of red, green and blue."""
+
+
 def rgba_to_grey(rgba: np.ndarray, downsample: int) -> np.ndarray:
-    """``(H, W, 4)`` uint8 -> ``(H / d, W / d)`` float32 luma in [0, 1], area-averaged."""
-    rgb = rgba[..., :3].astype(np.float32) * (1.0 / 255.0)
-    grey = rgb @ np.array([0.299, 0.587, 0.114], dtype=np.float32)
-    height, width = grey.shape
-    return grey.reshape(height // downsample, downsample, width // downsample, downsample).mean(
-        axis=(1, 3)
-    )
+    """``(H, W, 4)`` uint8 -> ``(H / d, W / d)`` float32 luma in [0, 1], area-averaged.
+
+    The luma of every pixel in one product with the weights, then the ``d x d`` block means
+    as two products with averaging matrices (numpy's strided reductions cost three times as
+    much at the camera's size); the same values to float rounding."""
+    height, width = rgba.shape[:2]
+    grey = (rgba.reshape(-1, 4).astype(np.float32) @ _luma_weights()).reshape(height, width)
+    rows, columns = _block_means(height, width, downsample)
+    return rows @ grey @ columns
+
+
+@functools.cache
+def _luma_weights() -> np.ndarray:
+    """The luma weights of RGBA bytes, scaled to [0, 1] (alpha weighs nothing)."""
+    weights = np.array([*_LUMA, 0.0], dtype=np.float32) * np.float32(1.0 / 255.0)
+    weights.setflags(write=False)
+    return weights
+
+
+@functools.cache
+def _block_means(height: int, width: int, downsample: int) -> tuple[np.ndarray, np.ndarray]:
+    """``(rows, columns)`` with ``rows @ image @ columns`` the means of the image's
+    ``downsample x downsample`` blocks."""
+    if height % downsample or width % downsample:
+        raise ValueError(
+            f"an image of {height}x{width} pixels does not split into {downsample}x{downsample}"
+            " blocks"
+        )
+    share = np.full((1, downsample), 1.0 / downsample, dtype=np.float32)
+    rows = np.kron(np.eye(height // downsample, dtype=np.float32), share)
+    columns = np.ascontiguousarray(np.kron(np.eye(width // downsample, dtype=np.float32), share).T)
+    rows.setflags(write=False)
+    columns.setflags(write=False)
+    return rows, columns
 
 
 class ImageStack(LeafSystem):
@@ -180,6 +213,17 @@ class ImageStack(LeafSystem):
         )
         # The previous (frames - 1) * interval frames, oldest first, and a flag "has history".
         self._history_frames = max((self.config.frames - 1) * self.config.frame_interval, 1)
+        sources = {self._image_port.ticket()}
+        if self._state_port is not None:
+            sources.add(self._state_port.ticket())
+        self._frame_cache = self.DeclareCacheEntry(
+            "current grayscale frame",
+            ValueProducer(
+                allocate=AbstractValue.Make(np.zeros(self.config.frame_shape, np.float32)).Clone,
+                calc=self._calc_frame,
+            ),
+            prerequisites_of_calc=sources,
+        )
         self._history_index = self.DeclareDiscreteState(self._history_frames * self._frame_size)
         self._flag_index = self.DeclareDiscreteState(1)
         self.DeclareVectorOutputPort(
@@ -195,7 +239,16 @@ class ImageStack(LeafSystem):
         return self._image_port
 
     def current_frame(self, context) -> np.ndarray:
-        """The current image as an observation frame ``(H, W)``."""
+        """The current image as an observation frame ``(H, W)`` (cached per context: do not
+        modify it)."""
+        return self._frame_cache.Eval(context)
+
+    def _calc_frame(self, context, value) -> None:
+        frame = self._frame(context)
+        frame.setflags(write=False)  # shared by every reader of this context
+        value.set_value(frame)
+
+    def _frame(self, context) -> np.ndarray:
         image = self._image_port.Eval(context)
         expected = (self.config.render_height, self.config.render_width)
         if (image.height(), image.width()) != expected:

@@ -97,6 +97,7 @@ def test_bad_policy_config_raises_naming_the_field(model):
 
 
 def test_state_uncertainty_is_the_perceptions_summed_normalised_variance():
+    from systems.learning.perception_sampling import stacked_sampler
     from systems.learning import (
         BayesianMLPConfig,
         DropoutVGG,
@@ -116,13 +117,17 @@ def test_state_uncertainty_is_the_perceptions_summed_normalised_variance():
     model = PerceptionControlPolicy(perception, controller).eval()
     size = int(np.prod(shape))
     observation = np.random.default_rng(0).random(size)
-    for sampling in ("full", "head"):
+    schemes = {
+        ("full", False): mc_predict,
+        ("head", True): mc_predict_head,  # the reference pass, member after member
+        ("head", False): lambda m, x, k: stacked_sampler(m)(x, k),  # the stacked one (default)
+    }
+    for (sampling, reference), predict in schemes.items():
         config = PolicyConfig(num_samples=16, sampling=sampling, uncertainty_of="state")
-        policy = BayesianPolicy(model, size, config, shape)
+        policy = BayesianPolicy(model, size, config, shape, reference_sampling=reference)
         torch.manual_seed(3)
         control, uncertainty = policy.predict(observation)
         torch.manual_seed(3)
-        predict = mc_predict if sampling == "full" else mc_predict_head
         expected = predict(
             model, torch.tensor(observation, dtype=torch.float32).reshape(1, *shape), 16
         )
