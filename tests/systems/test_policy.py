@@ -97,7 +97,6 @@ def test_bad_policy_config_raises_naming_the_field(model):
 
 
 def test_state_uncertainty_is_the_perceptions_summed_normalised_variance():
-    from systems.learning.perception_sampling import stacked_sampler
     from systems.learning import (
         BayesianMLPConfig,
         DropoutVGG,
@@ -105,6 +104,7 @@ def test_state_uncertainty_is_the_perceptions_summed_normalised_variance():
         NormalizedPolicy,
         PerceptionControlPolicy,
     )
+    from systems.learning.perception_sampling import stacked_sampler
 
     torch.manual_seed(0)
     shape = (2, 16, 32)
