@@ -71,6 +71,39 @@ def test_grey_conversion_and_area_downsample():
     np.testing.assert_allclose(grey, [[1.0, 0.0], [0.0, 0.0]], atol=1e-6)
 
 
+def test_grey_conversion_is_the_luma_of_each_pixel_block_averaged():
+    rgba = np.random.default_rng(0).integers(0, 256, (12, 18, 4), dtype=np.uint8)
+    luma = rgba[..., :3].astype(np.float64) @ [0.299, 0.587, 0.114] / 255.0  # alpha ignored
+    for factor in (1, 2, 3):
+        blocks = luma.reshape(12 // factor, factor, 18 // factor, factor).mean(axis=(1, 3))
+        grey = rgba_to_grey(rgba, factor)
+        assert grey.dtype == np.float32
+        np.testing.assert_allclose(grey, blocks, rtol=1e-6, atol=1e-7)
+
+
+def test_the_grey_frame_is_formed_once_per_context_and_cannot_be_changed(monkeypatch):
+    diagram, plant, stack = build(force=10.0)
+    simulator = Simulator(diagram)
+    formed = []
+    original = ImageStack._frame
+    monkeypatch.setattr(
+        ImageStack, "_frame", lambda self, context: formed.append(1) or original(self, context)
+    )
+    stack_context = stack.GetMyContextFromRoot(simulator.get_context())
+    stack.GetOutputPort("observation").Eval(stack_context)
+    frame = stack.current_frame(stack_context)
+    assert len(formed) == 1  # the observation and the frame read one cached value
+    with pytest.raises(ValueError, match="read-only"):
+        frame[0, 0] = 0.5
+    simulator.AdvanceTo(0.021)  # two ticks: each shift and observation share their frame
+    assert len(formed) <= 3
+    plant.GetMyMutableContextFromRoot(simulator.get_mutable_context()).SetContinuousState(
+        [1.0, 0.0, 0.0, 0.0]
+    )
+    moved = stack.current_frame(stack.GetMyContextFromRoot(simulator.get_context()))
+    assert not np.array_equal(moved, frame)  # a new state: a new frame
+
+
 def test_bad_camera_config_raises_naming_the_field():
     with pytest.raises(ValueError, match="downsample"):
         ImageStack(CameraObservationConfig(render_width=100, downsample=3))
