@@ -433,14 +433,15 @@ def benchmark_vision(
         scheme: PolicyConfig(num_samples=32, sampling=scheme, uncertainty_of=uncertainty_of)
         for scheme in ("head", "full")
     }
-    policies = {
+    fast = {
         "vision_decision_ms": BayesianPolicy(model, size, settings["head"], shape),
         "vision_decision_members_in_turn_ms": BayesianPolicy(
             model, size, settings["head"], shape, reference_sampling=True
         ),
-        "vision_decision_full_mc_ms": BayesianPolicy(model, size, settings["full"], shape),
-    }
-    results |= _decision_times(policies, states, state_port, observation_port, context)
+    }  # interleaved; full MC on its own (its 32 whole passes would evict their caches)
+    full = {"vision_decision_full_mc_ms": BayesianPolicy(model, size, settings["full"], shape)}
+    for policies in (fast, full):
+        results |= _decision_times(policies, states, state_port, observation_port, context)
     results["vision_head_vs_full_mc_speedup"] = (
         results["vision_decision_full_mc_ms"] / results["vision_decision_ms"]
     )

@@ -23,6 +23,8 @@ distribution. ``tests/systems/learning/test_perception_sampling.py`` checks both
 :func:`mc_predict_head`.
 """
 
+import functools
+
 import torch
 from torch import nn
 
@@ -188,7 +190,7 @@ class StackedPerceptionSampler:
             stacked = self.stacked()
             features = self.features(x, stacked)
             state_mean, state_log_var = self._heads(features, stacked, num_samples)
-            kept = self._kept(num_samples, x.shape[0], state_mean.device)
+            kept = self._kept(num_samples, state_mean.device)
             state_mean, state_log_var = state_mean[kept], state_log_var[kept]
             draws, batch = num_samples, x.shape[0]
             rows = model._project(state_mean.reshape(draws * batch, -1))
@@ -222,16 +224,21 @@ class StackedPerceptionSampler:
         shape = (members * per_member, batch, dim)
         return mean.reshape(shape), log_var.reshape(shape)
 
-    def _kept(self, num_samples: int, batch: int, device) -> torch.Tensor:
-        """Indices of the ``K`` draws among the ``M * ceil(K / M)`` computed ones: member
-        ``m``'s first ``K // M`` draws, and one more for the first ``K mod M`` members."""
-        members = len(self.members)
-        per_member = -(-num_samples // members)
+    def _kept(self, num_samples: int, device: torch.device) -> torch.Tensor:
+        """Indices of the ``K`` draws among the ``M * ceil(K / M)`` computed ones."""
+        return _kept_draws(len(self.members), num_samples, device)
+
+
+@functools.cache
+def _kept_draws(members: int, num_samples: int, device: torch.device) -> torch.Tensor:
+    """Member ``m``'s first ``K // M`` draws, and one more for the first ``K mod M`` members,
+    as indices into the ``M * ceil(K / M)`` draws laid out member after member."""
+    per_member = -(-num_samples // members)
+    with torch.inference_mode(False), torch.no_grad():
         draw = torch.arange(per_member, device=device)
         member = torch.arange(members, device=device)
         index = member[:, None] * per_member + draw
-        keep = member[:, None] + draw * members < num_samples
-        return index[keep]
+        return index[member[:, None] + draw * members < num_samples]
 
 
 def _active_columns(
