@@ -292,8 +292,10 @@ class PerceptionLearnerConfig:
             learning_rate=2e-3,
             patience=25,
             observation_normalization="per_feature",
+            learning_rate_schedule="one_cycle",
         )
-    )  # the state-based job's recipe, shorter: about 1 s per epoch
+    )  # the state-based job's recipe, shorter (about 1.4 s per epoch), with a one-cycle rate:
+    # at a constant rate the closed loop still improved at the last epoch
     dagger_rounds: int = 3
     dagger_training: TrainingConfig = dataclasses.field(
         default_factory=lambda: TrainingConfig(
@@ -367,7 +369,7 @@ def vision_learner() -> PerceptionLearnerConfig:
     """The camera job's default learner: the perception recipe with 2 ensemble members (fitted
     side by side, one per core), 6 one-cycle epochs and 3 perception-DAgger rounds of 3
     epochs, each refit on the round's visits and as many earlier frames (``full``: 5 members,
-    every refit on all frames so far)."""
+    every refit on all frames so far); the controller 120 one-cycle epochs."""
     return PerceptionLearnerConfig(ensemble_size=2, dagger_rounds=3, dagger_replay=1.0)
 
 
