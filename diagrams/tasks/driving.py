@@ -143,11 +143,14 @@ class DrivingTask:
         obstacles: Sequence[Sequence[float]] = (),
         cost: TrackCostConfig | None = None,
         config: MpcConfig | None = None,
+        told_obstacles: int = 0,
     ) -> DdpMpcController:
-        """The MPC-DDP expert on ``model`` (default ``expert_model()``) with the track cost."""
+        """The MPC-DDP expert on ``model`` (default ``expert_model()``) with the track cost:
+        ``obstacles`` known from the start, and ``told_obstacles`` it learns of while it drives
+        (its ``cost_parameters`` input, ``TrackObstacle``'s ``obstacle`` output)."""
         model = self.expert_model() if model is None else model
         config = driving_mpc_config() if config is None else config
-        track_cost = TrackCost(self.track, cost, obstacles, config.period)
+        track_cost = TrackCost(self.track, cost, obstacles, config.period, told_obstacles)
         return DdpMpcController(model, config, cost=track_cost)
 
     def simulator_config(self) -> SimulatorConfig:

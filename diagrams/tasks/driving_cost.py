@@ -31,6 +31,7 @@ import numpy as np
 
 from systems.validation import check_between, check_non_negative, check_positive
 from systems.world.track import OvalTrack
+from systems.world.track_scene import OBSTACLE_SHAPE
 
 MIN_RADIUS = 1e-6
 """The distance from the track's centre segment is floored here (no direction on it)."""
@@ -101,6 +102,11 @@ class TrackCost:
         config: The weights.
         obstacles: Obstacle centres ``(k, 2)`` in the world (m) the expert is given.
         time_step: The knots' spacing (s), for the steering rate.
+        told_obstacles: Obstacles the expert may be told of while it drives: the cost then
+            has ``cost_parameter_size = 4 * told_obstacles`` and ``set_cost_parameters``
+            takes ``[x, y, radius, visible]`` per obstacle (``TrackObstacle``'s
+            ``obstacle`` output). A visible one gets a bump widened by half its radius
+            beyond the parked cone's (``OBSTACLE_SHAPE``) the weights were tuned on.
     """
 
     num_states = 6
@@ -112,8 +118,14 @@ class TrackCost:
         config: TrackCostConfig | None = None,
         obstacles: Sequence[Sequence[float]] = (),
         time_step: float = 0.02,
+        told_obstacles: int = 0,
     ) -> None:
         check_positive("TrackCost", time_step=time_step)
+        if int(told_obstacles) != told_obstacles or told_obstacles < 0:
+            raise ValueError(
+                f"TrackCost.told_obstacles must be an integer >= 0, got {told_obstacles}"
+            )
+        self.cost_parameter_size = 4 * int(told_obstacles)
         self.time_step = float(time_step)
         self.previous_control: np.ndarray | None = None
         self.track = track
@@ -122,6 +134,7 @@ class TrackCost:
         self.obstacles = np.asarray(obstacles, dtype=float).reshape(-1, 2)
         if not np.all(np.isfinite(self.obstacles)):
             raise ValueError("TrackCost.obstacles must be finite (k, 2) positions")
+        self.told = np.zeros((0, 3))  # the visible told obstacles' [x, y, sigma]
         c = self.config
         self._state_roots = np.sqrt([c.lateral, c.heading, c.heading, c.speed, c.sideslip])
         self._control_roots = np.sqrt([c.steering, c.throttle])
@@ -147,7 +160,8 @@ class TrackCost:
         cos_e = cos_yaw * -uy + sin_yaw * ux
         roots = self._state_roots * np.sqrt(scale)
         values = [radius - self.track.radius, sin_e, 1.0 - cos_e, vx - self.config.target_speed, vy]
-        count = len(values) + len(self.obstacles)
+        bumps = self._bumps()
+        count = len(values) + len(bumps)
         residuals = np.zeros((*states.shape[:-1], count))
         jacobian = np.zeros((*states.shape[:-1], count, 6))
         for index, value in enumerate(values):
@@ -168,15 +182,33 @@ class TrackCost:
         jacobian[..., 2, 2] = roots[2] * sin_e
         jacobian[..., 3, 3] = roots[3]
         jacobian[..., 4, 4] = roots[4]
-        sigma = self.config.obstacle_radius
         root = np.sqrt(self.config.obstacle * scale)
-        for k, (ox, oy) in enumerate(self.obstacles):
+        for k, (ox, oy, sigma) in enumerate(bumps):
             ex, ey = x - ox, y - oy
             bump = root * np.exp(-(ex * ex + ey * ey) / (4.0 * sigma * sigma))
             residuals[..., 5 + k] = bump
             jacobian[..., 5 + k, 0] = -bump * ex / (2.0 * sigma * sigma)
             jacobian[..., 5 + k, 1] = -bump * ey / (2.0 * sigma * sigma)
         return residuals, jacobian
+
+    def set_cost_parameters(self, vector: np.ndarray) -> None:
+        """The told obstacles, ``[x, y, radius, visible]`` each (``told_obstacles`` of them)."""
+        rows = np.asarray(vector, dtype=float).reshape(-1, 4)
+        if len(rows) * 4 != self.cost_parameter_size:
+            raise ValueError(
+                f"TrackCost.set_cost_parameters: expected {self.cost_parameter_size} values "
+                f"([x, y, radius, visible] per told obstacle), got {rows.size}"
+            )
+        seen = rows[rows[:, 3] > 0.5]
+        sigma = self.config.obstacle_radius + 0.5 * (seen[:, 2] - OBSTACLE_SHAPE[0])
+        self.told = np.column_stack([seen[:, :2], sigma])
+
+    def _bumps(self) -> np.ndarray:
+        """Every obstacle the cost prices: ``[x, y, sigma]`` rows (the given, then the told)."""
+        given = np.column_stack(
+            [self.obstacles, np.full(len(self.obstacles), self.config.obstacle_radius)]
+        )
+        return np.concatenate([given, self.told])
 
     def control_residuals(self, controls: np.ndarray) -> np.ndarray:
         """``(..., 2)``: the steering and the throttle's distance from cruise, weighted."""

@@ -229,6 +229,7 @@ class SolveStatistics:
     costs: list[float] = dataclasses.field(default_factory=list)
     nonfinite_state_ticks: int = 0
     nonfinite_model_ticks: int = 0  # ticks whose ``model_parameters`` input was not finite
+    nonfinite_cost_ticks: int = 0  # ticks whose ``cost_parameters`` input was not finite
     failed_solves: int = 0
     idle_ticks: int = 0
     restarts: int = 0  # ticks that re-solved from candidate guesses
@@ -285,7 +286,10 @@ class DdpMpcController(LeafSystem):
             ``num_states``, ``num_controls``, as ``AngleAwareQuadraticCost``); default the
             quadratic cost ``config``'s weights describe. A cost with a
             ``set_previous_control(u)`` method (one that prices the control's rate) is handed
-            the control applied last before every solve.
+            the control applied last before every solve. A cost with ``cost_parameter_size >
+            0`` and a ``set_cost_parameters(vector)`` method gets the input port
+            ``cost_parameters`` of that size, handed to it before every solve (e.g. the
+            obstacles the expert is told of).
     """
 
     def __init__(
@@ -342,6 +346,10 @@ class DdpMpcController(LeafSystem):
         self._state_port = self.DeclareVectorInputPort("state", n)
         self._enable_port = self.DeclareVectorInputPort("enable", 1)
         self._model_port = self.DeclareVectorInputPort("model_parameters", len(model_vector))
+        cost_size = int(getattr(self._solver.cost, "cost_parameter_size", 0))
+        self._cost_port = (
+            self.DeclareVectorInputPort("cost_parameters", cost_size) if cost_size > 0 else None
+        )
         self._parameter_index = self.DeclareNumericParameter(BasicVector(model_vector))
         self._control_index = self.DeclareDiscreteState(m)
         self._plan_index = self.DeclareDiscreteState(cfg.horizon * m)
@@ -381,6 +389,14 @@ class DdpMpcController(LeafSystem):
         an online learner's, ``systems.learning.online_ssgp``) in place of the context's
         numeric parameter. A tick whose vector is not finite holds the last control."""
         return self._model_port
+
+    def get_cost_parameters_input_port(self):
+        """Optional, where the cost has ``cost_parameter_size``: its ``set_cost_parameters``
+        vector each tick (e.g. ``systems.world.track_obstacle``'s ``obstacle`` output). A tick
+        whose vector is not finite plans with the last finite one."""
+        if self._cost_port is None:
+            raise RuntimeError("DdpMpcController: this cost takes no cost_parameters input")
+        return self._cost_port
 
     def get_control_output_port(self):
         """The control output port (the model's ``num_controls``, held between ticks)."""
@@ -500,6 +516,12 @@ class DdpMpcController(LeafSystem):
             self._model_vector[:] = context.get_numeric_parameter(self._parameter_index).value()
         self._model_floats[:] = self._model_vector.tolist()
         cost = self._solver.cost
+        if self._cost_port is not None and self._cost_port.HasValue(context):
+            vector = self._cost_port.Eval(context)
+            if np.all(np.isfinite(vector)):
+                cost.set_cost_parameters(vector)
+            else:
+                self.statistics.nonfinite_cost_ticks += 1
         if hasattr(cost, "set_previous_control"):
             cost.set_previous_control(context.get_discrete_state(self._control_index).value())
         start = time.perf_counter()
