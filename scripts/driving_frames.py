@@ -25,7 +25,7 @@ from diagrams.tasks.driving import CONTROL_PERIOD, DrivingTask  # noqa: E402
 from systems.world.track_obstacle import TrackObstacle, TrackObstacleSpec  # noqa: E402
 from systems.world.track_scene import OBSTACLE_LABEL, AddOnboardCamera, add_track_scene  # noqa: E402
 
-OBSTACLE_ARC_LENGTH = 25.0  # on the far straight's start, past the first bend
+OBSTACLE_ARC_LENGTH = 35.0  # near the far straight's end: in view from 10 m
 APPEAR_DISTANCE = 10.0
 START_BEFORE = 20.0
 
