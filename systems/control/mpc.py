@@ -44,6 +44,7 @@ from pydrake.systems.framework import BasicVector, EventStatus, LeafSystem, Nume
 from systems.control.cost import AngleAwareQuadraticCost
 from systems.control.ddp import DdpOptions, DdpSolver
 from systems.control.discretization import EulerDiscretization
+from systems.control.solve_statistics import SolveStatistics
 from systems.control.symbolic_jacobians import compile_jacobians
 from systems.plants.model import DynamicsModel
 from systems.validation import check_non_negative, check_positive
@@ -217,53 +218,6 @@ class MpcConfig:
         may not), the cold-start sine and its mirror image (the pump the other way)."""
         guess = self.initial_guess(num_controls)
         return [np.zeros_like(guess), guess, -guess]
-
-
-@dataclasses.dataclass
-class SolveStatistics:
-    """Wall-clock record of the controller's solves (diagnostics, not simulation state)."""
-
-    solve_ms: list[float] = dataclasses.field(default_factory=list)
-    update_ms: list[float] = dataclasses.field(default_factory=list)
-    iterations: list[int] = dataclasses.field(default_factory=list)
-    costs: list[float] = dataclasses.field(default_factory=list)
-    nonfinite_state_ticks: int = 0
-    nonfinite_model_ticks: int = 0  # ticks whose ``model_parameters`` input was not finite
-    nonfinite_cost_ticks: int = 0  # ticks whose ``cost_parameters`` input was not finite
-    failed_solves: int = 0
-    idle_ticks: int = 0
-    restarts: int = 0  # ticks that re-solved from candidate guesses
-    time_cap_hits: int = 0  # ticks stopped by ``MpcConfig.tick_time_cap``
-
-    def summary(self) -> dict[str, float]:
-        """Counts; total, median, p90, p99 and max of the solve times (ms); iterations per
-        solve (mean, max)."""
-        times = np.asarray(self.solve_ms)
-        counts = {
-            "solves": int(times.size),
-            "nonfinite_state_ticks": self.nonfinite_state_ticks,
-            "nonfinite_model_ticks": self.nonfinite_model_ticks,
-            "failed_solves": self.failed_solves,
-            "idle_ticks": self.idle_ticks,
-            "restarts": self.restarts,
-            "time_cap_hits": self.time_cap_hits,
-        }
-        if times.size == 0:
-            nan = float("nan")
-            return counts | {
-                "total_ms": 0.0,
-                **dict.fromkeys(("median_ms", "p90_ms", "p99_ms", "max_ms"), nan),
-                **dict.fromkeys(("mean_iterations", "max_iterations"), nan),
-            }
-        return counts | {
-            "total_ms": float(times.sum()),
-            "median_ms": float(np.median(times)),
-            "p90_ms": float(np.percentile(times, 90)),
-            "p99_ms": float(np.percentile(times, 99)),
-            "max_ms": float(times.max()),
-            "mean_iterations": float(np.mean(self.iterations)),
-            "max_iterations": int(np.max(self.iterations)),
-        }
 
 
 def _jacobian_kernel(model: DynamicsModel, model_vector: np.ndarray):

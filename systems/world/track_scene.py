@@ -6,7 +6,7 @@ band between the borders), the grass around it and inside it (never under it, so
 surfaces share a depth), and the two dark border tubes. Their textures repeat every
 ``TEXTURE_TILE`` metres (glTF's sampler repeats; an OBJ's texture in RenderEngineVtk clamps to
 its edge colour beyond one tile). A glTF mesh puts the renderer in physically based mode, whose
-colours are linear. A directional sun from above, a fill light and a weak light from the camera
+colours are linear. A directional sun from above, a fill light and a light from the camera
 light the scene. ``TrackGeometry`` registers the meshes and the car's body (a box, for Meshcat
 only), and poses the car's frame at its body origin from the plant's state;
 ``AddOnboardCamera`` mounts AutoRally's left camera on the car: 0.13 m ahead of the body
@@ -35,13 +35,11 @@ from pydrake.geometry import (
     GeometryFrame,
     GeometryInstance,
     IllustrationProperties,
-    LightParameter,
     MakePhongIllustrationProperties,
     MakeRenderEngineVtk,
     Mesh,
     PerceptionProperties,
     RenderCameraCore,
-    RenderEngineVtkParams,
     RenderLabel,
     Rgba,
     SceneGraph,
@@ -50,10 +48,8 @@ from pydrake.math import RigidTransform, RotationMatrix
 from pydrake.systems.framework import DiagramBuilder, LeafSystem
 from pydrake.systems.sensors import CameraInfo, RgbdSensor
 
+from systems.world.appearance import RENDERER_NAME, TrackAppearance
 from systems.world.track import OvalTrack
-
-RENDERER_NAME = "driving_renderer"
-"""The renderer the onboard camera uses."""
 
 TRACK_LABEL = RenderLabel(10)
 BORDER_LABEL = RenderLabel(11)
@@ -346,24 +342,11 @@ def onboard_camera_pose() -> RigidTransform:
 def AddOnboardCamera(  # noqa: N802 (Drake naming)
     builder: DiagramBuilder, scene_graph: SceneGraph, geometry: TrackGeometry, backend: str = "EGL"
 ) -> RgbdSensor:
-    """Adds the renderer (a directional sun from above and a fill light) and the car's left camera
-    (named ``onboard_camera``; port ``color_image``, 160 x 80)."""
+    """Adds the renderer (the nominal ``TrackAppearance``: a sun from above, a fill light and a
+    light from the camera) and the car's left camera (named ``onboard_camera``; port
+    ``color_image``, 160 x 80)."""
     if not scene_graph.HasRenderer(RENDERER_NAME):
-        # A sun well above the horizon and a weaker fill from the other side, so that upright
-        # faces (the border tubes, obstacles) are lit from any heading.
-        sun = LightParameter(
-            type="directional", direction=[0.3, 0.2, -1.0], frame="world", intensity=0.9
-        )
-        fill = LightParameter(
-            type="directional", direction=[-0.5, -0.4, -0.5], frame="world", intensity=0.5
-        )
-        # A weak light from the camera lights what faces it (an obstacle's orange).
-        ahead = LightParameter(
-            type="directional", direction=[0.0, 0.0, 1.0], frame="camera", intensity=1.0
-        )
-        params = RenderEngineVtkParams(
-            backend=backend, default_clear_color=[0.65, 0.75, 0.9], lights=[sun, fill, ahead]
-        )
+        params = TrackAppearance().renderer_params(backend)  # an episode may swap it
         scene_graph.AddRenderer(RENDERER_NAME, MakeRenderEngineVtk(params))
     c = CAMERA_INTRINSICS
     intrinsics = CameraInfo(
