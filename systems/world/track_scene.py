@@ -133,7 +133,8 @@ def _write_gltf(path: Path, mesh, texture: Path) -> None:
         "meshes": [{"primitives": [{"attributes": attributes, "indices": 3, "material": 0}]}],
         "materials": [{"doubleSided": True, "pbrMetallicRoughness": matte}],
         "textures": [{"source": 0, "sampler": 0}],
-        "samplers": [{"wrapS": 10497, "wrapT": 10497}],  # REPEAT
+        # REPEAT; LINEAR without mipmaps: trilinear sampling made a frame 19 ms, not 3 ms
+        "samplers": [{"wrapS": 10497, "wrapT": 10497, "magFilter": 9729, "minFilter": 9729}],
         "images": [{"uri": texture.name}],
         "buffers": [{"uri": path.with_suffix(".bin").name, "byteLength": offsets[-1]}],
         "bufferViews": [

@@ -75,7 +75,9 @@ def test_the_ground_meshes_repeat_their_textures_and_leave_the_dirt_to_the_dirt(
     half = TRACK.half_width
     for name in ("dirt", "grass"):
         document = json.loads(meshes[name].read_text())
-        assert document["samplers"][0] == {"wrapS": 10497, "wrapT": 10497}  # REPEAT
+        sampler = document["samplers"][0]
+        assert (sampler["wrapS"], sampler["wrapT"]) == (10497, 10497)  # REPEAT
+        assert (sampler["minFilter"], sampler["magFilter"]) == (9729, 9729)  # LINEAR, no mipmaps
         data = meshes[name].with_suffix(".bin").read_bytes()
         count = document["accessors"][0]["count"]
         file_points = np.frombuffer(data[: 12 * count], np.float32).reshape(-1, 3)
