@@ -23,13 +23,13 @@ from pydrake.geometry import (
     PerceptionProperties,
     RenderLabel,
     Rgba,
-    Role,
-    RoleAssign,
     SceneGraph,
     Sphere,
 )
 from pydrake.math import RigidTransform
 from pydrake.systems.framework import BasicVector, DiagramBuilder, LeafSystem
+
+from systems.perception.roles import replace_perception
 
 NOVEL_OBJECT_LABEL = RenderLabel(10)
 """The object's render label (the cart-pole's parts use 1-3)."""
@@ -158,16 +158,12 @@ class NovelObject(LeafSystem):
         self._scene_graph.ChangeShape(
             scene_graph_context, self._source_id, self._geometry_id, spec.drake_shape()
         )
-        # Perception roles cannot be replaced in place: remove, then assign anew.
-        self._scene_graph.RemoveRole(
-            scene_graph_context, self._source_id, self._geometry_id, Role.kPerception
-        )
-        self._scene_graph.AssignRole(
+        replace_perception(
+            self._scene_graph,
             scene_graph_context,
             self._source_id,
             self._geometry_id,
             _perception(spec.grey),
-            RoleAssign.kNew,
         )
         parameters.SetFromVector([appear_time, *spec.position])
 

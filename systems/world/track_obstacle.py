@@ -29,13 +29,12 @@ from pydrake.geometry import (
     PerceptionProperties,
     ProximityProperties,
     Rgba,
-    Role,
-    RoleAssign,
     SceneGraph,
 )
 from pydrake.math import RigidTransform
 from pydrake.systems.framework import BasicVector, DiagramBuilder, LeafSystem
 
+from systems.perception.roles import replace_perception
 from systems.world.track import OvalTrack
 from systems.world.track_scene import OBSTACLE_COLOUR, OBSTACLE_LABEL, OBSTACLE_SHAPE
 
@@ -258,16 +257,12 @@ class TrackObstacle(LeafSystem):
         self._scene_graph.ChangeShape(
             scene_graph_context, self._source_id, self._geometry_id, shape, pose
         )
-        # Perception roles cannot be replaced in place: remove, then assign anew.
-        self._scene_graph.RemoveRole(
-            scene_graph_context, self._source_id, self._geometry_id, Role.kPerception
-        )
-        self._scene_graph.AssignRole(
+        replace_perception(
+            self._scene_graph,
             scene_graph_context,
             self._source_id,
             self._geometry_id,
             _perception(spec.colour),
-            RoleAssign.kNew,
         )
         parameters.SetFromVector(
             [1.0, spec.arc_length, spec.offset, spec.radius, spec.appear_distance]
