@@ -135,6 +135,10 @@ class TrackCost:
         if not np.all(np.isfinite(self.obstacles)):
             raise ValueError("TrackCost.obstacles must be finite (k, 2) positions")
         self.told = np.zeros((0, 3))  # the visible told obstacles' [x, y, sigma]
+        self._given = np.column_stack(
+            [self.obstacles, np.full(len(self.obstacles), self.config.obstacle_radius)]
+        )
+        self._bumps = self._given  # every priced obstacle: the given, then the told
         c = self.config
         self._state_roots = np.sqrt([c.lateral, c.heading, c.heading, c.speed, c.sideslip])
         self._control_roots = np.sqrt([c.steering, c.throttle])
@@ -160,7 +164,7 @@ class TrackCost:
         cos_e = cos_yaw * -uy + sin_yaw * ux
         roots = self._state_roots * np.sqrt(scale)
         values = [radius - self.track.radius, sin_e, 1.0 - cos_e, vx - self.config.target_speed, vy]
-        bumps = self._bumps()
+        bumps = self._bumps
         count = len(values) + len(bumps)
         residuals = np.zeros((*states.shape[:-1], count))
         jacobian = np.zeros((*states.shape[:-1], count, 6))
@@ -202,13 +206,7 @@ class TrackCost:
         seen = rows[rows[:, 3] > 0.5]
         sigma = self.config.obstacle_radius + 0.5 * (seen[:, 2] - OBSTACLE_SHAPE[0])
         self.told = np.column_stack([seen[:, :2], sigma])
-
-    def _bumps(self) -> np.ndarray:
-        """Every obstacle the cost prices: ``[x, y, sigma]`` rows (the given, then the told)."""
-        given = np.column_stack(
-            [self.obstacles, np.full(len(self.obstacles), self.config.obstacle_radius)]
-        )
-        return np.concatenate([given, self.told])
+        self._bumps = np.concatenate([self._given, self.told])
 
     def control_residuals(self, controls: np.ndarray) -> np.ndarray:
         """``(..., 2)``: the steering and the throttle's distance from cruise, weighted."""
