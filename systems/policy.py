@@ -66,8 +66,9 @@ def _bound_scheme(sampling: str, model: torch.nn.Module, reference: bool = False
     return functools.partial(SAMPLING_SCHEMES[sampling], model)
 
 
-UNCERTAINTY_SOURCES = ("control", "state")
-"""What ``PolicyConfig.uncertainty_of`` may name: the force, or the perception's state estimate."""
+UNCERTAINTY_SOURCES = ("control", "state", "novelty")
+"""What ``PolicyConfig.uncertainty_of`` may name: the force, the perception's state estimate, or
+the novelty of the perception's trunk features."""
 
 
 def _in_units(variance: torch.Tensor, scale: tuple[float, ...] | None) -> torch.Tensor:
@@ -90,11 +91,14 @@ def uncertainty_columns(
         uncertainty_of: ``"control"``: the controls' variances, summed in the units of
             ``control_scale`` (N^2 for the cart-pole's force); ``"state"``: the state
             estimate's (``prediction.state``), summed over its features in units of their
-            training standard deviations (dimensionless).
+            training standard deviations (dimensionless); ``"novelty"``: the trunk features'
+            novelty (``prediction.novelty``, :class:`FeatureNovelty`, about 1 on frames like
+            the training ones) as total and epistemic, with no aleatoric part.
         control_scale: Per control, the unit of its variance in the sum (``None``: 1 each).
 
     Raises:
-        ValueError: For an unknown ``uncertainty_of``, or ``"state"`` without a state.
+        ValueError: For an unknown ``uncertainty_of``, ``"state"`` without a state or
+            ``"novelty"`` without a novelty.
     """
     if uncertainty_of == "control":
         variances = (prediction.total, prediction.epistemic, prediction.aleatoric)
@@ -107,6 +111,14 @@ def uncertainty_columns(
             )
         state = prediction.state
         moments = [state.total.sum(1), state.epistemic.sum(1), state.aleatoric.sum(1)]
+    elif uncertainty_of == "novelty":
+        if prediction.novelty is None:
+            raise ValueError(
+                "uncertainty_of 'novelty' needs a model with a fitted novelty "
+                "(PerceptionControlPolicy.set_novelty) and the 'head' sampling scheme"
+            )
+        novelty = prediction.novelty
+        moments = [novelty, novelty, torch.zeros_like(novelty)]
     else:
         raise ValueError(
             f"uncertainty_of must be one of {UNCERTAINTY_SOURCES}, got {uncertainty_of!r}"
@@ -130,7 +142,9 @@ class PolicyConfig:
         uncertainty_of: ``"control"``: the ``uncertainty`` port holds the force's variances
             (the paper's); ``"state"``: the variances of the state estimate of a
             perception-control model (``forward_with_state``), summed over its features in
-            units of their training standard deviations (see ``uncertainty_columns``).
+            units of their training standard deviations (see ``uncertainty_columns``);
+            ``"novelty"``: the novelty of the perception's trunk features (a fitted
+            :class:`FeatureNovelty`, ``"head"`` sampling).
         control_scale: Per control of the policy, the unit its variance is counted in when
             a vector control's variances are summed into the ``uncertainty`` port (empty: 1
             for every control).
@@ -240,6 +254,14 @@ class BayesianPolicy(LeafSystem):
             raise ValueError(
                 "PolicyConfig.uncertainty_of 'state' needs a model with a state estimate "
                 f"(forward_with_state, e.g. PerceptionControlPolicy), got {type(model).__name__}"
+            )
+        if self.config.uncertainty_of == "novelty" and (
+            getattr(model, "novelty", None) is None or self.config.sampling != "head"
+        ):
+            raise ValueError(
+                "PolicyConfig.uncertainty_of 'novelty' needs the 'head' sampling scheme and a "
+                "model with a fitted novelty (PerceptionControlPolicy.set_novelty), got "
+                f"sampling {self.config.sampling!r} and {type(model).__name__}"
             )
         self.observation_shape = (
             (observation_size,) if observation_shape is None else tuple(observation_shape)

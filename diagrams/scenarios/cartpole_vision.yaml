@@ -62,6 +62,7 @@ tiny: &tiny
     ensemble_size: 2
     dagger_training: {max_epochs: 1, patience: 1, batch_size: 64,
                       observation_normalization: global}
+    novelty_dims: 8
 
 # The end-to-end learner in a few seconds: it has no state estimate, so its switch reads the
 # force's total variance (and its AUROC under both sampling schemes).

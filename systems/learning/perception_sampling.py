@@ -35,7 +35,7 @@ from systems.learning.models.ensemble import PerceptionEnsemble
 from systems.learning.models.mlp import NormalizedPolicy
 from systems.learning.models.perception_control import PerceptionControlPolicy
 from systems.learning.models.vgg import DropoutVGG
-from systems.learning.prediction import MCPrediction, _moments, _prepare_mc_input
+from systems.learning.prediction import MCPrediction, _moments, _prepare_mc_input, with_novelty
 
 
 def stacked_sampler(model: nn.Module) -> "StackedPerceptionSampler | None":
@@ -196,11 +196,12 @@ class StackedPerceptionSampler:
             rows = model._project(state_mean.reshape(draws * batch, -1))
             mean, log_var = self.controller(rows, 1)
             scale = model.state_scale
-            return _moments(
+            moments = _moments(
                 mean.reshape(draws, batch, -1),
                 log_var.reshape(draws, batch, -1),
                 (state_mean, state_log_var, scale),
             )
+            return with_novelty(moments, model, features.transpose(0, 1).reshape(batch, -1))
 
     def _heads(
         self, features: torch.Tensor, stacked: _Stacked, num_samples: int

@@ -5,7 +5,7 @@
 import numbers
 from collections.abc import Iterator, Sequence
 from contextlib import contextmanager
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
 import torch
@@ -34,6 +34,9 @@ class MCPrediction:
             (:class:`PerceptionControlPolicy`): the same moments of that estimate, from the
             same samples, in units of the perception's label standard deviation
             (``state_scale``), shape ``(batch, state features)``; ``None`` otherwise.
+        novelty: For a model with a fitted ``novelty`` (:class:`FeatureNovelty`), the fast
+            scheme's novelty of each observation's trunk features, shape ``(batch,)``;
+            ``None`` otherwise.
     """
 
     mean: torch.Tensor
@@ -41,6 +44,7 @@ class MCPrediction:
     aleatoric: torch.Tensor
     total: torch.Tensor
     state: "MCPrediction | None" = None
+    novelty: torch.Tensor | None = None
 
     @staticmethod
     def concatenate(parts: Sequence["MCPrediction"]) -> "MCPrediction":
@@ -50,12 +54,16 @@ class MCPrediction:
         states = [part.state for part in parts]
         if any(state is None for state in states) and not all(state is None for state in states):
             raise ValueError("MCPrediction.concatenate: either every part has a state or none")
+        novelties = [part.novelty for part in parts]
+        if any(n is None for n in novelties) and not all(n is None for n in novelties):
+            raise ValueError("MCPrediction.concatenate: either every part has a novelty or none")
         return MCPrediction(
             mean=torch.cat([part.mean for part in parts]),
             epistemic=torch.cat([part.epistemic for part in parts]),
             aleatoric=torch.cat([part.aleatoric for part in parts]),
             total=torch.cat([part.total for part in parts]),
             state=None if states[0] is None else MCPrediction.concatenate(states),
+            novelty=None if novelties[0] is None else torch.cat(novelties),
         )
 
 
@@ -342,4 +350,14 @@ def mc_predict_head(
         mean, log_var, state = _sampled_outputs(
             head, shared.repeat(num_samples, 1), num_samples * batch
         )
-        return _moments(*_by_sample(num_samples, batch, mean, log_var, state, model))
+        moments = _moments(*_by_sample(num_samples, batch, mean, log_var, state, model))
+        return with_novelty(moments, model, shared)
+
+
+def with_novelty(prediction: MCPrediction, model: nn.Module, features: torch.Tensor):
+    """``prediction`` with the novelty of ``features`` ``(batch, D)`` where ``model`` has a
+    fitted ``novelty`` (:class:`FeatureNovelty`); unchanged otherwise."""
+    novelty = getattr(model, "novelty", None)
+    if novelty is None:
+        return prediction
+    return replace(prediction, novelty=novelty(features).to(prediction.mean.dtype))

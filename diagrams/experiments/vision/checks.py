@@ -101,14 +101,21 @@ def size_relation(outcomes: list[RolloutOutcome]) -> dict:
     }
 
 
+_UNITS = {"state": "label std^2", "novelty": "training mean", "control": "N^2"}
+"""The unit of each ``PolicyConfig.uncertainty_of``'s values."""
+
+
 def threshold_unit(config: CartPoleVisionConfig) -> str:
     """The unit of the compared uncertainty (and so of the thresholds)."""
-    return "label std^2" if config.policy.uncertainty_of == "state" else "N^2"
+    return _UNITS[config.policy.uncertainty_of]
 
 
 def uncertainty_label(config: CartPoleVisionConfig) -> str:
     """What the switch compares, with its unit (for figures and the report)."""
-    quantity = "state" if config.policy.uncertainty_of == "state" else "force"
+    source = config.policy.uncertainty_of
+    if source == "novelty":
+        return f"trunk feature novelty [{threshold_unit(config)}]"
+    quantity = "state" if source == "state" else "force"
     return f"{quantity} {config.switch.uncertainty} variance [{threshold_unit(config)}]"
 
 

@@ -263,6 +263,10 @@ class PerceptionLearnerConfig:
             and ``r`` times as many frames drawn without replacement (seeded by the round)
             from the earlier ones, so a refit's cost follows the round's visits instead of
             growing with every round, and the new visits weigh as much as all before them.
+        novelty_dims: Principal directions of the training stacks' trunk features the
+            policy's ``FeatureNovelty`` keeps, fitted after the last round (0: no novelty;
+            ``PolicyConfig.uncertainty_of = "novelty"`` needs one).
+        novelty_rows: At most this many training stacks, evenly spaced, enter that fit.
     """
 
     network: VisionNetworkConfig = dataclasses.field(
@@ -313,11 +317,21 @@ class PerceptionLearnerConfig:
     ensemble_size: int = 5  # dropout masks read a novel object alike; differently
     # initialised members read it differently, and their disagreement is the signal
     dagger_replay: float | None = None  # every frame so far
+    novelty_dims: int = 128  # AUROC of a novel object: 0.979 (64: 0.975) against 0.931 for the
+    # state's epistemic variance (12 closed-loop runs of the default learner)
+    novelty_rows: int = 16_384  # of about 62,000 stacks; the trunk's pass over them costs ~30 s
 
     def validate(self) -> None:
         """Raises ValueError naming the bad field."""
         owner = "PerceptionLearnerConfig"
         check_count(owner, ensemble_size=self.ensemble_size)
+        check_count(owner, minimum=0, novelty_dims=self.novelty_dims)
+        check_count(owner, novelty_rows=self.novelty_rows)
+        if self.novelty_dims and self.novelty_rows <= self.novelty_dims:
+            raise ValueError(
+                f"{owner}.novelty_rows ({self.novelty_rows}) must exceed novelty_dims "
+                f"({self.novelty_dims})"
+            )
         check_count(owner, minimum=0, dagger_rounds=self.dagger_rounds)
         if not self.controller_hidden_sizes:
             raise ValueError(f"{owner}.controller_hidden_sizes must name at least one layer")
@@ -360,9 +374,9 @@ def vision_deployable() -> DeployableConfig:
             trials=60, confirmation_trials=60, ladder_factors=[0.5, 1.0]
         ),
         detection_trials=8,
-        rules=SwitchingRulesConfig(fixed_threshold=0.3, conformal_episodes=20),
+        rules=SwitchingRulesConfig(fixed_threshold=3.0, conformal_episodes=20),
         switch_loop="surprise",  # the forecast loops need a state estimate
-    )  # DropoutDAgger's fixed threshold: the middle of this job's grid (0.03 / 0.3 / 3)
+    )  # DropoutDAgger's fixed threshold: the middle of this job's grid (1 / 3 / 10)
 
 
 def vision_learner() -> PerceptionLearnerConfig:
@@ -448,14 +462,16 @@ class CartPoleVisionConfig:
     training_seed: int = 0
     policy: PolicyConfig = dataclasses.field(
         default_factory=lambda: PolicyConfig(
-            num_samples=32, sampling="head", uncertainty_of="state"
+            num_samples=32, sampling="head", uncertainty_of="novelty"
         )
-    )  # K = 32 with the fast scheme (full MC is measured beside it). The switch reads the
-    # perception's uncertainty about the state: a novel object is a perception failure, and
-    # the force's variance is dominated by the swing-up's (aleatoric) spread
+    )  # K = 32 with the fast scheme (full MC is measured beside it). The switch reads how
+    # novel the perception's trunk features are: the head's dropout draws agree on some
+    # frames with an object (the state's epistemic variance separated them with AUROC 0.931),
+    # the features leave the training subspace (0.979); the force's variance is dominated by
+    # the swing-up's (aleatoric) spread
     switch: SwitchConfig = dataclasses.field(
         default_factory=lambda: SwitchConfig(uncertainty="epistemic")
-    )  # the state's epistemic variance: the object is novel input, not label noise (the
+    )  # the object is novel input, not label noise (with uncertainty_of "state": the
     # perception's aleatoric variance is largest in the swing-up, before any object)
     control_period: float = 0.02  # 50 Hz: the paper's 40-60 Hz band, and Gym's tau
     mpc: MpcConfig = dataclasses.field(default_factory=MpcConfig)
@@ -472,10 +488,10 @@ class CartPoleVisionConfig:
     # evaluation's mean reward was below expert-only's: the paper's reward is noisy here)
     evaluation: ThresholdEvaluationConfig = dataclasses.field(
         default_factory=lambda: ThresholdEvaluationConfig(
-            grid=[0.03, 0.3, 3.0], trials=25, sweep_points=4, sweep_trials=8
+            grid=[1.0, 3.0, 10.0], trials=25, sweep_points=4, sweep_trials=8
         )
-    )  # the state job's arms; its grid (0.3 / 3 / 30 N^2) moved to the decades of the
-    # switching signal, the state's epistemic variance (held-out quantiles: mu0 0.16)
+    )  # the state job's arms; its grid (0.3 / 3 / 30 N^2) moved to the switching signal's
+    # range: the feature novelty's median is about 0.7 without an object and 5-6 after one
     checks: VisionEvaluationConfig = dataclasses.field(
         default_factory=lambda: VisionEvaluationConfig(auroc_runs=12)
     )
@@ -521,11 +537,17 @@ class CartPoleVisionConfig:
         self.policy.validate()
         self.switch.validate()
         perception = isinstance(self.learner, PerceptionLearnerConfig)
-        if self.policy.uncertainty_of == "state" and not perception:
+        source = self.policy.uncertainty_of
+        if source in ("state", "novelty") and not perception:
             raise ValueError(
-                "CartPoleVisionConfig.policy.uncertainty_of 'state' needs a "
+                f"CartPoleVisionConfig.policy.uncertainty_of {source!r} needs a "
                 "PerceptionLearnerConfig learner (the end-to-end learner has no state "
-                "estimate): use 'control'"
+                "estimate and no fitted novelty): use 'control'"
+            )
+        if source == "novelty" and not self.learner.novelty_dims:
+            raise ValueError(
+                "CartPoleVisionConfig.policy.uncertainty_of 'novelty' needs "
+                "learner.novelty_dims >= 1 (a fitted FeatureNovelty)"
             )
         self.camera.validate()
         self.dagger.validate()

@@ -33,6 +33,8 @@ from systems.learning import (
     save_checkpoint,
     train_bayesian_policy,
 )
+from systems.learning.dropout import dropout_sampling
+from systems.learning.feature_novelty import FeatureNovelty
 
 _LOG = logging.getLogger(__name__)
 
@@ -180,6 +182,22 @@ def _perception_refit(config: CartPoleVisionConfig, frames, states, members, con
     return refit
 
 
+def fit_novelty(
+    model: PerceptionControlPolicy, frames: list[np.ndarray], dims: int, rows: int
+) -> FeatureNovelty:
+    """The :class:`FeatureNovelty` of ``model``'s trunk on its training stacks ``frames`` (the
+    demonstrations' and every round's): at most ``rows`` of them, evenly spaced (consecutive
+    ticks are near duplicates), through the trunk with its dropout off, as the fast scheme
+    runs it."""
+    observations = np.concatenate(frames)
+    picked = observations[:: -(-len(observations) // rows)]
+    parts = np.array_split(picked, -(-len(picked) // 1024))
+    model.eval()
+    with torch.inference_mode(), dropout_sampling(model.feature_dropout_layers(), False):
+        features = torch.cat([model.features(torch.as_tensor(part)) for part in parts])
+    return FeatureNovelty.fit(features, dims)
+
+
 def perception_stage(
     config: CartPoleVisionConfig,
     observations: np.ndarray,
@@ -235,6 +253,14 @@ def perception_stage(
             "perception round",
             refit,
         )
+    if settings.novelty_dims:
+        with stage("novelty"):
+            novelty = fit_novelty(model, frames, settings.novelty_dims, settings.novelty_rows)
+        model.set_novelty(novelty)
+        key = settings_key(
+            rounds=key, novelty_dims=settings.novelty_dims, rows=settings.novelty_rows
+        )
+        save_checkpoint(checkpoint, model, {KEY_ENTRY: key})
     training = {
         "learner": "perception",
         "ensemble_size": size,

@@ -12,6 +12,7 @@ from systems.learning.checkpoints import (
     register_model_type,
 )
 from systems.learning.dropout import SpatialConcreteDropout, concrete_dropout_layers
+from systems.learning.feature_novelty import FeatureNovelty
 from systems.learning.prediction import _split_model
 
 
@@ -35,10 +36,15 @@ class PerceptionControlPolicy(nn.Module):
     ``forward_with_state`` / ``head_with_state``, in units of ``state_scale``). ``perception``
     may be a :class:`PerceptionEnsemble`: a draw is then a member and its masks.
 
+    ``novelty`` (a :class:`FeatureNovelty` fitted on the training frames' :meth:`features`,
+    or ``None``) scores how far a frame's trunk features lie from the training ones; the fast
+    scheme reports it as ``MCPrediction.novelty``.
+
     Args:
         perception: Raw images ``(batch, *input_shape)`` -> raw state features.
         controller: Raw state features -> raw control.
         unit_pairs: Index pairs ``(sin, cos)`` of the state features.
+        novelty: The trunk features' novelty, or ``None`` (:meth:`set_novelty` sets it later).
     """
 
     def __init__(
@@ -46,6 +52,7 @@ class PerceptionControlPolicy(nn.Module):
         perception: nn.Module,
         controller: nn.Module,
         unit_pairs: Sequence[tuple[int, int]] = ((2, 3),),
+        novelty: FeatureNovelty | None = None,
     ) -> None:
         super().__init__()
         features = int(getattr(perception, "output_dim", -1))
@@ -60,6 +67,25 @@ class PerceptionControlPolicy(nn.Module):
         self.perception = perception
         self.controller = controller
         self.unit_pairs = pairs
+        self.register_module("novelty", None)
+        if novelty is not None:
+            self.set_novelty(novelty)
+
+    def set_novelty(self, novelty: FeatureNovelty | None) -> None:
+        """Sets (or with ``None`` removes) the trunk features' novelty.
+
+        Raises:
+            ValueError: If ``novelty`` expects features of another width than :meth:`features`.
+        """
+        if novelty is not None:
+            with torch.no_grad():
+                width = int(self.features(torch.zeros((1, *self.input_shape))).shape[1])
+            if novelty.feature_dim != width:
+                raise ValueError(
+                    f"novelty expects features of width {novelty.feature_dim}, "
+                    f"the perception's trunk gives {width}"
+                )
+        self.novelty = novelty
 
     @property
     def input_shape(self) -> tuple[int, ...]:
@@ -135,14 +161,19 @@ class PerceptionControlPolicy(nn.Module):
             "perception": _model_config_of(self.perception),
             "controller": _model_config_of(self.controller),
             "unit_pairs": [list(pair) for pair in self.unit_pairs],
+            "novelty": None if self.novelty is None else self.novelty.model_config(),
         }
 
 
 def _build_perception_control(config: Mapping[str, Any]) -> nn.Module:
+    novelty = config.get("novelty")
     return PerceptionControlPolicy(
         build_model_from_config(config["perception"]),
         build_model_from_config(config["controller"]),
         [tuple(pair) for pair in config["unit_pairs"]],
+        None
+        if novelty is None
+        else FeatureNovelty(int(novelty["feature_dim"]), int(novelty["dims"])),
     )
 
 
