@@ -30,6 +30,7 @@ from systems.learning import (
     DropoutVGG,
     DropoutVGGConfig,
     PerceptionControlPolicy,
+    load_checkpoint,
     save_checkpoint,
     train_bayesian_policy,
 )
@@ -184,18 +185,25 @@ def _perception_refit(config: CartPoleVisionConfig, frames, states, members, con
 
 def fit_novelty(
     model: PerceptionControlPolicy, frames: list[np.ndarray], dims: int, rows: int
-) -> FeatureNovelty:
-    """The :class:`FeatureNovelty` of ``model``'s trunk on its training stacks ``frames`` (the
-    demonstrations' and every round's): at most ``rows`` of them, evenly spaced (consecutive
-    ticks are near duplicates), through the trunk with its dropout off, as the fast scheme
-    runs it."""
+) -> dict:
+    """The :class:`FeatureNovelty` (``"model"``) of ``model``'s trunk on its training stacks
+    ``frames`` (the demonstrations' and every round's) and the fit's summary: at most ``rows``
+    stacks, evenly spaced (consecutive ticks are near duplicates), through the trunk with its
+    dropout off, as the fast scheme runs it."""
     observations = np.concatenate(frames)
     picked = observations[:: -(-len(observations) // rows)]
     parts = np.array_split(picked, -(-len(picked) // 1024))
     model.eval()
     with torch.inference_mode(), dropout_sampling(model.feature_dropout_layers(), False):
         features = torch.cat([model.features(torch.as_tensor(part)) for part in parts])
-    return FeatureNovelty.fit(features, dims)
+    novelty = FeatureNovelty.fit(features, dims)
+    return {
+        "model": novelty,
+        "dims": dims,
+        "rows": len(picked),
+        "feature_dim": novelty.feature_dim,
+        "mean_squared_residual": float(novelty.scale),
+    }
 
 
 def perception_stage(
@@ -253,12 +261,15 @@ def perception_stage(
             "perception round",
             refit,
         )
+    novelty = None
     if settings.novelty_dims:
         with stage("novelty"):
             novelty = fit_novelty(model, frames, settings.novelty_dims, settings.novelty_rows)
-        model.set_novelty(novelty)
+        model.set_novelty(novelty["model"])
         key = settings_key(
-            rounds=key, novelty_dims=settings.novelty_dims, rows=settings.novelty_rows
+            rounds=load_checkpoint(checkpoint)[1][KEY_ENTRY],
+            novelty_dims=settings.novelty_dims,
+            rows=settings.novelty_rows,
         )
         save_checkpoint(checkpoint, model, {KEY_ENTRY: key})
     training = {
@@ -268,4 +279,6 @@ def perception_stage(
         "controller": controller_summary,
         "train_seconds": perception_summary["train_seconds"] + controller_summary["train_seconds"],
     }
+    if novelty is not None:
+        training["novelty"] = {key: value for key, value in novelty.items() if key != "model"}
     return model, checkpoint, training, rounds

@@ -279,8 +279,14 @@ def test_perception_learner_runs_the_whole_job(tmp_path, monkeypatch):
         "report.md",
     ):
         assert (output / name).exists()
-    # The switch reads the state estimate's epistemic variance: traces and the CEM start use
-    # the same signal, so every AUROC is of that signal.
+    # The switch reads the trunk features' novelty, fitted after the round on every training
+    # stack (150 demonstration stacks and the round's visits): traces and the CEM start use the
+    # same signal, so every AUROC is of that signal.
+    assert model.novelty is not None and model.novelty.dims == 8
+    novelty = metrics["training"]["novelty"]
+    assert novelty["rows"] == 150 + round_0["states_added"]
+    assert novelty["feature_dim"] == model.features(torch.zeros(1, 4, 32, 64)).shape[1]
+    assert metrics["switching_uncertainty"] == "trunk feature novelty [training mean]"
     assert metrics["initial_distribution"]["mu0"] > 0
     assert 0.0 <= metrics["learner_alone_success_rate"] <= 1.0
     assert set(metrics["uncertainty_separation"]) == {"head"}  # one scheme unless compared
