@@ -24,6 +24,11 @@ After CEM has learned a threshold, ``certify`` calibrates on rollouts no learnin
    check, not a second guarantee: a threshold whose true rate sits just below the risk
    exceeds it on a finite set about half the time.)
 
+A candidate's (and the learned threshold's) calibration trials run in blocks of
+``block_trials``, and stop once its failures exceed the most that could still certify it: more
+trials cannot lower a failure count, so the verdict is the one all ``trials`` would give, and a
+rejected candidate costs only the trials that rejected it (its entry names the trials it ran).
+
 Every trial is named by seed words under ``seed`` with its own tag, so the calibration and
 confirmation sets are disjoint from each other and from CEM's and the evaluation's.
 """
@@ -54,6 +59,8 @@ class CertificationConfig:
             1 keeps the learned threshold itself among them).
         delta: The certificate may be wrong with probability at most ``delta``.
         seed: Seed of the calibration and confirmation trials.
+        block_trials: A candidate's calibration trials run in blocks of this many, and stop
+            once its verdict is reached (0: all at once).
     """
 
     trials: int = 200  # 0 failures certify a 2% risk at delta 0.05 from 149 trials on
@@ -63,6 +70,7 @@ class CertificationConfig:
     )  # octaves around the learned threshold
     delta: float = 0.05
     seed: int = 271828
+    block_trials: int = 10  # five per worker on two cores
 
     def validate(self) -> None:
         """Raises ValueError naming the bad field."""
@@ -77,6 +85,10 @@ class CertificationConfig:
             )
         if not 0 < self.delta < 1:
             raise ValueError(f"CertificationConfig.delta must lie in (0, 1), got {self.delta}")
+        if int(self.block_trials) != self.block_trials or self.block_trials < 0:
+            raise ValueError(
+                f"CertificationConfig.block_trials must be an integer >= 0, got {self.block_trials}"
+            )
 
 
 @dataclasses.dataclass(frozen=True)
@@ -128,14 +140,35 @@ def _candidate(threshold: float, failures: int, trials: int, risk: float, delta:
     }
 
 
+def most_certified_failures(trials: int, risk: float, delta: float) -> int:
+    """The most failures in ``trials`` that still certify ``risk`` at ``delta`` (-1: none)."""
+    failures = -1
+    while failures + 1 <= trials and failure_p_value(failures + 1, trials, risk) <= delta:
+        failures += 1
+    return failures
+
+
+def _sequential(run, seed_words: list, allowed: int, block: int) -> tuple[int, int]:
+    """``(failures, trials run)`` of ``run(seed_words)`` in blocks of ``block`` (0: one),
+    stopped once the failures exceed ``allowed`` (after the first block: a candidate that
+    nothing could certify still gets a measured failure rate)."""
+    failures, done = 0, 0
+    step = block if block > 0 else len(seed_words)
+    while done < len(seed_words) and (done == 0 or failures <= allowed):
+        failures += _failures(run(seed_words[done : done + step]))
+        done = min(done + step, len(seed_words))
+    return failures, done
+
+
 def _test_ladder(run, ladder: list[float], config: CertificationConfig, risk: float):
     """``(tested, chosen)``: the candidates tested in order, smallest first, until the first
-    that is not certified (fixed-sequence testing), and the last certified one (``None``)."""
+    that is not certified (fixed-sequence testing), and the last certified one (``None``).
+    ``run(threshold, name)`` gives a candidate's ``(failures, trials run)``."""
     tested: dict[float, dict] = {}
     chosen = None
     for threshold in ladder:
-        failures = _failures(run(threshold, f"{threshold:.4g}"))
-        tested[threshold] = _candidate(threshold, failures, config.trials, risk, config.delta)
+        failures, trials = run(threshold, f"{threshold:.4g}")
+        tested[threshold] = _candidate(threshold, failures, trials, risk, config.delta)
         counts = [entry["failures"] for entry in tested.values()]
         index = learn_then_test(list(tested), counts, config.trials, risk, config.delta)
         if index != len(tested) - 1:
@@ -177,13 +210,18 @@ def certify(
     risk = min(expert_failures / config.trials + tolerance, 1.0 - 1e-12)
     ladder = sorted({min(float(learned) * factor, upper) for factor in config.ladder_factors})
 
-    def run(threshold: float, name: str) -> list:
-        return run_trials(pool, trials, threshold, calibration, armed, desc=label(name))
+    allowed = most_certified_failures(config.trials, risk, config.delta)
+
+    def run(threshold: float, name: str) -> tuple[int, int]:
+        def block(words: list) -> list:
+            return run_trials(pool, trials, threshold, words, armed, desc=label(name))
+
+        return _sequential(block, calibration, allowed, config.block_trials)
 
     tested, chosen = _test_ladder(run, ladder, config, risk)
     if float(learned) not in tested:
-        failures = _failures(run(learned, "learned"))
-        tested[float(learned)] = _candidate(learned, failures, config.trials, risk, config.delta)
+        failures, ran = run(learned, "learned")
+        tested[float(learned)] = _candidate(learned, failures, ran, risk, config.delta)
     chosen_threshold = 0.0 if chosen is None else chosen
     if chosen is None:
         chosen_entry = _candidate(0.0, expert_failures, config.trials, risk, config.delta)

@@ -86,6 +86,11 @@ class MpcConfig:
         initial_guess_amplitude: Amplitude (N) of the sinusoidal cold-start guess; an all-zero
             guess is a stationary point of DDP at the hanging state.
         initial_guess_cycles: Sine cycles of the cold-start guess over the horizon.
+        catch_guess_ticks: With ``k > 0``, the fresh guesses also hold ``+force_limit`` and
+            ``-force_limit`` on every control for the first ``k`` ticks, then no force: from a
+            pole leaning and turning near upright (a hand-over while balancing), every one of
+            the other guesses can converge to a plan that turns the pole a full circle, where a
+            push the right way converges to catching it (0: no such guesses).
         state_weights: Running cost weights, one per state coordinate (angles as
             ``1 - cos``); the defaults are the cart-pole's ``[x, xdot, theta, thetadot]``.
         control_weight: Running cost weight on each control.
@@ -119,6 +124,7 @@ class MpcConfig:
     restart_iterations: int = 10  # three candidates of 10 fit a tick with room to spare
     initial_guess_amplitude: float = 1.0  # breaks the hanging-state symmetry
     initial_guess_cycles: float = 2.0  # a slow pump at the pendulum's natural frequency
+    catch_guess_ticks: int = 0
     state_weights: list[float] = dataclasses.field(
         default_factory=lambda: [0.1, 0.1, 1.0, 0.1]
     )  # [x, xdot, theta, thetadot]: mostly the angle, a little cart position
@@ -151,6 +157,11 @@ class MpcConfig:
             value = getattr(self, name)
             if int(value) != value or value < 1:
                 raise ValueError(f"MpcConfig.{name} must be an integer >= 1, got {value}")
+        catch = self.catch_guess_ticks
+        if int(catch) != catch or not 0 <= catch <= self.horizon:
+            raise ValueError(
+                f"MpcConfig.catch_guess_ticks must be an integer in [0, horizon], got {catch}"
+            )
         if not self.tick_time_cap > 0:  # inf is allowed: no cap
             raise ValueError(f"MpcConfig.tick_time_cap must be > 0, got {self.tick_time_cap}")
         if not (math.isfinite(self.model_change_tolerance) and self.model_change_tolerance >= 0):
@@ -215,9 +226,15 @@ class MpcConfig:
     def restart_guesses(self, num_controls: int = 1) -> list[np.ndarray]:
         """Fresh guesses a restart tries besides the shifted plan: no force (near an upright
         equilibrium it converges in a few iterations, where a plan made for other dynamics
-        may not), the cold-start sine and its mirror image (the pump the other way)."""
+        may not), the cold-start sine and its mirror image (the pump the other way), and with
+        ``catch_guess_ticks`` a short full push either way."""
         guess = self.initial_guess(num_controls)
-        return [np.zeros_like(guess), guess, -guess]
+        guesses = [np.zeros_like(guess), guess, -guess]
+        if self.catch_guess_ticks:
+            push = np.zeros_like(guess)
+            push[: self.catch_guess_ticks] = self.force_limit
+            guesses += [push, -push]
+        return guesses
 
 
 def _jacobian_kernel(model: DynamicsModel, model_vector: np.ndarray):

@@ -371,8 +371,8 @@ def vision_deployable() -> DeployableConfig:
         seed=ThresholdEvaluationConfig.seed,
         environments_per_episode=3,
         certification=CertificationConfig(
-            trials=60, confirmation_trials=60, ladder_factors=[0.5, 1.0]
-        ),
+            trials=60, confirmation_trials=60, ladder_factors=[0.25, 0.5, 1.0]
+        ),  # CEM learns at its objective's 5 % tolerance; 60 failure-free trials need less
         detection_trials=8,
         rules=SwitchingRulesConfig(fixed_threshold=3.0, conformal_episodes=20),
         switch_loop="surprise",  # the forecast loops need a state estimate
@@ -474,7 +474,9 @@ class CartPoleVisionConfig:
     )  # the object is novel input, not label noise (with uncertainty_of "state": the
     # perception's aleatoric variance is largest in the swing-up, before any object)
     control_period: float = 0.02  # 50 Hz: the paper's 40-60 Hz band, and Gym's tau
-    mpc: MpcConfig = dataclasses.field(default_factory=MpcConfig)
+    mpc: MpcConfig = dataclasses.field(default_factory=lambda: MpcConfig(catch_guess_ticks=2))
+    # a hand-over while the learner balances: the other guesses can turn the pole a full
+    # circle (5 of 12 late-object trials failed so, under every switching rule)
     simulator: SimulatorConfig = dataclasses.field(default_factory=gym_simulator_config)
     plant: CartPoleParams = dataclasses.field(default_factory=CartPoleParams)
     novel_objects: NovelObjectConfig = dataclasses.field(default_factory=NovelObjectConfig)

@@ -63,8 +63,28 @@ def test_testing_stops_at_the_first_candidate_not_certified():
     result = _certify(learned=10.0, seed=1, trials=200, ladder_factors=[1.0, 0.001, 2.0, 4.0])
     # Ladder 0.01, 10, 20, 40: 10% fails its test, so 20 and 40 never run.
     assert [c["threshold"] for c in result["candidates"]] == pytest.approx([0.01, 10.0])
-    assert KnownRiskWorker.calls == 200 * (1 + 2) + 200  # expert, two candidates, confirmation
+    # The expert, 0.01 (all 200), 10 until its failures ruled it out, the confirmation.
+    rejected = result["candidates"][1]
+    assert rejected["trials"] < 200 and rejected["trials"] % 10 == 0
+    assert KnownRiskWorker.calls == 200 * 2 + rejected["trials"] + 200
     assert result["chosen_threshold"] == pytest.approx(0.01)
+
+
+@pytest.mark.parametrize("seed", [3, 4])
+def test_stopping_a_rejected_candidate_early_keeps_the_verdict(seed):
+    ladder = [0.5, 1.0, 2.0, 3.0]  # true risks 0.5% .. 3% against a certified 2%
+    whole = _certify(learned=1.0, seed=seed, trials=200, ladder_factors=ladder, block_trials=0)
+    KnownRiskWorker.calls = 0
+    blocks = _certify(learned=1.0, seed=seed, trials=200, ladder_factors=ladder, block_trials=7)
+    assert blocks["chosen_threshold"] == whole["chosen_threshold"]
+    assert blocks["chosen"] == whole["chosen"]
+    assert len(blocks["candidates"]) == len(whole["candidates"])
+    for stopped, full in zip(blocks["candidates"], whole["candidates"], strict=True):
+        certified = full["p_value"] <= whole["delta"]
+        assert (stopped["p_value"] <= blocks["delta"]) == certified
+        # A certified candidate ran every trial; a rejected one stopped at its verdict.
+        assert stopped["trials"] == 200 if certified else stopped["trials"] <= 200
+        assert stopped["failures"] <= full["failures"]
 
 
 def test_nothing_certified_falls_back_to_the_expert_alone():
@@ -96,6 +116,8 @@ def test_bad_certification_config_names_the_field():
         CertificationConfig(ladder_factors=[]).validate()
     with pytest.raises(ValueError, match="delta"):
         CertificationConfig(delta=1.5).validate()
+    with pytest.raises(ValueError, match="block_trials"):
+        CertificationConfig(block_trials=-1).validate()
 
 
 @pytest.mark.parametrize(

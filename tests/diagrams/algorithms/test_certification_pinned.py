@@ -58,6 +58,7 @@ def _run(fails, trials=20, confirmation_trials=12, tolerance=0.25, **config):
     """``certify`` of the learned threshold 1 (tolerance 0.25: no failure in 20 calibration
     trials certifies it, p = 0.75^20 < 0.05): ``(pool, result)``."""
     pool = RecordingPool(fails)
+    config.setdefault("block_trials", 0)  # one map call per set (the blocks: test_certification)
     settings = CertificationConfig(
         trials=trials, confirmation_trials=confirmation_trials, seed=7, **config
     )

@@ -187,3 +187,28 @@ def test_label_states_replays_the_closed_loop_commands_and_validates():
     np.testing.assert_allclose(labels, logs["control"], rtol=0, atol=1e-9)
     with pytest.raises(ValueError, match=r"states must have shape \(ticks, 4\)"):
         DdpMpcController(CartPoleModel(), config).label_states(np.zeros((5, 3)))
+
+
+@pytest.mark.parametrize("catch_ticks, catches", [(2, True), (0, False)])
+def test_a_hand_over_while_balancing_catches_the_pole_with_the_push_guesses(catch_ticks, catches):
+    # A camera learner's state when it handed over while balancing (the pole one full turn
+    # from 0, leaning and turning away): from no force and the sine pumps the DDP converges
+    # to a plan that turns the pole a full circle; a 2-tick push either way catches it.
+    start = np.array([0.36, -1.21, 6.24, 1.09])
+    mpc = DdpMpcController(CartPoleModel(), MpcConfig(catch_guess_ticks=catch_ticks))
+    assert len(mpc.config.restart_guesses()) == (5 if catch_ticks else 3)
+    loop = MakeClosedLoopDiagram(CartPoleTask(), mpc)
+    simulator = loop.create_simulator(start)
+    simulator.AdvanceTo(1.2)
+    angles = loop.logs(simulator.get_context())["state"][:, 2]
+    turned = np.max(np.abs(wrap_angle(angles - start[2]) - (angles - start[2])))
+    assert (np.max(np.abs(wrap_angle(angles))) < 0.5) == catches
+    assert (turned > 1.0) != catches  # a full circle shows as a wrap of the angle change
+    assert catches == (abs(wrap_angle(angles[-1])) < np.radians(15))
+
+
+def test_catch_guess_ticks_is_checked():
+    with pytest.raises(ValueError, match="catch_guess_ticks"):
+        MpcConfig(catch_guess_ticks=-1).validate()
+    with pytest.raises(ValueError, match="catch_guess_ticks"):
+        MpcConfig(horizon=10, catch_guess_ticks=11).validate()
