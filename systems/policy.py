@@ -10,7 +10,9 @@ discrete update draws ``K`` Monte-Carlo dropout samples in one batched forward p
 * ``uncertainty``: ``[total, epistemic, aleatoric]`` predictive variance of the control, or
   (``PolicyConfig.uncertainty_of = "state"``, for a perception-control model) of the state the
   perception reads from the images, summed over its features in units of their training
-  standard deviations.
+  standard deviations, or (``"novelty"``, with the fast scheme and a fitted
+  ``FeatureNovelty``) how far the perception's trunk features lie from its training frames'
+  (total and epistemic; aleatoric 0).
 
 A vector control's variances are reduced to the switch's scalars by summing them in the units
 its ``PolicyConfig.control_scale`` declares: ``sum_i var_i / control_scale_i ** 2`` for each of

@@ -30,6 +30,7 @@ from systems.learning.dropout import (
     set_regularizers,
     total_regularization,
 )
+from systems.learning.feature_novelty import FeatureNovelty
 from systems.learning.losses import (
     beta_heteroscedastic_loss,
     faithful_heteroscedastic_loss,
@@ -67,6 +68,7 @@ __all__ = [
     "ConcreteDropout",
     "DropoutVGG",
     "DropoutVGGConfig",
+    "FeatureNovelty",
     "MCPrediction",
     "MonteCarloDropout",
     "NormalizedPolicy",
