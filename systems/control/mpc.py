@@ -28,7 +28,8 @@ that turns the pole a full circle.
 
 Discrete state (all in the context, so cloned contexts and parallel rollouts are independent):
 ``control`` (m), ``plan`` (N m controls of the last plan), ``solver`` (``[mu, has_plan, plan
-cost, rising ticks]``), ``planned`` (the model parameters the plan was made with).
+cost, rising ticks]``; ``has_plan`` is 1 with a plan, 0 before the first tick and -1 once the plan
+went stale while idle), ``planned`` (the model parameters the plan was made with).
 Wall-clock solve statistics are diagnostics, not state: they accumulate on the system
 (``solve_statistics()``).
 """
@@ -86,11 +87,13 @@ class MpcConfig:
         initial_guess_amplitude: Amplitude (N) of the sinusoidal cold-start guess; an all-zero
             guess is a stationary point of DDP at the hanging state.
         initial_guess_cycles: Sine cycles of the cold-start guess over the horizon.
-        catch_guess_ticks: With ``k > 0``, the fresh guesses also hold ``+force_limit`` and
-            ``-force_limit`` on every control for the first ``k`` ticks, then no force: from a
-            pole leaning and turning near upright (a hand-over while balancing), every one of
-            the other guesses can converge to a plan that turns the pole a full circle, where a
-            push the right way converges to catching it (0: no such guesses).
+        catch_guess_ticks: With ``k > 0``, a hand-over's and a restart's fresh guesses also
+            hold ``+force_limit`` and ``-force_limit`` on every control for the first ``k``
+            ticks, then no force: from a pole leaning and turning near upright (a hand-over
+            while the learner balances) every one of the other guesses can converge to a plan
+            that turns the pole a full circle, where a push the right way converges to
+            catching it. The first tick of a run (from the task's start, at rest) keeps the
+            three cold-start guesses (0: no such guesses anywhere).
         state_weights: Running cost weights, one per state coordinate (angles as
             ``1 - cos``); the defaults are the cart-pole's ``[x, xdot, theta, thetadot]``.
         control_weight: Running cost weight on each control.
@@ -223,15 +226,19 @@ class MpcConfig:
         phase = np.linspace(0.0, 2.0 * np.pi * self.initial_guess_cycles, self.horizon)
         return np.repeat((self.initial_guess_amplitude * np.sin(phase))[:, None], num_controls, 1)
 
+    def cold_start_guesses(self, num_controls: int = 1) -> list[np.ndarray]:
+        """The first tick's fresh guesses: no force, the cold-start sine and its mirror."""
+        guess = self.initial_guess(num_controls)
+        return [np.zeros_like(guess), guess, -guess]
+
     def restart_guesses(self, num_controls: int = 1) -> list[np.ndarray]:
         """Fresh guesses a restart tries besides the shifted plan: no force (near an upright
         equilibrium it converges in a few iterations, where a plan made for other dynamics
         may not), the cold-start sine and its mirror image (the pump the other way), and with
         ``catch_guess_ticks`` a short full push either way."""
-        guess = self.initial_guess(num_controls)
-        guesses = [np.zeros_like(guess), guess, -guess]
+        guesses = self.cold_start_guesses(num_controls)
         if self.catch_guess_ticks:
-            push = np.zeros_like(guess)
+            push = np.zeros_like(guesses[0])
             push[: self.catch_guess_ticks] = self.force_limit
             guesses += [push, -push]
         return guesses
@@ -309,6 +316,7 @@ class DdpMpcController(LeafSystem):
         )
         self._initial_guess = cfg.initial_guess(m)
         self._restart_guesses = cfg.restart_guesses(m)
+        self._cold_start_guesses = cfg.cold_start_guesses(m)
         # One throw-away iteration compiles (or loads) the solver's kernels now, so that no
         # tick pays for it against its time cap.
         self._solver.solve(np.zeros(n), self._initial_guess, max_iterations=1)
@@ -462,7 +470,7 @@ class DdpMpcController(LeafSystem):
         if self._enable_port.HasValue(context) and self._enable_port.Eval(context)[0] < 0.5:
             self.statistics.idle_ticks += 1
             solver_state = discrete_state.get_mutable_vector(self._solver_index)
-            solver_state.SetAtIndex(1, 0.0)  # the plan goes stale while idle
+            solver_state.SetAtIndex(1, -1.0)  # the plan goes stale while idle
             return EventStatus.Succeeded()
         state = self._state_port.Eval(context)
         if not np.all(np.abs(state) <= STATE_MAGNITUDE_LIMIT):
@@ -545,8 +553,8 @@ class DdpMpcController(LeafSystem):
         cfg = self.config
         deadline = start + cfg.tick_time_cap
         mu, has_plan = context.get_discrete_state(self._solver_index).value()[:2]
-        if has_plan < 0.5:
-            guesses = self._restart_guesses
+        if has_plan < 0.5:  # the first tick, or a hand-over (-1: from a moving state)
+            guesses = self._restart_guesses if has_plan < 0 else self._cold_start_guesses
             return self._cheapest(state, guesses, cfg.cold_start_iterations, deadline), True
         plan = self.get_plan(context)
         shifted = np.concatenate([plan[1:], plan[-1:]])  # the warm start: shifted by one tick

@@ -197,8 +197,13 @@ def test_a_hand_over_while_balancing_catches_the_pole_with_the_push_guesses(catc
     start = np.array([0.36, -1.21, 6.24, 1.09])
     mpc = DdpMpcController(CartPoleModel(), MpcConfig(catch_guess_ticks=catch_ticks))
     assert len(mpc.config.restart_guesses()) == (5 if catch_ticks else 3)
+    assert len(mpc.config.cold_start_guesses()) == 3
     loop = MakeClosedLoopDiagram(CartPoleTask(), mpc)
     simulator = loop.create_simulator(start)
+    # The expert takes over here: its plan went stale while the learner drove (an idle tick
+    # leaves has_plan -1; test_mpc_warm_start checks that).
+    context = mpc.GetMyMutableContextFromRoot(simulator.get_mutable_context())
+    context.get_mutable_discrete_state(mpc._solver_index).SetAtIndex(1, -1.0)
     simulator.AdvanceTo(1.2)
     angles = loop.logs(simulator.get_context())["state"][:, 2]
     turned = np.max(np.abs(wrap_angle(angles - start[2]) - (angles - start[2])))

@@ -5,6 +5,7 @@ The controller's own DdpSolver is wrapped by a recorder that forwards to the rea
 every tick runs the real DDP and the recorder sees exactly what the controller passed in.
 """
 
+import dataclasses
 import inspect
 
 import numpy as np
@@ -236,3 +237,26 @@ def test_a_cold_start_at_the_upright_equilibrium_holds_the_pole(cart_mass):
     simulator.AdvanceTo(1.0)
     theta = loop.logs(simulator.get_context())["state"][:, 2]
     assert np.max(np.abs(theta)) < 0.1
+
+
+def test_the_push_guesses_serve_hand_overs_not_the_first_tick():
+    cfg = dataclasses.replace(config(), catch_guess_ticks=2)
+    mpc, calls = recording_controller(cfg)
+    context = mpc.CreateDefaultContext()
+    state = np.array([0.0, 0.0, 0.4, 0.0])
+    enable = mpc.get_enable_input_port()
+    enable.FixValue(context, [1.0])
+    tick(mpc, context, 0.00, state)  # the run's first tick: the three cold-start guesses
+    assert len(calls) == 3
+    for call, guess in zip(calls, cfg.cold_start_guesses(), strict=True):
+        np.testing.assert_array_equal(call["guess"], guess)
+    enable.FixValue(context, [0.0])
+    tick(mpc, context, 0.02, state)
+    enable.FixValue(context, [1.0])
+    tick(mpc, context, 0.04, state)  # the hand-over: those and a 2-tick push either way
+    pushes = [call["guess"] for call in calls[3:]]
+    assert len(pushes) == 5
+    for sign, guess in zip((1.0, -1.0), pushes[3:], strict=True):
+        expected = np.zeros((HORIZON, 1))
+        expected[:2] = sign * cfg.force_limit
+        np.testing.assert_array_equal(guess, expected)
