@@ -122,7 +122,9 @@ def build_vision_rollout(
 ):
     """Worker-side factory: the hybrid loop with the camera observation (picklable args).
 
-    ``sampling`` overrides ``policy.sampling`` (to run full MC beside the fast scheme);
+    ``sampling`` overrides ``policy.sampling`` (to run full MC beside the fast scheme; full
+    MC samples the trunk and reports no feature novelty, so under it a ``"novelty"`` signal
+    is the state estimate's variances);
     ``loop`` names the switch's loop (``diagrams.algorithms.loops``: ``policy`` or
     ``surprise``, the camera job's); ``deployable`` gives the loop the deployable study's
     expert (``expert_model``).
@@ -131,6 +133,8 @@ def build_vision_rollout(
     policy = config.policy
     if sampling is not None:
         policy = dataclasses.replace(policy, sampling=sampling)
+        if sampling == "full" and policy.uncertainty_of == "novelty":
+            policy = dataclasses.replace(policy, uncertainty_of="state")
     model, _ = load_checkpoint(checkpoint)
     return assemble_vision_rollout(config, model, policy, loop, deployable)
 
