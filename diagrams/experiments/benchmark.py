@@ -361,25 +361,6 @@ def _vision_model(checkpoint: str | None):
     return model, f"untrained {type(model).__name__} of the vision experiment's default learner"
 
 
-def _fitted_novelty(model, states: np.ndarray, camera, dims: int):
-    """A ``FeatureNovelty`` of ``model``'s trunk on the camera's stacks of ``states`` (at most
-    ``dims`` directions, fewer than the stacks)."""
-    import torch
-
-    from systems.learning import FeatureNovelty, dropout_sampling
-
-    context = camera.CreateDefaultContext()
-    observations = []
-    for state in states:
-        camera.GetInputPort("state").FixValue(context, state)
-        observations.append(camera.GetOutputPort("observation").Eval(context))
-    shape = (len(states), *camera.observation_shape)
-    frames = torch.as_tensor(np.asarray(observations, dtype=np.float32).reshape(shape))
-    with torch.inference_mode(), dropout_sampling(model.feature_dropout_layers(), False):
-        features = model.features(frames)
-    return FeatureNovelty.fit(features, max(1, min(dims, len(states) - 1)))
-
-
 def _decision_times(policies: dict, states, state_port, observation_port, context) -> dict:
     """Median (and p90) ms of render and stack plus each policy's decision, per key of
     ``policies``, on the same states with the policies interleaved (machine drift falls on
@@ -416,10 +397,11 @@ def benchmark_vision(
     same states in the same process. The realtime factor is simulated over wall seconds of 8 s
     learner-only episodes of the full hybrid diagram with the camera in the loop.
     """
+    from diagrams.experiments.vision.benchmark import decision_settings
     from diagrams.experiments.vision.config import CartPoleVisionConfig
     from diagrams.hybrid import MakeHybridRollout
     from diagrams.tasks.cartpole_camera import CartPoleCameraObservation
-    from systems.policy import BayesianPolicy, PolicyConfig
+    from systems.policy import BayesianPolicy
 
     vision_config = CartPoleVisionConfig()
     camera_config = vision_config.camera
@@ -445,21 +427,7 @@ def benchmark_vision(
         "vision_num_samples": 32,
         "vision_perception_members": len(getattr(perception, "members", [perception])),
     }
-    # The experiment's policy settings (K = 32; the state estimate's uncertainty for the
-    # perception learner), with each scheme in turn.
-    # Full MC samples the trunk, so it reports the state's variances where the fast scheme
-    # reports the features' novelty; an untrained model gets a novelty fitted on these states'
-    # frames, so that its decision costs what the job's does.
-    uncertainty_of = vision_config.policy.uncertainty_of if perception is not None else "control"
-    if uncertainty_of == "novelty" and getattr(model, "novelty", None) is None:
-        dims = vision_config.learner.novelty_dims
-        model.set_novelty(_fitted_novelty(model, states, camera, dims))
-    sources = {"head": uncertainty_of}
-    sources["full"] = "state" if uncertainty_of == "novelty" else uncertainty_of
-    settings = {
-        scheme: PolicyConfig(num_samples=32, sampling=scheme, uncertainty_of=sources[scheme])
-        for scheme in ("head", "full")
-    }
+    settings = decision_settings(model, vision_config, states, camera, perception is not None)
     fast = {
         "vision_decision_ms": BayesianPolicy(model, size, settings["head"], shape),
         "vision_decision_members_in_turn_ms": BayesianPolicy(
