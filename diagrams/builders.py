@@ -329,7 +329,8 @@ def _connect_signal(builder, state, policy, expert, switch, signal) -> dict:
 def _connect_hybrid(builder, state, control, policy, expert, switch, observation) -> None:
     """plant -> observation -> policy, plant -> expert, both -> switch -> plant; the optional
     idling wires (``handover_request`` -> ``expert.enable``, ``learner_enable`` ->
-    ``policy.enable``) where both ends exist."""
+    ``policy.enable``, ``observation_enable`` -> ``observation.enable``) where both ends
+    exist."""
     builder.Connect(state, observation.GetInputPort("state"))
     builder.Connect(observation.GetOutputPort("observation"), policy.GetInputPort("observation"))
     builder.Connect(state, expert.GetInputPort("state"))
@@ -342,6 +343,10 @@ def _connect_hybrid(builder, state, control, policy, expert, switch, observation
         builder.Connect(switch.GetOutputPort("handover_request"), expert.GetInputPort("enable"))
     if policy.HasInputPort("enable") and switch.HasOutputPort("learner_enable"):
         builder.Connect(switch.GetOutputPort("learner_enable"), policy.GetInputPort("enable"))
+    if observation.HasInputPort("enable") and switch.HasOutputPort("observation_enable"):
+        builder.Connect(
+            switch.GetOutputPort("observation_enable"), observation.GetInputPort("enable")
+        )
 
 
 def _export_hybrid(builder, state, policy, switch) -> None:
@@ -381,7 +386,9 @@ def MakeHybridDiagram(  # noqa: N802 (Drake naming)
 
     Every box can be replaced by any system with the same ports:
 
-    * ``observation``: input ``state`` (n), output ``observation``;
+    * ``observation``: input ``state`` (n), output ``observation``, optional input ``enable``
+      (1, from the switch's ``observation_enable``: a camera stops rendering once the learner
+      can never drive again);
     * ``policy``: input ``observation``, outputs ``control`` (m, or fewer: the controls it
       learned, e.g. the rally car's steering) and ``uncertainty`` (3);
     * ``expert``: input ``state`` (n), output ``control`` (m), optional inputs ``enable`` (1)

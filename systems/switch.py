@@ -129,8 +129,11 @@ class UncertaintySwitch(LeafSystem):
     the decision the next tick will latch; wire it to the expert's ``enable``),
     ``learner_enable`` (1: 1 while the learner drives; wire it to the policy's ``enable`` so the
     policy stops sampling once it no longer drives; with a hand-back it previews the tick's
-    decision, so the policy's control is fresh on the tick it gets control back). Numeric
-    parameters: ``[threshold, arm_time]``.
+    decision, so the policy's control is fresh on the tick it gets control back),
+    ``observation_enable`` (1: 0 once the learner can never drive again, i.e. after a latched
+    take-over; always 1 with a hand-back, whose learner needs a fresh observation when it
+    returns; wire it to the observation's ``enable`` so a camera stops rendering frames
+    nobody reads). Numeric parameters: ``[threshold, arm_time]``.
 
     Args:
         config: Period, compared uncertainty, default threshold and arming time, force limit.
@@ -186,6 +189,14 @@ class UncertaintySwitch(LeafSystem):
             1,
             self._calc_request,
             prerequisites_of_calc={self.all_sources_ticket()},
+        )
+        self.DeclareVectorOutputPort(
+            "observation_enable",
+            1,
+            lambda context, output: output.SetAtIndex(
+                0, 1.0 if hand_back is not None else 1.0 - self._latched(context)
+            ),
+            prerequisites_of_calc={self.discrete_state_ticket(self._mode_index)},
         )
         if hand_back is None:
             self.DeclareVectorOutputPort(

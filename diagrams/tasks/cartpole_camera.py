@@ -27,7 +27,8 @@ class CartPoleCameraObservation(Diagram):
 
     Output ports: ``observation`` (``frames * H * W``, oldest frame first; see ``ImageStack``)
     and ``label_image`` (the sensor's render labels, for checks). The expert keeps reading the
-    full state: only the learner sees this.
+    full state: only the learner sees this. Optional input ``enable`` (1, ``ImageStack``'s):
+    below 0.5 no frames are rendered into the stack.
 
     Args:
         camera: Camera and observation settings.
@@ -66,6 +67,7 @@ class CartPoleCameraObservation(Diagram):
             self.sensor.color_image_output_port(), self.image_stack.get_color_image_input_port()
         )
         builder.ExportInput(state.get_input_port(), "state")
+        builder.ExportInput(self.image_stack.get_enable_input_port(), "enable")
         builder.ExportOutput(self.image_stack.GetOutputPort("observation"), "observation")
         builder.ExportOutput(self.sensor.label_image_output_port(), "label_image")
         builder.BuildInto(self)

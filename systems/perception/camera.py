@@ -195,6 +195,10 @@ class ImageStack(LeafSystem):
     With ``state_size``, an input port ``state`` of that size: while it is non-finite the
     frame is all NaN (whatever was rendered), so the stack carries the fault for its whole span
     and the policy reports infinite uncertainty.
+
+    An optional input port ``enable`` (1; the switch's ``observation_enable``): while it is
+    connected and below 0.5 the stack keeps its frames and pulls no image, so the renderer
+    does not draw frames nobody reads (after the expert has taken over for good).
     """
 
     def __init__(
@@ -211,6 +215,7 @@ class ImageStack(LeafSystem):
         self._state_port = (
             None if state_size is None else self.DeclareVectorInputPort("state", state_size)
         )
+        self._enable_port = self.DeclareVectorInputPort("enable", 1)
         # The previous (frames - 1) * interval frames, oldest first, and a flag "has history".
         self._history_frames = max((self.config.frames - 1) * self.config.frame_interval, 1)
         sources = {self._image_port.ticket()}
@@ -281,7 +286,13 @@ class ImageStack(LeafSystem):
     def _calc_observation(self, context, output) -> None:
         output.SetFromVector(self._stack(context))
 
+    def get_enable_input_port(self):
+        """Optional: while connected and < 0.5 the stack is frozen and pulls no image."""
+        return self._enable_port
+
     def _shift(self, context, discrete_state) -> EventStatus:
+        if self._enable_port.HasValue(context) and self._enable_port.Eval(context)[0] < 0.5:
+            return EventStatus.DidNothing()
         if self.config.frames > 1:
             frame = self.current_frame(context).reshape(-1)
             history = np.concatenate([self._history(context, frame)[1:], frame[None]])

@@ -86,3 +86,16 @@ def test_threshold_zero_keeps_the_expert_throughout():
 def test_bad_hand_back_settings_name_the_field(hand_back, match):
     with pytest.raises(ValueError, match=f"HandBackConfig.{match}"):
         SwitchConfig(hand_back=hand_back).validate()
+
+
+def test_the_observation_stays_enabled_with_a_hand_back_and_stops_after_a_latch():
+    for hand_back, after in ((HandBackConfig(margin=0.5, dwell=0.2), 1.0), (None, 0.0)):
+        config = SwitchConfig(period=PERIOD, threshold=1.0, hand_back=hand_back)
+        diagram, switch, _, _ = build(lambda t: 1.0, lambda t: 5.0 if t >= 0.1 else 0.1, config)
+        simulator = Simulator(diagram)
+        context = switch.GetMyContextFromRoot(simulator.get_context())
+        port = switch.GetOutputPort("observation_enable")
+        simulator.AdvanceTo(0.05)
+        assert port.Eval(context)[0] == 1.0  # the learner drives
+        simulator.AdvanceTo(0.5)
+        assert port.Eval(context)[0] == after, hand_back  # the expert has taken over

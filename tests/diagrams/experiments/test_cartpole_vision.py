@@ -31,10 +31,11 @@ from systems.learning import (
     DropoutVGGConfig,
     mc_predict_head,
 )
-from systems.perception.camera import CameraObservationConfig
+from systems.perception.camera import CameraObservationConfig, ImageStack
 from systems.perception.novel_object import NovelObjectSpec
 from systems.plants.cartpole import CartPolePlant
 from systems.policy import BayesianPolicy, PolicyConfig
+from systems.switch import HandBackConfig, SwitchConfig
 
 IN_VIEW = NovelObjectSpec(shape="box", size=0.5, grey=0.1, position=np.array([0.8, -0.5, 0.5]))
 
@@ -164,6 +165,32 @@ def test_vision_loop_runs_with_a_novel_object_and_never_sends_nonfinite_force():
     assert camera.novel_object_pixels(context) == 0
     simulator.AdvanceTo(0.32)
     assert camera.novel_object_pixels(context) > 20
+
+
+def test_the_camera_stops_rendering_once_the_expert_has_taken_over_for_good(monkeypatch):
+    formed = []
+    original = ImageStack._frame
+    monkeypatch.setattr(
+        ImageStack, "_frame", lambda self, context: formed.append(1) or original(self, context)
+    )
+    logs, renders = {}, {}
+    # A hand-back whose level is never reached drives exactly as the latched switch, but it
+    # keeps the observation enabled (its learner may need a fresh stack again).
+    for name, hand_back in (("latched", None), ("never calm", HandBackConfig(margin=0.0))):
+        rollout = MakeHybridRollout(
+            CartPoleTask(),
+            _tiny_vgg(),
+            PolicyConfig(num_samples=4, sampling="head"),
+            switch=SwitchConfig(hand_back=hand_back),
+            observation=CartPoleCameraObservation(with_novel_object=False),
+            observation_shape=CameraObservationConfig().observation_shape,
+        )
+        formed.clear()
+        result = rollout.run(np.array([0.0, 0.0, math.pi, 0.0]), 0.6, threshold=0.0, arm_time=0.2)
+        logs[name], renders[name] = result.logs, len(formed)
+    assert np.array_equal(logs["latched"]["control"], logs["never calm"]["control"])
+    assert np.array_equal(logs["latched"]["state"], logs["never calm"]["state"])
+    assert renders["latched"] <= 12 < 30 <= renders["never calm"]  # 0.2 s of 0.6 s at 50 Hz
 
 
 def test_a_novel_object_needs_a_camera_observation():

@@ -104,6 +104,37 @@ def test_the_grey_frame_is_formed_once_per_context_and_cannot_be_changed(monkeyp
     assert not np.array_equal(moved, frame)  # a new state: a new frame
 
 
+def _stack_state(stack, context):
+    state = context.get_discrete_state()
+    return np.concatenate([state.get_vector(i).CopyToVector() for i in range(state.num_groups())])
+
+
+def test_a_disabled_stack_keeps_its_frames_and_renders_nothing(monkeypatch):
+    builder = DiagramBuilder()
+    stack = builder.AddSystem(ImageStack())  # no image source at all: a render would raise
+    enable = builder.AddSystem(ConstantVectorSource([0.0]))
+    builder.Connect(enable.get_output_port(), stack.get_enable_input_port())
+    simulator = Simulator(builder.Build())
+    stack_context = stack.GetMyContextFromRoot(simulator.get_context())
+    before = _stack_state(stack, stack_context)
+    simulator.AdvanceTo(0.1)  # five ticks
+    assert np.array_equal(_stack_state(stack, stack_context), before)
+
+
+def test_the_enable_input_stops_and_resumes_the_frames():
+    diagram, plant, stack = build(force=10.0)  # unconnected enable: the stack runs
+    simulator = Simulator(diagram)
+    stack_context = stack.GetMyMutableContextFromRoot(simulator.get_mutable_context())
+    simulator.AdvanceTo(0.041)
+    running = _stack_state(stack, stack_context)
+    stack.get_enable_input_port().FixValue(stack_context, [0.0])
+    simulator.AdvanceTo(0.081)
+    assert np.array_equal(_stack_state(stack, stack_context), running)
+    stack.get_enable_input_port().FixValue(stack_context, [1.0])
+    simulator.AdvanceTo(0.121)
+    assert not np.array_equal(_stack_state(stack, stack_context), running)
+
+
 def test_bad_camera_config_raises_naming_the_field():
     with pytest.raises(ValueError, match="downsample"):
         ImageStack(CameraObservationConfig(render_width=100, downsample=3))
