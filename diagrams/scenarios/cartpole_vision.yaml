@@ -33,6 +33,27 @@ full:
     detection_trials: 20
     rules: {conformal_episodes: 50}
 
+# The paper's own camera learner: a DropoutVGG clones the expert's force straight from the
+# stacked grayscale frames (heteroscedastic head, the faithful loss, one-cycle rate, no input
+# dropout), its weights picked in the closed loop, then two expert-relabelled DAgger rounds
+# (each refit on every frame so far). It has no state estimate: the switch reads the force's
+# total variance (N^2), with the state job's grid.
+end_to_end:
+  output_dir: results/cartpole_vision_end_to_end
+  policy: {num_samples: 32, sampling: head, uncertainty_of: control}
+  switch: {uncertainty: total}
+  evaluation: {grid: [0.3, 3.0, 30.0], trials: 25, sweep_points: 4, sweep_trials: 8}
+  learner: !EndToEndLearnerConfig
+    network: {convs_per_block: 1, input_dropout: false, faithful_variance: true}
+    training: {max_epochs: 10, patience: 10, batch_size: 64, learning_rate: 3.0e-3,
+               learning_rate_schedule: one_cycle, loss: faithful, snapshot_interval: 2,
+               observation_normalization: global, memory_format: channels_last}
+    selection: {first_epoch: 4}
+    dagger_rounds: 2
+    dagger_training: {max_epochs: 3, patience: 3, batch_size: 64, learning_rate: 1.5e-3,
+                      learning_rate_schedule: one_cycle, loss: faithful, snapshot_interval: 1,
+                      observation_normalization: global, memory_format: channels_last}
+
 # The perception learner in a few seconds: 2-member ensemble, one perception DAgger round.
 tiny: &tiny
   demonstrations: {episodes: 3, duration: 2.0}

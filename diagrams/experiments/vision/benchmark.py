@@ -137,10 +137,8 @@ def benchmark_vision_training(steps: int = 20) -> dict:
 
 def fitted_novelty(model, states: np.ndarray, camera, dims: int):
     """A ``FeatureNovelty`` of ``model``'s trunk on the camera's stacks of ``states`` (at most
-    ``dims`` directions, fewer than the stacks)."""
-    import torch
-
-    from systems.learning import FeatureNovelty, dropout_sampling
+    ``dims`` directions, fewer than the stacks), fitted as the job fits its own."""
+    from diagrams.experiments.vision.perception import fit_novelty
 
     context = camera.CreateDefaultContext()
     observations = []
@@ -148,10 +146,8 @@ def fitted_novelty(model, states: np.ndarray, camera, dims: int):
         camera.GetInputPort("state").FixValue(context, state)
         observations.append(camera.GetOutputPort("observation").Eval(context))
     shape = (len(states), *camera.observation_shape)
-    frames = torch.as_tensor(np.asarray(observations, dtype=np.float32).reshape(shape))
-    with torch.inference_mode(), dropout_sampling(model.feature_dropout_layers(), False):
-        features = model.features(frames)
-    return FeatureNovelty.fit(features, max(1, min(dims, len(states) - 1)))
+    frames = np.asarray(observations, dtype=np.float32).reshape(shape)
+    return fit_novelty(model, [frames], max(1, min(dims, len(states) - 1)), len(states))["model"]
 
 
 def decision_settings(model, vision_config, states: np.ndarray, camera, perception: bool) -> dict:

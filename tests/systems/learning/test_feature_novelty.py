@@ -11,8 +11,6 @@ import pytest
 import torch
 
 from systems.learning import (
-    BayesianMLP,
-    BayesianMLPConfig,
     DropoutVGG,
     DropoutVGGConfig,
     NormalizedPolicy,
@@ -27,6 +25,7 @@ from systems.learning import (
 from systems.learning.feature_novelty import FeatureNovelty
 from systems.learning.perception_sampling import stacked_sampler
 from systems.policy import BayesianPolicy, PolicyConfig, uncertainty_columns
+from tests.systems.learning.test_perception_sampling import composed
 
 SHAPE = (2, 16, 32)
 STATE = 5
@@ -91,15 +90,7 @@ def _member(seed: int) -> NormalizedPolicy:
 
 def _policy(members: int) -> PerceptionControlPolicy:
     perception = PerceptionEnsemble([_member(seed) for seed in range(members)])
-    torch.manual_seed(10)
-    controller = NormalizedPolicy(
-        BayesianMLP(config=BayesianMLPConfig(input_dim=STATE, output_dim=1, hidden_sizes=(8,))),
-        torch.zeros(STATE),
-        torch.ones(STATE),
-        torch.tensor([0.0]),
-        torch.tensor([1.0]),
-    )
-    return PerceptionControlPolicy(perception, controller).eval()
+    return composed(perception, control_mean=0.0, control_scale=1.0)
 
 
 def _training_frames(batch: int, seed: int = 0) -> torch.Tensor:

@@ -48,21 +48,23 @@ def _member(seed: int, config: DropoutVGGConfig | None = None) -> NormalizedPoli
     )
 
 
-def _policy(members: int) -> PerceptionControlPolicy:
-    perception = (
-        _member(0)
-        if members == 1
-        else PerceptionEnsemble([_member(seed) for seed in range(members)])
-    )
+def composed(perception, control_mean: float = 0.5, control_scale: float = 2.0):
+    """``perception`` and a small seeded Bayesian MLP controller, in eval mode."""
     torch.manual_seed(10)
     controller = NormalizedPolicy(
         BayesianMLP(config=BayesianMLPConfig(input_dim=STATE, output_dim=1, hidden_sizes=(8,))),
         torch.zeros(STATE),
         torch.ones(STATE),
-        torch.tensor([0.5]),
-        torch.tensor([2.0]),
+        torch.tensor([control_mean]),
+        torch.tensor([control_scale]),
     )
     return PerceptionControlPolicy(perception, controller).eval()
+
+
+def _policy(members: int) -> PerceptionControlPolicy:
+    if members == 1:
+        return composed(_member(0))
+    return composed(PerceptionEnsemble([_member(seed) for seed in range(members)]))
 
 
 def _frames(batch: int, seed: int = 0) -> torch.Tensor:
