@@ -243,6 +243,7 @@ class HybridDiagram(ClosedLoopDiagram):
             signal box's).
         signals_logger: Logs the signal box's ``signals`` (where it has them).
         signal: The switching signal's box (``None``: the switch reads the policy's).
+        frame_logger: Logs the observation's ``frame`` (where asked for: ``log_frames``).
     """
 
     observation: System | None = None
@@ -253,6 +254,7 @@ class HybridDiagram(ClosedLoopDiagram):
     uncertainty_logger: VectorLogSink | None = None
     signals_logger: VectorLogSink | None = None
     signal: System | None = None
+    frame_logger: VectorLogSink | None = None
 
     def logs(self, context) -> dict[str, np.ndarray]:
         """``ClosedLoopDiagram.logs`` plus ``mode`` and ``uncertainty`` aligned with ``control``.
@@ -266,6 +268,8 @@ class HybridDiagram(ClosedLoopDiagram):
         logs["uncertainty"] = self.uncertainty_logger.FindLog(context).data().T[1:][:count].copy()
         if self.signals_logger is not None:
             logs["signals"] = self.signals_logger.FindLog(context).data().T[1:][:count].copy()
+        if self.frame_logger is not None:  # frame[k] is rendered from state[k]
+            logs["frame"] = self.frame_logger.FindLog(context).data().T[: logs["time"].size]
         return logs
 
 
@@ -381,6 +385,7 @@ def MakeHybridDiagram(  # noqa: N802 (Drake naming)
     log_period: float = 0.02,
     with_geometry: bool = False,
     signal: System | None = None,
+    log_frames: bool = False,
 ) -> HybridDiagram:
     """Wires plant -> observation -> policy, plant -> expert, both -> switch -> plant.
 
@@ -413,6 +418,8 @@ def MakeHybridDiagram(  # noqa: N802 (Drake naming)
         log_period: Logger period (s).
         with_geometry: Adds SceneGraph geometry (renderers need it).
         signal: The switching signal's box (``None``: the policy's uncertainty).
+        log_frames: Logs the observation's ``frame`` output (a camera's current frame) at
+            every log tick, so the frames the learner saw need not be rendered again.
     """
     _check_hybrid_ports(task, policy, expert, switch, observation, signal)
     builder = DiagramBuilder()
@@ -429,6 +436,12 @@ def MakeHybridDiagram(  # noqa: N802 (Drake naming)
     }
     if expert.HasOutputPort("model_parameters"):  # an adaptive expert's estimate
         ports["model_parameters"] = expert.GetOutputPort("model_parameters")
+    if log_frames:
+        if not observation.HasOutputPort("frame"):
+            raise ValueError(
+                f"log_frames: the observation {observation.get_name()!r} has no 'frame' output"
+            )
+        ports["frame"] = observation.GetOutputPort("frame")
     loggers = _add_loggers(builder, ports, log_period)
     scene_graph = _add_scene(builder, task, state) if with_geometry else None
     _export_hybrid(builder, state, policy, switch)
@@ -451,4 +464,5 @@ def MakeHybridDiagram(  # noqa: N802 (Drake naming)
         signals_logger=loggers.get("signals"),
         signal=signal,
         parameter_logger=loggers.get("model_parameters"),
+        frame_logger=loggers.get("frame"),
     )

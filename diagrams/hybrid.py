@@ -167,6 +167,7 @@ class HybridRollout:
         reward: The rollout's score (default ``paper_reward``).
         signal: The switching signal's box between the policy and the switch (``None``: the
             policy's uncertainty; see ``MakeHybridDiagram``).
+        log_frames: The logs carry the observation's ``frame`` (``MakeHybridDiagram``).
     """
 
     def __init__(
@@ -182,6 +183,7 @@ class HybridRollout:
         terminate_early: bool = True,
         reward: Reward = paper_reward,
         signal: System | None = None,
+        log_frames: bool = False,
     ) -> None:
         self.task = task
         self.simulator_config = simulator_config
@@ -195,6 +197,7 @@ class HybridRollout:
             period,
             with_geometry=with_geometry,
             signal=signal,
+            log_frames=log_frames,
         )
         self.period = period
         self.terminate_early = terminate_early

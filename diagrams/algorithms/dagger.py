@@ -42,6 +42,9 @@ class Rounds:
         expert_labels: The expert labels every visited state (``labels``: a learner of the
             expert's controls needs them). ``False`` for a learner whose refit needs only the
             states (the camera job's perception learns the state itself): no label solves.
+        frames: The visits carry the camera frame of every visited state (``frames``, from
+            the rollout's own renders: the factory's rollouts must log their frames), so a
+            camera learner's refit renders nothing again.
     """
 
     output_dir: Path
@@ -52,6 +55,7 @@ class Rounds:
     workers: int
     reuse: bool = True
     expert_labels: bool = True
+    frames: bool = False
 
 
 def learner_visits(
@@ -77,6 +81,7 @@ def _drive(rounds: Rounds, factory, checkpoint: Path, index: int) -> dict[str, n
     """Round ``index``'s learner-alone episodes, relabelled by the expert (if
     ``rounds.expert_labels``)."""
     probe = "relabel" if rounds.expert_labels else "trajectory"
+    probes = (probe, "frames") if rounds.frames else (probe,)
     specs = [
         RolloutSpec(
             threshold=math.inf,
@@ -84,7 +89,7 @@ def _drive(rounds: Rounds, factory, checkpoint: Path, index: int) -> dict[str, n
             disturbance=None,
             disturbance_time_range=tuple(rounds.disturbance_time_range),
             duration=rounds.duration,
-            probes=(probe,),
+            probes=probes,
         )
         for episode in range(rounds.episodes)
     ]
@@ -100,6 +105,8 @@ def _drive(rounds: Rounds, factory, checkpoint: Path, index: int) -> dict[str, n
     }
     if rounds.expert_labels:
         data["labels"] = np.concatenate([v["labels"] for v in visits])
+    if rounds.frames:
+        data["frames"] = np.concatenate([o.probes["frames"] for o in outcomes])
     return data
 
 
@@ -112,6 +119,7 @@ def _where(rounds: Rounds) -> dict:
         "duration": rounds.duration,
         "disturbance_time_range": list(rounds.disturbance_time_range),
         "expert_labels": rounds.expert_labels,
+        "frames": rounds.frames,
     }
 
 

@@ -10,8 +10,9 @@ The outcome is the core every consumer needs (reward, success, learner share, ha
 summaries of the switching signal around ``t'``); a caller that needs more asks for probes by
 name (``PROBES``): ``"uncertainty_trace"`` (the switching signal over time), ``"relabel"``
 (the visited states and the expert's labels, for DAgger), ``"trajectory"`` (the visited states
-and their times) and ``"signal_peaks"`` (each
-signal's peak before and after ``t'``, for detection AUROCs).
+and their times), ``"frames"`` (the camera frame of each of those states, from a rollout that
+logs its frames) and ``"signal_peaks"`` (each signal's peak before and after ``t'``, for
+detection AUROCs).
 
 ``RolloutPool`` runs specs over the workers of a backend (``diagrams.runtime.backends``: local
 processes by default, ``workers=1`` in-process, or Ray actors), each of which builds its own
@@ -183,10 +184,20 @@ def _signal_peaks(rollout, result, times: np.ndarray, signal: np.ndarray, window
     return {name: [_peak(values[before]), _peak(values[after])] for name, values in signals.items()}
 
 
+def _frames(rollout, result, times: np.ndarray, signal: np.ndarray, windows) -> np.ndarray:
+    # The camera's frame at each control tick, from the state ``_trajectory`` gives for it
+    # (the rollout must log its frames: ``HybridRollout(log_frames=True)``).
+    if "frame" not in result.logs:
+        raise ValueError("the 'frames' probe needs a rollout that logs its frames (log_frames)")
+    count = result.logs["control"].shape[0]
+    return result.logs["frame"][:count].astype(np.float32)
+
+
 PROBES: dict[str, Callable] = {
     "uncertainty_trace": _uncertainty_trace,
     "relabel": _relabel,
     "trajectory": _trajectory,
+    "frames": _frames,
     "signal_peaks": _signal_peaks,
 }
 """Optional measurements a ``RolloutSpec`` may ask for: ``(rollout, result, times, signal,

@@ -26,7 +26,8 @@ class CartPoleCameraObservation(Diagram):
     """Input ``state`` (4) -> rendered, stacked grayscale frames on output ``observation``.
 
     Output ports: ``observation`` (``frames * H * W``, oldest frame first; see ``ImageStack``)
-    and ``label_image`` (the sensor's render labels, for checks). The expert keeps reading the
+    ``label_image`` (the sensor's render labels, for checks) and ``frame`` (``H * W``, the
+    current grayscale frame). The expert keeps reading the
     full state: only the learner sees this. Optional input ``enable`` (1, ``ImageStack``'s):
     below 0.5 no frames are rendered into the stack.
 
@@ -70,6 +71,7 @@ class CartPoleCameraObservation(Diagram):
         builder.ExportInput(self.image_stack.get_enable_input_port(), "enable")
         builder.ExportOutput(self.image_stack.GetOutputPort("observation"), "observation")
         builder.ExportOutput(self.sensor.label_image_output_port(), "label_image")
+        builder.ExportOutput(self.image_stack.GetOutputPort("frame"), "frame")
         builder.BuildInto(self)
         self.set_name("camera_observation")
 

@@ -187,9 +187,10 @@ def _block_means(height: int, width: int, downsample: int) -> tuple[np.ndarray, 
 class ImageStack(LeafSystem):
     """Colour image -> stacked grayscale observation (``frames x H x W``, flattened).
 
-    Input port ``color_image`` (``ImageRgba8U``); output port ``observation``, oldest frame
-    first: at tick ``k`` the frames of ticks ``k - (frames - 1) * frame_interval, ...,
-    k - frame_interval, k``. Ticks before the first repeat the first frame (no black frames at
+    Input port ``color_image`` (``ImageRgba8U``); output ports ``frame`` (``H * W``, the
+    current grayscale frame, what a logger records) and ``observation``, oldest frame first:
+    at tick ``k`` the frames of ticks ``k - (frames - 1) * frame_interval, ..., k -
+    frame_interval, k``. Ticks before the first repeat the first frame (no black frames at
     t = 0). The discrete state keeps the last ``(frames - 1) * frame_interval`` frames.
 
     With ``state_size``, an input port ``state`` of that size: while it is non-finite the
@@ -231,6 +232,12 @@ class ImageStack(LeafSystem):
         )
         self._history_index = self.DeclareDiscreteState(self._history_frames * self._frame_size)
         self._flag_index = self.DeclareDiscreteState(1)
+        self.DeclareVectorOutputPort(
+            "frame",
+            self._frame_size,
+            lambda context, output: output.SetFromVector(self.current_frame(context).reshape(-1)),
+            prerequisites_of_calc={self._frame_cache.ticket()},
+        )
         self.DeclareVectorOutputPort(
             "observation",
             self.config.frames * self._frame_size,

@@ -426,10 +426,9 @@ class CartPoleVisionConfig:
         workers: Rollout and rendering processes (results do not depend on it).
         training_threads: Torch threads for training (a config value, not ``workers``:
             floating-point reductions depend on the thread count, results must not).
-        training_processes: Fits run at once, each in its own process on one torch thread
-            (``diagrams.experiments.vision.members``): the perception's members and the
-            controller, then each round's members; 1: one after another on
-            ``training_threads``. A config value for the same reason.
+        training_processes: Perception members fitted at once, each in its own process on
+            one torch thread (``diagrams.experiments.vision.members``); 1: one after another
+            on ``training_threads``. A config value for the same reason.
         training_device: Where the networks train (``systems.learning.devices``: ``"auto"``
             is CUDA where present, else the CPU; ``"cpu"``, ``"cuda"``, ``"cuda:N"``). The
             loop runs them on the CPU; results differ between devices, and the CPU's are the
@@ -502,9 +501,7 @@ class CartPoleVisionConfig:
     expert_knows_disturbance: bool = True  # as the state job: the expert has the plant's model
     workers: int = 2  # this machine's cores
     training_threads: int = 2  # this machine's cores
-    training_processes: int = 3  # one-thread fits side by side do more per second than one
-    # two-thread fit after another; the controller's (small matrices: one thread is as fast
-    # as two) shares the cores with the two members
+    training_processes: int = 2  # two one-thread fits do more per second than one two-thread fit
     training_device: str = "auto"
     reuse: bool = True
     replays: bool = True  # Meshcat replays of a hand-over, the learner alone, the expert alone

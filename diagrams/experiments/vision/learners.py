@@ -119,6 +119,7 @@ def build_vision_rollout(
     sampling: str | None = None,
     loop: str = "policy",
     deployable: bool = False,
+    log_frames: bool = False,
 ):
     """Worker-side factory: the hybrid loop with the camera observation (picklable args).
 
@@ -127,7 +128,8 @@ def build_vision_rollout(
     is the state estimate's variances);
     ``loop`` names the switch's loop (``diagrams.algorithms.loops``: ``policy`` or
     ``surprise``, the camera job's); ``deployable`` gives the loop the deployable study's
-    expert (``expert_model``).
+    expert (``expert_model``); ``log_frames`` logs the camera's frame every tick (the DAgger
+    rounds keep their learner's frames).
     """
     config = yaml_load_typed(schema=CartPoleVisionConfig, data=config_yaml)
     policy = config.policy
@@ -136,11 +138,16 @@ def build_vision_rollout(
         if sampling == "full" and policy.uncertainty_of == "novelty":
             policy = dataclasses.replace(policy, uncertainty_of="state")
     model, _ = load_checkpoint(checkpoint)
-    return assemble_vision_rollout(config, model, policy, loop, deployable)
+    return assemble_vision_rollout(config, model, policy, loop, deployable, log_frames)
 
 
 def assemble_vision_rollout(
-    config: CartPoleVisionConfig, model, policy, loop: str = "policy", deployable: bool = False
+    config: CartPoleVisionConfig,
+    model,
+    policy,
+    loop: str = "policy",
+    deployable: bool = False,
+    log_frames: bool = False,
 ):
     """The camera job's hybrid loop around ``model`` (``build_vision_rollout`` without the
     checkpoint): the paper's told expert, or with ``deployable`` the deployable study's."""
@@ -164,6 +171,7 @@ def assemble_vision_rollout(
         expert_model=config.deployable.expert_model if deployable else None,
         simulator_config=config.simulator,
         signal=signal,
+        log_frames=log_frames,
     )
 
 
@@ -365,17 +373,14 @@ def train_vision_policy(
     )
 
 
-def render_visits(
-    config: CartPoleVisionConfig, visits: dict, progress: bool, name: str
-) -> np.ndarray:
-    """The stacked observations of a round's visited states (no frame may show the object;
-    the frames are kept in ``<name>_frames.npz``)."""
-    observations, with_object = _render_and_stack(
-        visits["states"], visits["episodes"], config, progress, name
-    )
-    if with_object:
-        raise RuntimeError("a DAgger frame shows the novel object")
-    return observations
+def visit_observations(config: CartPoleVisionConfig, visits: dict) -> np.ndarray:
+    """The stacked observations of a round's visited states, from the frames the learner's
+    own rollouts rendered and logged (``Rounds.frames``), stacked per episode as in the loop.
+    The rounds run no disturbance, so no frame shows the novel object."""
+    camera = config.camera
+    frames = np.asarray(visits["frames"]).reshape(-1, *camera.frame_shape)
+    with stage("stack"):
+        return stack_frames(frames, visits["episodes"], camera.frames, camera.frame_interval)
 
 
 def _rendered(states, config: CartPoleVisionConfig, progress: bool, name: str):
@@ -396,16 +401,6 @@ def _rendered(states, config: CartPoleVisionConfig, progress: bool, name: str):
     return rendered, int(np.count_nonzero(rendered.novel_object_pixels != 0))
 
 
-def _render_and_stack(states, episodes, config: CartPoleVisionConfig, progress: bool, name: str):
-    """``(stacks, frames showing the novel object)``: each state rendered (``_rendered``) and
-    stacked per episode as in the loop."""
-    rendered, with_object = _rendered(states, config, progress, name)
-    camera = config.camera
-    with stage("stack"):
-        observations = stack_frames(rendered.frames, episodes, camera.frames, camera.frame_interval)
-    return observations, with_object
-
-
 def rounds_of(config: CartPoleVisionConfig) -> Rounds:
     """The DAgger settings of ``config`` for ``run_rounds``: the perception learner's rounds
     need no expert labels (its targets are the visited states)."""
@@ -419,11 +414,13 @@ def rounds_of(config: CartPoleVisionConfig) -> Rounds:
         workers=config.workers,
         reuse=config.reuse,
         expert_labels=not isinstance(config.learner, PerceptionLearnerConfig),
+        frames=True,  # the refits stack the frames the rounds' rollouts rendered
     )
 
 
 def rollout_factory(config: CartPoleVisionConfig):
-    """``checkpoint -> rollout`` for the rounds' workers (picklable). The rounds' learner
+    """``checkpoint -> rollout`` for the rounds' workers (picklable; its rollouts log their
+    frames, ``Rounds.frames``). The rounds' learner
     drives alone, so it reads no switching signal; a round's policy has no novelty yet (it is
     fitted after the last round), so with ``uncertainty_of = "novelty"`` it reports the state
     estimate's variances instead."""
@@ -434,7 +431,7 @@ def rollout_factory(config: CartPoleVisionConfig):
 
 
 def _rollout_of(config_yaml: str, checkpoint: str):
-    return build_vision_rollout(checkpoint, config_yaml)
+    return build_vision_rollout(checkpoint, config_yaml, log_frames=True)
 
 
 def dagger_stage(
@@ -457,9 +454,7 @@ def dagger_stage(
     output = Path(config.output_dir)
 
     def refit(round_index: int, visits: dict, key: str):
-        observation_parts.append(
-            render_visits(config, visits, progress, f"dagger_round_{round_index}")
-        )
+        observation_parts.append(visit_observations(config, visits))
         label_parts.append(visits["labels"][:, None])
         network = model_box[0]  # fine-tuned in place, with its observation and force scaling
         starting_network = copy.deepcopy(network)  # a selection candidate the refit leaves

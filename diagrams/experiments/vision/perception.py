@@ -15,18 +15,13 @@ from diagrams.experiments.vision.config import CartPoleVisionConfig
 from diagrams.experiments.vision.learners import (
     as_perception,
     data_key,
-    render_visits,
+    fit_or_reuse,
     rollout_factory,
     rounds_of,
     vgg_config,
+    visit_observations,
 )
-from diagrams.experiments.vision.members import (
-    FitPlace,
-    MemberFit,
-    fit_members,
-    fit_side_by_side,
-    threads_per_member,
-)
+from diagrams.experiments.vision.members import MemberFit, fit_members, threads_per_member
 from diagrams.runtime.cache import KEY_ENTRY, settings_key
 from diagrams.runtime.profile import stage
 from diagrams.tasks.cartpole import state_to_observation
@@ -37,6 +32,7 @@ from systems.learning import (
     PerceptionControlPolicy,
     load_checkpoint,
     save_checkpoint,
+    train_bayesian_policy,
 )
 from systems.learning.dropout import dropout_sampling
 from systems.learning.feature_novelty import FeatureNovelty
@@ -96,42 +92,29 @@ def _fit_members(config, stem: str, key: str, fits, frames, states, progress):
         )
 
 
-def _controller_place(config: CartPoleVisionConfig, demonstrations, key: str) -> FitPlace:
-    """The Bayesian MLP controller's fit: the expert's force from the state observation."""
+def _fit_controller(config: CartPoleVisionConfig, demonstrations, key: str, progress: bool):
+    """The Bayesian MLP controller: the expert's force from the state observation."""
     settings = config.learner
     inputs = state_to_observation(demonstrations.states)
-    network = BayesianMLPConfig(
-        input_dim=inputs.shape[1],
-        output_dim=1,
-        hidden_sizes=tuple(settings.controller_hidden_sizes),
-        init_dropout_p=settings.controller_init_dropout_p,
+    return fit_or_reuse(
+        Path(config.output_dir) / "controller.pt",
+        key,
+        config.reuse,
+        lambda: train_bayesian_policy(
+            BayesianMLPConfig(
+                input_dim=inputs.shape[1],
+                output_dim=1,
+                hidden_sizes=tuple(settings.controller_hidden_sizes),
+                init_dropout_p=settings.controller_init_dropout_p,
+            ),
+            inputs,
+            demonstrations.controls,
+            settings.controller_training,
+            seed=config.training_seed,
+            progress=progress,
+            device=config.training_device,
+        ),
     )
-    fit = MemberFit(
-        network, settings.controller_training, config.training_seed, config.training_device
-    )
-    path = Path(config.output_dir) / "controller.pt"
-    return FitPlace(fit, inputs, np.asarray(demonstrations.controls), path, key)
-
-
-def _fit_perception_and_controller(
-    config, key: str, fits, frames, states, demonstrations, progress
-):
-    """The perception's members and the controller, fitted at once (one process and thread
-    each, ``training_processes`` at a time): ``(members, summaries, controller, summary)``.
-    The controller's small matrices keep one thread as busy as two, so beside the members it
-    costs the run little."""
-    output = Path(config.output_dir)
-    places = [
-        FitPlace(fit, frames, states, _member_path(output, "perception", m), _member_key(key, m))
-        for m, fit in enumerate(fits)
-    ]
-    places.append(_controller_place(config, demonstrations, key))
-    label = f"fit {len(fits)} perception member(s) and the controller" if progress else None
-    with stage("members"):
-        networks, summaries = fit_side_by_side(
-            places, config.training_processes, config.training_threads, config.reuse, label
-        )
-    return networks[:-1], summaries[:-1], networks[-1], summaries[-1]
 
 
 def _perception_key(config: CartPoleVisionConfig, demonstrations) -> str:
@@ -141,10 +124,7 @@ def _perception_key(config: CartPoleVisionConfig, demonstrations) -> str:
     del settings["ensemble_size"]
     threads = threads_per_member(config.training_processes, config.training_threads)
     return settings_key(
-        data=data_key(config, demonstrations),
-        perception=settings,
-        member_threads=threads,
-        controller_threads=threads,  # the controller is fitted beside the members
+        data=data_key(config, demonstrations), perception=settings, member_threads=threads
     )
 
 
@@ -183,7 +163,7 @@ def _perception_refit(config: CartPoleVisionConfig, frames, states, members, con
     checkpoint = Path(config.output_dir) / "policy.pt"
 
     def refit(round_index: int, visits: dict, round_key: str):
-        frames.append(render_visits(config, visits, progress, f"perception_round_{round_index}"))
+        frames.append(visit_observations(config, visits))
         states.append(state_to_observation(visits["states"]))
         seed = config.training_seed + 1 + round_index
         round_frames, round_states = refit_data(frames, states, settings.dagger_replay, seed)
@@ -258,10 +238,12 @@ def perception_stage(
         for m in range(size)
     ]
     with stage("perception"):
-        members, summaries, controller, controller_summary = _fit_perception_and_controller(
-            config, key, fits, frames[0], states[0], demonstrations, progress
+        members, summaries = _fit_members(
+            config, "perception", key, fits, frames[0], states[0], progress
         )
     perception_summary = _ensemble_summary(summaries)
+    with stage("controller"):
+        controller, controller_summary = _fit_controller(config, demonstrations, key, progress)
     checkpoint = Path(config.output_dir) / "policy.pt"
     if size > 1:
         key = settings_key(fit=key, ensemble_size=size)

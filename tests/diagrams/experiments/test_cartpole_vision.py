@@ -17,6 +17,7 @@ from diagrams.disturbances import NovelObjectAppears
 from diagrams.experiments.vision.frames import render_frames
 from diagrams.hybrid import MakeHybridRollout
 from diagrams.imitation.demonstrations import DemonstrationConfig, collect_demonstrations
+from diagrams.runtime.pool import RolloutSpec, RolloutWorker
 from diagrams.tasks.cartpole import CartPoleTask
 from diagrams.tasks.cartpole_camera import (
     CartPoleCameraObservation,
@@ -193,6 +194,32 @@ def test_the_camera_stops_rendering_once_the_expert_has_taken_over_for_good(monk
     assert renders["latched"] <= 12 < 30 <= renders["never calm"]  # 0.2 s of 0.6 s at 50 Hz
 
 
+def test_the_frames_a_rollout_logs_are_the_renders_of_its_logged_states():
+    camera = CameraObservationConfig()
+    rollout = MakeHybridRollout(
+        CartPoleTask(),
+        _tiny_vgg(),
+        PolicyConfig(num_samples=4, sampling="head"),
+        observation=CartPoleCameraObservation(camera, with_novel_object=False),
+        observation_shape=camera.observation_shape,
+        log_frames=True,
+    )
+    outcome = RolloutWorker(lambda: rollout)(
+        RolloutSpec(math.inf, (0,), None, (0.1, 0.2), 0.3, probes=("trajectory", "frames"))
+    )
+    states = outcome.probes["trajectory"]["states"]
+    frames = outcome.probes["frames"].reshape(-1, *camera.frame_shape)
+    assert frames.dtype == np.float32 and len(frames) == len(states) == 15
+    rendered = render_frames(states, camera, progress=False).frames
+    np.testing.assert_array_equal(frames, rendered)
+    assert np.abs(frames[-1] - frames[0]).max() > 0.05  # the pole swung: not one frame
+    mlp = BayesianMLP(config=BayesianMLPConfig(input_dim=5, output_dim=1, hidden_sizes=(8,)))
+    with pytest.raises(ValueError, match="log_frames"):
+        RolloutWorker(lambda: MakeHybridRollout(CartPoleTask(), mlp))(
+            RolloutSpec(math.inf, (0,), None, (0.05, 0.08), 0.1, probes=("frames",))
+        )
+
+
 def test_a_novel_object_needs_a_camera_observation():
     mlp = BayesianMLP(config=BayesianMLPConfig(input_dim=5, output_dim=1, hidden_sizes=(8,)))
     with pytest.raises(ValueError, match="needs an observation box that renders one"):
@@ -271,7 +298,7 @@ def test_perception_learner_runs_the_whole_job(tmp_path, monkeypatch):
     assert metrics["training"]["learner"] == "perception"
     assert metrics["training"]["perception"]["best_epoch"] == 1
     (round_0,) = metrics["dagger"]
-    # 2 learner episodes of 0.5 s (25 ticks each, or fewer off the rail), rendered; the refit
+    # 2 learner episodes of 0.5 s (25 ticks each, or fewer off the rail), frames kept; the refit
     # trains on them and as many of the 150 demonstration frames (every other tick), with
     # their states as targets (dagger_replay 1).
     assert 0 < round_0["states_added"] <= 2 * 25
@@ -289,7 +316,13 @@ def test_perception_learner_runs_the_whole_job(tmp_path, monkeypatch):
     stages = json.loads((output / "timings.json").read_text())["stages"]
     assert stages["training/perception/members"]["calls"] == 1  # both members at once
     assert stages["training/dagger/round/drive"]["calls"] == 1
-    assert stages["training/dagger/round/refit/render"]["calls"] == 1
+    # The refit stacks the frames the round's rollouts rendered: it renders none again.
+    assert stages["training/dagger/round/refit/stack"]["calls"] == 1
+    assert not any("refit/render" in path for path in stages)
+    assert np.load(output / "perception_round_0.npz")["frames"].shape == (
+        round_0["states_added"],
+        32 * 64,
+    )
     assert stages["training/dagger/round/refit/members"]["calls"] == 1
     for name in ("frames/render", "threshold_study/cem", "threshold_study/arms", "deployable"):
         assert stages[name]["seconds"] > 0
