@@ -376,6 +376,21 @@ def _add_named(builder: DiagramBuilder, **systems: System | None) -> None:
             builder.AddNamedSystem(name, system)
 
 
+def _optional_logged_ports(expert, observation, log_frames: bool) -> dict:
+    """An adaptive expert's ``model_parameters`` and, with ``log_frames``, the observation's
+    ``frame`` (ValueError if it has none)."""
+    ports = {}
+    if expert.HasOutputPort("model_parameters"):  # an adaptive expert's estimate
+        ports["model_parameters"] = expert.GetOutputPort("model_parameters")
+    if log_frames:
+        if not observation.HasOutputPort("frame"):
+            raise ValueError(
+                f"log_frames: the observation {observation.get_name()!r} has no 'frame' output"
+            )
+        ports["frame"] = observation.GetOutputPort("frame")
+    return ports
+
+
 def MakeHybridDiagram(  # noqa: N802 (Drake naming)
     task: Task,
     policy: System,
@@ -392,8 +407,7 @@ def MakeHybridDiagram(  # noqa: N802 (Drake naming)
     Every box can be replaced by any system with the same ports:
 
     * ``observation``: input ``state`` (n), output ``observation``, optional input ``enable``
-      (1, from the switch's ``observation_enable``: a camera stops rendering once the learner
-      can never drive again);
+      (1, the switch's ``observation_enable``: a camera stops rendering for good);
     * ``policy``: input ``observation``, outputs ``control`` (m, or fewer: the controls it
       learned, e.g. the rally car's steering) and ``uncertainty`` (3);
     * ``expert``: input ``state`` (n), output ``control`` (m), optional inputs ``enable`` (1)
@@ -413,13 +427,11 @@ def MakeHybridDiagram(  # noqa: N802 (Drake naming)
         policy: The learner.
         expert: The expert.
         switch: The switch.
-        observation: The observation box (e.g. ``task.make_state_observation()``, or a
-            camera stack).
+        observation: The observation box (``task.make_state_observation()``, a camera).
         log_period: Logger period (s).
         with_geometry: Adds SceneGraph geometry (renderers need it).
         signal: The switching signal's box (``None``: the policy's uncertainty).
-        log_frames: Logs the observation's ``frame`` output (a camera's current frame) at
-            every log tick, so the frames the learner saw need not be rendered again.
+        log_frames: Logs the observation's ``frame`` (a camera's frames, not rendered again).
     """
     _check_hybrid_ports(task, policy, expert, switch, observation, signal)
     builder = DiagramBuilder()
@@ -434,14 +446,7 @@ def MakeHybridDiagram(  # noqa: N802 (Drake naming)
         "mode": switch.GetOutputPort("mode"),
         **_connect_signal(builder, state, policy, expert, switch, signal),
     }
-    if expert.HasOutputPort("model_parameters"):  # an adaptive expert's estimate
-        ports["model_parameters"] = expert.GetOutputPort("model_parameters")
-    if log_frames:
-        if not observation.HasOutputPort("frame"):
-            raise ValueError(
-                f"log_frames: the observation {observation.get_name()!r} has no 'frame' output"
-            )
-        ports["frame"] = observation.GetOutputPort("frame")
+    ports |= _optional_logged_ports(expert, observation, log_frames)
     loggers = _add_loggers(builder, ports, log_period)
     scene_graph = _add_scene(builder, task, state) if with_geometry else None
     _export_hybrid(builder, state, policy, switch)
