@@ -25,11 +25,11 @@ from systems.plants.cartpole import CartPoleGeometry, CartPoleParams
 class CartPoleCameraObservation(Diagram):
     """Input ``state`` (4) -> rendered, stacked grayscale frames on output ``observation``.
 
-    Output ports: ``observation`` (``frames * H * W``, oldest frame first; see ``ImageStack``)
+    Output ports: ``observation`` (``frames * H * W``, oldest frame first; see ``ImageStack``),
     ``label_image`` (the sensor's render labels, for checks) and ``frame`` (``H * W``, the
-    current grayscale frame). The expert keeps reading the
-    full state: only the learner sees this. Optional input ``enable`` (1, ``ImageStack``'s):
-    below 0.5 no frames are rendered into the stack.
+    current grayscale frame). The expert keeps reading the full state: only the learner sees
+    this. Optional input ``enable`` (1, ``ImageStack``'s): below 0.5 no frames are rendered
+    into the stack.
 
     Args:
         camera: Camera and observation settings.

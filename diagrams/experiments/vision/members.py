@@ -9,8 +9,7 @@ cache lacks in ``processes`` worker processes (``diagrams.runtime.backends``), t
 states handed over as memory-mapped ``.npy`` files instead of one pickled copy per member.
 With ``processes > 1`` every member fits on one thread, wherever it runs, so a member's
 weights do not depend on how many others were fitted with it (a resumed run gives a fresh
-run's weights). ``fit_side_by_side`` runs any such fits, each on its own data (the camera job
-fits the perception's members and the controller at once).
+run's weights).
 """
 
 import dataclasses
@@ -83,66 +82,19 @@ def _cached(path: Path, key: str, reuse: bool) -> tuple[torch.nn.Module, dict] |
     return (model, extra["summary"]) if extra.get(KEY_ENTRY) == key else None
 
 
-@dataclasses.dataclass(frozen=True)
-class FitPlace:
-    """A fit with its own data and checkpoint: ``inputs`` -> ``targets``, saved at ``path``
-    under ``key`` (``fit_side_by_side``)."""
-
-    fit: MemberFit
-    inputs: np.ndarray
-    targets: np.ndarray
-    path: Path
-    key: str
-
-
-def _fit_all(places: Sequence[FitPlace], processes: int, threads: int, label) -> list:
-    """``_run`` of every fit: in this process, or in workers reading memory-mapped files
-    (each distinct array written once)."""
-    workers = min(processes, len(places))
+def _fit_all(fits, frames, states, processes: int, threads: int, label) -> list:
+    """``_run`` of every fit: in this process, or in workers reading memory-mapped files."""
+    workers = min(processes, len(fits))
     if workers == 1:
-        jobs = [_Job(p.fit, p.inputs, p.targets, threads) for p in places]
-        return run_ordered(CallEach(_run), jobs, 1, label)
+        return run_ordered(
+            CallEach(_run), [_Job(f, frames, states, threads) for f in fits], 1, label
+        )
     with tempfile.TemporaryDirectory(prefix="members_") as folder:
-        files: dict[int, str] = {}
-
-        def file_of(array: np.ndarray) -> str:
-            if id(array) not in files:
-                files[id(array)] = str(Path(folder, f"array_{len(files)}.npy"))
-                np.save(files[id(array)], np.ascontiguousarray(array))
-            return files[id(array)]
-
-        jobs = [_Job(p.fit, file_of(p.inputs), file_of(p.targets), threads) for p in places]
+        frames_file, states_file = Path(folder, "frames.npy"), Path(folder, "states.npy")
+        np.save(frames_file, np.ascontiguousarray(frames))
+        np.save(states_file, np.asarray(states))
+        jobs = [_Job(f, str(frames_file), str(states_file), threads) for f in fits]
         return run_ordered(CallEach(_run), jobs, workers, label)
-
-
-def fit_side_by_side(
-    places: Sequence[FitPlace],
-    processes: int,
-    training_threads: int,
-    reuse: bool = True,
-    label: str | None = None,
-) -> tuple[list[torch.nn.Module], list[dict]]:
-    """Each place's ``(network, summary)``: from its checkpoint where the key matches, else
-    fitted (in up to ``processes`` processes, one thread each when more than one) and saved
-    there.
-
-    Args:
-        places: The fits, each with its data and checkpoint.
-        processes: Fits run at once (1: one after another on ``training_threads``).
-        training_threads: Torch threads of a fit when ``processes`` is 1.
-        reuse: Load a fit whose checkpoint key matches.
-        label: A progress bar's label over the fits being run (``None``: no bar).
-    """
-    found = [_cached(Path(place.path), place.key, reuse) for place in places]
-    missing = [m for m, entry in enumerate(found) if entry is None]
-    if missing:
-        threads = threads_per_member(processes, training_threads)
-        fitted = _fit_all([places[m] for m in missing], processes, threads, label)
-        for member, (network, summary) in zip(missing, fitted, strict=True):
-            place = places[member]
-            save_checkpoint(Path(place.path), network, {"summary": summary, KEY_ENTRY: place.key})
-            found[member] = (network, summary)
-    return [entry[0] for entry in found], [entry[1] for entry in found]
 
 
 def fit_members(
@@ -155,16 +107,27 @@ def fit_members(
     reuse: bool = True,
     progress: bool = True,
 ) -> tuple[list[torch.nn.Module], list[dict]]:
-    """Each member's ``(network, summary)``: ``fit_side_by_side`` of ``fits``, all on
-    ``frames`` and ``states``, member ``m`` kept at ``places[m] = (path, key)``."""
-    label = f"fit {len(fits)} perception member(s)" if progress else None
-    return fit_side_by_side(
-        [
-            FitPlace(fit, frames, states, Path(path), key)
-            for fit, (path, key) in zip(fits, places, strict=True)
-        ],
-        processes,
-        training_threads,
-        reuse,
-        label,
-    )
+    """Each member's ``(network, summary)``: from ``places[m] = (path, key)`` where the key
+    matches, else fitted (in up to ``processes`` processes) and saved there.
+
+    Args:
+        fits: The members' fits, all on ``frames`` and ``states``.
+        frames: ``(S, *observation_shape)`` inputs.
+        states: ``(S, features)`` targets.
+        places: Each member's checkpoint path and key.
+        processes: Members fitted at once (1: one after another on ``training_threads``).
+        training_threads: Torch threads of a fit when ``processes`` is 1.
+        reuse: Load a member whose checkpoint key matches.
+        progress: A progress bar over the members being fitted.
+    """
+    found = [_cached(Path(path), key, reuse) for path, key in places]
+    missing = [m for m, entry in enumerate(found) if entry is None]
+    if missing:
+        threads = threads_per_member(processes, training_threads)
+        label = f"fit {len(missing)} perception member(s)" if progress else None
+        fitted = _fit_all([fits[m] for m in missing], frames, states, processes, threads, label)
+        for member, (network, summary) in zip(missing, fitted, strict=True):
+            path, key = places[member]
+            save_checkpoint(Path(path), network, {"summary": summary, KEY_ENTRY: key})
+            found[member] = (network, summary)
+    return [entry[0] for entry in found], [entry[1] for entry in found]

@@ -1,20 +1,14 @@
-"""The perception members (and any other fits, each on its own data) fitted side by side: the
-same weights wherever and with whatever other fits a fit is run."""
+"""The perception members fitted side by side: the same weights wherever and with whatever
+other members a member is fitted."""
 
 import functools
 
 import numpy as np
 import torch
 
-from diagrams.experiments.vision.members import (
-    FitPlace,
-    MemberFit,
-    fit_members,
-    fit_side_by_side,
-    threads_per_member,
-)
+from diagrams.experiments.vision.members import MemberFit, fit_members, threads_per_member
 from diagrams.experiments.vision.perception import _perception_network
-from systems.learning import BayesianMLPConfig, DropoutVGGConfig, TrainingConfig
+from systems.learning import DropoutVGGConfig, TrainingConfig
 
 SHAPE = (2, 16, 32)
 TEMPLATE = DropoutVGGConfig(input_shape=SHAPE, channels=(4, 8), hidden=8, output_dim=2)
@@ -64,24 +58,3 @@ def test_a_key_that_differs_refits_and_one_process_uses_the_configured_threads(t
     second, _ = fit_members([other], frames, states, [(path, "b")], 1, 1, progress=False)
     assert not _equal(_weights(first[0]), _weights(second[0]))
     assert threads_per_member(2, 2) == 1 and threads_per_member(1, 2) == 2
-
-
-def test_fits_on_their_own_data_side_by_side_equal_each_fit_alone(tmp_path):
-    frames, states = _data()
-    inputs = np.random.default_rng(1).normal(size=(64, 5))
-    controls = inputs[:, :1] - 0.5 * inputs[:, 1:2]
-    controller = MemberFit(
-        BayesianMLPConfig(input_dim=5, output_dim=1, hidden_sizes=(8,)), TRAINING, 3, "cpu"
-    )
-
-    def places(stem: str) -> list[FitPlace]:
-        members = [
-            FitPlace(fit, frames, states, tmp_path / f"{stem}_{m}.pt", "k")
-            for m, fit in enumerate(_fits(2))
-        ]
-        return [*members, FitPlace(controller, inputs, controls, tmp_path / f"{stem}_c.pt", "k")]
-
-    side, summaries = fit_side_by_side(places("side"), 3, 2)
-    alone = [fit_side_by_side([place], 1, 1)[0][0] for place in places("alone")]
-    assert all(_equal(_weights(a), _weights(b)) for a, b in zip(side, alone, strict=True))
-    assert summaries[-1]["num_train"] + summaries[-1]["num_validation"] == 64  # its own data
