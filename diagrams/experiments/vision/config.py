@@ -291,28 +291,29 @@ class PerceptionLearnerConfig:
     controller_hidden_sizes: list[int] = dataclasses.field(default_factory=lambda: [256, 256])
     controller_training: TrainingConfig = dataclasses.field(
         default_factory=lambda: TrainingConfig(
-            batch_size=256,
+            batch_size=1024,
             max_epochs=120,
-            learning_rate=2e-3,
+            learning_rate=4e-3,
             patience=25,
             observation_normalization="per_feature",
             learning_rate_schedule="one_cycle",
         )
-    )  # the state-based job's recipe, shorter (about 1.4 s per epoch), with a one-cycle rate:
-    # at a constant rate the closed loop still improved at the last epoch
+    )  # the state-based job's recipe, shorter, with a one-cycle rate (at a constant rate the
+    # closed loop still improved at the last epoch) and 1024 states a step at twice the rate:
+    # a quarter of the steps, about 0.9 s per epoch against 1.4-1.7 s at 256
     dagger_rounds: int = 3
     dagger_training: TrainingConfig = dataclasses.field(
         default_factory=lambda: TrainingConfig(
             batch_size=64,
-            max_epochs=3,
+            max_epochs=2,
             learning_rate=1.5e-3,
-            patience=3,
+            patience=2,
             observation_normalization="global",
             memory_format="channels_last",
             learning_rate_schedule="one_cycle",
             loss="faithful",
         )
-    )  # few epochs from the last weights: a refit adds the learner's visits, it does not restart
+    )  # two epochs from the last weights: a refit adds the learner's visits, it does not restart
     controller_init_dropout_p: float = 0.1  # concrete dropout learns the rates from here
     ensemble_size: int = 5  # dropout masks read a novel object alike; differently
     # initialised members read it differently, and their disagreement is the signal
@@ -350,7 +351,7 @@ def vision_deployable() -> DeployableConfig:
     change, evaluated on those and on a pole-mass change and a late object it was not learned
     on. Sized for the job's default run (each camera rollout renders every tick): 20 trials per
     family for the two arms the safety verdict compares (the expert alone and the deployable
-    switch) and the first 12 of them for every other arm, on the paper study's trial seeds (its
+    switch) and the first 8 of them for every other arm, on the paper study's trial seeds (its
     arms on the novel object are the same rollouts, run once), 60 + 60 calibration trials,
     and a 0.05 tolerance (the smallest risk that 60 failure-free trials certify at delta
     0.05: 0.95^60 = 0.046). The named config ``full`` has 50 trials, 200 + 200 calibration
@@ -366,7 +367,7 @@ def vision_deployable() -> DeployableConfig:
     return DeployableConfig(
         families=families,
         objective=ObjectiveConfig(name="constrained", tolerance=0.05),
-        trials=12,
+        trials=8,
         safety_trials=20,
         seed=ThresholdEvaluationConfig.seed,
         environments_per_episode=3,
@@ -381,7 +382,7 @@ def vision_deployable() -> DeployableConfig:
 
 def vision_learner() -> PerceptionLearnerConfig:
     """The camera job's default learner: the perception recipe with 2 ensemble members (fitted
-    side by side, one per core), 6 one-cycle epochs and 3 perception-DAgger rounds of 3
+    side by side, one per core), 6 one-cycle epochs and 3 perception-DAgger rounds of 2
     epochs, each refit on the round's visits and as many earlier frames (``full``: 5 members,
     every refit on all frames so far); the controller 120 one-cycle epochs."""
     return PerceptionLearnerConfig(ensemble_size=2, dagger_rounds=3, dagger_replay=1.0)
@@ -390,7 +391,7 @@ def vision_learner() -> PerceptionLearnerConfig:
 @dataclasses.dataclass
 class CartPoleVisionConfig:
     """The whole vision reproduction. Defaults are the experiment's embedded config, sized to
-    run from nothing in under an hour on two cores; the named config ``full`` (in
+    run from nothing in 30 minutes on two cores; the named config ``full`` (in
     ``diagrams/scenarios/cartpole_vision.yaml``) has the full-size training and studies.
 
     Attributes:
