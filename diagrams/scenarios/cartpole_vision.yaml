@@ -18,7 +18,7 @@ full:
     dagger_replay: null
     dagger_rounds: 3
     training: {max_epochs: 6}
-    dagger_training: {max_epochs: 3, patience: 3}
+    dagger_training: {max_epochs: 3}
   dagger: {episodes: 40}
   cem: {environments_per_episode: 8, episodes: 8}
   evaluation: {trials: 100, sweep_points: 8, sweep_trials: 16}

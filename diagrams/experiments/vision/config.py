@@ -305,15 +305,17 @@ class PerceptionLearnerConfig:
     dagger_training: TrainingConfig = dataclasses.field(
         default_factory=lambda: TrainingConfig(
             batch_size=64,
-            max_epochs=2,
+            max_epochs=3,
             learning_rate=1.5e-3,
-            patience=2,
+            patience=3,
             observation_normalization="global",
             memory_format="channels_last",
             learning_rate_schedule="one_cycle",
             loss="faithful",
         )
-    )  # two epochs from the last weights: a refit adds the learner's visits, it does not restart
+    )  # few epochs from the last weights: a refit adds the learner's visits, it does not restart
+    # (two: the learner drove alone 97/100, AUROC 0.964, and the paper's CEM learned a threshold
+    # that failed 2 of 25)
     controller_init_dropout_p: float = 0.1  # concrete dropout learns the rates from here
     ensemble_size: int = 5  # dropout masks read a novel object alike; differently
     # initialised members read it differently, and their disagreement is the signal
@@ -382,7 +384,7 @@ def vision_deployable() -> DeployableConfig:
 
 def vision_learner() -> PerceptionLearnerConfig:
     """The camera job's default learner: the perception recipe with 2 ensemble members (fitted
-    side by side, one per core), 6 one-cycle epochs and 3 perception-DAgger rounds of 2
+    side by side, one per core), 6 one-cycle epochs and 3 perception-DAgger rounds of 3
     epochs, each refit on the round's visits and as many earlier frames (``full``: 5 members,
     every refit on all frames so far); the controller 120 one-cycle epochs."""
     return PerceptionLearnerConfig(ensemble_size=2, dagger_rounds=3, dagger_replay=1.0)
