@@ -291,16 +291,17 @@ class PerceptionLearnerConfig:
     controller_hidden_sizes: list[int] = dataclasses.field(default_factory=lambda: [256, 256])
     controller_training: TrainingConfig = dataclasses.field(
         default_factory=lambda: TrainingConfig(
-            batch_size=1024,
+            batch_size=256,
             max_epochs=120,
-            learning_rate=4e-3,
+            learning_rate=2e-3,
             patience=25,
             observation_normalization="per_feature",
             learning_rate_schedule="one_cycle",
         )
-    )  # the state-based job's recipe, shorter, with a one-cycle rate (at a constant rate the
-    # closed loop still improved at the last epoch) and 1024 states a step at twice the rate:
-    # a quarter of the steps, about 0.9 s per epoch against 1.4-1.7 s at 256
+    )  # the state-based job's recipe, shorter (about 1.4 s per epoch), with a one-cycle rate:
+    # at a constant rate the closed loop still improved at the last epoch. At 1024 states a
+    # step and twice the rate it fits in half the time, but the hybrid loop got worse: the
+    # expert, handed over 0.03 s after the object, failed 1 of 25, and no switch certified
     dagger_rounds: int = 3
     dagger_training: TrainingConfig = dataclasses.field(
         default_factory=lambda: TrainingConfig(
