@@ -36,14 +36,16 @@ full:
 # The paper's own camera learner: a DropoutVGG clones the expert's force straight from the
 # stacked grayscale frames (heteroscedastic head, the faithful loss, one-cycle rate, no input
 # dropout), its weights picked in the closed loop, then two expert-relabelled DAgger rounds
-# (each refit on every frame so far). It has no state estimate: the switch reads the force's
-# total variance (N^2), with the state job's grid.
+# (each refit on every frame so far). It is fitted on the simulator's state beside the force
+# (auxiliary targets) and driven by its force alone: the switch reads the force's total
+# variance (N^2), with the state job's grid.
 end_to_end:
   output_dir: results/cartpole_vision_end_to_end
   policy: {num_samples: 32, sampling: head, uncertainty_of: control}
   switch: {uncertainty: total}
   evaluation: {grid: [0.3, 3.0, 30.0], trials: 25, sweep_points: 4, sweep_trials: 8}
   learner: !EndToEndLearnerConfig
+    auxiliary_state: true
     network: {convs_per_block: 1, input_dropout: false, faithful_variance: true}
     training: {max_epochs: 10, patience: 10, batch_size: 64, learning_rate: 3.0e-3,
                learning_rate_schedule: one_cycle, loss: faithful, snapshot_interval: 2,
@@ -94,6 +96,7 @@ tiny_end_to_end:
   checks: {learner_alone_trials: 2, learner_alone_duration: 1.0, auroc_runs: 2,
            compare_sampling: true}
   learner: !EndToEndLearnerConfig
+    auxiliary_state: true
     network: {channels: [4, 8, 8], hidden: 16}
     training: {max_epochs: 2, patience: 2, batch_size: 64, observation_normalization: global}
     selection: {trials: 2, duration: 0.5, first_epoch: 1}

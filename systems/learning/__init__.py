@@ -38,6 +38,7 @@ from systems.learning.losses import (
     heteroscedastic_loss,
 )
 from systems.learning.models import (
+    AuxiliaryTargetPolicy,
     BayesianMLP,
     BayesianMLPConfig,
     DropoutVGG,
@@ -61,6 +62,7 @@ from systems.learning.training import (
 )
 
 __all__ = [
+    "AuxiliaryTargetPolicy",
     "CHECKPOINT_FORMAT_VERSION",
     "BayesianMLP",
     "BayesianMLPConfig",

@@ -186,6 +186,10 @@ class EndToEndLearnerConfig:
         selection: How the fit and each refit pick their weights.
         dagger_rounds: DAgger rounds (0: behaviour cloning only).
         dagger_training: Each round's refit (from the previous weights, so few epochs).
+        auxiliary_state: ``True``: the network is fitted on the simulator's state
+            (``[x, xdot, sin theta, cos theta, thetadot]``, the perception's targets) beside
+            the force, and read for the force alone (``AuxiliaryTargetPolicy``). The force
+            labels alone hardly teach the trunk the pole's angular rate; the state does.
     """
 
     network: VisionNetworkConfig = dataclasses.field(default_factory=VisionNetworkConfig)
@@ -217,6 +221,7 @@ class EndToEndLearnerConfig:
             snapshot_interval=2,
         )
     )  # fine-tuning: the weights start from the last round
+    auxiliary_state: bool = False  # the paper's network learns from the force alone
 
     def validate(self) -> None:
         """Raises ValueError naming the bad field."""

@@ -34,9 +34,10 @@ from diagrams.imitation.cloning import (
 from diagrams.runtime.cache import ArtifactCache, settings_key
 from diagrams.runtime.pool import RolloutPool
 from diagrams.runtime.profile import stage
-from diagrams.tasks.cartpole import CartPoleTask
+from diagrams.tasks.cartpole import CartPoleTask, state_to_observation
 from diagrams.tasks.cartpole_camera import stack_frames, stack_indices
 from systems.learning import (
+    AuxiliaryTargetPolicy,
     BayesianMLP,
     BayesianMLPConfig,
     DropoutVGG,
@@ -77,10 +78,15 @@ def untrained_learner(config: CartPoleVisionConfig) -> torch.nn.Module:
     """A randomly initialised network of ``config``'s learner architecture (for timing: the
     cost of a decision does not depend on the weights)."""
     learner = config.learner
-    if isinstance(learner, EndToEndLearnerConfig):
-        return DropoutVGG(vgg_config(config, learner.network)).eval()
     shape = config.camera.observation_shape
     features = 5  # state_to_observation: x, xdot, sin, cos, thetadot
+    if isinstance(learner, EndToEndLearnerConfig):
+        if not learner.auxiliary_state:
+            return DropoutVGG(vgg_config(config, learner.network)).eval()
+        network = DropoutVGG(vgg_config(config, learner.network, output_dim=1 + features))
+        scaling = (torch.zeros(shape), torch.ones(shape))
+        normalized = NormalizedPolicy(network, *scaling, torch.zeros(6), torch.ones(6))
+        return AuxiliaryTargetPolicy(normalized).eval()
     members = [
         NormalizedPolicy(
             DropoutVGG(vgg_config(config, learner.network, output_dim=features)),
@@ -223,7 +229,30 @@ def _training_key(config: CartPoleVisionConfig, demonstrations) -> str:
         network=learner.network,
         training=learner.training,
         selection=learner.selection,
+        auxiliary_state=learner.auxiliary_state,
     )
+
+
+def end_to_end_targets(config: CartPoleVisionConfig, states, controls) -> np.ndarray:
+    """The end-to-end fit's targets: the force, with the state beside it under
+    ``auxiliary_state`` (``[force, x, xdot, sin theta, cos theta, thetadot]``)."""
+    controls = np.asarray(controls, dtype=float).reshape(len(controls), -1)
+    if not config.learner.auxiliary_state:
+        return controls
+    return np.column_stack([controls, state_to_observation(np.asarray(states))])
+
+
+def as_end_to_end_learner(config: CartPoleVisionConfig, network: torch.nn.Module):
+    """The fitted network as the policy reads it: the force outputs alone under
+    ``auxiliary_state`` (``AuxiliaryTargetPolicy``), else the network itself."""
+    if config.learner.auxiliary_state:
+        return AuxiliaryTargetPolicy(network)
+    return network
+
+
+def _fitted_network(model: torch.nn.Module) -> torch.nn.Module:
+    """The network a refit trains: inside an ``AuxiliaryTargetPolicy``, or ``model`` itself."""
+    return model.network if isinstance(model, AuxiliaryTargetPolicy) else model
 
 
 def _learner_alone_success(
@@ -258,6 +287,7 @@ def select_weights(
     path: Path,
     first_epoch: int,
     starting_model: torch.nn.Module | None = None,
+    wrap=lambda network: network,
 ) -> tuple[torch.nn.Module, dict]:
     """Picks a fit's weights by the learner's ``selection`` (``CheckpointSelectionConfig``).
 
@@ -268,6 +298,7 @@ def select_weights(
         first_epoch: Snapshots before this epoch are not candidates.
         starting_model: For a refit, the network it started from (a candidate too, listed as
             epoch 0; it wins only if it succeeds strictly more often).
+        wrap: ``network -> policy``: how the fit's networks are driven (and returned).
 
     Returns:
         ``(model, summary)``; the summary lists every candidate's epoch, validation NLL and
@@ -276,11 +307,11 @@ def select_weights(
     selection = config.learner.selection
     selection.validate()
     if selection.method == "validation_nll":
-        return result.model, {"method": selection.method, "chosen_epoch": result.best_epoch}
+        return wrap(result.model), {"method": selection.method, "chosen_epoch": result.best_epoch}
     history = result.history.val_nll
-    candidates = [(result.best_epoch, result.model, float(result.val_nll))]
+    candidates = [(result.best_epoch, wrap(result.model), float(result.val_nll))]
     candidates += [
-        (epoch, result.policy_at(epoch), float(history[epoch - 1]))
+        (epoch, wrap(result.policy_at(epoch)), float(history[epoch - 1]))
         for epoch in sorted(result.snapshots)
         if epoch >= first_epoch and epoch != result.best_epoch
     ]
@@ -345,17 +376,20 @@ def train_vision_policy(
     Returns ``(model, training summary)``.
     """
 
+    keep = slice(None, None, config.training_subsample)
+    targets = end_to_end_targets(config, demonstrations.states[keep], demonstrations.controls[keep])
+
     def factory(weight_regularizer: float, dropout_regularizer: float) -> DropoutVGG:
         return DropoutVGG(
             vgg_config(
                 config,
                 config.learner.network,
+                output_dim=targets.shape[1],
                 weight_regularizer=weight_regularizer,
                 dropout_regularizer=dropout_regularizer,
             )
         )
 
-    keep = slice(None, None, config.training_subsample)
     return fit_or_reuse(
         path,
         _training_key(config, demonstrations),
@@ -363,13 +397,19 @@ def train_vision_policy(
         lambda: train_bayesian_policy(
             factory,
             observations,
-            demonstrations.controls[keep],
+            targets,
             config.learner.training,
             seed=config.training_seed,
             progress=progress,
             device=config.training_device,
         ),
-        lambda result: select_weights(config, result, path, config.learner.selection.first_epoch),
+        lambda result: select_weights(
+            config,
+            result,
+            path,
+            config.learner.selection.first_epoch,
+            wrap=functools.partial(as_end_to_end_learner, config),
+        ),
     )
 
 
@@ -449,14 +489,17 @@ def dagger_stage(
     dagger.validate()
     keep = slice(None, None, config.training_subsample)
     observation_parts = [observations]
-    label_parts = [np.asarray(demonstrations.controls[keep], dtype=float)]
+    label_parts = [
+        end_to_end_targets(config, demonstrations.states[keep], demonstrations.controls[keep])
+    ]
     output = Path(config.output_dir)
 
     def refit(round_index: int, visits: dict, key: str):
         observation_parts.append(visit_observations(config, visits))
-        label_parts.append(visits["labels"][:, None])
-        network = model_box[0]  # fine-tuned in place, with its observation and force scaling
-        starting_network = copy.deepcopy(network)  # a selection candidate the refit leaves
+        label_parts.append(end_to_end_targets(config, visits["states"], visits["labels"]))
+        starting_network = copy.deepcopy(model_box[0])  # a selection candidate the refit leaves
+        # fine-tuned in place, with its observation and target scaling
+        network = _fitted_network(model_box[0])
         path = output / f"policy_dagger_{round_index}.pt"
         refitted, summary = fit_or_reuse(
             path,
@@ -473,7 +516,14 @@ def dagger_stage(
                 device=config.training_device,
             ),
             # The refit may be worse than the network it started from: that one competes too.
-            lambda result: select_weights(config, result, path, 1, starting_model=starting_network),
+            lambda result: select_weights(
+                config,
+                result,
+                path,
+                1,
+                starting_model=starting_network,
+                wrap=functools.partial(as_end_to_end_learner, config),
+            ),
         )
         model_box[0] = refitted
         return refitted, path, summary, sum(len(part) for part in label_parts)

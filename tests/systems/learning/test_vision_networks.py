@@ -310,3 +310,44 @@ def test_the_batched_trunks_equal_the_members_loop_and_refuse_sampling_dropout()
         torch.testing.assert_close(batched[:, member * width : (member + 1) * width], own[member])
     with torch.no_grad(), dropout_sampling(model, True), pytest.raises(ValueError, match="off"):
         ensemble.batched_features(x)
+
+
+def test_auxiliary_target_policy_reads_the_control_of_the_multi_output_network(tmp_path):
+    """Fitted on the force and the state, the policy reports the force's moments alone: the
+    same draws as the whole network's first output under both MC schemes, through a
+    checkpoint too; a control width that leaves no auxiliary output is refused."""
+    from systems.learning import AuxiliaryTargetPolicy
+
+    rng = np.random.default_rng(1)
+    images = rng.uniform(size=(192, 2, 16, 32)).astype(np.float32)
+    force = (images[:, 0, :, :16].mean(axis=(1, 2)) - images[:, 1].mean(axis=(1, 2))) * 10.0
+    state = np.column_stack([images[:, 0].mean(axis=(1, 2)), images[:, 1].std(axis=(1, 2))])
+    config = DropoutVGGConfig(input_shape=(2, 16, 32), output_dim=3, channels=(4, 8), hidden=16)
+    result = train_bayesian_policy(
+        lambda wr, dr: DropoutVGG(config),
+        images,
+        np.column_stack([force, state]),
+        TrainingConfig(max_epochs=2, patience=2, batch_size=64),
+        seed=0,
+        progress=False,
+    )
+    network = result.model
+    policy = AuxiliaryTargetPolicy(network).eval()
+    assert policy.output_dim == 1 and policy.input_shape == (2, 16, 32)
+    x = torch.as_tensor(images[:5])
+    controls = {}
+    for predict in (mc_predict_head, mc_predict):
+        torch.manual_seed(4)
+        whole = predict(network, x, 16)
+        torch.manual_seed(4)
+        controls[predict] = control = predict(policy, x, 16)
+        assert control.mean.shape == (5, 1)
+        torch.testing.assert_close(control.mean, whole.mean[:, :1])
+        torch.testing.assert_close(control.total, whole.total[:, :1])
+    save_checkpoint(tmp_path / "auxiliary.pt", policy)
+    loaded, _ = load_checkpoint(tmp_path / "auxiliary.pt")
+    assert isinstance(loaded, AuxiliaryTargetPolicy)
+    torch.manual_seed(4)
+    torch.testing.assert_close(mc_predict_head(loaded, x, 16).mean, controls[mc_predict_head].mean)
+    with pytest.raises(ValueError, match="control_dim"):
+        AuxiliaryTargetPolicy(network, 3)
