@@ -35,8 +35,9 @@ full:
 
 # The paper's own camera learner: a DropoutVGG clones the expert's force straight from the
 # stacked grayscale frames (heteroscedastic head, the faithful loss, one-cycle rate, no input
-# dropout), its weights picked in the closed loop, then four expert-relabelled DAgger rounds
-# (each refit on every frame so far). It is fitted on the simulator's state beside the force
+# dropout), its weights picked in the closed loop, then five expert-relabelled DAgger rounds
+# (each refit on every frame so far, its candidates its last epoch and the network it started
+# from). It is fitted on the simulator's state beside the force
 # (auxiliary targets) and driven by its force alone: the switch reads the force's total
 # variance (N^2), with the state job's grid.
 end_to_end:
@@ -51,9 +52,9 @@ end_to_end:
                learning_rate_schedule: one_cycle, loss: faithful, snapshot_interval: 2,
                observation_normalization: global, memory_format: channels_last}
     selection: {first_epoch: 4}
-    dagger_rounds: 4
+    dagger_rounds: 5
     dagger_training: {max_epochs: 3, patience: 3, batch_size: 64, learning_rate: 1.5e-3,
-                      learning_rate_schedule: one_cycle, loss: faithful, snapshot_interval: 1,
+                      learning_rate_schedule: one_cycle, loss: faithful, snapshot_interval: 3,
                       observation_normalization: global, memory_format: channels_last}
 
 # The perception learner in a few seconds: 2-member ensemble, one perception DAgger round.
