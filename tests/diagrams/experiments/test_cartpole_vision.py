@@ -26,10 +26,12 @@ from diagrams.tasks.cartpole_camera import (
 )
 from systems.control.mpc import MpcConfig
 from systems.learning import (
+    AuxiliaryTargetPolicy,
     BayesianMLP,
     BayesianMLPConfig,
     DropoutVGG,
     DropoutVGGConfig,
+    load_checkpoint,
     mc_predict_head,
 )
 from systems.perception.camera import CameraObservationConfig, ImageStack
@@ -252,6 +254,10 @@ def test_cartpole_vision_cli_writes_the_contracted_outputs(tmp_path):
     assert (output / "policy_dagger_0.pt").exists()
     visits = np.load(output / "dagger_round_0.npz")  # the end-to-end refit learns the labels
     assert visits["labels"].shape == (dagger_round["states_added"],)
+    # Fitted on the force and the state beside it (auxiliary_state), driven by the force alone.
+    policy, _ = load_checkpoint(output / "policy.pt")
+    assert isinstance(policy, AuxiliaryTargetPolicy)
+    assert policy.output_dim == 1 and policy.network.output_dim == 1 + 5
     # Closed-loop selection: the fit's epochs (snapshots every 2, and the best NLL) compete on
     # 2 learner-alone runs; the refit also against the network it started from (epoch 0).
     selection = metrics["training"]["selection"]
