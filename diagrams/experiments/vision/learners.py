@@ -83,9 +83,10 @@ def untrained_learner(config: CartPoleVisionConfig) -> torch.nn.Module:
     if isinstance(learner, EndToEndLearnerConfig):
         if not learner.auxiliary_state:
             return DropoutVGG(vgg_config(config, learner.network)).eval()
-        network = DropoutVGG(vgg_config(config, learner.network, output_dim=1 + features))
+        outputs = 1 + features  # the force, then the state
+        network = DropoutVGG(vgg_config(config, learner.network, output_dim=outputs))
         scaling = (torch.zeros(shape), torch.ones(shape))
-        normalized = NormalizedPolicy(network, *scaling, torch.zeros(6), torch.ones(6))
+        normalized = NormalizedPolicy(network, *scaling, torch.zeros(outputs), torch.ones(outputs))
         return AuxiliaryTargetPolicy(normalized).eval()
     members = [
         NormalizedPolicy(
