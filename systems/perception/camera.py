@@ -24,7 +24,6 @@ from pydrake.geometry import (
     ColorRenderCamera,
     DepthRange,
     DepthRenderCamera,
-    MakeRenderEngineVtk,
     RenderCameraCore,
     RenderEngineVtkParams,
     SceneGraph,
@@ -33,6 +32,7 @@ from pydrake.math import RigidTransform, RotationMatrix
 from pydrake.systems.framework import DiagramBuilder, EventStatus, LeafSystem, ValueProducer
 from pydrake.systems.sensors import CameraInfo, ImageRgba8U, RgbdSensor
 
+from systems.perception.rasterizer import MakeCallerThreadRenderEngineVtk
 from systems.validation import check_between, check_positive
 
 RENDERER_NAME = "cartpole_vtk"
@@ -125,7 +125,7 @@ def AddCartPoleCamera(  # noqa: N802 (Drake naming)
     if not scene_graph.HasRenderer(RENDERER_NAME):
         grey = config.background_grey
         params = RenderEngineVtkParams(backend=config.backend, default_clear_color=[grey] * 3)
-        scene_graph.AddRenderer(RENDERER_NAME, MakeRenderEngineVtk(params))
+        scene_graph.AddRenderer(RENDERER_NAME, MakeCallerThreadRenderEngineVtk(params))
     intrinsics = CameraInfo(
         width=config.render_width,
         height=config.render_height,

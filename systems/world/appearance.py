@@ -12,7 +12,9 @@ import dataclasses
 import math
 
 import numpy as np
-from pydrake.geometry import LightParameter, MakeRenderEngineVtk, RenderEngineVtkParams, Rgba
+from pydrake.geometry import LightParameter, RenderEngineVtkParams, Rgba
+
+from systems.perception.rasterizer import MakeCallerThreadRenderEngineVtk
 
 RENDERER_NAME = "driving_renderer"
 """The renderer the onboard camera uses."""
@@ -131,7 +133,7 @@ def set_track_appearance(
     context = scene_graph.GetMyMutableContextFromRoot(root_context)
     scene_graph.RemoveRenderer(context, RENDERER_NAME)
     scene_graph.AddRenderer(
-        context, RENDERER_NAME, MakeRenderEngineVtk(appearance.renderer_params(backend))
+        context, RENDERER_NAME, MakeCallerThreadRenderEngineVtk(appearance.renderer_params(backend))
     )
 
 

@@ -36,7 +36,6 @@ from pydrake.geometry import (
     GeometryInstance,
     IllustrationProperties,
     MakePhongIllustrationProperties,
-    MakeRenderEngineVtk,
     Mesh,
     PerceptionProperties,
     RenderCameraCore,
@@ -48,6 +47,7 @@ from pydrake.math import RigidTransform, RotationMatrix
 from pydrake.systems.framework import DiagramBuilder, LeafSystem
 from pydrake.systems.sensors import CameraInfo, RgbdSensor
 
+from systems.perception.rasterizer import MakeCallerThreadRenderEngineVtk
 from systems.world.appearance import RENDERER_NAME, TrackAppearance
 from systems.world.track import OvalTrack
 
@@ -348,7 +348,7 @@ def AddOnboardCamera(  # noqa: N802 (Drake naming)
     ``color_image``, 160 x 80)."""
     if not scene_graph.HasRenderer(RENDERER_NAME):
         params = TrackAppearance().renderer_params(backend)  # an episode may swap it
-        scene_graph.AddRenderer(RENDERER_NAME, MakeRenderEngineVtk(params))
+        scene_graph.AddRenderer(RENDERER_NAME, MakeCallerThreadRenderEngineVtk(params))
     c = CAMERA_INTRINSICS
     intrinsics = CameraInfo(
         width=c["width"],
