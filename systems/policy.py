@@ -3,7 +3,8 @@
 ``BayesianPolicy`` wraps a torch model that maps an observation batch to ``(mean, log_var)``
 (e.g. ``networks.NormalizedPolicy`` around a ``BayesianMLP``). At the control rate a periodic
 discrete update draws ``K`` Monte-Carlo dropout samples in one batched forward pass
-(``networks.mc_predict``, dropout sampling on, ``torch.inference_mode``) and stores
+(``networks.mc_predict``, dropout sampling on, ``torch.inference_mode``; or a camera policy's
+fast scheme, or its deterministic pass: ``PolicyConfig.sampling``) and stores
 
 * ``control``: the predictive mean of each of its ``num_controls`` controls, clipped to the
   force limit;
@@ -47,24 +48,29 @@ from systems.learning import (
     NormalizedPolicy,
     mc_predict,
     mc_predict_head,
+    mean_predict,
 )
 from systems.learning.perception_sampling import stacked_sampler
 from systems.learning.protocols import StateEstimate, TrunkAndHead
 
-SAMPLING_SCHEMES = {"full": mc_predict, "head": mc_predict_head}
-"""The Monte-Carlo schemes ``PolicyConfig.sampling`` selects."""
+SAMPLING_SCHEMES = {"full": mc_predict, "head": mc_predict_head, "mean": mean_predict}
+"""The schemes ``PolicyConfig.sampling`` selects: two Monte-Carlo ones and the deterministic
+pass."""
+
+TRUNK_AND_HEAD_SCHEMES = ("head", "mean")
+"""The schemes that split the model into a convolutional trunk and a dense head."""
 
 
 def _bound_scheme(sampling: str, model: torch.nn.Module, reference: bool = False):
     """``SAMPLING_SCHEMES[sampling]`` bound to ``model``: ``(x, num_samples) -> MCPrediction``
-    (the full scheme looks the model's layers up once, not at every decision). The fast
-    scheme runs a camera policy's perception members side by side
+    (the full scheme looks the model's layers up once, not at every decision). The head and
+    mean schemes run a camera policy's perception members side by side
     (:class:`StackedPerceptionSampler`) where the model allows it, unless ``reference``."""
     if sampling == "full":
         return MonteCarloDropout(model)
     stacked = None if reference else stacked_sampler(model)
     if stacked is not None:
-        return stacked
+        return stacked.mean if sampling == "mean" else stacked
     return functools.partial(SAMPLING_SCHEMES[sampling], model)
 
 
@@ -117,7 +123,7 @@ def uncertainty_columns(
         if prediction.novelty is None:
             raise ValueError(
                 "uncertainty_of 'novelty' needs a model with a fitted novelty "
-                "(PerceptionControlPolicy.set_novelty) and the 'head' sampling scheme"
+                "(PerceptionControlPolicy.set_novelty) and the 'head' or 'mean' scheme"
             )
         novelty = prediction.novelty
         moments = [novelty, novelty, torch.zeros_like(novelty)]
@@ -134,13 +140,16 @@ class PolicyConfig:
 
     Attributes:
         period: Decision period (s).
-        num_samples: Monte-Carlo dropout samples ``K`` per decision.
+        num_samples: Monte-Carlo dropout samples ``K`` per decision (unused by ``"mean"``).
         force_limit: The mean is clipped to ``+-force_limit`` (N).
         seed: Default seed of the dropout masks (a context parameter).
         sampling: ``"full"``: MC dropout over every layer, ``K`` whole forward passes
             (``networks.mc_predict``); ``"head"``: the convolutional trunk once,
             deterministically, and MC over the dropout head only (``networks.mc_predict_head``,
-            for ``DropoutVGG``-like models with ``features`` and ``head``).
+            for ``DropoutVGG``-like models with ``features`` and ``head``); ``"mean"``: the
+            trunk and the head once each with every dropout off (``networks.mean_predict``:
+            the mean approximation of MC dropout, a perception ensemble's mixture moments),
+            nothing sampled, so only with ``uncertainty_of = "novelty"``.
         uncertainty_of: ``"control"``: the ``uncertainty`` port holds the force's variances
             (the paper's); ``"state"``: the variances of the state estimate of a
             perception-control model (``forward_with_state``), summed over its features in
@@ -184,6 +193,11 @@ class PolicyConfig:
             raise ValueError(
                 f"PolicyConfig.sampling must be one of {sorted(SAMPLING_SCHEMES)}, "
                 f"got {self.sampling!r}"
+            )
+        if self.sampling == "mean" and self.uncertainty_of != "novelty":
+            raise ValueError(
+                "PolicyConfig.sampling 'mean' samples nothing, so it has no variance to report: "
+                f"it needs uncertainty_of 'novelty', got {self.uncertainty_of!r}"
             )
 
 
@@ -247,10 +261,11 @@ class BayesianPolicy(LeafSystem):
         self.model = model
         self.model.eval()
         self._predict = _bound_scheme(self.config.sampling, model, reference_sampling)
-        if self.config.sampling == "head" and not _has_trunk_and_head(model):
+        if self.config.sampling in TRUNK_AND_HEAD_SCHEMES and not _has_trunk_and_head(model):
             raise ValueError(
-                "PolicyConfig.sampling 'head' needs a model with a convolutional trunk and a "
-                f"dropout head (features, head), got {type(model).__name__}"
+                f"PolicyConfig.sampling {self.config.sampling!r} needs a model with a "
+                f"convolutional trunk and a dropout head (features, head), got "
+                f"{type(model).__name__}"
             )
         if self.config.uncertainty_of == "state" and not isinstance(model, StateEstimate):
             raise ValueError(
@@ -258,10 +273,11 @@ class BayesianPolicy(LeafSystem):
                 f"(forward_with_state, e.g. PerceptionControlPolicy), got {type(model).__name__}"
             )
         if self.config.uncertainty_of == "novelty" and (
-            getattr(model, "novelty", None) is None or self.config.sampling != "head"
+            getattr(model, "novelty", None) is None
+            or self.config.sampling not in TRUNK_AND_HEAD_SCHEMES
         ):
             raise ValueError(
-                "PolicyConfig.uncertainty_of 'novelty' needs the 'head' sampling scheme and a "
+                "PolicyConfig.uncertainty_of 'novelty' needs the 'head' or 'mean' scheme and a "
                 "model with a fitted novelty (PerceptionControlPolicy.set_novelty), got "
                 f"sampling {self.config.sampling!r} and {type(model).__name__}"
             )

@@ -47,15 +47,20 @@ Each section adds its keys to the file (existing keys from other sections are ke
   ``learner_episode_realtime_factor_plain_loop`` (the paper's loop, same process):
   ``diagrams.experiments.switching.benchmark``.
 
-* ``vision_decision_ms``: median of one camera decision with the fast scheme: a new state
-  rendered (``RenderEngineVtk``, EGL) and stacked, then K = 32 samples with the trunk once and MC
-  over the dropout head (``PolicyConfig.sampling = "head"``), the perception members side by
-  side (``StackedPerceptionSampler``).
+* ``vision_decision_ms``: median of one camera decision as the job decides
+  (``vision_decision_scheme``, the job's ``PolicyConfig.sampling``): a new state rendered
+  (``RenderEngineVtk``, EGL) and stacked, then the policy's pass, the perception members side
+  by side (``StackedPerceptionSampler``). The job's default is the deterministic pass
+  (``"mean"``: trunk and head once, every dropout off), its signal the features' novelty.
+* ``vision_decision_head_ms`` / ``vision_decision_vs_head_ratio``: the same decision with the
+  fast Monte-Carlo scheme (K = 32 samples, the trunk once and MC over the dropout head,
+  ``"head"``), interleaved with the job's on the same states, and the job's over it.
 * ``vision_decision_members_in_turn_ms`` / ``vision_decision_stacked_vs_in_turn_ratio``: the
-  same decision member after member (``mc_predict_head``, the reference pass), interleaved
+  fast MC scheme member after member (``mc_predict_head``, the reference pass), interleaved
   with the stacked one on the same states, and the stacked over it.
 * ``vision_decision_full_mc_ms``: the same decision with full MC dropout (32 whole passes).
-* ``vision_head_vs_full_mc_speedup``: their ratio (same states, same process).
+* ``vision_head_vs_full_mc_speedup``: full MC over the fast MC scheme (same states, same
+  process).
 * ``vision_episode_realtime_factor``: simulated over wall seconds of an 8 s learner-only episode
   with the camera in the loop.
 * ``vision_perception_members``: the perception ensemble's size (the fast scheme runs that
@@ -103,6 +108,7 @@ from diagrams.disturbances import ParameterChangeFamily
 from diagrams.experiments.driving.benchmark import benchmark_driving
 from diagrams.experiments.switching.benchmark import benchmark_switch
 from diagrams.experiments.vision.benchmark import benchmark_vision_training
+from diagrams.experiments.vision.decision_benchmark import benchmark_vision
 from diagrams.expert_models import ExpertConfig, IdentifiedModel, is_told
 from diagrams.runtime.outputs import write_json
 from diagrams.runtime.pool import RolloutSpec
@@ -345,116 +351,6 @@ def benchmark_policy(checkpoint: str | None = None, repeats: int = 300) -> dict:
         "mc_layered_ms": layered_ms,
         "mc_layered_vs_fused_ratio": layered_ms / fused_ms,
     } | benchmark_switch(model)
-
-
-def _vision_model(checkpoint: str | None):
-    import torch
-
-    from diagrams.experiments.vision.config import CartPoleVisionConfig
-    from diagrams.experiments.vision.learners import untrained_learner
-    from systems.learning import load_checkpoint
-
-    if checkpoint and Path(checkpoint).exists():
-        return load_checkpoint(checkpoint)[0], checkpoint
-    torch.manual_seed(0)
-    model = untrained_learner(CartPoleVisionConfig())
-    return model, f"untrained {type(model).__name__} of the vision experiment's default learner"
-
-
-def _decision_times(policies: dict, states, state_port, observation_port, context) -> dict:
-    """Median (and p90) ms of render and stack plus each policy's decision, per key of
-    ``policies``, on the same states with the policies interleaved (machine drift falls on
-    all of them alike); ``vision_render_and_stack_ms`` is the render and stack alone."""
-    times = {key: [] for key in ("vision_render_and_stack_ms", *policies)}
-    for index, state in enumerate(states):
-        start = time.perf_counter()
-        state_port.FixValue(context, state)
-        observation = observation_port.Eval(context)
-        render = (time.perf_counter() - start) * 1e3
-        decisions = {}
-        for key, policy in policies.items():
-            start = time.perf_counter()
-            policy.predict(observation)
-            decisions[key] = render + (time.perf_counter() - start) * 1e3
-        if index >= 10:  # the first calls warm the renderer and torch up
-            times["vision_render_and_stack_ms"].append(render)
-            for key, value in decisions.items():
-                times[key].append(value)
-    results = {key: float(np.median(values)) for key, values in times.items()}
-    for key in policies:
-        results[f"{key.removesuffix('_ms')}_p90_ms"] = float(np.percentile(times[key], 90))
-    return results
-
-
-def benchmark_vision(
-    checkpoint: str | None = "results/cartpole_vision/policy.pt", repeats: int = 100
-) -> dict:
-    """Camera decision latency (render + preprocess + K = 32 MC), both schemes; episode speed.
-
-    One decision: a new state on the camera box's input (so the renderer runs), the stacked
-    observation evaluated, then ``BayesianPolicy.predict`` with ``sampling`` = ``head`` (the
-    fast scheme, ``vision_decision_ms``) or ``full`` (``vision_decision_full_mc_ms``), on the
-    same states in the same process. The realtime factor is simulated over wall seconds of 8 s
-    learner-only episodes of the full hybrid diagram with the camera in the loop.
-    """
-    from diagrams.experiments.vision.benchmark import decision_settings
-    from diagrams.experiments.vision.config import CartPoleVisionConfig
-    from diagrams.hybrid import MakeHybridRollout
-    from diagrams.tasks.cartpole_camera import CartPoleCameraObservation
-    from systems.policy import BayesianPolicy
-
-    vision_config = CartPoleVisionConfig()
-    camera_config = vision_config.camera
-    model, source = _vision_model(checkpoint)
-    perception = getattr(model, "perception", None)
-    camera = CartPoleCameraObservation(camera_config)
-    context = camera.CreateDefaultContext()
-    state_port = camera.GetInputPort("state")
-    observation_port = camera.GetOutputPort("observation")
-    shape = camera.observation_shape
-    size = int(np.prod(shape))
-    rng = np.random.default_rng(0)
-    states = np.column_stack(
-        [
-            rng.uniform(-1.5, 1.5, repeats + 10),
-            rng.normal(size=repeats + 10),
-            rng.uniform(-np.pi, np.pi, repeats + 10),
-            rng.normal(size=repeats + 10),
-        ]
-    )
-    results: dict = {
-        "vision_model": source,
-        "vision_num_samples": 32,
-        "vision_perception_members": len(getattr(perception, "members", [perception])),
-    }
-    settings = decision_settings(model, vision_config, states, camera, perception is not None)
-    fast = {
-        "vision_decision_ms": BayesianPolicy(model, size, settings["head"], shape),
-        "vision_decision_members_in_turn_ms": BayesianPolicy(
-            model, size, settings["head"], shape, reference_sampling=True
-        ),
-    }  # interleaved; full MC on its own (its 32 whole passes would evict their caches)
-    full = {"vision_decision_full_mc_ms": BayesianPolicy(model, size, settings["full"], shape)}
-    for policies in (fast, full):
-        results |= _decision_times(policies, states, state_port, observation_port, context)
-    results["vision_head_vs_full_mc_speedup"] = (
-        results["vision_decision_full_mc_ms"] / results["vision_decision_ms"]
-    )
-    results["vision_decision_stacked_vs_in_turn_ratio"] = (
-        results["vision_decision_ms"] / results["vision_decision_members_in_turn_ms"]
-    )
-    rollout = MakeHybridRollout(
-        CartPoleTask(),
-        model,
-        settings["head"],
-        observation=CartPoleCameraObservation(camera_config),
-        observation_shape=shape,
-    )
-    walls = [
-        rollout.run(np.array([0.0, 0.0, np.pi, 0.0]), 8.0, policy_seed=i).wall_s for i in range(3)
-    ]
-    results["vision_episode_realtime_factor"] = float(8.0 / np.median(walls))
-    return results
 
 
 def benchmark_ensemble_trunk(repeats: int = 60) -> dict:

@@ -263,8 +263,11 @@ def _closed_loop(config, checkpoint, start, sweep, uncertainty, metrics, timings
     config_yaml = yaml_dump_typed(config)
     timings["decision_ms"] = {}
     schemes = [config.policy.sampling]
-    if config.checks.compare_sampling:
-        schemes += [s for s in SAMPLING_SCHEMES if s != config.policy.sampling]
+    if config.checks.compare_sampling:  # the deterministic pass has no sampled variance
+        novelty = config.policy.uncertainty_of == "novelty"
+        schemes += [
+            s for s in SAMPLING_SCHEMES if s != config.policy.sampling and (s != "mean" or novelty)
+        ]
     object_runs, replays = None, []
     for scheme in schemes:
         factory = functools.partial(build_vision_rollout, str(checkpoint), config_yaml, scheme)

@@ -61,7 +61,7 @@ end_to_end:
 tiny: &tiny
   demonstrations: {episodes: 3, duration: 2.0}
   heldout: {episodes: 1, duration: 2.0, seed: 1}
-  policy: {num_samples: 8, sampling: head}
+  policy: {num_samples: 8, sampling: mean}
   cem: {episodes: 2, rollouts_per_episode: 3, environments_per_episode: 1, elite_count: 2,
         min_successes: 0, duration: 1.0, disturbance_time_range: [0.3, 0.6]}
   evaluation: {trials: 2, grid: [1.0], sweep_points: 2, sweep_trials: 1}

@@ -53,6 +53,7 @@ from systems.learning.prediction import (
     mc_predict,
     mc_predict_head,
     mc_predict_sequential,
+    mean_predict,
 )
 from systems.learning.training import (
     TrainingConfig,
@@ -91,6 +92,7 @@ __all__ = [
     "mc_predict",
     "mc_predict_head",
     "mc_predict_sequential",
+    "mean_predict",
     "register_model_type",
     "save_checkpoint",
     "set_dropout_sampling",

@@ -85,22 +85,42 @@ class FusedMLPSampler:
 
     def __call__(self, x: torch.Tensor, num_samples: int) -> tuple[torch.Tensor, torch.Tensor]:
         batch = x.shape[0]
-        normalizer = self.normalizer
-        if normalizer is not None:
-            x = (x - normalizer.obs_mean) / normalizer.obs_std
+        x = self._normalized(x)
         rows = num_samples * batch
         masks = self._masks(rows, x.dtype, x.device)
-        core = self.core
         h = (masks[0].view(num_samples, batch, -1) * x).reshape(rows, -1)
+        mean, log_var = self._layers(h, masks[1:])
+        d = mean.shape[1]
+        return mean.reshape(num_samples, batch, d), log_var.reshape(num_samples, batch, d)
+
+    def mean(self, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """The deterministic pass, every mask off (their expectation): raw ``(mean,
+        log_var)`` of shape ``(batch, output_dim)``."""
+        return self._layers(self._normalized(x), None)
+
+    def _normalized(self, x: torch.Tensor) -> torch.Tensor:
+        normalizer = self.normalizer
+        if normalizer is None:
+            return x
+        return (x - normalizer.obs_mean) / normalizer.obs_std
+
+    def _layers(
+        self, h: torch.Tensor, masks: tuple[torch.Tensor, ...] | None
+    ) -> tuple[torch.Tensor, torch.Tensor]:
+        """The layers from the (masked) input rows ``h``; ``masks``: the hidden layers'
+        inputs' masks (``None``: none)."""
+        core = self.core
+        rows = h.shape[0]
         for index, layer in enumerate(self.layers):
-            if index:
-                h = h * masks[index].view(rows, -1)
+            if index and masks is not None:
+                h = h * masks[index - 1].view(rows, -1)
             h = layer.layer(h)
             if index < len(self.layers) - 1:
                 h = core.activation(h)
         d = core.config.output_dim
         mean, log_var = h[:, :d], h[:, d:]
+        normalizer = self.normalizer
         if normalizer is not None:
             mean = mean * normalizer.target_std + normalizer.target_mean
             log_var = log_var + 2.0 * torch.log(normalizer.target_std)
-        return mean.reshape(num_samples, batch, d), log_var.reshape(num_samples, batch, d)
+        return mean, log_var

@@ -1,4 +1,4 @@
-"""The fast scheme's pass of a camera policy with its perception members side by side.
+"""The fast schemes' passes of a camera policy with its perception members side by side.
 
 :func:`mc_predict_head` on a :class:`PerceptionControlPolicy` runs each member's trunk in turn,
 deals the ``K`` draws to the members in random order and sends every member's rows through its
@@ -17,10 +17,13 @@ same estimator with the members stacked:
   batched matrix product;
 * the controller's draws go through its :class:`FusedMLPSampler`, one mask per draw.
 
+:meth:`StackedPerceptionSampler.mean` is :func:`mean_predict`'s deterministic pass with the same
+layout (no masks, one row per member, the controller once on the members' mixture).
+
 The trunk agrees with the reference to float rounding (grouped convolutions sum in another
 order); with dropout sampled, the draws are other random numbers, so the two agree in
-distribution. ``tests/systems/learning/test_perception_sampling.py`` checks both against
-:func:`mc_predict_head`.
+distribution. ``tests/systems/learning/test_perception_sampling.py`` checks the sampled pass
+against :func:`mc_predict_head` and the deterministic one against :func:`mean_predict`.
 """
 
 import functools
@@ -202,6 +205,39 @@ class StackedPerceptionSampler:
                 (state_mean, state_log_var, scale),
             )
             return with_novelty(moments, model, features.transpose(0, 1).reshape(batch, -1))
+
+    def mean(self, x: torch.Tensor, num_samples: int = 1) -> MCPrediction:
+        """:func:`mean_predict` of ``x`` with the members side by side: every dropout off, the
+        members' dense heads as one batched product, their mixture's moments (a single
+        perception's own), then the controller once (``num_samples`` is checked, not used)."""
+        model = self.model
+        x, _ = _prepare_mc_input(model, x, num_samples, model.input_shape)
+        with torch.inference_mode():
+            stacked = self.stacked()
+            features = self.features(x, stacked)
+            state_mean, state_log_var = self._mixture(features, stacked)
+            mean, log_var = self.controller.mean(model._project(state_mean))
+            state = (state_mean[None], state_log_var[None], model.state_scale)
+            moments = _moments(mean[None], log_var[None], state)
+            batch = x.shape[0]
+            return with_novelty(moments, model, features.transpose(0, 1).reshape(batch, -1))
+
+    def _mixture(
+        self, features: torch.Tensor, stacked: _Stacked
+    ) -> tuple[torch.Tensor, torch.Tensor]:
+        """The members' dense heads without masks, then raw state ``(mean, log_var)`` of
+        shape ``(batch, state)``: a :class:`PerceptionEnsemble`'s mixture moments with
+        sampling off (mean of the means; log of the mean variance plus the means' variance)."""
+        dense, output = stacked.dense
+        h = torch.relu(torch.baddbmm(dense[1], features, dense[0]))
+        out = torch.baddbmm(output[1], h, output[0])
+        dim = out.shape[2] // 2
+        means = out[..., :dim] * stacked.target_std + stacked.target_mean
+        log_vars = out[..., dim:] + 2.0 * torch.log(stacked.target_std)
+        if len(self.members) == 1:
+            return means[0], log_vars[0]
+        variance = log_vars.exp().mean(0)
+        return means.mean(0), torch.log(variance + means.var(0, unbiased=False))
 
     def _heads(
         self, features: torch.Tensor, stacked: _Stacked, num_samples: int

@@ -1,6 +1,6 @@
 """Monte-Carlo dropout prediction: one batched pass (``mc_predict``), K passes
-(``mc_predict_sequential``, the benchmark's baseline) and the fast trunk-once scheme
-(``mc_predict_head``)."""
+(``mc_predict_sequential``, the benchmark's baseline), the fast trunk-once scheme
+(``mc_predict_head``) and the deterministic pass with every dropout off (``mean_predict``)."""
 
 import numbers
 from collections.abc import Iterator, Sequence
@@ -351,6 +351,38 @@ def mc_predict_head(
             head, shared.repeat(num_samples, 1), num_samples * batch
         )
         moments = _moments(*_by_sample(num_samples, batch, mean, log_var, state, model))
+        return with_novelty(moments, model, shared)
+
+
+def mean_predict(
+    model: nn.Module, x: torch.Tensor | np.ndarray, num_samples: int = 1
+) -> MCPrediction:
+    """The deterministic scheme: the trunk and the head once each, with every dropout off.
+
+    Concrete dropout's masks are ``(1 - z) / (1 - p)``, whose expectation is 1, so the pass
+    without masks is the usual mean approximation of Monte-Carlo dropout (Gal and Ghahramani
+    2016; ``MeanNetwork`` is the same pass for the forecasts). A :class:`PerceptionEnsemble`
+    inside gives its mixture's moments (every member sees every row), on which the controller
+    runs once. Nothing is sampled, so the epistemic variance is 0: the scheme suits a switch
+    whose signal does not come from the samples, the trunk features' novelty
+    (``PolicyConfig.uncertainty_of = "novelty"``), which it reports as ``mc_predict_head``
+    does.
+
+    Args:
+        model: As for :func:`mc_predict_head` (anything with ``features`` and ``head``).
+        x: Inputs ``(batch, *input_shape)``.
+        num_samples: Accepted for the schemes' common signature and checked (``>= 1``);
+            one pass whatever its value.
+    """
+    x, _ = _prepare_mc_input(model, x, num_samples, _input_shape_of(model))
+    features, head, core = _split_model(model)
+    batch = x.shape[0]
+    with _mc_mode(model, None), dropout_sampling(model, False):
+        shared = features(x)
+        if core is model and isinstance(model, StateHead):
+            head = model.head_with_state
+        mean, log_var, state = _sampled_outputs(head, shared, batch)
+        moments = _moments(*_by_sample(1, batch, mean, log_var, state, model))
         return with_novelty(moments, model, shared)
 
 

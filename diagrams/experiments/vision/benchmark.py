@@ -133,36 +133,3 @@ def benchmark_vision_training(steps: int = 20) -> dict:
         "vision_train_step_two_threads_ms": two_threads * 1e3,
         "vision_train_step_two_threads_speedup": median[recipe] / two_threads,
     }
-
-
-def fitted_novelty(model, states: np.ndarray, camera, dims: int):
-    """A ``FeatureNovelty`` of ``model``'s trunk on the camera's stacks of ``states`` (at most
-    ``dims`` directions, fewer than the stacks), fitted as the job fits its own."""
-    from diagrams.experiments.vision.perception import fit_novelty
-
-    context = camera.CreateDefaultContext()
-    observations = []
-    for state in states:
-        camera.GetInputPort("state").FixValue(context, state)
-        observations.append(camera.GetOutputPort("observation").Eval(context))
-    shape = (len(states), *camera.observation_shape)
-    frames = np.asarray(observations, dtype=np.float32).reshape(shape)
-    return fit_novelty(model, [frames], max(1, min(dims, len(states) - 1)), len(states))["model"]
-
-
-def decision_settings(model, vision_config, states: np.ndarray, camera, perception: bool) -> dict:
-    """The experiment's policy settings for the decision benchmark, per sampling scheme (K =
-    32). Full MC samples the trunk, so it reports the state's variances where the fast scheme
-    reports the features' novelty; a model without a novelty gets one fitted on ``states``'
-    frames, so that its decision costs what the job's does."""
-    from systems.policy import PolicyConfig
-
-    uncertainty_of = vision_config.policy.uncertainty_of if perception else "control"
-    if uncertainty_of == "novelty" and getattr(model, "novelty", None) is None:
-        model.set_novelty(fitted_novelty(model, states, camera, vision_config.learner.novelty_dims))
-    sources = {"head": uncertainty_of}
-    sources["full"] = "state" if uncertainty_of == "novelty" else uncertainty_of
-    return {
-        scheme: PolicyConfig(num_samples=32, sampling=scheme, uncertainty_of=sources[scheme])
-        for scheme in ("head", "full")
-    }

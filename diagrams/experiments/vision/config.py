@@ -80,9 +80,10 @@ class VisionEvaluationConfig:
         auroc_runs: Runs with an object (and their object-free twins) for the AUROC.
         uncertainty_window: Seconds after ``t'`` that count as "after the object appears".
         seed: Seed of these checks (disjoint from CEM's and the arms').
-        compare_sampling: Measure the AUROC under the other sampling scheme too (full MC
-            beside the fast head-only scheme: ``fast_scheme_auroc_gap``); a full-MC decision
-            costs about four head-only ones, so only the named config ``full`` does.
+        compare_sampling: Measure the AUROC under the other sampling schemes too (full MC
+            beside the fast head-only scheme: ``fast_scheme_auroc_gap``; the deterministic
+            pass where the signal is the novelty); a full-MC decision costs about four
+            head-only ones, so only the named config ``full`` does.
     """
 
     learner_alone_trials: int = 100  # a success rate to within a few points
@@ -413,9 +414,10 @@ class CartPoleVisionConfig:
             or ``!EndToEndLearnerConfig``: the DropoutVGG clones the expert's force).
         dagger: Where the DAgger rounds' learner drives (both learners).
         training_seed: Seed of initialisation, split, shuffling and masks.
-        policy: The learner system; ``sampling`` picks full MC or the fast head-only scheme,
+        policy: The learner system; ``sampling`` picks full MC, the fast head-only scheme or
+            the deterministic pass (``"mean"``, with the features' novelty),
             ``uncertainty_of`` the force's or the state estimate's variance (``"state"``
-            needs a ``PerceptionLearnerConfig``).
+            needs a ``PerceptionLearnerConfig``) or the features' novelty.
         switch: Which of the policy's variances the threshold is compared with (the
             threshold and arming time are set per rollout).
         control_period: The loop's period (s): the expert's, the policy's, the switch's and
@@ -471,13 +473,15 @@ class CartPoleVisionConfig:
     training_seed: int = 0
     policy: PolicyConfig = dataclasses.field(
         default_factory=lambda: PolicyConfig(
-            num_samples=32, sampling="head", uncertainty_of="novelty"
+            num_samples=32, sampling="mean", uncertainty_of="novelty"
         )
-    )  # K = 32 with the fast scheme (full MC is measured beside it). The switch reads how
-    # novel the perception's trunk features are: the head's dropout draws agree on some
-    # frames with an object (the state's epistemic variance separated them with AUROC 0.931),
-    # the features leave the training subspace (0.979); the force's variance is dominated by
-    # the swing-up's (aleatoric) spread
+    )  # The switch reads how novel the perception's trunk features are: the head's dropout
+    # draws agree on some frames with an object (the state's epistemic variance separated
+    # them with AUROC 0.931), the features leave the training subspace (0.979); the force's
+    # variance is dominated by the swing-up's (aleatoric) spread. No sample feeds that signal,
+    # so the force is the deterministic pass (every dropout off, the mean approximation of MC
+    # dropout): a decision costs the trunk and one head pass. K = 32 is the other schemes'
+    # (compare_sampling)
     switch: SwitchConfig = dataclasses.field(
         default_factory=lambda: SwitchConfig(uncertainty="epistemic")
     )  # the object is novel input, not label noise (with uncertainty_of "state": the

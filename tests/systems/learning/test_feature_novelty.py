@@ -20,6 +20,7 @@ from systems.learning import (
     load_checkpoint,
     mc_predict,
     mc_predict_head,
+    mean_predict,
     save_checkpoint,
 )
 from systems.learning.feature_novelty import FeatureNovelty
@@ -162,18 +163,21 @@ def test_set_novelty_checks_the_feature_width():
         model.set_novelty(FeatureNovelty(7, 2))
 
 
-def test_the_policy_system_reads_the_novelty_and_hands_over_on_bad_input():
+@pytest.mark.parametrize("sampling", ["head", "mean"])
+def test_the_policy_system_reads_the_novelty_and_hands_over_on_bad_input(sampling):
     model, _ = _fitted()
     size = int(np.prod(SHAPE))
     policy = BayesianPolicy(
         model,
         size,
-        PolicyConfig(num_samples=4, sampling="head", uncertainty_of="novelty"),
+        PolicyConfig(num_samples=4, sampling=sampling, uncertainty_of="novelty"),
         observation_shape=SHAPE,
     )
     frame = _training_frames(1, seed=7)[0]
     control, uncertainty = policy.predict(frame.numpy().reshape(-1))
-    prediction = mc_predict_head(model, frame[None], 4)
+    prediction = (mc_predict_head if sampling == "head" else mean_predict)(model, frame[None], 4)
+    if sampling == "mean":  # nothing sampled: the reference's force itself
+        assert control[0] == pytest.approx(prediction.mean.item(), rel=1e-5, abs=1e-6)
     assert uncertainty[0] == uncertainty[1] == pytest.approx(prediction.novelty.item(), rel=1e-5)
     assert uncertainty[2] == 0.0
     assert np.isfinite(control).all()
@@ -182,10 +186,18 @@ def test_the_policy_system_reads_the_novelty_and_hands_over_on_bad_input():
     control, uncertainty = policy.predict(bad)
     assert np.isnan(control).all() and np.isinf(uncertainty).all()
     # Novelty needs a fitted one and the fast scheme.
-    with pytest.raises(ValueError, match="uncertainty_of 'novelty' needs the 'head' sampling"):
+    with pytest.raises(ValueError, match="uncertainty_of 'novelty' needs the 'head' or 'mean'"):
         BayesianPolicy(model, size, PolicyConfig(sampling="full", uncertainty_of="novelty"), SHAPE)
     model.set_novelty(None)
     with pytest.raises(ValueError, match="a fitted novelty"):
         BayesianPolicy(model, size, PolicyConfig(sampling="head", uncertainty_of="novelty"), SHAPE)
     with pytest.raises(ValueError, match="needs a model with a fitted novelty"):
         uncertainty_columns(mc_predict_head(model, frame[None], 2), "novelty")
+
+
+def test_the_deterministic_pass_needs_a_signal_it_does_not_sample():
+    with pytest.raises(ValueError, match="PolicyConfig.sampling 'mean'.*uncertainty_of 'novelty'"):
+        PolicyConfig(sampling="mean", uncertainty_of="control").validate()
+    with pytest.raises(ValueError, match="sampling 'mean' needs a model with a convolutional"):
+        mlp = _policy(2).controller
+        BayesianPolicy(mlp, STATE, PolicyConfig(sampling="mean", uncertainty_of="novelty"))

@@ -1,10 +1,12 @@
-"""The stacked pass of the fast scheme (``StackedPerceptionSampler``) against its reference,
-``mc_predict_head`` member after member.
+"""The stacked passes (``StackedPerceptionSampler``) against their references, member after
+member: the fast scheme's against ``mc_predict_head``, the deterministic one against
+``mean_predict``.
 
-Stated tolerances: the trunk features and every moment with dropout switched off agree to
-``1e-5`` relative (grouped convolutions sum in another order); with dropout sampled the two
-draw other random numbers, so their moments agree in distribution: at ``K = 20000`` the means
-within five standard errors and the epistemic variances within 5 %.
+Stated tolerances: the trunk features, every moment with dropout switched off, the
+deterministic pass's moments and the features' novelty agree to ``1e-5`` relative (grouped
+convolutions sum in another order); with dropout sampled the two draw other random numbers,
+so their moments agree in distribution: at ``K = 20000`` the means within five standard
+errors and the epistemic variances within 5 %.
 """
 
 import numpy as np
@@ -16,12 +18,14 @@ from systems.learning import (
     BayesianMLPConfig,
     DropoutVGG,
     DropoutVGGConfig,
+    FeatureNovelty,
     NormalizedPolicy,
     PerceptionControlPolicy,
     PerceptionEnsemble,
     concrete_dropout_layers,
     dropout_sampling,
     mc_predict_head,
+    mean_predict,
 )
 from systems.learning.perception_sampling import stacked_sampler
 
@@ -167,3 +171,39 @@ def test_models_the_stacked_pass_cannot_run_keep_the_reference() -> None:
         PerceptionEnsemble([_member(0), _member(1, wider)]), model.controller
     )
     assert stacked_sampler(mixed) is None  # members of two architectures
+
+
+def _with_novelty(model: PerceptionControlPolicy) -> PerceptionControlPolicy:
+    with torch.inference_mode(), dropout_sampling(model.feature_dropout_layers(), False):
+        features = model.features(_frames(16, seed=9))
+    model.set_novelty(FeatureNovelty.fit(features.clone(), dims=3))
+    return model
+
+
+@pytest.mark.parametrize("members", [1, 2, 3])
+def test_the_deterministic_pass_equals_its_reference(members) -> None:
+    model = _with_novelty(_policy(members))
+    sampler = stacked_sampler(model)
+    x = _frames(3, seed=4)
+    generator_state = torch.get_rng_state()
+    got = sampler.mean(x)
+    assert torch.equal(torch.get_rng_state(), generator_state)  # nothing is drawn
+    expected = mean_predict(model, x)
+    _assert_moments_close(got, expected)
+    np.testing.assert_allclose(got.novelty.numpy(), expected.novelty.numpy(), **TOLERANCE)
+    assert torch.equal(got.epistemic, torch.zeros_like(got.epistemic))
+    assert torch.equal(sampler.mean(x).mean, got.mean)  # the same decision every time
+
+
+@pytest.mark.parametrize("members", [1, 2])
+def test_the_deterministic_reference_is_the_network_with_dropout_off(members) -> None:
+    model = _policy(members)
+    x = _frames(2, seed=5)
+    with torch.inference_mode(), dropout_sampling(model, False):
+        mean, log_var, state_mean, state_log_var = model.forward_with_state(x)
+    got = mean_predict(model, x)
+    np.testing.assert_allclose(got.mean.numpy(), mean.numpy(), **TOLERANCE)
+    np.testing.assert_allclose(got.aleatoric.numpy(), log_var.exp().numpy(), **TOLERANCE)
+    scale = model.state_scale
+    np.testing.assert_allclose(got.state.mean.numpy(), (state_mean / scale).numpy(), **TOLERANCE)
+    assert all(layer.sample for layer in concrete_dropout_layers(model))  # flags restored
