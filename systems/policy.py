@@ -149,7 +149,9 @@ class PolicyConfig:
             for ``DropoutVGG``-like models with ``features`` and ``head``); ``"mean"``: the
             trunk and the head once each with every dropout off (``networks.mean_predict``:
             the mean approximation of MC dropout, a perception ensemble's mixture moments),
-            nothing sampled, so only with ``uncertainty_of = "novelty"``.
+            nothing sampled, so its epistemic variances are 0: with ``uncertainty_of =
+            "novelty"``, or ``"state"`` (the perception's own variance, an ensemble's members'
+            disagreement included, as the total and aleatoric parts), not ``"control"``.
         uncertainty_of: ``"control"``: the ``uncertainty`` port holds the force's variances
             (the paper's); ``"state"``: the variances of the state estimate of a
             perception-control model (``forward_with_state``), summed over its features in
@@ -194,10 +196,11 @@ class PolicyConfig:
                 f"PolicyConfig.sampling must be one of {sorted(SAMPLING_SCHEMES)}, "
                 f"got {self.sampling!r}"
             )
-        if self.sampling == "mean" and self.uncertainty_of != "novelty":
+        if self.sampling == "mean" and self.uncertainty_of == "control":
             raise ValueError(
-                "PolicyConfig.sampling 'mean' samples nothing, so it has no variance to report: "
-                f"it needs uncertainty_of 'novelty', got {self.uncertainty_of!r}"
+                "PolicyConfig.sampling 'mean' samples nothing, so the force has no epistemic "
+                "variance: it needs uncertainty_of 'novelty' or 'state' (or sampling 'head' or "
+                "'full' for the force's)"
             )
 
 

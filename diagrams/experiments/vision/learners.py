@@ -463,7 +463,8 @@ def rollout_factory(config: CartPoleVisionConfig):
     """``checkpoint -> rollout`` for the rounds' workers (picklable; its rollouts log their
     frames, ``Rounds.frames``). The rounds' learner drives alone, so it reads no switching
     signal; a round's policy has no novelty yet (it is fitted after the last round), so with
-    ``uncertainty_of = "novelty"`` it reports the state estimate's variances instead."""
+    ``uncertainty_of = "novelty"`` it reports the state estimate's variances instead (under
+    the same scheme, so the rounds drive as the final policy does)."""
     if config.policy.uncertainty_of == "novelty":
         policy = dataclasses.replace(config.policy, uncertainty_of="state")
         config = dataclasses.replace(config, policy=policy)

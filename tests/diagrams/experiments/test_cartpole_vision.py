@@ -355,7 +355,7 @@ def test_perception_learner_runs_the_whole_job(tmp_path, monkeypatch):
     assert metrics["switching_uncertainty"] == "trunk feature novelty [training mean]"
     assert metrics["initial_distribution"]["mu0"] > 0
     assert 0.0 <= metrics["learner_alone_success_rate"] <= 1.0
-    assert set(metrics["uncertainty_separation"]) == {"head"}  # one scheme unless compared
+    assert set(metrics["uncertainty_separation"]) == {"mean"}  # one scheme unless compared
     assert "fast_scheme_auroc_gap" not in metrics
     assert not [p for p in output.iterdir() if p.name.startswith(".")]
     _check_rounds_drive_without_expert_labels(output, tmp_path, monkeypatch)

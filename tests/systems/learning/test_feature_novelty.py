@@ -198,6 +198,7 @@ def test_the_policy_system_reads_the_novelty_and_hands_over_on_bad_input(samplin
 def test_the_deterministic_pass_needs_a_signal_it_does_not_sample():
     with pytest.raises(ValueError, match="PolicyConfig.sampling 'mean'.*uncertainty_of 'novelty'"):
         PolicyConfig(sampling="mean", uncertainty_of="control").validate()
+    PolicyConfig(sampling="mean", uncertainty_of="state").validate()  # the ensemble's mixture
     with pytest.raises(ValueError, match="sampling 'mean' needs a model with a convolutional"):
         mlp = _policy(2).controller
         BayesianPolicy(mlp, STATE, PolicyConfig(sampling="mean", uncertainty_of="novelty"))
