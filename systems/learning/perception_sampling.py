@@ -27,6 +27,7 @@ against :func:`mc_predict_head` and the deterministic one against :func:`mean_pr
 """
 
 import functools
+from dataclasses import replace
 
 import torch
 from torch import nn
@@ -88,6 +89,17 @@ def _trunk_plan(trunk: nn.Sequential) -> list[str] | None:
     return plan
 
 
+def _pool_before_relu(plan: list[str]) -> list[str]:
+    """``plan`` with every ReLU that a max-pool follows moved after it: ReLU and max-pooling
+    commute exactly (both are monotone; NaN passes through both), and the ReLU then runs on
+    a quarter of the elements."""
+    plan = list(plan)
+    for index in range(len(plan) - 1):
+        if plan[index] == "relu" and plan[index + 1] == "pool":
+            plan[index], plan[index + 1] = "pool", "relu"
+    return plan
+
+
 def _convolutions(trunk: nn.Sequential) -> list[nn.Conv2d]:
     return [
         layer.layer if type(layer) is SpatialConcreteDropout else layer
@@ -103,7 +115,7 @@ class _Stacked:
 
     def __init__(self, members: list[NormalizedPolicy]) -> None:
         cores = [member.core for member in members]
-        self.plan = _trunk_plan(cores[0].trunk)
+        self.plan = _pool_before_relu(_trunk_plan(cores[0].trunk))
         per_member = [_convolutions(core.trunk) for core in cores]
         self.kernels = [
             (
@@ -217,8 +229,9 @@ class StackedPerceptionSampler:
             features = self.features(x, stacked)
             state_mean, state_log_var = self._mixture(features, stacked)
             mean, log_var = self.controller.mean(model._project(state_mean))
-            state = (state_mean[None], state_log_var[None], model.state_scale)
-            moments = _moments(mean[None], log_var[None], state)
+            scale = model.state_scale
+            state = _one_draw(state_mean / scale, state_log_var - 2.0 * torch.log(scale))
+            moments = replace(_one_draw(mean, log_var), state=state)
             batch = x.shape[0]
             return with_novelty(moments, model, features.transpose(0, 1).reshape(batch, -1))
 
@@ -264,6 +277,15 @@ class StackedPerceptionSampler:
     def _kept(self, num_samples: int, device: torch.device) -> torch.Tensor:
         """Indices of the ``K`` draws among the ``M * ceil(K / M)`` computed ones."""
         return _kept_draws(len(self.members), num_samples, device)
+
+
+def _one_draw(mean: torch.Tensor, log_var: torch.Tensor) -> MCPrediction:
+    """``_moments`` of a single draw (``(batch, dim)`` each) without the reductions: the
+    mean itself, no epistemic variance, the aleatoric variance ``exp(log_var)``."""
+    aleatoric = torch.exp(log_var)
+    return MCPrediction(
+        mean=mean, epistemic=torch.zeros_like(mean), aleatoric=aleatoric, total=aleatoric
+    )
 
 
 @functools.cache
