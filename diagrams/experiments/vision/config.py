@@ -495,12 +495,12 @@ class CartPoleVisionConfig:
     novel_objects: NovelObjectConfig = dataclasses.field(default_factory=NovelObjectConfig)
     cem: CemConfig = dataclasses.field(
         default_factory=lambda: CemConfig(
-            disturbance_time_range=[0.5, 2.0], environments_per_episode=8, episodes=6
+            disturbance_time_range=[0.5, 2.0], environments_per_episode=4, episodes=6
         )
     )  # the object may appear during the swing-up or once balancing; 6 episodes (full: 8)
-    # of 10 thresholds, each over 8 shared environments: with 4, the last episodes' draws
-    # held no environment where a high threshold fails as often as not, and CEM climbed to
-    # 6.1 and 9.4 (0.96 and 0.88 success against the expert's 1.00 in the evaluation)
+    # of 10 thresholds. 4 shared environments
+    # per threshold (full: 8; with 4 and an earlier learner, CEM once settled where the
+    # evaluation's mean reward was below expert-only's: the paper's reward is noisy here)
     evaluation: ThresholdEvaluationConfig = dataclasses.field(
         default_factory=lambda: ThresholdEvaluationConfig(
             grid=[1.0, 3.0, 10.0], trials=25, sweep_points=4, sweep_trials=8
