@@ -35,7 +35,7 @@ from torch import nn
 from systems.learning.checks import _EPS
 from systems.learning.dropout import ConcreteDropout, SpatialConcreteDropout
 from systems.learning.mlp_sampling import FusedMLPSampler, fused_sampler
-from systems.learning.models.ensemble import PerceptionEnsemble
+from systems.learning.models.ensemble import PerceptionEnsemble, mixture_moments
 from systems.learning.models.mlp import NormalizedPolicy
 from systems.learning.models.perception_control import PerceptionControlPolicy
 from systems.learning.models.vgg import DropoutVGG
@@ -249,8 +249,7 @@ class StackedPerceptionSampler:
         log_vars = out[..., dim:] + 2.0 * torch.log(stacked.target_std)
         if len(self.members) == 1:
             return means[0], log_vars[0]
-        variance = log_vars.exp().mean(0)
-        return means.mean(0), torch.log(variance + means.var(0, unbiased=False))
+        return mixture_moments(means, log_vars)
 
     def _heads(
         self, features: torch.Tensor, stacked: _Stacked, num_samples: int

@@ -16,6 +16,16 @@ from systems.learning.dropout import concrete_dropout_layers
 from systems.learning.prediction import _split_model
 
 
+def mixture_moments(
+    means: torch.Tensor, log_vars: torch.Tensor
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """``(mean, log_var)`` of an equal mixture of Gaussians whose members' moments are
+    stacked on dim 0: the mean of the means, and the log of the mean variance plus the
+    variance of the means."""
+    variance = log_vars.exp().mean(0)
+    return means.mean(0), torch.log(variance + means.var(0, unbiased=False))
+
+
 class PerceptionEnsemble(nn.Module):
     """A deep ensemble of MC-dropout perceptions; its posterior is the members' mixture.
 
@@ -97,8 +107,7 @@ class PerceptionEnsemble(nn.Module):
         if not self._sampling():
             outputs = [run_member(m, *inputs) for m in range(len(self.members))]
             means = torch.stack([mean for mean, _ in outputs])
-            variance = torch.stack([log_var.exp() for _, log_var in outputs]).mean(0)
-            return means.mean(0), torch.log(variance + means.var(0, unbiased=False))
+            return mixture_moments(means, torch.stack([log_var for _, log_var in outputs]))
         mean = log_var = None
         for m, index in enumerate(self._deal(rows, inputs[0].device)):
             if index.numel() == 0:
