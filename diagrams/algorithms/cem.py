@@ -4,8 +4,9 @@ A pure optimizer: ``run_cem`` takes a score function (thresholds and environment
 outcome per pair out) and returns a resumable history; it knows nothing of rollouts. Per CEM
 episode ``i``: draw ``n_ro`` thresholds from ``N(mu, sigma^2)``; score each threshold in the
 episode's environments (``diagrams.algorithms.threshold`` scores them with Simulator rollouts of the
-hybrid diagram and the paper's reward); refit ``mu, sigma^2`` to the ``b_max`` thresholds with
-the best mean reward; redo the episode (fresh draws) if fewer than ``b_min`` outcomes
+hybrid diagram and the paper's reward); refit ``mu, sigma^2`` to the ``b_max`` best thresholds
+(by default those that succeeded in the most environments, then by mean reward:
+``CemConfig.ranking``); redo the episode (fresh draws) if fewer than ``b_min`` outcomes
 succeeded.
 
 Common random numbers: Algorithm 2 resets the environment once per episode, and so does this:
@@ -41,6 +42,9 @@ from systems.validation import check_between, check_positive
 
 # -- CEM ------------------------------------------------------------------------------------
 
+RANKINGS = ("successes_first", "mean_reward")
+"""Names ``CemConfig.ranking`` accepts."""
+
 
 @dataclasses.dataclass
 class CemConfig:
@@ -53,6 +57,12 @@ class CemConfig:
             of an episode; a threshold's reward is its mean over them.
         elite_count: ``b_max``, the best rollouts the distribution is refitted to.
         min_successes: ``b_min``; an episode with fewer successful rollouts is redrawn.
+        ranking: How the elite is picked from an episode's thresholds (``RANKINGS``):
+            ``successes_first`` ranks by the number of shared environments a threshold
+            succeeded in, then by mean reward (the order Algorithm 2's reward gives a single
+            environment, where a success's ``T`` outweighs every learner step); ``mean_reward``
+            by mean reward alone (a threshold that fails one environment in four can outrank
+            one that fails none).
         max_attempts: Redraws per episode before the episode is accepted anyway (recorded).
         sigma_floor_fraction: ``sigma`` never drops below this share of the initial sigma
             (keeps the search alive; 0 disables).
@@ -75,6 +85,7 @@ class CemConfig:
     environments_per_episode: int = 4  # each threshold's mean reward over 4 shared environments
     elite_count: int = 3  # b_max: the top quarter, the usual CEM elite ratio
     min_successes: int = 3  # b_min: at least an elite set's worth must succeed
+    ranking: str = "successes_first"  # Algorithm 2's order, kept over shared environments
     max_attempts: int = 3  # bounded redraws: a hopeless scenario still terminates
     sigma_floor_fraction: float = 0.0  # sigma may shrink freely
     smoothing: float = 0.7  # in de Boer et al.'s recommended 0.6-0.9
@@ -105,6 +116,8 @@ class CemConfig:
             )
         if self.max_attempts < 1:
             raise ValueError("CemConfig.max_attempts must be >= 1")
+        if self.ranking not in RANKINGS:
+            raise ValueError(f"CemConfig.ranking must be one of {RANKINGS}, got {self.ranking!r}")
         if not 0 < self.smoothing <= 1:
             raise ValueError(f"CemConfig.smoothing must lie in (0, 1], got {self.smoothing}")
         if self.sigma_smoothing is not None and not 0 < self.sigma_smoothing <= 1:
@@ -147,8 +160,16 @@ def draw_thresholds(
     raise ValueError(f"N({mu}, {sigma}^2) has almost no mass above 0 (and at most {upper})")
 
 
-def elite_order(rewards: np.ndarray, thresholds: np.ndarray) -> np.ndarray:
-    """Indices from best to worst: highest mean reward first, ties to the larger threshold.
+def elite_order(
+    rewards: np.ndarray, thresholds: np.ndarray, successes: np.ndarray | None = None
+) -> np.ndarray:
+    """Indices from best to worst: most environments succeeded first (with ``successes``),
+    then highest mean reward, ties to the larger threshold.
+
+    In one environment Algorithm 2's reward already orders every success before every failure
+    (a success earns ``T``; a failure at most the ``T - t'`` learner steps after ``t'``). A
+    mean over shared environments loses that order: one failure in four costs ``T / 4``, which
+    a threshold can win back with learner steps. ``successes`` restores it.
 
     Equal rewards mean equal learner steps and equal success, so the larger threshold is at
     least as good and trusts the learner more. On a plateau of equal rewards (every drawn
@@ -156,7 +177,10 @@ def elite_order(rewards: np.ndarray, thresholds: np.ndarray) -> np.ndarray:
     failure edge, as the paper describes, instead of refitting to an arbitrary subset that
     leaves ``sigma`` where it was.
     """
-    return np.lexsort((-np.asarray(thresholds), -np.asarray(rewards)))
+    keys = [-np.asarray(thresholds), -np.asarray(rewards)]
+    if successes is not None:
+        keys.append(-np.asarray(successes))
+    return np.lexsort(keys)
 
 
 ScoreFunction = Callable[[Sequence[float], Sequence[tuple[int, ...]]], list[dict]]
@@ -183,10 +207,15 @@ def _episode_attempts(
     return attempts
 
 
-def refit(config: CemConfig, mu: float, sigma: float, sigma0: float, rewards, thresholds):
+def refit(
+    config: CemConfig, mu: float, sigma: float, sigma0: float, rewards, thresholds, successes=None
+):
     """The smoothed refit of ``(mu, sigma)`` to the elite (``elite_order``'s first
-    ``elite_count``), with ``sigma`` floored at ``sigma_floor_fraction * sigma0``."""
-    elite = thresholds[elite_order(rewards, thresholds)[: config.elite_count]]
+    ``elite_count``; ``successes``, each threshold's successful environments, count only under
+    the ``successes_first`` ranking), with ``sigma`` floored at ``sigma_floor_fraction *
+    sigma0``."""
+    ranked = successes if config.ranking == "successes_first" else None
+    elite = thresholds[elite_order(rewards, thresholds, ranked)[: config.elite_count]]
     a = config.smoothing
     b = a if config.sigma_smoothing is None else config.sigma_smoothing
     mu = float(a * np.mean(elite) + (1.0 - a) * mu)
@@ -292,7 +321,8 @@ def run_cem(
         attempts = _episode_attempts(score, config, mu, sigma, stream, episode, upper)
         record = _episode_record(config, episode, attempts, mu, sigma)
         rewards, thresholds = np.array(record["rewards"]), np.array(record["thresholds"])
-        mu, sigma = refit(config, mu, sigma, sigma0, rewards, thresholds)
+        successes = np.array(record["success_counts"])
+        mu, sigma = refit(config, mu, sigma, sigma0, rewards, thresholds, successes)
         record["mu"], record["sigma"] = mu, sigma
         state["episodes"].append(record)
         state["mu"], state["sigma"] = mu, sigma

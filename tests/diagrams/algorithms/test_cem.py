@@ -73,6 +73,8 @@ def test_initial_distribution_spans_the_quantiles():
 def test_bad_cem_config_raises_naming_the_field():
     with pytest.raises(ValueError, match="elite_count"):
         run_cem(None, CemConfig(elite_count=1), 1.0, 1.0)
+    with pytest.raises(ValueError, match="ranking"):
+        run_cem(None, CemConfig(ranking="best"), 1.0, 1.0)
 
 
 def test_same_seed_same_history_for_one_and_two_workers(factory):

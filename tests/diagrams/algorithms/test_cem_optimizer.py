@@ -130,6 +130,47 @@ def test_plateau_moves_mu_up_to_its_failure_edge():
     assert 5.5 < history["mu"] < BEST  # climbed the plateau and stayed on it (measured 6.67)
 
 
+def fails_in_the_first_environment(threshold: float, environment) -> bool:
+    """Succeeds everywhere up to ``BEST``; above it, fails in environment 0 of each attempt."""
+    return threshold <= BEST or environment[-1] != 0
+
+
+def learner_steps_outweigh_one_failure(threshold: float, environment) -> float:
+    """Ten per unit of threshold, less 60 for a failure: over 3 environments a failure costs
+    20 of the mean, which a threshold 2 above ``BEST`` wins back."""
+    return 10.0 * threshold - (
+        0.0 if fails_in_the_first_environment(threshold, environment) else 60.0
+    )
+
+
+@pytest.mark.parametrize("ranking", ["successes_first", "mean_reward"])
+def test_the_ranking_decides_whether_a_failure_can_buy_its_way_into_the_elite(ranking):
+    score = RecordingScore(learner_steps_outweigh_one_failure, fails_in_the_first_environment)
+    history = run_cem(score, config(ranking=ranking), 5.0, 4.0, progress=False, stream=STREAM)
+    failing_elites = 0
+    for record in history["episodes"]:
+        thresholds, counts = np.array(record["thresholds"]), np.array(record["success_counts"])
+        rewards = np.array(record["rewards"])
+        order = sorted(range(len(thresholds)), key=lambda j: (-rewards[j], -thresholds[j]))
+        elite_by_reward = order[:3]
+        failing_elites += sum(counts[j] < 3 for j in elite_by_reward)
+    assert failing_elites > 0  # the mean reward alone would have let failures in
+    if ranking == "successes_first":
+        assert history["mu"] <= BEST  # no elite ever failed, so mu stays on the safe side
+    else:
+        assert history["mu"] > BEST  # failures bought their way in and mu crossed the edge
+
+
+def test_elite_order_puts_every_environment_succeeded_before_a_higher_reward():
+    from diagrams.algorithms.cem import elite_order
+
+    rewards = np.array([150.0, 206.0, 190.0, 190.0])
+    thresholds = np.array([2.0, 9.0, 4.0, 5.0])
+    successes = np.array([4, 3, 4, 4])
+    assert elite_order(rewards, thresholds, successes).tolist() == [3, 2, 0, 1]
+    assert elite_order(rewards, thresholds).tolist() == [1, 3, 2, 0]
+
+
 # -- every threshold of an attempt is scored in the same environments -----------------------
 
 
