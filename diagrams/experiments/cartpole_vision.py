@@ -322,7 +322,7 @@ def _figures(config: CartPoleVisionConfig, metrics: dict, object_runs, heldout) 
 def _data(config: CartPoleVisionConfig, timings: dict, progress: bool):
     """Demonstrations and held-out episodes, and their rendered, stacked frames."""
     output = Path(config.output_dir)
-    task, loop = CartPoleTask(config.plant), (config.demonstrator, config.simulator)
+    task, loop = CartPoleTask(config.plant), (config.mpc, config.simulator)
     with stage("demonstrations"):
         demonstrations, heldout = (
             demonstrations_stage(

@@ -422,9 +422,7 @@ class CartPoleVisionConfig:
             threshold and arming time are set per rollout).
         control_period: The loop's period (s): the expert's, the policy's, the switch's and
             the frame stack's (each box's own ``period`` is set from it).
-        mpc: The expert of the loops: the one that takes over from the learner.
-        demonstrator: The expert's settings when it demonstrates from the task's start (the
-            demonstrations and held-out episodes).
+        mpc: The expert.
         simulator: Drake's integrator settings (Gym's explicit Euler at 0.02 s).
         plant: The cart-pole; its ``force_limit`` is every box's force bound.
         novel_objects: Where the novel objects are drawn from.
@@ -503,10 +501,6 @@ class CartPoleVisionConfig:
     # bound let the expert's pumping run the cart off the rail (2 of 100 hand-overs at t'
     # failed so, none of the same 100 within 1 m; at weight 100 one such start still came
     # 2.24 m out, at 1000 1.15 m).
-    demonstrator: MpcConfig = dataclasses.field(
-        default_factory=lambda: MpcConfig(catch_guess_ticks=2)
-    )  # from the start the cart stays near the centre; the stiff 1 m bound shaped the
-    # demonstrations so that the same recipe's learner drove alone 88/100 instead of 98/100
     simulator: SimulatorConfig = dataclasses.field(default_factory=gym_simulator_config)
     plant: CartPoleParams = dataclasses.field(default_factory=CartPoleParams)
     novel_objects: NovelObjectConfig = dataclasses.field(default_factory=NovelObjectConfig)
@@ -588,6 +582,5 @@ class CartPoleVisionConfig:
         self.cem.validate()
         self.plant.validate()
         self.mpc.validate()
-        self.demonstrator.validate()
         if self.deployable.enabled:
             self.deployable.validate(CartPoleTask.parameter_names)
