@@ -487,20 +487,9 @@ class CartPoleVisionConfig:
     )  # the object is novel input, not label noise (with uncertainty_of "state": the
     # perception's aleatoric variance is largest in the swing-up, before any object)
     control_period: float = 0.02  # 50 Hz: the paper's 40-60 Hz band, and Gym's tau
-    mpc: MpcConfig = dataclasses.field(
-        default_factory=lambda: MpcConfig(
-            catch_guess_ticks=2,
-            state_limits=[1.0, math.inf, math.inf, math.inf],
-            limit_weight=1000.0,
-        )
-    )
-    # catch guesses: a hand-over while the learner balances: the other guesses can turn the
-    # pole a full circle (5 of 12 late-object trials failed so, under every switching rule).
-    # The cart kept within 1 m at a stiff weight, not 1.5 m at 100: the camera learner's
-    # swing-up leaves the cart up to about 1 m off centre and moving; from there the default
-    # bound let the expert's pumping run the cart off the rail (2 of 100 hand-overs at t'
-    # failed so, none of the same 100 within 1 m; at weight 100 one such start still came
-    # 2.24 m out, at 1000 1.15 m).
+    mpc: MpcConfig = dataclasses.field(default_factory=lambda: MpcConfig(catch_guess_ticks=2))
+    # a hand-over while the learner balances: the other guesses can turn the pole a full
+    # circle (5 of 12 late-object trials failed so, under every switching rule)
     simulator: SimulatorConfig = dataclasses.field(default_factory=gym_simulator_config)
     plant: CartPoleParams = dataclasses.field(default_factory=CartPoleParams)
     novel_objects: NovelObjectConfig = dataclasses.field(default_factory=NovelObjectConfig)

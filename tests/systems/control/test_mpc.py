@@ -212,39 +212,6 @@ def test_a_hand_over_while_balancing_catches_the_pole_with_the_push_guesses(catc
     assert catches == (abs(wrap_angle(angles[-1])) < np.radians(15))
 
 
-def camera_job_expert() -> MpcConfig:
-    from diagrams.experiments.vision.config import CartPoleVisionConfig
-
-    return CartPoleVisionConfig().mpc
-
-
-@pytest.mark.parametrize(
-    "start",
-    [[-0.9065, 0.3998, 2.5945, 3.3744], [0.7017, -0.3805, 3.6588, -3.7195]],
-    ids=["left", "right"],
-)
-def test_a_hand_over_mid_swing_far_off_centre_keeps_the_cart_on_the_rail(start):
-    # Camera learners' states when an object appeared at t' = 0.6 s: the cart 0.7-0.9 m off
-    # centre and the pole swinging. The camera job's expert keeps the cart within 1 m at a
-    # stiff weight and swings up well inside the rail; the default bound (1.5 m at 100) let
-    # the first run 2.49 m out (off the 2.4 m rail: in an episode, a failure).
-    def run(config):
-        mpc = DdpMpcController(CartPoleModel(), config)
-        loop = MakeClosedLoopDiagram(CartPoleTask(), mpc)
-        simulator = loop.create_simulator(np.array(start))
-        context = mpc.GetMyMutableContextFromRoot(simulator.get_mutable_context())
-        context.get_mutable_discrete_state(mpc._solver_index).SetAtIndex(1, -1.0)  # stale plan
-        simulator.AdvanceTo(3.4)
-        return loop.logs(simulator.get_context())["state"]
-
-    states = run(camera_job_expert())
-    assert np.max(np.abs(states[:, 0])) < 1.6
-    assert is_success(states[-1])
-    if start[0] < 0:
-        loose = run(MpcConfig(catch_guess_ticks=2))
-        assert np.max(np.abs(loose[:, 0])) > 2.4
-
-
 def test_catch_guess_ticks_is_checked():
     with pytest.raises(ValueError, match="catch_guess_ticks"):
         MpcConfig(catch_guess_ticks=-1).validate()
