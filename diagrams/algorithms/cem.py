@@ -208,7 +208,7 @@ def _episode_attempts(
 
 
 def refit(
-    config: CemConfig, mu: float, sigma: float, sigma0: float, rewards, thresholds, successes=None
+    config: CemConfig, mu: float, sigma: float, sigma0: float, rewards, thresholds, successes
 ):
     """The smoothed refit of ``(mu, sigma)`` to the elite (``elite_order``'s first
     ``elite_count``; ``successes``, each threshold's successful environments, count only under
